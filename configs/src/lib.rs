@@ -1,0 +1,31 @@
+//! Typed configuration for every SAMPO component, loaded from TOML and validated before
+//! anything runs.
+//!
+//! # Brief overview
+//! - [`TransformerConfig`]: the decoder-only world model (paper table B; `w = 64·d`, `h = d`,
+//!   `dropout = 0.1·d/24` unless set).
+//! - [`TokenizerConfig`]: the asymmetric multi-scale VQ tokenizer (table A).
+//! - [`MixtureConfig`]: the weighted dataset mixture (table D).
+//! - [`RunConfig`]: one training run; nests the three above and the optimiser settings.
+//!
+//! A run file may name its component configs by path (`model = "../model/tiny.toml"`);
+//! [`RunConfig::load`] inlines them, applies `--set key=value` overrides, rejects unknown keys
+//! and wrong types, and then checks shapes. Every error names the file and the dotted key:
+//!
+//! ```
+//! let err = sampo_config::RunConfig::from_toml_str(
+//!     "run.toml", "[train]\nlrr = 1.0\n", std::path::Path::new("."), &[]).unwrap_err();
+//! assert!(err.to_string().starts_with("run.toml: train: unknown field `lrr`"));
+//! ```
+#![deny(missing_docs)]
+
+mod error;
+mod load;
+mod mixture;
+mod model;
+mod run;
+
+pub use error::ConfigError;
+pub use mixture::{DatasetSpec, MixtureConfig};
+pub use model::{TokenizerConfig, TransformerConfig};
+pub use run::{DataConfig, OptimConfig, RunConfig, Stage, TrainConfig};

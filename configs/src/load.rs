@@ -1,0 +1,130 @@
+//! TOML plumbing: inlining component files, `--set` overrides, key-path errors.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use toml::{Table, Value};
+
+use crate::ConfigError;
+
+/// Which file each top-level key path came from, so errors name the right file.
+pub(crate) struct Sources {
+    root: PathBuf,
+    by_prefix: BTreeMap<String, PathBuf>,
+}
+
+impl Sources {
+    pub(crate) fn new(root: &Path) -> Self {
+        Sources { root: root.to_path_buf(), by_prefix: BTreeMap::new() }
+    }
+
+    /// The file a dotted key was read from, and the key relative to that file.
+    fn locate(&self, key: &str) -> (PathBuf, String) {
+        for (prefix, file) in self.by_prefix.iter().rev() {
+            if let Some(rest) = key.strip_prefix(prefix.as_str()) {
+                if rest.is_empty() || rest.starts_with('.') || rest.starts_with('[') {
+                    let rest = rest.trim_start_matches('.');
+                    return (file.clone(), if rest.is_empty() { prefix.clone() } else { rest.to_string() });
+                }
+            }
+        }
+        (self.root.clone(), key.to_string())
+    }
+}
+
+pub(crate) fn parse(path: &Path, text: &str) -> Result<Table, ConfigError> {
+    text.parse::<Table>()
+        .map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.message().to_string() })
+}
+
+/// Replaces a string value at dotted `key` with the parsed TOML file it names.
+pub(crate) fn inline_file(table: &mut Table, key: &str, dir: &Path, sources: &mut Sources) -> Result<(), ConfigError> {
+    let Some(slot) = lookup_mut(table, key) else { return Ok(()) };
+    let Value::String(rel) = slot else { return Ok(()) };
+    let file = dir.join(rel.as_str());
+    let text = std::fs::read_to_string(&file).map_err(|source| ConfigError::Read { path: file.clone(), source })?;
+    *slot = Value::Table(parse(&file, &text)?);
+    sources.by_prefix.insert(key.to_string(), file);
+    Ok(())
+}
+
+fn lookup_mut<'a>(table: &'a mut Table, key: &str) -> Option<&'a mut Value> {
+    let mut parts = key.split('.');
+    let mut value = table.get_mut(parts.next()?)?;
+    for part in parts {
+        value = value.as_table_mut()?.get_mut(part)?;
+    }
+    Some(value)
+}
+
+/// Applies `a.b.c=value`; the value is parsed as TOML, else taken as a string.
+pub(crate) fn apply_override(table: &mut Table, arg: &str) -> Result<(), ConfigError> {
+    let bad = |message: &str| ConfigError::Override { arg: arg.to_string(), message: message.to_string() };
+    let (key, raw) = arg.split_once('=').ok_or_else(|| bad("expected key=value"))?;
+    let key = key.trim();
+    if key.is_empty() || key.split('.').any(str::is_empty) {
+        return Err(bad("empty key"));
+    }
+    let value = format!("v = {raw}")
+        .parse::<Table>()
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| Value::String(raw.to_string()));
+    let parts: Vec<&str> = key.split('.').collect();
+    let mut node = table;
+    for part in &parts[..parts.len() - 1] {
+        let entry = node.entry(part.to_string()).or_insert_with(|| Value::Table(Table::new()));
+        node = entry.as_table_mut().ok_or_else(|| bad(&format!("`{part}` is not a table")))?;
+    }
+    node.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(())
+}
+
+/// Deserializes with the dotted path of the first failing key.
+pub(crate) fn deserialize<T: DeserializeOwned>(table: Table, sources: &Sources) -> Result<T, ConfigError> {
+    serde_path_to_error::deserialize(Value::Table(table)).map_err(|err| {
+        let key = err.path().to_string();
+        let (file, key) = sources.locate(&key);
+        ConfigError::field(file, key, err.into_inner().to_string())
+    })
+}
+
+/// Collects the first failed requirement, scoped to a key prefix.
+pub(crate) struct Check<'a> {
+    sources: &'a Sources,
+    prefix: String,
+    first: std::rc::Rc<std::cell::RefCell<Option<ConfigError>>>,
+}
+
+impl<'a> Check<'a> {
+    pub(crate) fn new(sources: &'a Sources) -> Self {
+        Check { sources, prefix: String::new(), first: Default::default() }
+    }
+
+    /// A view whose keys are relative to `prefix`.
+    pub(crate) fn scope(&self, prefix: &str) -> Check<'a> {
+        Check { sources: self.sources, prefix: format!("{}{prefix}.", self.prefix), first: self.first.clone() }
+    }
+
+    pub(crate) fn require(&mut self, ok: bool, key: &str, message: impl Into<String>) {
+        if !ok {
+            self.fail(key, message);
+        }
+    }
+
+    pub(crate) fn fail(&mut self, key: &str, message: impl Into<String>) {
+        let mut first = self.first.borrow_mut();
+        if first.is_none() {
+            let (file, key) = self.sources.locate(&format!("{}{key}", self.prefix));
+            *first = Some(ConfigError::field(file, key, message));
+        }
+    }
+
+    pub(crate) fn finish(self) -> Result<(), ConfigError> {
+        match self.first.borrow_mut().take() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+}

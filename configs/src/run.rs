@@ -1,0 +1,221 @@
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::load::{self, Check, Sources};
+use crate::{ConfigError, MixtureConfig, TokenizerConfig, TransformerConfig};
+
+/// What a run trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    /// The asymmetric multi-scale VQ tokenizer (reconstruction + VQ losses).
+    Tokenizer,
+    /// The transformer on a frozen tokenizer (scale-weighted cross-entropy).
+    Transformer,
+}
+
+/// Where clips come from and what shape they have.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Root holding one folder per dataset (a path or an object-store URL).
+    pub root: String,
+    /// The weighted mixture (inlined from a file when given as a path).
+    pub mixture: MixtureConfig,
+    /// Frames per clip (16 in the paper).
+    pub sequence_length: usize,
+    /// Observed frames at the start of a clip (2 in the paper, 1 on BAIR).
+    pub context_frames: usize,
+    /// Frames are resized to this side length.
+    pub image_size: usize,
+}
+
+/// The optimiser and its schedule (paper table C).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    /// Peak learning rate (1e-4 transformer, 5e-4 tokenizer pre-training).
+    pub lr: f64,
+    /// Linear warm-up steps before the cosine decay (5000 in the paper).
+    #[serde(default = "default_warmup")]
+    pub warmup_steps: u64,
+    /// The cosine decays to `lr · min_lr_ratio` at the last step.
+    #[serde(default)]
+    pub min_lr_ratio: f64,
+    /// Decoupled weight decay on matrices (none on norms, biases, embeddings).
+    #[serde(default = "default_weight_decay")]
+    pub weight_decay: f64,
+    /// AdamW β1.
+    #[serde(default = "default_beta1")]
+    pub beta1: f64,
+    /// AdamW β2.
+    #[serde(default = "default_beta2")]
+    pub beta2: f64,
+    /// AdamW ε.
+    #[serde(default = "default_eps")]
+    pub eps: f64,
+    /// Clip the global gradient L2 norm to this; 0 disables clipping.
+    #[serde(default = "default_clip")]
+    pub grad_clip: f64,
+}
+
+fn default_warmup() -> u64 {
+    5000
+}
+fn default_weight_decay() -> f64 {
+    0.01
+}
+fn default_beta1() -> f64 {
+    0.9
+}
+fn default_beta2() -> f64 {
+    0.999
+}
+fn default_eps() -> f64 {
+    1e-8
+}
+fn default_clip() -> f64 {
+    1.0
+}
+
+/// Loop lengths and cadences.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Clips per optimiser step over all workers (the global batch).
+    pub batch_size: usize,
+    /// Evaluate on held-out clips every this many steps (and at step 0 and the end).
+    #[serde(default = "default_eval_every")]
+    pub eval_every: u64,
+    /// Held-out batches per evaluation.
+    #[serde(default = "default_eval_batches")]
+    pub eval_batches: usize,
+    /// Write a metrics line every this many steps.
+    #[serde(default = "default_log_every")]
+    pub log_every: u64,
+    /// Write a checkpoint every this many steps (and at the end); 0 = only at the end.
+    #[serde(default)]
+    pub checkpoint_every: u64,
+}
+
+fn default_eval_every() -> u64 {
+    100
+}
+fn default_eval_batches() -> usize {
+    2
+}
+fn default_log_every() -> u64 {
+    10
+}
+
+/// One training run: stage, components, data, optimiser and loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Which model this run trains.
+    pub stage: Stage,
+    /// Output folder: `config.json`, `metrics.jsonl`, `checkpoints/`.
+    pub run_dir: PathBuf,
+    /// Seeds initialisation, sampling and dropout.
+    #[serde(default)]
+    pub seed: u64,
+    /// The tokenizer (trained in stage `tokenizer`, frozen in stage `transformer`).
+    pub tokenizer: TokenizerConfig,
+    /// The transformer; required in stage `transformer`.
+    #[serde(default)]
+    pub model: Option<TransformerConfig>,
+    /// Checkpoint folder of a trained tokenizer; required in stage `transformer`.
+    #[serde(default)]
+    pub tokenizer_checkpoint: Option<PathBuf>,
+    /// Data source and clip shape.
+    pub data: DataConfig,
+    /// Optimiser.
+    pub optim: OptimConfig,
+    /// Loop.
+    pub train: TrainConfig,
+}
+
+impl RunConfig {
+    /// Loads a run file, inlining component files named by path and applying
+    /// `key=value` overrides, then validates it.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        Self::from_toml_str(path, &text, dir, overrides)
+    }
+
+    /// As [`RunConfig::load`] for text already read; `dir` resolves component paths.
+    pub fn from_toml_str(
+        path: impl AsRef<Path>,
+        text: &str,
+        dir: &Path,
+        overrides: &[String],
+    ) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let mut table = load::parse(path, text)?;
+        let mut sources = Sources::new(path);
+        for key in ["model", "tokenizer", "data.mixture"] {
+            load::inline_file(&mut table, key, dir, &mut sources)?;
+        }
+        for arg in overrides {
+            load::apply_override(&mut table, arg)?;
+        }
+        let config: RunConfig = load::deserialize(table, &sources)?;
+        config.validate(&sources)?;
+        Ok(config)
+    }
+
+    fn validate(&self, sources: &Sources) -> Result<(), ConfigError> {
+        let mut c = Check::new(sources);
+        self.tokenizer.check(&mut c.scope("tokenizer"));
+        if let Some(model) = &self.model {
+            model.check(&mut c.scope("model"));
+        }
+        self.data.mixture.check(&mut c.scope("data.mixture"));
+        let d = &self.data;
+        c.require(d.sequence_length >= 1, "data.sequence_length", "must be >= 1");
+        c.require(
+            d.context_frames >= 1 && d.context_frames < d.sequence_length,
+            "data.context_frames",
+            format!("must be in [1, sequence_length = {}), found {}", d.sequence_length, d.context_frames),
+        );
+        c.require(
+            d.image_size == self.tokenizer.image_size,
+            "data.image_size",
+            format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
+        );
+        c.require(self.optim.lr > 0.0 && self.optim.lr.is_finite(), "optim.lr", "must be > 0");
+        c.require((0.0..1.0).contains(&self.optim.beta1), "optim.beta1", "must be in [0, 1)");
+        c.require((0.0..1.0).contains(&self.optim.beta2), "optim.beta2", "must be in [0, 1)");
+        c.require(self.optim.eps > 0.0, "optim.eps", "must be > 0");
+        c.require(self.optim.weight_decay >= 0.0, "optim.weight_decay", "must be >= 0");
+        c.require(self.optim.grad_clip >= 0.0, "optim.grad_clip", "must be >= 0 (0 disables clipping)");
+        c.require((0.0..=1.0).contains(&self.optim.min_lr_ratio), "optim.min_lr_ratio", "must be in [0, 1]");
+        c.require(self.train.steps >= 1, "train.steps", "must be >= 1");
+        c.require(self.train.batch_size >= 1, "train.batch_size", "must be >= 1");
+        c.require(self.train.log_every >= 1, "train.log_every", "must be >= 1");
+        c.require(self.train.eval_every >= 1, "train.eval_every", "must be >= 1");
+        if self.stage == Stage::Transformer {
+            c.require(self.model.is_some(), "model", "stage `transformer` needs a [model] table or file");
+            c.require(
+                self.tokenizer_checkpoint.is_some(),
+                "tokenizer_checkpoint",
+                "stage `transformer` needs the checkpoint of a trained tokenizer",
+            );
+        }
+        c.finish()
+    }
+
+    /// The resolved transformer config; panics outside stage `transformer` (validated on load).
+    pub fn transformer(&self) -> &TransformerConfig {
+        self.model.as_ref().expect("validated: stage transformer has a model")
+    }
+
+    /// Future frames per clip.
+    pub fn future_frames(&self) -> usize {
+        self.data.sequence_length - self.data.context_frames
+    }
+}

@@ -1,1 +1,28 @@
-pub fn _x(){}
+//! The tensor operators SAMPO is built from, each tested against an independent reference
+//! (PyTorch fixtures made by `ops/fixtures/make_fixtures.py`, or hand-computed values).
+//!
+//! # Brief overview
+//! - [`resize`]: area (adaptive average pooling) and bicubic (A = −0.75) resizes as separable
+//!   matrix products, matching PyTorch's `F.interpolate`.
+//! - [`quant`]: [`MultiScaleQuantizer`], VAR-style residual quantisation over scales with the
+//!   shared Phi refiners, its straight-through output and VQ loss, and teacher-forcing inputs.
+//! - [`mask`]: token levels and the block-causal attention mask.
+//! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
+//! - [`sample`]: top-k / top-p sampling.
+//!
+//! ```
+//! use sampo_ops::loss::scale_weights;
+//! assert_eq!(scale_weights(&[1, 1]), vec![1.0, 1.0]);
+//! ```
+#![deny(missing_docs)]
+
+pub mod loss;
+pub mod mask;
+pub mod quant;
+pub mod resize;
+pub mod sample;
+#[cfg(test)]
+mod testing;
+
+pub use quant::{MultiScaleQuantizer, Quantized, QuantizerConfig};
+pub use sample::SamplingConfig;

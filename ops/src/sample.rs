@@ -1,0 +1,132 @@
+//! Top-k / top-p (nucleus) sampling of code indices, on the host.
+
+use rand::Rng;
+
+/// Sampling settings (paper table C: top-k 100, top-p 1.0, temperature 1).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SamplingConfig {
+    /// Keep the `k` most likely codes; 0 keeps all.
+    pub top_k: usize,
+    /// Keep the smallest set of most likely codes whose probability reaches `p`; 1.0 keeps all.
+    pub top_p: f64,
+    /// Divides the logits; 0 means greedy (argmax).
+    pub temperature: f64,
+}
+
+impl Default for SamplingConfig {
+    fn default() -> Self {
+        SamplingConfig { top_k: 100, top_p: 1.0, temperature: 1.0 }
+    }
+}
+
+impl SamplingConfig {
+    /// Always the most likely code (ties to the lowest index).
+    pub fn greedy() -> Self {
+        SamplingConfig { top_k: 1, top_p: 1.0, temperature: 0.0 }
+    }
+}
+
+/// Draws one code per row of `logits` (`rows × vocab`, row-major).
+pub fn sample_codes(logits: &[f32], vocab: usize, cfg: &SamplingConfig, rng: &mut impl Rng) -> Vec<usize> {
+    assert!(vocab > 0 && logits.len() % vocab == 0, "{} logits are not rows of {vocab}", logits.len());
+    logits.chunks(vocab).map(|row| sample_row(row, cfg, rng)).collect()
+}
+
+fn sample_row(row: &[f32], cfg: &SamplingConfig, rng: &mut impl Rng) -> usize {
+    // Codes by descending logit, ties by index, so the draw is reproducible.
+    let mut order: Vec<usize> = (0..row.len()).collect();
+    order.sort_by(|&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+    if cfg.temperature <= 0.0 || cfg.top_k == 1 {
+        return order[0];
+    }
+    if cfg.top_k > 0 {
+        order.truncate(cfg.top_k);
+    }
+    let t = cfg.temperature;
+    let top = row[order[0]] as f64 / t;
+    let mut probs: Vec<f64> = order.iter().map(|&i| (row[i] as f64 / t - top).exp()).collect();
+    let total: f64 = probs.iter().sum();
+    probs.iter_mut().for_each(|p| *p /= total);
+    // Nucleus: the shortest prefix whose mass reaches top_p (at least one code).
+    let mut keep = probs.len();
+    let mut mass = 0.0;
+    for (i, p) in probs.iter().enumerate() {
+        mass += p;
+        if mass >= cfg.top_p - 1e-12 {
+            keep = i + 1;
+            break;
+        }
+    }
+    let kept: f64 = probs[..keep].iter().sum();
+    let mut u = rng.random::<f64>() * kept;
+    for (i, p) in probs[..keep].iter().enumerate() {
+        u -= p;
+        if u < 0.0 {
+            return order[i];
+        }
+    }
+    order[keep - 1]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+
+    fn frequencies(logits: &[f32], cfg: SamplingConfig, draws: usize) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let mut counts = vec![0usize; logits.len()];
+        for _ in 0..draws {
+            counts[sample_codes(logits, logits.len(), &cfg, &mut rng)[0]] += 1;
+        }
+        counts.into_iter().map(|c| c as f64 / draws as f64).collect()
+    }
+
+    /// Probabilities ∝ [0.5, 0.3, 0.15, 0.05].
+    fn logits() -> Vec<f32> {
+        [0.5f32, 0.3, 0.15, 0.05].iter().map(|p| p.ln()).collect()
+    }
+
+    fn assert_freq(got: &[f64], want: &[f64], draws: usize) {
+        for (g, w) in got.iter().zip(want) {
+            let sd = (w * (1.0 - w) / draws as f64).sqrt().max(1e-9);
+            assert!((g - w).abs() <= 5.0 * sd, "frequencies {got:?} vs {want:?}");
+        }
+    }
+
+    #[test]
+    fn greedy_is_argmax() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let rows = [0.1f32, 2.0, -1.0, 2.0, 0.0, 0.0];
+        assert_eq!(sample_codes(&rows, 3, &SamplingConfig::greedy(), &mut rng), vec![1, 0]);
+    }
+
+    #[test]
+    fn top_k_renormalises_the_k_best() {
+        let n = 40_000;
+        let got = frequencies(&logits(), SamplingConfig { top_k: 2, top_p: 1.0, temperature: 1.0 }, n);
+        assert_freq(&got, &[0.625, 0.375, 0.0, 0.0], n);
+    }
+
+    #[test]
+    fn top_p_keeps_the_shortest_prefix_reaching_p() {
+        let n = 40_000;
+        // Mass 0.5, 0.8, 0.95: p = 0.7 keeps two codes, p = 0.9 three.
+        let got = frequencies(&logits(), SamplingConfig { top_k: 0, top_p: 0.7, temperature: 1.0 }, n);
+        assert_freq(&got, &[0.625, 0.375, 0.0, 0.0], n);
+        let got = frequencies(&logits(), SamplingConfig { top_k: 0, top_p: 0.9, temperature: 1.0 }, n);
+        assert_freq(&got, &[0.5 / 0.95, 0.3 / 0.95, 0.15 / 0.95, 0.0], n);
+        let got = frequencies(&logits(), SamplingConfig { top_k: 0, top_p: 1.0, temperature: 1.0 }, n);
+        assert_freq(&got, &[0.5, 0.3, 0.15, 0.05], n);
+    }
+
+    #[test]
+    fn temperature_sharpens() {
+        let n = 40_000;
+        // T = 0.5 squares the probabilities: [0.25, 0.09, 0.0225, 0.0025] / 0.365.
+        let got = frequencies(&logits(), SamplingConfig { top_k: 0, top_p: 1.0, temperature: 0.5 }, n);
+        let z = 0.25 + 0.09 + 0.0225 + 0.0025;
+        assert_freq(&got, &[0.25 / z, 0.09 / z, 0.0225 / z, 0.0025 / z], n);
+    }
+}

@@ -6,6 +6,7 @@
 //!   matrix products, matching PyTorch's `F.interpolate`.
 //! - [`quant`]: [`MultiScaleQuantizer`], VAR-style residual quantisation over scales with the
 //!   shared Phi refiners, its straight-through output and VQ loss, and teacher-forcing inputs.
+//! - [`attention`]: multi-head scaled dot-product attention with a block mask.
 //! - [`mask`]: token levels and the block-causal attention mask.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling.
@@ -16,6 +17,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod attention;
 pub mod loss;
 pub mod mask;
 pub mod quant;

@@ -1,0 +1,39 @@
+//! Prints SAMPO's parameter counts beside the paper's tables A and B.
+//!
+//! `cargo run --release -p sampo-model --bin sampo-params -- [configs dir]`
+
+use anyhow::Context;
+use sampo_config::{TokenizerConfig, TransformerConfig};
+use sampo_model::params::{tokenizer_params, transformer_params, PAPER_TABLE_B, PAPER_TOKENIZER_64PX};
+
+fn load<T: serde::de::DeserializeOwned>(path: std::path::PathBuf) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
+}
+
+fn main() -> anyhow::Result<()> {
+    let dir = std::env::args().nth(1).unwrap_or_else(|| "configs".into());
+    let dir = std::path::Path::new(&dir);
+    let tok: TokenizerConfig = load(dir.join("tokenizer/64px.toml"))?;
+    let tok_n = tokenizer_params(&tok);
+    println!("tokenizer 64px: {:.1}M (paper table A: {:.0}M)", tok_n as f64 / 1e6, PAPER_TOKENIZER_64PX / 1e6);
+    println!();
+    println!("| size | depth | width | heads | transformer | + tokenizer | paper table B | diff |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for (name, depth, paper) in PAPER_TABLE_B {
+        let cfg: TransformerConfig = load(dir.join(format!("model/{name}.toml")))?;
+        anyhow::ensure!(cfg.depth == depth, "configs/model/{name}.toml: depth {} != paper's {depth}", cfg.depth);
+        let n = transformer_params(&cfg, &tok);
+        let total = n + tok_n;
+        println!(
+            "| {name} | {depth} | {} | {} | {:.1}M | {:.1}M | {:.0}M | {:+.1}% |",
+            cfg.width(),
+            cfg.heads(),
+            n as f64 / 1e6,
+            total as f64 / 1e6,
+            paper / 1e6,
+            100.0 * (total as f64 - paper) / paper
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,284 @@
+//! The scale-wise autoregressive transformer (paper §3.2, App. A.1; VAR's decoder-only GPT-2
+//! design without class conditioning).
+//!
+//! Training sequence, for `Tc` context and `Tf` future frames of `K` scales (`N = Σ pn²`):
+//!
+//! ```text
+//! [ctx f_hat: Tc × latent² vectors] [frame Tc: [S]+a, tf(scale 2..K)] … [frame T−1: …]
+//!   level −1 (sees only context)     levels Tc·K .. (block-causal, see sampo_ops::mask)
+//! ```
+//!
+//! Every token gets the fixed 1-D sine-cosine embedding of its frame index, a learned level
+//! (scale) embedding, and a learned position within its frame. The output at the positions of
+//! scale `s`'s input predicts scale `s`'s codes; the loss is the scale-weighted cross-entropy
+//! over future frames only.
+
+use burn::module::Param;
+use burn::nn::{Dropout, DropoutConfig, Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::prelude::*;
+use burn::tensor::activation::gelu;
+use sampo_config::{TokenizerConfig, TransformerConfig};
+use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
+use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
+use sampo_ops::mask::{block_causal_mask, token_levels};
+
+const INIT_STD: f64 = 0.02;
+
+fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
+    LinearConfig::new(d_in, d_out).with_initializer(Initializer::Normal { mean: 0.0, std: INIT_STD }).init(device)
+}
+
+/// Multi-head self-attention with a fused `qkv` projection.
+#[derive(Module, Debug)]
+pub struct SelfAttention {
+    qkv: Linear,
+    proj: Linear,
+    #[module(skip)]
+    heads: usize,
+}
+
+impl SelfAttention {
+    /// # Shapes
+    /// `x: [batch, L, width]`, `blocked: [L, L]` → `[batch, L, width]`
+    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
+        let [b, l, w] = x.dims();
+        let qkv = self.qkv.forward(x).reshape([b, l, 3, w]);
+        let part = |i: usize| split_heads(qkv.clone().slice([0..b, 0..l, i..i + 1]).reshape([b, l, w]), self.heads);
+        let out = scaled_dot_product(part(0), part(1), part(2), blocked); // [b, heads, L, head_dim]
+        self.proj.forward(merge_heads(out))
+    }
+}
+
+/// Pre-LN transformer block: `x += drop(attn(ln1(x)))`, `x += drop(mlp(ln2(x)))`.
+#[derive(Module, Debug)]
+pub struct Block {
+    ln1: LayerNorm,
+    attn: SelfAttention,
+    ln2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    drop: Dropout,
+}
+
+impl Block {
+    fn new(cfg: &TransformerConfig, device: &Device) -> Self {
+        let w = cfg.width();
+        Block {
+            ln1: LayerNormConfig::new(w).init(device),
+            attn: SelfAttention { qkv: linear(w, 3 * w, device), proj: linear(w, w, device), heads: cfg.heads() },
+            ln2: LayerNormConfig::new(w).init(device),
+            fc1: linear(w, cfg.mlp_width(), device),
+            fc2: linear(cfg.mlp_width(), w, device),
+            drop: DropoutConfig::new(cfg.dropout()).init(),
+        }
+    }
+
+    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
+        let x = x.clone() + self.drop.forward(self.attn.forward(self.ln1.forward(x), blocked));
+        let h = self.fc2.forward(gelu(self.fc1.forward(self.ln2.forward(x.clone()))));
+        x + self.drop.forward(h)
+    }
+}
+
+/// One training batch for the transformer (see [`crate::tokenizer::ClipCodes`]).
+#[derive(Debug, Clone)]
+pub struct TransformerBatch {
+    /// `[batch, Tc, latent², embed_dim]`.
+    pub context_f_hat: Tensor<4>,
+    /// `[batch, Tf, N − 1, embed_dim]`.
+    pub teacher_forcing: Tensor<4>,
+    /// The action leading into each future frame, `[batch, Tf, action_dim]`.
+    pub actions: Tensor<3>,
+    /// `[batch, Tf·N]`.
+    pub targets: Tensor<2, Int>,
+    /// Reward of each future frame, `[batch, Tf]`, when the data has rewards.
+    pub rewards: Option<Tensor<2>>,
+}
+
+/// Losses of one transformer forward.
+#[derive(Debug, Clone)]
+pub struct TransformerLoss {
+    /// The scale-weighted cross-entropy (and its per-scale parts).
+    pub ce: ScaleLoss,
+    /// MSE of the reward head, when present.
+    pub reward_mse: Option<Tensor<1>>,
+}
+
+impl TransformerLoss {
+    /// What the optimiser minimises.
+    pub fn total(&self) -> Tensor<1> {
+        match &self.reward_mse {
+            Some(r) => self.ce.total.clone() + r.clone(),
+            None => self.ce.total.clone(),
+        }
+    }
+}
+
+/// The SAMPO transformer.
+#[derive(Module, Debug)]
+pub struct SampoTransformer {
+    // 1. inputs: context f_hat vectors and teacher-forcing vectors → width
+    context_embed: Linear,
+    word_embed: Linear,
+    // 2. the per-frame start token [S] and the action projection added to it
+    start_token: Param<Tensor<2>>,
+    action_embed: Linear,
+    // 3. learned level (0 = context, 1 + s = scale s) and within-frame positions
+    level_embed: Embedding,
+    pos_context: Param<Tensor<2>>,
+    pos_future: Param<Tensor<2>>,
+    // 4. blocks
+    blocks: Vec<Block>,
+    // 5. heads
+    head_norm: LayerNorm,
+    head: Linear,
+    reward_head: Option<Linear>,
+    #[module(skip)]
+    scales: Vec<usize>,
+    #[module(skip)]
+    width: usize,
+}
+
+/// Builds the transformer for a model config over a tokenizer's code layout.
+pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Device) -> SampoTransformer {
+    let w = cfg.width();
+    let n_future = tok.future_tokens();
+    let n_latent = tok.latent_size() * tok.latent_size();
+    let normal = |shape: [usize; 2]| {
+        Param::from_tensor(Tensor::random(shape, burn::tensor::Distribution::Normal(0.0, INIT_STD), device))
+    };
+    SampoTransformer {
+        context_embed: linear(tok.embed_dim, w, device),
+        word_embed: linear(tok.embed_dim, w, device),
+        start_token: normal([1, w]),
+        action_embed: linear(cfg.action_dim, w, device),
+        level_embed: EmbeddingConfig::new(tok.future_scales.len() + 1, w)
+            .with_initializer(Initializer::Normal { mean: 0.0, std: INIT_STD })
+            .init(device),
+        pos_context: normal([n_latent, w]),
+        pos_future: normal([n_future, w]),
+        blocks: (0..cfg.depth).map(|_| Block::new(cfg, device)).collect(),
+        head_norm: LayerNormConfig::new(w).init(device),
+        head: linear(w, tok.codebook_size, device),
+        reward_head: cfg.reward_head.then(|| linear(w, 1, device)),
+        scales: tok.future_scales.clone(),
+        width: w,
+    }
+}
+
+/// Fixed 1-D sine-cosine embedding of frame indices `frames`, `[len, width]`.
+pub fn sincos_time_embedding(frames: &[usize], width: usize, device: &Device) -> Tensor<2> {
+    let half = width / 2;
+    let mut data = vec![0f32; frames.len() * width];
+    for (r, &t) in frames.iter().enumerate() {
+        for i in 0..half {
+            let freq = 1.0 / 10000f64.powf(i as f64 / half as f64);
+            data[r * width + i] = (t as f64 * freq).sin() as f32;
+            data[r * width + half + i] = (t as f64 * freq).cos() as f32;
+        }
+    }
+    Tensor::from_data(TensorData::new(data, [frames.len(), width]), device)
+}
+
+impl SampoTransformer {
+    /// Future scales, small to large.
+    pub fn scales(&self) -> &[usize] {
+        &self.scales
+    }
+
+    /// Tokens per future frame, `N = Σ pn²`.
+    pub fn tokens_per_frame(&self) -> usize {
+        self.scales.iter().map(|p| p * p).sum()
+    }
+
+    /// Level id (1 + scale) of each position within a future frame, `[N]`.
+    fn future_level_ids(&self, device: &Device) -> Tensor<2, Int> {
+        let ids: Vec<i64> =
+            self.scales.iter().enumerate().flat_map(|(s, &pn)| std::iter::repeat_n(1 + s as i64, pn * pn)).collect();
+        let n = ids.len();
+        Tensor::from_data(TensorData::new(ids, [1, n]), device)
+    }
+
+    /// Embeds the context prefix.
+    ///
+    /// # Shapes
+    /// `context_f_hat: [batch, Tc, latent², embed_dim]` → `[batch, Tc·latent², width]`
+    pub fn embed_context(&self, context_f_hat: Tensor<4>) -> Tensor<3> {
+        let [b, tc, n, _] = context_f_hat.dims();
+        let device = context_f_hat.device();
+        let w = self.width;
+        let x = self.context_embed.forward(context_f_hat); // [b, Tc, n, w]
+        let level = self.level_embed.weight.val().slice(0..1).reshape([1, 1, 1, w]);
+        let pos = self.pos_context.val().reshape([1, 1, n, w]);
+        let frames: Vec<usize> = (0..tc).collect();
+        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tc, 1, w]);
+        (x + level + pos + time).reshape([b, tc * n, w])
+    }
+
+    /// Embeds future frames `first_frame..` from their actions and teacher-forcing inputs.
+    ///
+    /// # Shapes
+    /// `actions: [batch, Tf, A]`, `teacher_forcing: [batch, Tf, N − 1, embed_dim]` → `[batch, Tf·N, width]`
+    pub fn embed_future(&self, actions: Tensor<3>, teacher_forcing: Tensor<4>, first_frame: usize) -> Tensor<3> {
+        let [b, tf, _] = actions.dims();
+        let device = actions.device();
+        let w = self.width;
+        let n = self.tokens_per_frame();
+        let start = self.start_token.val().reshape([1, 1, 1, w]) + self.action_embed.forward(actions).reshape([b, tf, 1, w]);
+        let x = if n > 1 { Tensor::cat(vec![start, self.word_embed.forward(teacher_forcing)], 2) } else { start };
+        let level = self.level_embed.forward(self.future_level_ids(&device)).reshape([1, 1, n, w]);
+        let pos = self.pos_future.val().reshape([1, 1, n, w]);
+        let frames: Vec<usize> = (first_frame..first_frame + tf).collect();
+        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tf, 1, w]);
+        (x + level + pos + time).reshape([b, tf * n, w])
+    }
+
+    /// Runs the blocks over an embedded sequence.
+    pub fn blocks_forward(&self, mut x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
+        for block in &self.blocks {
+            x = block.forward(x, blocked.clone());
+        }
+        x
+    }
+
+    /// Code logits from hidden states, `[batch, len, width]` → `[batch, len, V]`.
+    pub fn logits(&self, hidden: Tensor<3>) -> Tensor<3> {
+        self.head.forward(self.head_norm.forward(hidden))
+    }
+
+    /// Teacher-forced logits of every future token.
+    ///
+    /// # Shapes
+    /// → (`[batch, Tf·N, V]`, future hidden states `[batch, Tf·N, width]`)
+    pub fn forward(&self, batch: &TransformerBatch) -> (Tensor<3>, Tensor<3>) {
+        let [_, tc, n_ctx, _] = batch.context_f_hat.dims();
+        let tf = batch.actions.dims()[1];
+        let device = batch.actions.device();
+        let ctx = self.embed_context(batch.context_f_hat.clone());
+        let fut = self.embed_future(batch.actions.clone(), batch.teacher_forcing.clone(), tc);
+        let prefix = tc * n_ctx;
+        let x = Tensor::cat(vec![ctx, fut], 1);
+        let [b, l, w] = x.dims();
+        let blocked = block_causal_mask(&token_levels(prefix, &self.scales, tf), &device);
+        let hidden = self.blocks_forward(x, Some(blocked)).slice([0..b, prefix..l, 0..w]);
+        (self.logits(hidden.clone()), hidden)
+    }
+
+    /// Scale-weighted cross-entropy (plus reward MSE when the head and rewards exist).
+    pub fn loss(&self, batch: &TransformerBatch) -> TransformerLoss {
+        let (logits, hidden) = self.forward(batch);
+        let ce = scale_weighted_cross_entropy(logits, batch.targets.clone(), &self.scales, &scale_weights(&self.scales));
+        let reward_mse = match (&self.reward_head, &batch.rewards) {
+            (Some(head), Some(rewards)) => {
+                let [b, tf] = rewards.dims();
+                let n = self.tokens_per_frame();
+                // §3.4: a linear head on each frame's last-token hidden state.
+                let last = hidden.reshape([b, tf, n, self.width]).slice([0..b, 0..tf, n - 1..n]).reshape([b, tf, self.width]);
+                let pred = head.forward(last).reshape([b, tf]);
+                Some((pred - rewards.clone()).square().mean())
+            }
+            _ => None,
+        };
+        TransformerLoss { ce, reward_mse }
+    }
+}

@@ -1,0 +1,124 @@
+//! One episode in the per-episode `.npz` layout the public iVideoGPT/SAMPO converters write:
+//! `image` uint8 `[T, H, W, 3]`, `action` float `[T, A]`, optional `reward` float `[T]`.
+
+use std::io::Cursor;
+use std::path::Path;
+
+use npyz::npz::{NpzArchive, NpzWriter};
+use npyz::WriterBuilder;
+
+use crate::DataError;
+
+/// Frames, actions and optional rewards of one episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    /// `[T, H, W, 3]` RGB, row-major.
+    pub frames: Vec<u8>,
+    /// Frame count `T`.
+    pub len: usize,
+    /// Frame height.
+    pub height: usize,
+    /// Frame width.
+    pub width: usize,
+    /// `[T, A]`: the action applied after each frame.
+    pub actions: Vec<f32>,
+    /// Action width `A`.
+    pub action_dim: usize,
+    /// `[T]` rewards, when recorded.
+    pub rewards: Option<Vec<f32>>,
+}
+
+impl Episode {
+    /// RGB bytes of frame `t`.
+    pub fn frame(&self, t: usize) -> &[u8] {
+        let n = self.height * self.width * 3;
+        &self.frames[t * n..(t + 1) * n]
+    }
+
+    /// Decodes an episode; `path` only names the file in errors.
+    pub fn from_npz(bytes: &[u8], path: &Path) -> Result<Self, DataError> {
+        let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
+        let mut npz = NpzArchive::new(Cursor::new(bytes)).map_err(corrupt)?;
+        let bad = |key: &str, expected: &str, found: String| DataError::BadArray {
+            path: path.to_path_buf(),
+            key: key.to_string(),
+            expected: expected.to_string(),
+            found,
+        };
+
+        let image = npz.by_name("image").map_err(corrupt)?.ok_or_else(|| bad("image", "uint8 [T,H,W,3]", "no such key".into()))?;
+        let shape: Vec<usize> = image.shape().iter().map(|&d| d as usize).collect();
+        let dtype = descr(&image.dtype());
+        if dtype != "|u1" || shape.len() != 4 || shape[3] != 3 || shape[0] == 0 {
+            return Err(bad("image", "uint8 [T,H,W,3] with T >= 1", format!("{dtype} {shape:?}")));
+        }
+        let (len, height, width) = (shape[0], shape[1], shape[2]);
+        let frames = image.into_vec::<u8>().map_err(corrupt)?;
+
+        let action = npz.by_name("action").map_err(corrupt)?.ok_or_else(|| bad("action", "float [T,A]", "no such key".into()))?;
+        let a_shape: Vec<usize> = action.shape().iter().map(|&d| d as usize).collect();
+        if a_shape.len() != 2 || a_shape[0] != len {
+            return Err(bad("action", &format!("float [{len},A]"), format!("{a_shape:?}")));
+        }
+        let action_dim = a_shape[1];
+        let actions = read_floats(action, "action", path)?;
+
+        let rewards = match npz.by_name("reward").map_err(corrupt)? {
+            None => None,
+            Some(reward) => {
+                let r_shape: Vec<usize> = reward.shape().iter().map(|&d| d as usize).collect();
+                if r_shape != [len] {
+                    return Err(bad("reward", &format!("float [{len}]"), format!("{r_shape:?}")));
+                }
+                Some(read_floats(reward, "reward", path)?)
+            }
+        };
+        Ok(Episode { frames, len, height, width, actions, action_dim, rewards })
+    }
+
+    /// Encodes the episode as a deflated `.npz`.
+    pub fn to_npz(&self) -> std::io::Result<Vec<u8>> {
+        let mut npz = NpzWriter::new(Cursor::new(Vec::new()));
+        let opts = || zip::write::FileOptions::default().compression_method(zip::CompressionMethod::Deflated);
+        let shape = [self.len as u64, self.height as u64, self.width as u64, 3];
+        let mut w = npz.array::<u8>("image", opts())?.default_dtype().shape(&shape).begin_nd()?;
+        w.extend(self.frames.iter().copied())?;
+        w.finish()?;
+        let shape = [self.len as u64, self.action_dim as u64];
+        let mut w = npz.array::<f32>("action", opts())?.default_dtype().shape(&shape).begin_nd()?;
+        w.extend(self.actions.iter().copied())?;
+        w.finish()?;
+        if let Some(rewards) = &self.rewards {
+            let mut w = npz.array::<f32>("reward", opts())?.default_dtype().shape(&[self.len as u64]).begin_nd()?;
+            w.extend(rewards.iter().copied())?;
+            w.finish()?;
+        }
+        Ok(npz.zip_writer().finish()?.into_inner())
+    }
+}
+
+/// numpy's dtype string without quotes, e.g. `<f4`.
+fn descr(dtype: &npyz::DType) -> String {
+    dtype.descr().trim_matches('\'').to_string()
+}
+
+/// Reads a float32 or float64 array as f32 (converters write either).
+fn read_floats<R: std::io::Read>(file: npyz::NpyFile<R>, key: &str, path: &Path) -> Result<Vec<f32>, DataError> {
+    let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: format!("{key}: {e}") };
+    match descr(&file.dtype()).as_str() {
+        "<f4" => file.into_vec::<f32>().map_err(corrupt),
+        "<f8" => Ok(file.into_vec::<f64>().map_err(corrupt)?.into_iter().map(|v| v as f32).collect()),
+        other => Err(DataError::BadArray {
+            path: path.to_path_buf(),
+            key: key.to_string(),
+            expected: "float32 or float64".into(),
+            found: other.to_string(),
+        }),
+    }
+}
+
+/// Reads an episode file from a local path.
+pub fn read_episode(path: &Path) -> Result<Episode, DataError> {
+    let bytes = std::fs::read(path).map_err(|source| DataError::Io { path: path.to_path_buf(), source })?;
+    Episode::from_npz(&bytes, path)
+}

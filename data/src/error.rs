@@ -1,0 +1,43 @@
+use std::path::PathBuf;
+
+/// Data that cannot be read, with the file or key at fault.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum DataError {
+    /// A file or directory could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The path.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// An episode file is not a readable `.npz`.
+    #[error("{path}: not a readable .npz episode: {message}")]
+    Corrupt {
+        /// The episode file.
+        path: PathBuf,
+        /// What failed.
+        message: String,
+    },
+    /// An array is missing or has the wrong dtype or shape.
+    #[error("{path}: key `{key}`: expected {expected}, found {found}")]
+    BadArray {
+        /// The episode file.
+        path: PathBuf,
+        /// The array name inside the `.npz`.
+        key: String,
+        /// What was expected.
+        expected: String,
+        /// What was found.
+        found: String,
+    },
+    /// A dataset directory holds no episodes of a split.
+    #[error("{path}: no {split}_eps_*.npz episodes")]
+    EmptyDataset {
+        /// The dataset directory.
+        path: PathBuf,
+        /// `train` or `test`.
+        split: String,
+    },
+}

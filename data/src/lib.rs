@@ -1,0 +1,32 @@
+//! Episodes, the weighted mixture, and the clips every worker trains on.
+//!
+//! # Brief overview
+//! - [`Episode`]: one episode in the per-episode `.npz` layout (`image` uint8 `[T,H,W,3]`,
+//!   `action` `[T,A]`, optional `reward`), read and written byte-compatibly with numpy.
+//! - [`synth`]: the synthetic robot-pushing generator behind `sampo-data synth`.
+//! - [`MixtureIndex`]: every dataset of a mixture listed once; [`MixtureIndex::clip_ref`] is
+//!   the pure `(seed, step, slot) → clip` sampler and [`MixtureIndex::load_clip`] reads it.
+//!
+//! ```no_run
+//! # fn main() -> Result<(), sampo_data::DataError> {
+//! let cfg: sampo_config::MixtureConfig = toml::from_str(r#"
+//!     [[datasets]]
+//!     name = "synth_push"
+//!     weight = 1.0
+//! "#).unwrap();
+//! let index = sampo_data::MixtureIndex::build("runs/data".as_ref(), &cfg)?;
+//! let r = index.clip_ref(sampo_data::Split::Train, 0, 0, 0, 16);
+//! let clip = index.load_clip(sampo_data::Split::Train, &r, 64, 7)?;
+//! assert_eq!(clip.frames.len(), 16 * 3 * 64 * 64);
+//! # Ok(()) }
+//! ```
+#![deny(missing_docs)]
+
+mod episode;
+mod error;
+mod mixture;
+pub mod synth;
+
+pub use episode::{read_episode, Episode};
+pub use error::DataError;
+pub use mixture::{clip_from_episode, Clip, ClipRef, DatasetIndex, EpisodeEntry, MixtureIndex, Split};

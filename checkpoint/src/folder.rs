@@ -1,0 +1,189 @@
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+/// A checkpoint that cannot be written or used.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum CheckpointError {
+    /// A file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The folder has no readable manifest (torn write).
+    #[error("{path}: no valid manifest.json ({message}); the checkpoint is incomplete")]
+    NoManifest {
+        /// The checkpoint folder.
+        path: PathBuf,
+        /// Why.
+        message: String,
+    },
+    /// A file's size or hash differs from the manifest.
+    #[error("{path}: {what} differs from manifest.json (expected {expected}, found {found})")]
+    Mismatch {
+        /// The file.
+        path: PathBuf,
+        /// `size` or `sha256`.
+        what: &'static str,
+        /// Per the manifest.
+        expected: String,
+        /// On disk.
+        found: String,
+    },
+    /// Tensors in a file do not fit the module or state.
+    #[error("{path}: {message}")]
+    Content {
+        /// The file.
+        path: PathBuf,
+        /// What does not fit.
+        message: String,
+    },
+}
+
+/// One file of a checkpoint.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ManifestEntry {
+    /// File name inside the folder.
+    pub file: String,
+    /// Bytes.
+    pub size: u64,
+    /// Hex sha256.
+    pub sha256: String,
+}
+
+/// `manifest.json`: the last file written; its presence means the folder is complete.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// Optimiser step of the checkpoint.
+    pub step: u64,
+    /// Every other file of the folder.
+    pub files: Vec<ManifestEntry>,
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
+    move |source| CheckpointError::Io { path: path.to_path_buf(), source }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let mut f = std::fs::File::create(path).map_err(io(path))?;
+    f.write_all(bytes).map_err(io(path))?;
+    f.sync_all().map_err(io(path))
+}
+
+/// `run_dir/checkpoints/step_XXXXXXXX`.
+pub fn step_dir(run_dir: &Path, step: u64) -> PathBuf {
+    run_dir.join("checkpoints").join(format!("step_{step:08}"))
+}
+
+/// Publishes a checkpoint atomically: files into a temporary folder, the manifest last, one
+/// rename into place, then the `latest` pointer. A crash at any point leaves either the old
+/// state or the complete new folder.
+pub fn publish(run_dir: &Path, step: u64, files: &[(&str, &[u8])]) -> Result<PathBuf, CheckpointError> {
+    let root = run_dir.join("checkpoints");
+    std::fs::create_dir_all(&root).map_err(io(&root))?;
+    let final_dir = step_dir(run_dir, step);
+    let tmp = root.join(format!("step_{step:08}.tmp"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let mut entries = Vec::with_capacity(files.len());
+    for (name, bytes) in files {
+        write_synced(&tmp.join(name), bytes)?;
+        entries.push(ManifestEntry { file: name.to_string(), size: bytes.len() as u64, sha256: sha256_hex(bytes) });
+    }
+    let manifest = serde_json::to_vec_pretty(&Manifest { step, files: entries }).expect("manifest serialises");
+    write_synced(&tmp.join("manifest.json"), &manifest)?;
+    if final_dir.exists() {
+        std::fs::remove_dir_all(&final_dir).map_err(io(&final_dir))?;
+    }
+    std::fs::rename(&tmp, &final_dir).map_err(io(&final_dir))?;
+    let latest_tmp = root.join("latest.tmp");
+    write_synced(&latest_tmp, final_dir.file_name().unwrap().to_string_lossy().as_bytes())?;
+    std::fs::rename(&latest_tmp, root.join("latest")).map_err(io(&root))?;
+    Ok(final_dir)
+}
+
+/// Checks every file of a checkpoint folder against its manifest.
+pub fn verify(dir: &Path) -> Result<Manifest, CheckpointError> {
+    let manifest_path = dir.join("manifest.json");
+    let text = std::fs::read(&manifest_path)
+        .map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })?;
+    let manifest: Manifest = serde_json::from_slice(&text)
+        .map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })?;
+    for entry in &manifest.files {
+        let path = dir.join(&entry.file);
+        let bytes = std::fs::read(&path).map_err(io(&path))?;
+        if bytes.len() as u64 != entry.size {
+            return Err(CheckpointError::Mismatch {
+                path,
+                what: "size",
+                expected: entry.size.to_string(),
+                found: bytes.len().to_string(),
+            });
+        }
+        let found = sha256_hex(&bytes);
+        if found != entry.sha256 {
+            return Err(CheckpointError::Mismatch { path, what: "sha256", expected: entry.sha256.clone(), found });
+        }
+    }
+    Ok(manifest)
+}
+
+/// The newest checkpoint folder of a run that passes [`verify`]; invalid ones are skipped
+/// with a warning naming them.
+pub fn newest_valid(run_dir: &Path) -> Option<PathBuf> {
+    let root = run_dir.join("checkpoints");
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir() && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("step_") && !n.to_string_lossy().ends_with(".tmp")))
+        .collect();
+    dirs.sort();
+    dirs.into_iter().rev().find(|d| match verify(d) {
+        Ok(_) => true,
+        Err(err) => {
+            tracing::warn!("skipping checkpoint: {err}");
+            false
+        }
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flipped_byte_is_detected_and_the_previous_checkpoint_used() {
+        let run = tempfile::tempdir().unwrap();
+        publish(run.path(), 1, &[("a.bin", b"first")]).unwrap();
+        let second = publish(run.path(), 2, &[("a.bin", b"second")]).unwrap();
+        assert_eq!(newest_valid(run.path()), Some(second.clone()));
+        std::fs::write(second.join("a.bin"), b"secopd").unwrap();
+        let err = verify(&second).unwrap_err().to_string();
+        assert!(err.contains("sha256 differs"), "{err}");
+        assert_eq!(newest_valid(run.path()), Some(step_dir(run.path(), 1)));
+    }
+
+    #[test]
+    fn torn_folder_without_manifest_is_skipped() {
+        let run = tempfile::tempdir().unwrap();
+        publish(run.path(), 1, &[("a.bin", b"ok")]).unwrap();
+        let torn = step_dir(run.path(), 5);
+        std::fs::create_dir_all(&torn).unwrap();
+        std::fs::write(torn.join("a.bin"), b"half").unwrap();
+        assert!(matches!(verify(&torn), Err(CheckpointError::NoManifest { .. })));
+        assert_eq!(newest_valid(run.path()), Some(step_dir(run.path(), 1)));
+        assert_eq!(std::fs::read_to_string(run.path().join("checkpoints/latest")).unwrap(), "step_00000001");
+    }
+}

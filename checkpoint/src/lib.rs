@@ -17,7 +17,7 @@ mod weights;
 
 pub use folder::{newest_valid, publish, step_dir, verify, CheckpointError, Manifest, ManifestEntry};
 pub use state::TrainState;
-pub use weights::{load_model, model_safetensors};
+pub use weights::{load_model, model_safetensors, read_metadata};
 
 /// File name of the bf16 weights inside a checkpoint folder.
 pub const MODEL_FILE: &str = "model.safetensors";

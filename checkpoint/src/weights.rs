@@ -43,3 +43,11 @@ pub fn load_model<M: Module>(mut module: M, path: &Path) -> Result<M, Checkpoint
     }
     Ok(module)
 }
+
+/// The string metadata in a safetensors header (stage, step, configs).
+pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>, CheckpointError> {
+    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        .map_err(|e| CheckpointError::Content { path: path.to_path_buf(), message: e.to_string() })?;
+    Ok(header.metadata().clone().unwrap_or_default())
+}

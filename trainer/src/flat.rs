@@ -1,0 +1,159 @@
+//! The model's parameters as one flat f32 buffer in module visit order.
+//!
+//! Visit order (not `ParamId`, which differs between processes) fixes where each parameter
+//! lives, so gradients can be reduced as one buffer and the optimiser state saved by path.
+
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Where one parameter lives in the flat buffer.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ParamSpec {
+    /// Module path, e.g. `blocks.0.fc1.weight`.
+    pub path: String,
+    /// Shape.
+    pub shape: Vec<usize>,
+    /// First element in the flat buffer.
+    pub offset: usize,
+    /// AdamW weight decay applies (Linear and Conv2d weights; never norms, biases, embeddings).
+    pub decay: bool,
+}
+
+impl ParamSpec {
+    /// Elements.
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+    /// `true` for a 0-element parameter.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// Every float parameter of a module, in visit order.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ParamLayout {
+    /// Parameters in visit order.
+    pub params: Vec<ParamSpec>,
+    /// Total elements.
+    pub total: usize,
+}
+
+impl ParamLayout {
+    /// Elements that take weight decay and elements that do not.
+    pub fn decay_counts(&self) -> (usize, usize) {
+        let decayed: usize = self.params.iter().filter(|p| p.decay).map(ParamSpec::len).sum();
+        (decayed, self.total - decayed)
+    }
+}
+
+#[derive(Default)]
+struct PathStack(Vec<(String, String)>);
+
+impl PathStack {
+    fn path(&self) -> String {
+        self.0.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>().join(".")
+    }
+    /// Decay only the weights of linear and convolution layers.
+    fn decays(&self) -> bool {
+        matches!(self.0.last(), Some((name, ty)) if name == "weight" && (ty == "Struct:Linear" || ty == "Struct:Conv2d"))
+    }
+}
+
+struct LayoutVisitor {
+    stack: PathStack,
+    layout: ParamLayout,
+}
+
+impl ModuleVisitor for LayoutVisitor {
+    fn enter_module(&mut self, name: &str, container_type: &str) {
+        self.stack.0.push((name.to_string(), container_type.to_string()));
+    }
+    fn exit_module(&mut self, _: &str, _: &str) {
+        self.stack.0.pop();
+    }
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let shape = param.shape().dims::<D>().to_vec();
+        let spec = ParamSpec { path: self.stack.path(), offset: self.layout.total, decay: self.stack.decays(), shape };
+        self.layout.total += spec.len();
+        self.layout.params.push(spec);
+    }
+}
+
+/// The layout of a module's float parameters.
+pub fn layout<M: Module>(module: &M) -> ParamLayout {
+    let mut v = LayoutVisitor { stack: PathStack::default(), layout: ParamLayout { params: vec![], total: 0 } };
+    module.visit(&mut v);
+    v.layout
+}
+
+fn host_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 data")
+}
+
+struct ValueGatherer(Vec<f32>);
+
+impl ModuleVisitor for ValueGatherer {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0.extend(host_f32(param.val()));
+    }
+}
+
+/// The module's parameter values, flat, in visit order.
+pub fn gather_values<M: Module>(module: &M) -> Vec<f32> {
+    let mut g = ValueGatherer(Vec::new());
+    module.visit(&mut g);
+    g.0
+}
+
+struct GradGatherer<'a> {
+    grads: &'a GradientsParams,
+    out: Vec<f32>,
+}
+
+impl ModuleVisitor for GradGatherer<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        match self.grads.get::<D>(param.id) {
+            Some(g) => self.out.extend(host_f32(g)),
+            // A parameter the loss did not reach (e.g. an unused Phi) has a zero gradient.
+            None => self.out.extend(std::iter::repeat_n(0.0, param.shape().num_elements())),
+        }
+    }
+}
+
+/// Gradients of the module's parameters, flat, in visit order (zeros where there is none).
+pub fn gather_grads<M: Module>(module: &M, grads: &GradientsParams) -> Vec<f32> {
+    let mut g = GradGatherer { grads, out: Vec::new() };
+    module.visit(&mut g);
+    g.out
+}
+
+struct Scatter<'a> {
+    values: &'a [f32],
+    offset: usize,
+}
+
+impl ModuleMapper for Scatter<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        let shape = tensor.shape();
+        let n = shape.num_elements();
+        let data = TensorData::new(self.values[self.offset..self.offset + n].to_vec(), shape);
+        self.offset += n;
+        let mut value = Tensor::<D>::from_data(data, &tensor.device());
+        if tensor.is_require_grad() {
+            value = value.require_grad();
+        }
+        Param::from_mapped_value(id, value, mapper)
+    }
+}
+
+/// Writes flat values back into the module's parameters (same visit order as [`layout`]).
+pub fn scatter_values<M: Module>(module: M, values: &[f32]) -> M {
+    let mut s = Scatter { values, offset: 0 };
+    let module = module.map(&mut s);
+    assert_eq!(s.offset, values.len(), "flat buffer does not match the module");
+    module
+}

@@ -1,0 +1,265 @@
+//! The training loop, top to bottom: fetch, forward, loss, backward, all-reduce, clip, step, log.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context};
+use burn::optim::GradientsParams;
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use sampo_checkpoint::{self as ckpt, TrainState};
+use sampo_config::{RunConfig, Stage};
+use sampo_data::{MixtureIndex, Split};
+use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
+use sampo_model::transformer::transformer;
+use serde_json::{json, Map, Value};
+
+use crate::batch::{read_step, Prefetcher, StreamSpec};
+use crate::collective::Collective;
+use crate::flat::{self, ParamLayout};
+use crate::metrics::MetricsWriter;
+use crate::optim::{clip_grad_norm, lr_at, AdamW};
+use crate::stage::{ClipShape, Objective, TokenizerObjective, TransformerObjective};
+
+/// Where a finished run left its results.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    /// The run folder.
+    pub run_dir: PathBuf,
+    /// The last checkpoint written.
+    pub checkpoint: PathBuf,
+    /// The last validation metrics.
+    pub final_eval: Map<String, Value>,
+}
+
+/// Trains the run described by `cfg` on this rank.
+pub fn train(cfg: &RunConfig, collective: &dyn Collective) -> anyhow::Result<TrainOutcome> {
+    let world = collective.world_size();
+    ensure!(
+        cfg.train.batch_size % world == 0,
+        "train.batch_size {} is not divisible by the {world} workers",
+        cfg.train.batch_size
+    );
+    let device = Device::flex().autodiff();
+    device.seed(cfg.seed);
+    std::fs::create_dir_all(&cfg.run_dir).with_context(|| format!("creating {}", cfg.run_dir.display()))?;
+    if collective.rank() == 0 {
+        let config = serde_json::to_string_pretty(cfg)?;
+        std::fs::write(cfg.run_dir.join("config.json"), config).context("writing config.json")?;
+    }
+    let root = Path::new(&cfg.data.root);
+    let index = Arc::new(MixtureIndex::build(root, &cfg.data.mixture)?);
+    let shape = ClipShape::of(cfg);
+    match cfg.stage {
+        Stage::Tokenizer => {
+            let model = tokenizer(&cfg.tokenizer, &device);
+            run_loop(cfg, &TokenizerObjective { shape }, model, index, collective)
+        }
+        Stage::Transformer => {
+            let tok = load_tokenizer(cfg)?;
+            let seq_tokens = shape.context * cfg.tokenizer.latent_size().pow(2) + cfg.future_frames() * cfg.tokenizer.future_tokens();
+            let model = transformer(cfg.transformer(), &cfg.tokenizer, &device);
+            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape, seq_tokens }, model, index, collective)
+        }
+    }
+}
+
+/// The folder a `tokenizer_checkpoint` names: a checkpoint folder, or a run dir's newest valid one.
+fn resolve_checkpoint(path: &Path) -> anyhow::Result<PathBuf> {
+    if path.join("manifest.json").exists() {
+        ckpt::verify(path)?;
+        return Ok(path.to_path_buf());
+    }
+    ckpt::newest_valid(path).with_context(|| format!("{}: no valid checkpoint (train the tokenizer first)", path.display()))
+}
+
+fn load_tokenizer(cfg: &RunConfig) -> anyhow::Result<AsymmetricTokenizer> {
+    let dir = resolve_checkpoint(cfg.tokenizer_checkpoint.as_ref().expect("validated"))?;
+    let file = dir.join(ckpt::MODEL_FILE);
+    let meta = ckpt::read_metadata(&file)?;
+    let stored: sampo_config::TokenizerConfig = serde_json::from_str(meta.get("tokenizer_config").map(String::as_str).unwrap_or("null"))
+        .with_context(|| format!("{}: no tokenizer_config in its metadata", file.display()))?;
+    ensure!(
+        stored == cfg.tokenizer,
+        "{}: trained with a different tokenizer config than the run's `tokenizer` ({stored:?})",
+        file.display()
+    );
+    tracing::info!("tokenizer from {}", dir.display());
+    Ok(ckpt::load_model(tokenizer(&cfg.tokenizer, &Device::flex()), &file)?)
+}
+
+fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: ClipShape) -> StreamSpec {
+    StreamSpec {
+        split,
+        seed: cfg.seed,
+        slots,
+        seq_len: shape.frames,
+        image_size: shape.size,
+        action_dim: shape.action_dim,
+    }
+}
+
+fn run_loop<O: Objective>(
+    cfg: &RunConfig,
+    objective: &O,
+    mut model: O::Model,
+    index: Arc<MixtureIndex>,
+    collective: &dyn Collective,
+) -> anyhow::Result<TrainOutcome> {
+    let (rank, world) = (collective.rank(), collective.world_size());
+    let shape = ClipShape::of(cfg);
+    let device = Device::flex().autodiff();
+
+    // Parameters as one flat buffer; rank 0's initial values everywhere.
+    let layout = flat::layout(&model);
+    let mut master = flat::gather_values(&model);
+    collective.broadcast(&mut master);
+    model = flat::scatter_values(model, &master);
+    let mut optim = AdamW::new(&cfg.optim, layout.total);
+
+    let global_batch = cfg.train.batch_size;
+    let local = (global_batch / world) as u64;
+    let slots = rank as u64 * local..(rank as u64 + 1) * local;
+    let (decayed, plain) = layout.decay_counts();
+    let tokens_per_step = global_batch * objective.tokens_per_clip();
+    if rank == 0 {
+        tracing::info!(
+            "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {local}; {tokens_per_step} tokens per step",
+            O::NAME,
+            layout.total
+        );
+    }
+
+    let eval_batches: Vec<_> = (0..cfg.train.eval_batches as u64)
+        .map(|i| read_step(&index, &stream(cfg, Split::Test, 0..global_batch as u64, shape), i))
+        .collect::<Result<_, _>>()?;
+    let mut metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
+    let mut evaluate = |model: &O::Model, step: u64| -> anyhow::Result<Map<String, Value>> {
+        let fields = objective.evaluate(model, &eval_batches);
+        if let Some(m) = metrics.as_mut() {
+            let mut line = json!({ "step": step, "split": "val" }).as_object().cloned().unwrap();
+            line.append(&mut fields.clone());
+            m.write(line)?;
+            tracing::info!("step {step} validation {}", serde_json::Value::Object(fields.clone()));
+        }
+        Ok(fields)
+    };
+    let mut final_eval = evaluate(&model, 0)?;
+
+    let steps = cfg.train.steps;
+    let prefetch = Prefetcher::spawn(index.clone(), stream(cfg, Split::Train, slots, shape), 0..steps);
+    let progress = progress_bar(steps, rank);
+    let mut train_metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
+    let mut checkpoint = PathBuf::new();
+    let (mut window_start, mut window_wait) = (Instant::now(), 0.0f64);
+    for step in 0..steps {
+        // 1. fetch
+        let wait = Instant::now();
+        let clips = prefetch.next()?;
+        window_wait += wait.elapsed().as_secs_f64();
+        // 2. forward, loss
+        let lr = lr_at(&cfg.optim, step, steps);
+        let (loss, parts) = objective.loss(&model, &clips, &device);
+        let loss_value = loss.clone().into_scalar::<f32>() as f64; // note: a host sync point
+        // 3. backward, flat gradients in visit order
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let mut grad = flat::gather_grads(&model, &grads);
+        // 4. all-reduce: the mean over ranks is the gradient of the global batch's mean loss
+        collective.all_reduce_mean(&mut grad);
+        // 5. clip, check, step
+        let grad_norm = clip_grad_norm(&mut grad, cfg.optim.grad_clip);
+        if !loss_value.is_finite() || !grad_norm.is_finite() {
+            bail!("step {step}: non-finite loss {loss_value} or gradient norm {grad_norm}; stopping before the update");
+        }
+        optim.step(&mut master, &grad, &layout, lr);
+        model = flat::scatter_values(model, &master);
+        progress.inc(1);
+        progress.set_message(format!("loss {loss_value:.4}"));
+
+        let done = step + 1;
+        if done % cfg.train.log_every == 0 || done == steps {
+            let elapsed = window_start.elapsed().as_secs_f64();
+            let n = (done - 1) % cfg.train.log_every + 1;
+            if let Some(m) = train_metrics.as_mut() {
+                let mut line = json!({
+                    "step": done,
+                    "split": "train",
+                    "loss": loss_value,
+                    "grad_norm": grad_norm,
+                    "lr": lr,
+                    "tokens_per_s": (tokens_per_step as f64 * n as f64) / elapsed,
+                    "step_s": elapsed / n as f64,
+                    "data_wait_share": window_wait / elapsed,
+                })
+                .as_object()
+                .cloned()
+                .unwrap();
+                line.append(&mut parts.clone());
+                m.write(line)?;
+            }
+            window_start = Instant::now();
+            window_wait = 0.0;
+        }
+        if done % cfg.train.eval_every == 0 || done == steps {
+            final_eval = evaluate(&model, done)?;
+        }
+        let save = done == steps || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0);
+        if save && rank == 0 {
+            checkpoint = save_checkpoint::<O>(cfg, &model, &layout, &master, &optim, done, world)?;
+        }
+    }
+    progress.finish_and_clear();
+    Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+fn progress_bar(steps: u64, rank: usize) -> ProgressBar {
+    if rank != 0 {
+        return ProgressBar::hidden();
+    }
+    let bar = ProgressBar::new(steps);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg} [{elapsed_precise} < {eta_precise}]")
+            .expect("valid template"),
+    );
+    bar
+}
+
+fn save_checkpoint<O: Objective>(
+    cfg: &RunConfig,
+    model: &O::Model,
+    layout: &ParamLayout,
+    master: &[f32],
+    optim: &AdamW,
+    step: u64,
+    world: usize,
+) -> anyhow::Result<PathBuf> {
+    let mut meta = HashMap::from([
+        ("stage".to_string(), O::NAME.to_string()),
+        ("step".to_string(), step.to_string()),
+        ("tokenizer_config".to_string(), serde_json::to_string(&cfg.tokenizer)?),
+    ]);
+    if let Some(m) = &cfg.model {
+        meta.insert("transformer_config".to_string(), serde_json::to_string(m)?);
+    }
+    let weights = ckpt::model_safetensors(model, &meta)?;
+    let state = TrainState {
+        buffers: vec![
+            ("adam_m".into(), optim.m.clone()),
+            ("adam_v".into(), optim.v.clone()),
+            ("master".into(), master.to_vec()),
+        ],
+        meta: json!({
+            "step": step,
+            "adam_t": optim.t,
+            "world_size": world,
+            "global_batch": cfg.train.batch_size,
+            "layout": layout,
+            "config": cfg,
+        }),
+    };
+    let dir = ckpt::publish(&cfg.run_dir, step, &[(ckpt::MODEL_FILE, &weights), (ckpt::STATE_FILE, &state.to_bytes())])?;
+    tracing::info!("checkpoint {}", dir.display());
+    Ok(dir)
+}

@@ -1,0 +1,217 @@
+//! What each training stage minimises and how it is validated.
+
+use std::collections::BTreeSet;
+
+use burn::module::Module;
+use burn::prelude::*;
+use sampo_config::RunConfig;
+use sampo_data::Clip;
+use sampo_model::tokenizer::AsymmetricTokenizer;
+use sampo_model::transformer::{SampoTransformer, TransformerBatch};
+use serde_json::{json, Map, Value};
+
+use crate::batch::collate;
+
+/// A stage: its model, its training loss, its validation metrics.
+pub trait Objective {
+    /// The trained module.
+    type Model: Module + Clone;
+    /// Short name (`tokenizer`, `transformer`).
+    const NAME: &'static str;
+    /// Training loss on autodiff `device`, plus named parts to log.
+    fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>);
+    /// Validation metrics over held-out batches (no dropout, no autodiff).
+    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value>;
+    /// Tokens one clip contributes to a step (for tokens/s).
+    fn tokens_per_clip(&self) -> usize;
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    // note: a host sync point
+    t.into_scalar::<f32>() as f64
+}
+
+/// Shape of a clip batch as the run config says.
+#[derive(Debug, Clone, Copy)]
+pub struct ClipShape {
+    /// Frames per clip.
+    pub frames: usize,
+    /// Observed frames.
+    pub context: usize,
+    /// Side length.
+    pub size: usize,
+    /// Action width.
+    pub action_dim: usize,
+}
+
+impl ClipShape {
+    /// From a run config; `action_dim` from the model (1 when the stage has none).
+    pub fn of(cfg: &RunConfig) -> Self {
+        ClipShape {
+            frames: cfg.data.sequence_length,
+            context: cfg.data.context_frames,
+            size: cfg.data.image_size,
+            action_dim: cfg.model.as_ref().map_or(1, |m| m.action_dim),
+        }
+    }
+}
+
+/// Stage `tokenizer`: L1 reconstruction + both VQ losses; validated by PSNR and code usage.
+pub struct TokenizerObjective {
+    /// Clip layout.
+    pub shape: ClipShape,
+}
+
+/// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2).
+///
+/// # Shapes
+/// `recon, target: [batch, T, 3, H, W]` → one value per frame
+fn psnr_per_frame(recon: Tensor<5>, target: Tensor<5>) -> Vec<f64> {
+    let [b, t, c, h, w] = target.dims();
+    let mse = (recon.clamp(-1.0, 1.0) - target).square().reshape([b * t, c * h * w]).mean_dim(1);
+    let mse: Vec<f32> = mse.into_data().convert::<f32>().try_into_vec().expect("f32");
+    mse.iter().map(|&m| 10.0 * (4.0 / (m as f64).max(1e-10)).log10()).collect()
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+impl Objective for TokenizerObjective {
+    type Model = AsymmetricTokenizer;
+    const NAME: &'static str = "tokenizer";
+
+    fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>) {
+        let s = self.shape;
+        let batch = collate(clips, s.frames, s.size, s.action_dim, device);
+        let out = model.forward(batch.frames, s.context);
+        let parts = json!({
+            "l1": scalar(out.l1.clone()),
+            "vq_context": scalar(out.vq_context.clone()),
+            "vq_future": scalar(out.vq_future.clone()),
+        });
+        (out.loss(), parts.as_object().cloned().unwrap())
+    }
+
+    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value> {
+        let s = self.shape;
+        let model = model.valid();
+        let device = Device::flex();
+        let (mut ctx_psnr, mut fut_psnr) = (Vec::new(), Vec::new());
+        let (mut ctx_codes, mut fut_codes) = (BTreeSet::new(), BTreeSet::new());
+        let mut loss = Vec::new();
+        for clips in batches {
+            let batch = collate(clips, s.frames, s.size, s.action_dim, &device);
+            let b = clips.len();
+            let out = model.forward(batch.frames.clone(), s.context);
+            loss.push(scalar(out.loss()));
+            let ctx = batch.frames.clone().slice([0..b, 0..s.context]);
+            let fut = batch.frames.slice([0..b, s.context..s.frames]);
+            ctx_psnr.extend(psnr_per_frame(out.recon_context, ctx));
+            fut_psnr.extend(psnr_per_frame(out.recon_future, fut));
+            for (set, indices) in [(&mut ctx_codes, &out.context_indices), (&mut fut_codes, &out.future_indices)] {
+                for idx in indices {
+                    set.extend(idx.to_data().convert::<i64>().try_into_vec::<i64>().expect("i64"));
+                }
+            }
+        }
+        let v = model.context.quantize.codebook_size() as f64;
+        let all: Vec<f64> = ctx_psnr.iter().chain(&fut_psnr).copied().collect();
+        json!({
+            "loss": mean(&loss),
+            "psnr": mean(&all),
+            "psnr_context": mean(&ctx_psnr),
+            "psnr_future": mean(&fut_psnr),
+            "codebook_usage_context": ctx_codes.len() as f64 / v,
+            "codebook_usage_future": fut_codes.len() as f64 / v,
+        })
+        .as_object()
+        .cloned()
+        .unwrap()
+    }
+
+    fn tokens_per_clip(&self) -> usize {
+        self.shape.frames
+    }
+}
+
+/// Stage `transformer`: scale-weighted CE on a frozen tokenizer's codes.
+pub struct TransformerObjective {
+    /// The frozen tokenizer (inner backend, no gradients).
+    pub tokenizer: AsymmetricTokenizer,
+    /// Clip layout.
+    pub shape: ClipShape,
+    /// Sequence length of one clip (context prefix + future tokens).
+    pub seq_tokens: usize,
+}
+
+impl TransformerObjective {
+    /// Tokenizes clips on the inner backend and lays them out for the transformer.
+    fn batch(&self, clips: &[Clip]) -> TransformerBatch {
+        let s = self.shape;
+        let device = Device::flex();
+        let clip = collate(clips, s.frames, s.size, s.action_dim, &device);
+        let codes = self.tokenizer.encode_clip(clip.frames, s.context);
+        let b = clips.len();
+        // The action applied after frame t − 1 leads into future frame t.
+        let actions = clip.actions.slice([0..b, s.context - 1..s.frames - 1]);
+        let rewards = clip.rewards.map(|r| r.slice([0..b, s.context..s.frames]));
+        TransformerBatch {
+            context_f_hat: codes.context_f_hat,
+            teacher_forcing: codes.teacher_forcing,
+            actions,
+            targets: codes.targets,
+            rewards,
+        }
+    }
+}
+
+fn ce_fields(total: f64, per_scale: Vec<f64>, reward: Option<f64>) -> Map<String, Value> {
+    let mut m = json!({ "ce": total, "ce_scale": per_scale }).as_object().cloned().unwrap();
+    if let Some(r) = reward {
+        m.insert("reward_mse".into(), json!(r));
+    }
+    m
+}
+
+impl Objective for TransformerObjective {
+    type Model = SampoTransformer;
+    const NAME: &'static str = "transformer";
+
+    fn loss(&self, model: &Self::Model, clips: &[Clip], _device: &Device) -> (Tensor<1>, Map<String, Value>) {
+        let batch = self.batch(clips);
+        let batch = TransformerBatch {
+            context_f_hat: batch.context_f_hat.autodiff(),
+            teacher_forcing: batch.teacher_forcing.autodiff(),
+            actions: batch.actions.autodiff(),
+            targets: batch.targets.autodiff(),
+            rewards: batch.rewards.map(Tensor::autodiff),
+        };
+        let loss = model.loss(&batch);
+        let per_scale = loss.ce.per_scale.iter().cloned().map(scalar).collect();
+        let parts = ce_fields(scalar(loss.ce.total.clone()), per_scale, loss.reward_mse.clone().map(scalar));
+        (loss.total(), parts)
+    }
+
+    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value> {
+        let model = model.valid();
+        let k = model.scales().len();
+        let (mut total, mut per_scale, mut reward) = (0.0, vec![0.0; k], None::<f64>);
+        for clips in batches {
+            let loss = model.loss(&self.batch(clips));
+            total += scalar(loss.ce.total);
+            for (acc, ce) in per_scale.iter_mut().zip(loss.ce.per_scale) {
+                *acc += scalar(ce);
+            }
+            if let Some(r) = loss.reward_mse {
+                *reward.get_or_insert(0.0) += scalar(r);
+            }
+        }
+        let n = batches.len().max(1) as f64;
+        ce_fields(total / n, per_scale.into_iter().map(|c| c / n).collect(), reward.map(|r| r / n))
+    }
+
+    fn tokens_per_clip(&self) -> usize {
+        self.seq_tokens
+    }
+}

@@ -15,7 +15,7 @@
 //! ```
 //! let err = sampo_config::RunConfig::from_toml_str(
 //!     "run.toml", "[train]\nlrr = 1.0\n", std::path::Path::new("."), &[]).unwrap_err();
-//! assert!(err.to_string().starts_with("run.toml: train: unknown field `lrr`"));
+//! assert!(err.to_string().starts_with("run.toml: train.lrr: unknown field `lrr`"));
 //! ```
 #![deny(missing_docs)]
 

@@ -86,7 +86,10 @@ pub(crate) fn deserialize<T: DeserializeOwned>(table: Table, sources: &Sources) 
     serde_path_to_error::deserialize(Value::Table(table)).map_err(|err| {
         let key = err.path().to_string();
         let (file, key) = sources.locate(&key);
-        ConfigError::field(file, key, err.into_inner().to_string())
+        // toml appends an "in `table`" line; the key path already says where.
+        let message = err.into_inner().to_string();
+        let message = message.lines().next().unwrap_or_default().trim_end().to_string();
+        ConfigError::field(file, key, message)
     })
 }
 

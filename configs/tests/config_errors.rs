@@ -1,0 +1,83 @@
+//! Every bad config names its file and key; the shipped configs all load.
+
+use std::path::{Path, PathBuf};
+
+use sampo_config::RunConfig;
+
+fn configs() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn load(run: &str, overrides: &[&str]) -> Result<RunConfig, String> {
+    let overrides: Vec<String> = overrides.iter().map(|s| s.to_string()).collect();
+    RunConfig::load(&configs().join("runs").join(run), &overrides).map_err(|e| e.to_string())
+}
+
+#[test]
+fn shipped_run_configs_load() {
+    for run in ["tiny_tokenizer.toml", "tiny_transformer.toml"] {
+        load(run, &[]).unwrap_or_else(|e| panic!("{run}: {e}"));
+    }
+}
+
+#[test]
+fn unknown_key_names_file_and_key() {
+    let err = load("tiny_tokenizer.toml", &["train.stepz=3"]).unwrap_err();
+    assert!(err.contains("tiny_tokenizer.toml: train.stepz: unknown field `stepz`"), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+}
+
+#[test]
+fn unknown_key_inside_a_component_file_names_that_file() {
+    let err = load("tiny_transformer.toml", &["model.dept=3"]).unwrap_err();
+    assert!(err.contains("model/tiny.toml"), "{err}");
+    assert!(err.contains("unknown field `dept`"), "{err}");
+}
+
+#[test]
+fn wrong_type_names_the_key() {
+    let err = load("tiny_tokenizer.toml", &["optim.lr=\"fast\""]).unwrap_err();
+    assert!(err.contains("tiny_tokenizer.toml: optim.lr: invalid type: string"), "{err}");
+}
+
+#[test]
+fn scale_larger_than_latent_is_refused() {
+    let err = load("tiny_tokenizer.toml", &["tokenizer.future_scales=[1,2,32]"]).unwrap_err();
+    assert!(err.contains("tokenizer/tiny.toml: future_scales[2]: scale 32 is larger than the latent 16×16"), "{err}");
+}
+
+#[test]
+fn context_frames_must_be_below_sequence_length() {
+    let err = load("tiny_tokenizer.toml", &["data.context_frames=4"]).unwrap_err();
+    assert!(err.contains("data.context_frames: must be in [1, sequence_length = 4), found 4"), "{err}");
+}
+
+#[test]
+fn width_must_split_into_heads() {
+    let err = load("tiny_transformer.toml", &["model.heads=3"]).unwrap_err();
+    assert!(err.contains("model/tiny.toml: width: width 128 is not divisible by heads 3"), "{err}");
+}
+
+#[test]
+fn mixture_weights_summing_to_zero_are_refused() {
+    let err = load(
+        "tiny_tokenizer.toml",
+        &["data.mixture.datasets=[{name=\"a\",weight=0.0},{name=\"b\",weight=0.0}]"],
+    )
+    .unwrap_err();
+    assert!(err.contains("mixtures/synthetic.toml: datasets: weights sum to 0"), "{err}");
+}
+
+#[test]
+fn paper_configs_resolve_the_scaling_rule() {
+    for (size, depth, width) in [("S", 12, 768), ("B", 16, 1024), ("L", 20, 1280)] {
+        let text = std::fs::read_to_string(configs().join(format!("model/{size}.toml"))).unwrap();
+        let cfg: sampo_config::TransformerConfig = toml::from_str(&text).unwrap();
+        assert_eq!((cfg.depth, cfg.width(), cfg.heads()), (depth, width, depth));
+        assert!((cfg.dropout() - 0.1 * depth as f64 / 24.0).abs() < 1e-12);
+    }
+    let text = std::fs::read_to_string(configs().join("tokenizer/64px.toml")).unwrap();
+    let tok: sampo_config::TokenizerConfig = toml::from_str(&text).unwrap();
+    assert_eq!((tok.latent_size(), tok.context_tokens(), tok.future_tokens()), (16, 680, 91));
+    let _ = Path::new(".");
+}

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# The main job, end to end on the embedded CPU default (burn's pure-Rust flex backend):
+# synthetic mixture → tokenizer training → transformer training → checkpoints → summary.
+# Idempotent: installs nothing twice, regenerates nothing that exists.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+cargo build --release --bins
+
+data=runs/data/synthetic
+[ -d "$data/synth_push" ] || ./target/release/sampo-data synth --out "$data" --mixture configs/mixtures/synthetic.toml
+
+rm -rf runs/tiny_tokenizer runs/tiny_transformer
+./target/release/sampo-train --config configs/runs/tiny_tokenizer.toml
+./target/release/sampo-train --config configs/runs/tiny_transformer.toml
+
+python3 - <<'PY'
+import json
+def val(run):
+    return [m for m in map(json.loads, open(f"runs/{run}/metrics.jsonl")) if m["split"] == "val"]
+t = val("tiny_tokenizer"); m = val("tiny_transformer")
+print(f"tokenizer  validation PSNR {t[0]['psnr']:.2f} dB (step 0) -> {t[-1]['psnr']:.2f} dB (step {t[-1]['step']})")
+print(f"transformer validation CE  {m[0]['ce']:.3f} (step 0) -> {m[-1]['ce']:.3f} (step {m[-1]['step']}), "
+      f"{100 * (1 - m[-1]['ce'] / m[0]['ce']):.0f}% lower")
+print("per-scale CE at the end:", ", ".join(f"{c:.3f}" for c in m[-1]["ce_scale"]))
+PY
+echo "checkpoints: runs/tiny_tokenizer/checkpoints/latest, runs/tiny_transformer/checkpoints/latest"

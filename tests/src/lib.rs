@@ -1,0 +1,58 @@
+//! Helpers for the end-to-end tests: find the workspace's release binaries, run them in a
+//! temp dir, read `metrics.jsonl`. Build the binaries first: `cargo build --release --bins`.
+#![deny(missing_docs)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+/// The repository root.
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// A workspace binary from the same profile as this test (`target/<profile>/<name>`).
+pub fn bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().unwrap();
+    let dir = exe.parent().unwrap().parent().unwrap();
+    let path = dir.join(name);
+    assert!(path.exists(), "{} missing: run `cargo build --release --bins` first", path.display());
+    path
+}
+
+/// Runs a binary with `args` in `cwd`.
+pub fn run(name: &str, args: &[&str], cwd: &Path) -> Output {
+    Command::new(bin(name)).args(args).current_dir(cwd).env("RAYON_NUM_THREADS", "2").output().unwrap()
+}
+
+/// Runs and panics with its output unless it succeeds.
+pub fn run_ok(name: &str, args: &[&str], cwd: &Path) -> Output {
+    let out = run(name, args, cwd);
+    assert!(
+        out.status.success(),
+        "{name} {args:?} failed ({:?}):\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// Lines of `run_dir/metrics.jsonl` whose `split` is `split`.
+pub fn metrics(run_dir: &Path, split: &str) -> Vec<serde_json::Map<String, serde_json::Value>> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).expect("metrics.jsonl");
+    text.lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap().as_object().unwrap().clone())
+        .filter(|m| m["split"] == split)
+        .collect()
+}
+
+/// Writes a small synthetic mixture under `dir/data` and returns the root.
+pub fn synth_data(dir: &Path) -> PathBuf {
+    let root = dir.join("data");
+    let mixture = repo().join("configs/mixtures/synthetic.toml");
+    run_ok(
+        "sampo-data",
+        &["synth", "--out", root.to_str().unwrap(), "--mixture", mixture.to_str().unwrap(), "--episodes", "8", "--test-episodes", "2", "--frames", "16"],
+        dir,
+    );
+    root
+}

@@ -1,0 +1,51 @@
+//! A bad config gets one line naming the key, exit code 2, and nothing written.
+
+use sampo_tests::{repo, run};
+
+fn bad_run(overrides: &[&str]) -> (i32, String, tempfile::TempDir) {
+    let dir = tempfile::tempdir().unwrap();
+    let config = repo().join("configs/runs/tiny_tokenizer.toml");
+    let run_dir = format!("run_dir={}", dir.path().join("run").display());
+    let mut args = vec!["--config", config.to_str().unwrap(), "--set", run_dir.as_str()];
+    for o in overrides {
+        args.extend(["--set", o]);
+    }
+    let out = run("sampo-train", &args, dir.path());
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stderr).into_owned(), dir)
+}
+
+fn assert_refused(overrides: &[&str], needle: &str) {
+    let (code, stderr, dir) = bad_run(overrides);
+    assert_eq!(code, 2, "{stderr}");
+    assert_eq!(stderr.trim_end().lines().count(), 1, "one line: {stderr}");
+    assert!(stderr.contains(needle), "{stderr}");
+    assert!(!dir.path().join("run").exists(), "nothing may be written for a bad config");
+}
+
+#[test]
+fn unknown_key() {
+    assert_refused(&["optim.learning_rate=1e-3"], "optim.learning_rate: unknown field `learning_rate`");
+}
+
+#[test]
+fn wrong_type() {
+    assert_refused(&["train.steps=\"many\""], "train.steps: invalid type: string");
+}
+
+#[test]
+fn scale_larger_than_latent() {
+    assert_refused(&["tokenizer.context_scales=[1,2,4,8,16,32]"], "context_scales[5]: scale 32 is larger than the latent");
+}
+
+#[test]
+fn context_not_shorter_than_sequence() {
+    assert_refused(&["data.context_frames=5"], "data.context_frames: must be in [1, sequence_length = 4)");
+}
+
+#[test]
+fn missing_config_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = run("sampo-train", &["--config", "nope.toml"], dir.path());
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nope.toml: cannot read"));
+}

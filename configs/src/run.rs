@@ -87,6 +87,11 @@ pub struct TrainConfig {
     pub steps: u64,
     /// Clips per optimiser step over all workers (the global batch).
     pub batch_size: usize,
+    /// Clips per forward/backward (micro-step); gradients of a step's micro-batches are summed
+    /// in slot order, so any world size that divides the batch into whole micro-batches gives
+    /// the same update. Default: the whole batch.
+    #[serde(default)]
+    pub micro_batch: Option<usize>,
     /// Evaluate on held-out clips every this many steps (and at step 0 and the end).
     #[serde(default = "default_eval_every")]
     pub eval_every: u64,
@@ -196,6 +201,13 @@ impl RunConfig {
         c.require((0.0..=1.0).contains(&self.optim.min_lr_ratio), "optim.min_lr_ratio", "must be in [0, 1]");
         c.require(self.train.steps >= 1, "train.steps", "must be >= 1");
         c.require(self.train.batch_size >= 1, "train.batch_size", "must be >= 1");
+        if let Some(micro) = self.train.micro_batch {
+            c.require(
+                micro >= 1 && self.train.batch_size % micro == 0,
+                "train.micro_batch",
+                format!("{micro} does not divide train.batch_size {}", self.train.batch_size),
+            );
+        }
         c.require(self.train.log_every >= 1, "train.log_every", "must be >= 1");
         c.require(self.train.eval_every >= 1, "train.eval_every", "must be >= 1");
         if self.stage == Stage::Transformer {

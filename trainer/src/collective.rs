@@ -7,8 +7,8 @@ pub trait Collective {
     fn rank(&self) -> usize;
     /// Number of ranks.
     fn world_size(&self) -> usize;
-    /// Element-wise mean over ranks, in place (every rank gets the result).
-    fn all_reduce_mean(&self, buf: &mut [f32]);
+    /// Element-wise sum over ranks, in place (every rank gets the result).
+    fn all_reduce_sum(&self, buf: &mut [f32]);
     /// Rank 0's buffer copied to every rank, in place.
     fn broadcast(&self, buf: &mut [f32]);
 }
@@ -24,6 +24,6 @@ impl Collective for SingleProcess {
     fn world_size(&self) -> usize {
         1
     }
-    fn all_reduce_mean(&self, _: &mut [f32]) {}
+    fn all_reduce_sum(&self, _: &mut [f32]) {}
     fn broadcast(&self, _: &mut [f32]) {}
 }

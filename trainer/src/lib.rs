@@ -14,6 +14,8 @@ pub mod batch;
 pub mod collective;
 pub mod flat;
 pub mod metrics;
+#[cfg(feature = "mpi")]
+pub mod mpi_collective;
 pub mod optim;
 mod run;
 pub mod stage;

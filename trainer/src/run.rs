@@ -34,8 +34,10 @@ pub struct TrainOutcome {
     pub final_eval: Map<String, Value>,
 }
 
-/// Trains the run described by `cfg` on this rank.
-pub fn train(cfg: &RunConfig, collective: &dyn Collective) -> anyhow::Result<TrainOutcome> {
+/// Trains the run described by `cfg` on this rank; with `resume`, continues from the run dir's
+/// newest valid checkpoint (bitwise: master weights, AdamW moments and the step counter are
+/// restored, and the sample stream is a function of the step).
+pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyhow::Result<TrainOutcome> {
     let world = collective.world_size();
     ensure!(
         cfg.train.batch_size % world == 0,
@@ -55,13 +57,13 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective) -> anyhow::Result<Tra
     match cfg.stage {
         Stage::Tokenizer => {
             let model = tokenizer(&cfg.tokenizer, &device);
-            run_loop(cfg, &TokenizerObjective { shape }, model, index, collective)
+            run_loop(cfg, &TokenizerObjective { shape }, model, index, collective, resume)
         }
         Stage::Transformer => {
             let tok = load_tokenizer(cfg)?;
             let seq_tokens = shape.context * cfg.tokenizer.latent_size().pow(2) + cfg.future_frames() * cfg.tokenizer.future_tokens();
             let model = transformer(cfg.transformer(), &cfg.tokenizer, &device);
-            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape, seq_tokens }, model, index, collective)
+            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape, seq_tokens }, model, index, collective, resume)
         }
     }
 }
@@ -107,6 +109,7 @@ fn run_loop<O: Objective>(
     mut model: O::Model,
     index: Arc<MixtureIndex>,
     collective: &dyn Collective,
+    resume: bool,
 ) -> anyhow::Result<TrainOutcome> {
     let (rank, world) = (collective.rank(), collective.world_size());
     let shape = ClipShape::of(cfg);
@@ -118,15 +121,34 @@ fn run_loop<O: Objective>(
     collective.broadcast(&mut master);
     model = flat::scatter_values(model, &master);
     let mut optim = AdamW::new(&cfg.optim, layout.total);
+    let mut start = 0;
+    if resume {
+        if let Some(dir) = ckpt::newest_valid(&cfg.run_dir) {
+            start = restore(&dir, cfg, &layout, &mut master, &mut optim)?;
+            model = flat::scatter_values(model, &master);
+            if rank == 0 {
+                tracing::info!("resumed from {} at step {start}", dir.display());
+            }
+        } else if rank == 0 {
+            tracing::info!("no valid checkpoint in {}: starting at step 0", cfg.run_dir.display());
+        }
+    }
 
     let global_batch = cfg.train.batch_size;
     let local = (global_batch / world) as u64;
+    let micro = cfg.train.micro_batch.unwrap_or(local as usize);
+    ensure!(
+        local as usize % micro == 0,
+        "train.micro_batch {micro} does not divide the {local} clips of each of the {world} workers"
+    );
+    // Gradients are summed over every micro-batch of the global batch, then averaged.
+    let micro_steps_global = global_batch / micro;
     let slots = rank as u64 * local..(rank as u64 + 1) * local;
     let (decayed, plain) = layout.decay_counts();
     let tokens_per_step = global_batch * objective.tokens_per_clip();
     if rank == 0 {
         tracing::info!(
-            "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {local}; {tokens_per_step} tokens per step",
+            "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {local} clips ({micro} per micro-step); {tokens_per_step} tokens per step",
             O::NAME,
             layout.total
         );
@@ -146,28 +168,43 @@ fn run_loop<O: Objective>(
         }
         Ok(fields)
     };
-    let mut final_eval = evaluate(&model, 0)?;
-
     let steps = cfg.train.steps;
-    let prefetch = Prefetcher::spawn(index.clone(), stream(cfg, Split::Train, slots, shape), 0..steps);
+    let mut final_eval = if start == 0 { evaluate(&model, 0)? } else { Map::new() };
+    let prefetch = Prefetcher::spawn(index.clone(), stream(cfg, Split::Train, slots, shape), start..steps);
+    let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     let progress = progress_bar(steps, rank);
+    progress.set_position(start);
     let mut train_metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
     let mut checkpoint = PathBuf::new();
     let (mut window_start, mut window_wait) = (Instant::now(), 0.0f64);
-    for step in 0..steps {
+    for step in start..steps {
         // 1. fetch
         let wait = Instant::now();
         let clips = prefetch.next()?;
         window_wait += wait.elapsed().as_secs_f64();
-        // 2. forward, loss
+        // 2. forward, loss, backward per micro-batch; gradients summed in slot order
         let lr = lr_at(&cfg.optim, step, steps);
-        let (loss, parts) = objective.loss(&model, &clips, &device);
-        let loss_value = loss.clone().into_scalar::<f32>() as f64; // note: a host sync point
-        // 3. backward, flat gradients in visit order
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        let mut grad = flat::gather_grads(&model, &grads);
-        // 4. all-reduce: the mean over ranks is the gradient of the global batch's mean loss
-        collective.all_reduce_mean(&mut grad);
+        let mut grad = vec![0.0f32; layout.total];
+        let mut loss_sum = 0.0f64;
+        let mut parts = Map::new();
+        for (i, mb) in clips.chunks(micro).enumerate() {
+            // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
+            let micro_index = rank as u64 * (local / micro as u64) + i as u64;
+            device.seed(step_seed(cfg.seed, step, micro_index));
+            let (loss, mb_parts) = objective.loss(&model, mb, &device);
+            loss_sum += loss.clone().into_scalar::<f32>() as f64; // note: a host sync point
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            let g = flat::gather_grads(&model, &grads);
+            grad.iter_mut().zip(&g).for_each(|(acc, x)| *acc += x);
+            parts = mb_parts;
+        }
+        // 3. all-reduce the gradient sum (and the loss sum, packed behind it) over ranks
+        grad.push(loss_sum as f32);
+        collective.all_reduce_sum(&mut grad);
+        let loss_value = grad.pop().expect("loss slot") as f64 / micro_steps_global as f64;
+        // 4. the mean over micro-batches is the gradient of the global batch's mean loss
+        let inv = 1.0 / micro_steps_global as f32;
+        grad.iter_mut().for_each(|g| *g *= inv);
         // 5. clip, check, step
         let grad_norm = clip_grad_norm(&mut grad, cfg.optim.grad_clip);
         if !loss_value.is_finite() || !grad_norm.is_finite() {
@@ -175,6 +212,7 @@ fn run_loop<O: Objective>(
         }
         optim.step(&mut master, &grad, &layout, lr);
         model = flat::scatter_values(model, &master);
+        heartbeat.beat(step + 1)?;
         progress.inc(1);
         progress.set_message(format!("loss {loss_value:.4}"));
 
@@ -211,7 +249,64 @@ fn run_loop<O: Objective>(
         }
     }
     progress.finish_and_clear();
+    if checkpoint.as_os_str().is_empty() {
+        checkpoint = ckpt::newest_valid(&cfg.run_dir).unwrap_or_default();
+    }
     Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+/// Restores master weights and AdamW state from a checkpoint; returns the step to continue at.
+fn restore(dir: &Path, cfg: &RunConfig, layout: &ParamLayout, master: &mut [f32], optim: &mut AdamW) -> anyhow::Result<u64> {
+    let path = dir.join(ckpt::STATE_FILE);
+    let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    let state = TrainState::from_bytes(&bytes, &path)?;
+    let meta = &state.meta;
+    let saved_batch = meta["global_batch"].as_u64().unwrap_or(0);
+    ensure!(
+        saved_batch == cfg.train.batch_size as u64,
+        "{}: saved with global batch {saved_batch}, this run has train.batch_size {}; resuming needs the same global batch",
+        path.display(),
+        cfg.train.batch_size
+    );
+    let saved_layout: ParamLayout = serde_json::from_value(meta["layout"].clone())?;
+    ensure!(&saved_layout == layout, "{}: the model config differs from the checkpoint's (parameter layout)", path.display());
+    let saved_cfg: RunConfig = serde_json::from_value(meta["config"].clone())?;
+    ensure!(
+        saved_cfg.tokenizer == cfg.tokenizer && saved_cfg.model == cfg.model && saved_cfg.stage == cfg.stage,
+        "{}: the model config differs from the checkpoint's",
+        path.display()
+    );
+    let buffer = |name: &str| state.buffer(name).with_context(|| format!("{}: no `{name}` buffer", path.display()));
+    master.copy_from_slice(buffer("master")?);
+    optim.m.copy_from_slice(buffer("adam_m")?);
+    optim.v.copy_from_slice(buffer("adam_v")?);
+    optim.t = meta["adam_t"].as_u64().unwrap_or(0);
+    Ok(meta["step"].as_u64().unwrap_or(0))
+}
+
+/// `run_dir/progress/rank_K`: the last finished step, rewritten every step, so a launcher can
+/// tell a slow rank from a hung one.
+struct Heartbeat {
+    path: PathBuf,
+}
+
+impl Heartbeat {
+    fn new(run_dir: &Path, rank: usize) -> anyhow::Result<Self> {
+        let dir = run_dir.join("progress");
+        std::fs::create_dir_all(&dir)?;
+        std::fs::write(dir.join(format!("rank_{rank}.pid")), std::process::id().to_string())?;
+        Ok(Heartbeat { path: dir.join(format!("rank_{rank}")) })
+    }
+    fn beat(&self, step: u64) -> anyhow::Result<()> {
+        std::fs::write(&self.path, step.to_string()).with_context(|| format!("writing {}", self.path.display()))
+    }
+}
+
+/// Seed of one micro-step's randomness (dropout).
+fn step_seed(seed: u64, step: u64, micro_index: u64) -> u64 {
+    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ micro_index.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z ^ (z >> 31)
 }
 
 fn progress_bar(steps: u64, rank: usize) -> ProgressBar {

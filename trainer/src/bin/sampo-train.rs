@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use sampo_config::RunConfig;
-use sampo_trainer::{train, SingleProcess};
+use sampo_trainer::{train, Collective, SingleProcess};
 
 #[derive(Parser)]
 #[command(name = "sampo-train", about = "Train a SAMPO tokenizer or transformer")]
@@ -15,13 +15,53 @@ struct Cli {
     /// Override a config key, e.g. `--set train.steps=50` (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
+    /// Continue from the run dir's newest valid checkpoint (a fresh start if there is none).
+    #[arg(long)]
+    resume: bool,
+}
+
+/// MPI when started under `mpirun`/`srun` (they export the world size), else one process.
+fn collective() -> Box<dyn Collective> {
+    #[cfg(feature = "mpi")]
+    {
+        let under_mpi = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"].iter().any(|v| std::env::var_os(v).is_some());
+        if under_mpi {
+            if let Some(mpi) = sampo_trainer::mpi_collective::MpiCollective::init() {
+                return Box::new(mpi);
+            }
+        }
+    }
+    Box::new(SingleProcess)
+}
+
+/// This process's rank as the MPI or Slurm launcher exported it.
+fn launcher_rank() -> usize {
+    ["OMPI_COMM_WORLD_RANK", "PMI_RANK", "SLURM_PROCID"]
+        .iter()
+        .find_map(|v| std::env::var(v).ok()?.parse().ok())
+        .unwrap_or(0)
+}
+
+/// Logs to stderr, and with `SAMPO_LOG_DIR` set (by `sampo-launch`) to `rank_K.log` there;
+/// only rank 0 keeps the console.
+fn init_logging() {
+    use tracing_subscriber::fmt::writer::{BoxMakeWriter, MakeWriterExt};
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let rank = launcher_rank();
+    let file = std::env::var_os("SAMPO_LOG_DIR").and_then(|dir| {
+        let path = std::path::Path::new(&dir).join(format!("rank_{rank}.log"));
+        std::fs::OpenOptions::new().create(true).append(true).open(path).ok()
+    });
+    let writer = match (file, rank) {
+        (Some(f), 0) => BoxMakeWriter::new(std::io::stderr.and(std::sync::Mutex::new(f))),
+        (Some(f), _) => BoxMakeWriter::new(std::sync::Mutex::new(f)),
+        (None, _) => BoxMakeWriter::new(std::io::stderr),
+    };
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(writer).with_ansi(false).init();
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
-        .init();
+    init_logging();
     let cli = Cli::parse();
     let cfg = match RunConfig::load(&cli.config, &cli.overrides) {
         Ok(cfg) => cfg,
@@ -30,9 +70,11 @@ fn main() {
             std::process::exit(2);
         }
     };
-    match train(&cfg, &SingleProcess) {
+    let collective = collective();
+    match train(&cfg, collective.as_ref(), cli.resume) {
         Ok(out) => println!("{}", out.checkpoint.display()),
         Err(err) => {
+            tracing::error!("{err:#}");
             eprintln!("error: {err:#}");
             std::process::exit(1);
         }

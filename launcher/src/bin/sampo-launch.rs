@@ -1,0 +1,68 @@
+//! `sampo-launch --config FILE --workers N [--hostfile FILE] [--max-restarts K] [--timeout S] [--resume] [--set k=v ...]`
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::Parser;
+use sampo_config::RunConfig;
+use sampo_launch::plan::resolve_world;
+use sampo_launch::supervise::{supervise, Supervision};
+
+#[derive(Parser)]
+#[command(name = "sampo-launch", about = "Start SAMPO training workers under mpirun or srun and keep them running")]
+struct Cli {
+    /// Run config (TOML).
+    #[arg(long)]
+    config: PathBuf,
+    /// Worker processes (default: the hostfile's slots, or SLURM_NTASKS inside Slurm).
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Open MPI hostfile (`host slots=N` per line).
+    #[arg(long)]
+    hostfile: Option<PathBuf>,
+    /// Restarts from the newest valid checkpoint after a failure.
+    #[arg(long, default_value_t = 0)]
+    max_restarts: usize,
+    /// Seconds without progress after which a worker counts as failed.
+    #[arg(long, default_value_t = 600)]
+    timeout: u64,
+    /// Continue from the run dir's newest valid checkpoint.
+    #[arg(long)]
+    resume: bool,
+    /// Config overrides passed to every worker (`--set train.steps=50`).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
+fn main() {
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into())).init();
+    let cli = Cli::parse();
+    // Validate once here, so a bad config fails before any worker starts.
+    let cfg = match RunConfig::load(&cli.config, &cli.overrides) {
+        Ok(cfg) => cfg,
+        Err(err) => {
+            eprintln!("error: {err}");
+            std::process::exit(2);
+        }
+    };
+    let env: BTreeMap<String, String> = std::env::vars().collect();
+    let world = match resolve_world(cli.workers, cli.hostfile.as_deref(), &env) {
+        Ok(w) => w,
+        Err(err) => {
+            eprintln!("error: {err}");
+            std::process::exit(2);
+        }
+    };
+    if cfg.train.batch_size % world.workers() != 0 {
+        eprintln!("error: train.batch_size {} is not divisible by {} workers", cfg.train.batch_size, world.workers());
+        std::process::exit(2);
+    }
+    let worker = std::env::current_exe().ok().and_then(|p| Some(p.parent()?.join("sampo-train"))).unwrap_or_else(|| "sampo-train".into());
+    let mut args = vec!["--config".to_string(), cli.config.display().to_string()];
+    for o in &cli.overrides {
+        args.extend(["--set".to_string(), o.clone()]);
+    }
+    let sup = Supervision { timeout: Duration::from_secs(cli.timeout), max_restarts: cli.max_restarts, resume: cli.resume };
+    std::process::exit(supervise(&world, &worker, &args, &cfg.run_dir, &sup));
+}

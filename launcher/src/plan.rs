@@ -1,0 +1,220 @@
+//! Resolving the world and building the launch command: a pure function of the options and
+//! the environment, so the Slurm path can be checked against a recorded `SLURM_*` environment.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Where the workers run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum World {
+    /// `workers` processes on this machine, through `mpirun`.
+    Local {
+        /// Process count.
+        workers: usize,
+    },
+    /// Across the hosts of an Open MPI hostfile (`host slots=N` lines), through `mpirun`.
+    Hostfile {
+        /// The hostfile.
+        path: PathBuf,
+        /// Process count (default: the sum of slots).
+        workers: usize,
+    },
+    /// Inside a Slurm allocation, through `srun`.
+    Slurm {
+        /// Process count (default: `SLURM_NTASKS`).
+        workers: usize,
+        /// `SLURM_JOB_ID`.
+        job_id: String,
+    },
+}
+
+impl World {
+    /// Process count.
+    pub fn workers(&self) -> usize {
+        match self {
+            World::Local { workers } | World::Hostfile { workers, .. } | World::Slurm { workers, .. } => *workers,
+        }
+    }
+}
+
+/// A bad launch request.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum PlanError {
+    /// The hostfile could not be read or has no usable line.
+    #[error("{path}: {message}")]
+    Hostfile {
+        /// The hostfile.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+    /// The worker count is missing or zero.
+    #[error("{0}")]
+    Workers(String),
+}
+
+/// Total slots of an Open MPI hostfile (`host slots=N`; a bare host counts 1).
+pub fn hostfile_slots(path: &Path) -> Result<usize, PlanError> {
+    let bad = |message: String| PlanError::Hostfile { path: path.to_path_buf(), message };
+    let text = std::fs::read_to_string(path).map_err(|e| bad(e.to_string()))?;
+    let mut total = 0;
+    for (n, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("").trim();
+        if line.is_empty() {
+            continue;
+        }
+        let mut slots = 1;
+        for field in line.split_whitespace().skip(1) {
+            if let Some(v) = field.strip_prefix("slots=") {
+                slots = v.parse().map_err(|_| bad(format!("line {}: slots=`{v}` is not a number", n + 1)))?;
+            }
+        }
+        total += slots;
+    }
+    if total == 0 {
+        return Err(bad("no hosts".into()));
+    }
+    Ok(total)
+}
+
+/// Picks the world: a hostfile if given, else a Slurm allocation if `SLURM_JOB_ID` is set,
+/// else local processes.
+pub fn resolve_world(workers: Option<usize>, hostfile: Option<&Path>, env: &BTreeMap<String, String>) -> Result<World, PlanError> {
+    if workers == Some(0) {
+        return Err(PlanError::Workers("--workers must be >= 1".into()));
+    }
+    if let Some(path) = hostfile {
+        let slots = hostfile_slots(path)?;
+        return Ok(World::Hostfile { path: path.to_path_buf(), workers: workers.unwrap_or(slots) });
+    }
+    if let Some(job_id) = env.get("SLURM_JOB_ID") {
+        let ntasks = env.get("SLURM_NTASKS").and_then(|v| v.parse().ok());
+        let workers = workers.or(ntasks).ok_or_else(|| PlanError::Workers("inside Slurm: pass --workers or set SLURM_NTASKS".into()))?;
+        return Ok(World::Slurm { workers, job_id: job_id.clone() });
+    }
+    let workers = workers.ok_or_else(|| PlanError::Workers("pass --workers N (or a --hostfile)".into()))?;
+    Ok(World::Local { workers })
+}
+
+/// A command ready to spawn.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LaunchCommand {
+    /// `mpirun` or `srun`.
+    pub program: String,
+    /// Its arguments, the worker's program and arguments last.
+    pub args: Vec<String>,
+    /// Variables set for every rank (the env contract).
+    pub env: BTreeMap<String, String>,
+}
+
+/// The env contract every rank receives. Rank and local rank come from the launcher itself
+/// (`OMPI_COMM_WORLD_RANK`/`_LOCAL_RANK` under mpirun, `SLURM_PROCID`/`SLURM_LOCALID` under srun).
+pub fn env_contract(run_dir: &Path, world: &World, restart: usize, cores: usize) -> BTreeMap<String, String> {
+    let per_host = match world {
+        World::Local { workers } => *workers,
+        _ => 1,
+    };
+    BTreeMap::from([
+        ("SAMPO_RUN_DIR".into(), run_dir.display().to_string()),
+        ("SAMPO_LOG_DIR".into(), run_dir.join("logs").display().to_string()),
+        ("SAMPO_WORLD_SIZE".into(), world.workers().to_string()),
+        ("SAMPO_RESTART_COUNT".into(), restart.to_string()),
+        // Ranks sharing a machine split its cores instead of each spawning one thread per core.
+        ("RAYON_NUM_THREADS".into(), (cores / per_host.max(1)).max(1).to_string()),
+        // NVLink multicast stays off wherever NCCL runs.
+        ("NCCL_NVLS_ENABLE".into(), "0".into()),
+    ])
+}
+
+/// The `mpirun` or `srun` command that starts `worker` with `worker_args` on every rank.
+pub fn command(world: &World, worker: &Path, worker_args: &[String], env: BTreeMap<String, String>, as_root: bool) -> LaunchCommand {
+    let mut args: Vec<String> = Vec::new();
+    let program = match world {
+        World::Slurm { workers, .. } => {
+            args.push(format!("--ntasks={workers}"));
+            args.push("--kill-on-bad-exit=1".into());
+            let exports: Vec<String> = env.iter().map(|(k, v)| format!("{k}={v}")).collect();
+            args.push(format!("--export=ALL,{}", exports.join(",")));
+            "srun".to_string()
+        }
+        World::Local { workers } | World::Hostfile { workers, .. } => {
+            if as_root {
+                args.push("--allow-run-as-root".into());
+            }
+            args.extend(["--oversubscribe", "--bind-to", "none", "-np"].map(String::from));
+            args.push(workers.to_string());
+            if let World::Hostfile { path, .. } = world {
+                args.push("--hostfile".into());
+                args.push(path.display().to_string());
+            }
+            for k in env.keys() {
+                args.push("-x".into());
+                args.push(k.clone());
+            }
+            "mpirun".to_string()
+        }
+    };
+    args.push(worker.display().to_string());
+    args.extend(worker_args.iter().cloned());
+    LaunchCommand { program, args, env }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn slurm_command_from_a_recorded_environment() {
+        // Recorded inside `salloc -N2 --ntasks-per-node=4` on a two-node cluster.
+        let env: BTreeMap<String, String> = [
+            ("SLURM_JOB_ID", "4242"),
+            ("SLURM_NTASKS", "8"),
+            ("SLURM_JOB_NUM_NODES", "2"),
+            ("SLURM_NODELIST", "gpu[01-02]"),
+            ("SLURM_TASKS_PER_NODE", "4(x2)"),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+        let world = resolve_world(None, None, &env).unwrap();
+        assert_eq!(world, World::Slurm { workers: 8, job_id: "4242".into() });
+        let contract = env_contract(Path::new("/runs/b"), &world, 1, 16);
+        let cmd = command(&world, Path::new("/opt/sampo-train"), &["--config".into(), "b.toml".into()], contract, false);
+        assert_eq!(cmd.program, "srun");
+        assert_eq!(
+            cmd.args,
+            vec![
+                "--ntasks=8",
+                "--kill-on-bad-exit=1",
+                "--export=ALL,NCCL_NVLS_ENABLE=0,RAYON_NUM_THREADS=16,SAMPO_LOG_DIR=/runs/b/logs,SAMPO_RESTART_COUNT=1,SAMPO_RUN_DIR=/runs/b,SAMPO_WORLD_SIZE=8",
+                "/opt/sampo-train",
+                "--config",
+                "b.toml",
+            ]
+        );
+    }
+
+    #[test]
+    fn local_mpirun_command_and_contract() {
+        let world = resolve_world(Some(2), None, &BTreeMap::new()).unwrap();
+        let contract = env_contract(Path::new("runs/x"), &world, 0, 2);
+        assert_eq!(contract["RAYON_NUM_THREADS"], "1", "two ranks share two cores");
+        let cmd = command(&world, Path::new("sampo-train"), &[], contract, true);
+        assert_eq!(cmd.program, "mpirun");
+        assert_eq!(&cmd.args[..6], ["--allow-run-as-root", "--oversubscribe", "--bind-to", "none", "-np", "2"]);
+        assert!(cmd.args.windows(2).any(|w| w == ["-x", "SAMPO_LOG_DIR"]));
+        assert_eq!(cmd.args.last().unwrap(), "sampo-train");
+    }
+
+    #[test]
+    fn hostfile_slots_are_summed_and_bad_lines_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("hosts");
+        std::fs::write(&path, "# two hosts\nnode1 slots=2\nnode2 slots=3 max_slots=4\nnode3\n").unwrap();
+        assert_eq!(hostfile_slots(&path), Ok(6));
+        std::fs::write(&path, "node1 slots=two\n").unwrap();
+        assert_eq!(hostfile_slots(&path).unwrap_err().to_string(), format!("{}: line 1: slots=`two` is not a number", path.display()));
+        assert!(matches!(resolve_world(Some(0), None, &BTreeMap::new()), Err(PlanError::Workers(_))));
+    }
+}

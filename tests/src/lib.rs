@@ -56,3 +56,33 @@ pub fn synth_data(dir: &Path) -> PathBuf {
     );
     root
 }
+
+/// The f32 master weights stored in a checkpoint's train state.
+pub fn master_weights(checkpoint: &Path) -> Vec<f32> {
+    let bytes = std::fs::read(checkpoint.join("train_state.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let t = st.tensor("master").unwrap();
+    t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+/// `--set` arguments for a short run of `config` writing into `run_dir` on `data_root`.
+pub fn short_run_args(config: &str, run_dir: &Path, data_root: &Path, extra: &[&str]) -> Vec<String> {
+    let mut args = vec![
+        "--config".to_string(),
+        repo().join("configs/runs").join(config).display().to_string(),
+        "--set".into(),
+        format!("run_dir={}", run_dir.display()),
+        "--set".into(),
+        format!("data.root={}", data_root.display()),
+    ];
+    for e in extra {
+        args.extend(["--set".to_string(), e.to_string()]);
+    }
+    args
+}
+
+/// Runs a binary with owned args.
+pub fn run_args(name: &str, args: &[String], cwd: &Path) -> Output {
+    let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+    run(name, &refs, cwd)
+}

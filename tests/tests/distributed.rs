@@ -1,0 +1,156 @@
+//! Data-parallel runs through `sampo-launch` (Open MPI on this machine).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use sampo_tests::{master_weights, metrics, run_args, short_run_args, synth_data};
+
+const TOKENIZER: &[&str] = &["train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5"];
+
+fn assert_ok(out: &std::process::Output, what: &str) {
+    assert!(out.status.success(), "{what} failed ({:?}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+}
+
+fn last_checkpoint(run_dir: &Path) -> std::path::PathBuf {
+    let latest = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap();
+    run_dir.join("checkpoints").join(latest.trim())
+}
+
+fn assert_bitwise(a: &Path, b: &Path) {
+    let (wa, wb) = (master_weights(a), master_weights(b));
+    assert_eq!(wa.len(), wb.len());
+    let differ = wa.iter().zip(&wb).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+    assert_eq!(differ, 0, "{differ} of {} parameters differ between {} and {}", wa.len(), a.display(), b.display());
+}
+
+/// Issue 4, done-when 1: 2 workers × batch b == 1 worker × batch 2b after 20 steps, bitwise,
+/// for both stages (micro-batches of b are summed in slot order either way).
+#[test]
+fn two_workers_equal_one_worker_bitwise() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let steps = "train.steps=20";
+    let mut tok = TOKENIZER.to_vec();
+    tok.push(steps);
+    for (workers, name) in [("1", "tok1"), ("2", "tok2")] {
+        let mut args = short_run_args("tiny_tokenizer.toml", &dir.path().join(name), &data, &tok);
+        args.extend(["--workers".into(), workers.into()]);
+        assert_ok(&run_args("sampo-launch", &args, dir.path()), name);
+    }
+    assert_bitwise(&last_checkpoint(&dir.path().join("tok1")), &last_checkpoint(&dir.path().join("tok2")));
+
+    let tok_ckpt = format!("tokenizer_checkpoint={}", dir.path().join("tok1").display());
+    let tr = [steps, "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5", tok_ckpt.as_str()];
+    for (workers, name) in [("1", "tr1"), ("2", "tr2")] {
+        let mut args = short_run_args("tiny_transformer.toml", &dir.path().join(name), &data, &tr);
+        args.extend(["--workers".into(), workers.into()]);
+        assert_ok(&run_args("sampo-launch", &args, dir.path()), name);
+    }
+    assert_bitwise(&last_checkpoint(&dir.path().join("tr1")), &last_checkpoint(&dir.path().join("tr2")));
+    assert!(dir.path().join("tr2/logs/rank_1.log").exists(), "per-rank logs");
+}
+
+/// Issue 4, done-when 2: the 2-worker smoke run CI executes completes, checkpoints, and its
+/// loss falls; done-when 4: a hostfile with `localhost slots=2` runs the same way.
+#[test]
+fn two_worker_smoke_run_through_a_hostfile() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let hostfile = dir.path().join("hosts");
+    std::fs::write(&hostfile, "localhost slots=2\n").unwrap();
+    let run = dir.path().join("smoke");
+    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=16", "train.log_every=4", "train.batch_size=4", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=4"]);
+    args.extend(["--hostfile".into(), hostfile.display().to_string()]);
+    assert_ok(&run_args("sampo-launch", &args, dir.path()), "smoke");
+    assert!(last_checkpoint(&run).join("model.safetensors").exists());
+    let train = metrics(&run, "train");
+    let (first, last) = (train[0]["loss"].as_f64().unwrap(), train.last().unwrap()["loss"].as_f64().unwrap());
+    assert!(last < first, "loss {first} → {last}");
+}
+
+fn wait_for_step(run: &Path, rank: usize, step: u64, limit: Duration) {
+    let start = Instant::now();
+    let beat = run.join(format!("progress/rank_{rank}"));
+    while start.elapsed() < limit {
+        if std::fs::read_to_string(&beat).ok().and_then(|s| s.trim().parse::<u64>().ok()).is_some_and(|s| s >= step) {
+            return;
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("rank {rank} never reached step {step}");
+}
+
+fn pid_of(run: &Path, rank: usize) -> i32 {
+    std::fs::read_to_string(run.join(format!("progress/rank_{rank}.pid"))).unwrap().trim().parse().unwrap()
+}
+
+fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
+    std::process::Command::new(sampo_tests::bin("sampo-launch"))
+        .args(args)
+        .current_dir(cwd)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// Issue 4, done-when 3: `kill -9` of one worker mid-run is noticed, named, and restarted from
+/// the newest checkpoint; the run ends with the parameters of an uninterrupted run. With
+/// `--max-restarts 0` the launcher exits non-zero instead.
+#[test]
+fn killed_worker_is_restarted_from_the_newest_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let cfg = ["train.steps=10", "train.checkpoint_every=3", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=3"];
+    let straight = dir.path().join("straight");
+    let mut args = short_run_args("tiny_tokenizer.toml", &straight, &data, &cfg);
+    args.extend(["--workers".into(), "2".into()]);
+    assert_ok(&run_args("sampo-launch", &args, dir.path()), "uninterrupted");
+
+    let killed = dir.path().join("killed");
+    let mut args = short_run_args("tiny_tokenizer.toml", &killed, &data, &cfg);
+    args.extend(["--workers", "2", "--max-restarts", "1", "--timeout", "120"].map(String::from));
+    let child = spawn_launch(&args, dir.path());
+    wait_for_step(&killed, 1, 4, Duration::from_secs(120));
+    unsafe { libc_kill(pid_of(&killed, 1), 9) };
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("sampo-launch: rank 1"), "names the rank: {stderr}");
+    assert!(stderr.contains("restart 1/1 from"), "{stderr}");
+    assert_bitwise(&last_checkpoint(&straight), &last_checkpoint(&killed));
+
+    let failing = dir.path().join("failing");
+    let mut args = short_run_args("tiny_tokenizer.toml", &failing, &data, &cfg);
+    args.extend(["--workers", "2", "--max-restarts", "0", "--timeout", "120"].map(String::from));
+    let child = spawn_launch(&args, dir.path());
+    wait_for_step(&failing, 1, 2, Duration::from_secs(120));
+    unsafe { libc_kill(pid_of(&failing, 1), 9) };
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("sampo-launch: rank 1") && stderr.contains("giving up"), "{stderr}");
+}
+
+/// A worker that stops making progress (SIGSTOP) is a failure after `--timeout`, not a hang.
+#[test]
+fn stalled_worker_is_detected_within_the_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let run = dir.path().join("stalled");
+    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
+    args.extend(["--workers", "2", "--max-restarts", "0", "--timeout", "8"].map(String::from));
+    let child = spawn_launch(&args, dir.path());
+    wait_for_step(&run, 1, 1, Duration::from_secs(120));
+    let stopped = Instant::now();
+    unsafe { libc_kill(pid_of(&run, 1), 19) }; // SIGSTOP
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(124), "{stderr}");
+    assert!(stderr.contains("made no progress for"), "{stderr}");
+    assert!(stopped.elapsed() < Duration::from_secs(40), "noticed after {:?}", stopped.elapsed());
+}
+
+extern "C" {
+    #[link_name = "kill"]
+    fn libc_kill(pid: i32, sig: i32) -> i32;
+}

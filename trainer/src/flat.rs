@@ -19,6 +19,10 @@ pub struct ParamSpec {
     pub offset: usize,
     /// AdamW weight decay applies (Linear and Conv2d weights; never norms, biases, embeddings).
     pub decay: bool,
+    /// Type of the module holding it (`Linear`, `LayerNorm`, ...), which fixes its PyTorch
+    /// name and layout in `model.safetensors`.
+    #[serde(default)]
+    pub module: String,
 }
 
 impl ParamSpec {
@@ -76,7 +80,8 @@ impl ModuleVisitor for LayoutVisitor {
     }
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let shape = param.shape().dims::<D>().to_vec();
-        let spec = ParamSpec { path: self.stack.path(), offset: self.layout.total, decay: self.stack.decays(), shape };
+        let module = self.stack.0.last().map(|(_, ty)| ty.trim_start_matches("Struct:").to_string()).unwrap_or_default();
+        let spec = ParamSpec { path: self.stack.path(), offset: self.layout.total, decay: self.stack.decays(), shape, module };
         self.layout.total += spec.len();
         self.layout.params.push(spec);
     }

@@ -96,8 +96,8 @@ mod tests {
         //   grads = [[0.1, -0.2, 0.3, 1.0, -0.5], [-0.4, 0.0, 0.2, 0.5, 0.5], [0.3, 0.1, -0.1, -2.0, 0.25]]
         let layout = ParamLayout {
             params: vec![
-                ParamSpec { path: "p.weight".into(), shape: vec![3], offset: 0, decay: true },
-                ParamSpec { path: "q.bias".into(), shape: vec![2], offset: 3, decay: false },
+                ParamSpec { path: "p.weight".into(), shape: vec![3], offset: 0, decay: true, module: "Linear".into() },
+                ParamSpec { path: "q.bias".into(), shape: vec![2], offset: 3, decay: false, module: "Linear".into() },
             ],
             total: 5,
         };

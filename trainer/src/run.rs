@@ -176,7 +176,7 @@ fn run_loop<O: Objective>(
     progress.set_position(start);
     let mut train_metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
     let mut checkpoint = PathBuf::new();
-    let (mut window_start, mut window_wait) = (Instant::now(), 0.0f64);
+    let (mut window_start, mut window_wait, mut window_reduce) = (Instant::now(), 0.0f64, 0.0f64);
     for step in start..steps {
         // 1. fetch
         let wait = Instant::now();
@@ -200,7 +200,9 @@ fn run_loop<O: Objective>(
         }
         // 3. all-reduce the gradient sum (and the loss sum, packed behind it) over ranks
         grad.push(loss_sum as f32);
+        let reduce = Instant::now();
         collective.all_reduce_sum(&mut grad);
+        window_reduce += reduce.elapsed().as_secs_f64();
         let loss_value = grad.pop().expect("loss slot") as f64 / micro_steps_global as f64;
         // 4. the mean over micro-batches is the gradient of the global batch's mean loss
         let inv = 1.0 / micro_steps_global as f32;
@@ -230,6 +232,7 @@ fn run_loop<O: Objective>(
                     "tokens_per_s": (tokens_per_step as f64 * n as f64) / elapsed,
                     "step_s": elapsed / n as f64,
                     "data_wait_share": window_wait / elapsed,
+                    "allreduce_share": window_reduce / elapsed,
                 })
                 .as_object()
                 .cloned()
@@ -239,6 +242,7 @@ fn run_loop<O: Objective>(
             }
             window_start = Instant::now();
             window_wait = 0.0;
+            window_reduce = 0.0;
         }
         if done % cfg.train.eval_every == 0 || done == steps {
             final_eval = evaluate(&model, done)?;

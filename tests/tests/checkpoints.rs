@@ -1,0 +1,131 @@
+//! Checkpoints as a Python user and a crashed run see them (issue 5).
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use sampo_tests::{bin, master_weights, repo, run_args, short_run_args, synth_data};
+
+const CFG: &[&str] = &["train.steps=8", "train.checkpoint_every=2", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
+
+fn ok(out: std::process::Output, what: &str) -> String {
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{what} failed: {stderr}");
+    stderr
+}
+
+fn step(run: &Path, s: u64) -> std::path::PathBuf {
+    run.join(format!("checkpoints/step_{s:08}"))
+}
+
+fn assert_same(a: &Path, b: &Path) {
+    let (wa, wb) = (master_weights(a), master_weights(b));
+    assert!(wa.iter().zip(&wb).all(|(x, y)| x.to_bits() == y.to_bits()), "{} and {} differ", a.display(), b.display());
+}
+
+/// Done-when 1: Python's `safetensors` opens model.safetensors; bf16, PyTorch names and
+/// layouts, equal to the f32 master weights rounded to bf16 — for both stages.
+#[test]
+fn python_reads_bf16_weights_equal_to_rounded_master() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let tok = dir.path().join("tok");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &tok, &data, &["train.steps=2", "train.eval_batches=1"]), dir.path()), "tokenizer");
+    let tok_ckpt = format!("tokenizer_checkpoint={}", tok.display());
+    let tr = dir.path().join("tr");
+    ok(run_args("sampo-train", &short_run_args("tiny_transformer.toml", &tr, &data, &["train.steps=2", "train.eval_batches=1", &tok_ckpt]), dir.path()), "transformer");
+    for ckpt in [step(&tok, 2), step(&tr, 2)] {
+        let out = std::process::Command::new("python3")
+            .arg(repo().join("tests/python/check_model_safetensors.py"))
+            .arg(&ckpt)
+            .output()
+            .expect("python3 with numpy and safetensors (scripts/test.sh installs them)");
+        assert!(out.status.success(), "{}: {}", ckpt.display(), String::from_utf8_lossy(&out.stderr));
+    }
+}
+
+/// Done-when 2 (1 worker; 2 workers are in distributed.rs): train straight; separately kill -9
+/// after a checkpoint, resume, finish: bitwise identical parameters.
+#[test]
+fn kill_and_resume_is_bitwise() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let straight = dir.path().join("straight");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+
+    let crashed = dir.path().join("crashed");
+    let args = short_run_args("tiny_tokenizer.toml", &crashed, &data, CFG);
+    let mut child = std::process::Command::new(bin("sampo-train")).args(&args).current_dir(dir.path()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let start = Instant::now();
+    // Kill somewhere after the step-2 checkpoint and before the end.
+    while !step(&crashed, 2).join("manifest.json").exists() {
+        assert!(start.elapsed() < Duration::from_secs(120), "no checkpoint appeared");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(700));
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    assert!(!step(&crashed, 8).exists(), "the run should have been killed before its end");
+    let mut resume = args.clone();
+    resume.push("--resume".into());
+    let stderr = ok(run_args("sampo-train", &resume, dir.path()), "resume");
+    assert!(stderr.contains("resumed from"), "{stderr}");
+    assert_same(&step(&straight, 8), &step(&crashed, 8));
+}
+
+/// Done-when 3: a flipped byte is caught by the manifest and the previous checkpoint used;
+/// a torn folder (no manifest) is ignored.
+#[test]
+fn corrupt_and_torn_checkpoints_are_skipped() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let straight = dir.path().join("straight");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+
+    // Checkpoints 2, 4, 6, 8: flip a byte of step 6 and tear step 8 (files but no manifest).
+    let part = dir.path().join("part");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &part, &data, CFG), dir.path()), "part");
+    std::fs::remove_dir_all(step(&part, 8)).unwrap();
+    let victim = step(&part, 6).join("train_state.safetensors");
+    let mut bytes = std::fs::read(&victim).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0x40;
+    std::fs::write(&victim, bytes).unwrap();
+    std::fs::create_dir_all(step(&part, 8)).unwrap();
+    std::fs::write(step(&part, 8).join("model.safetensors"), b"half a file").unwrap();
+
+    let mut resume = short_run_args("tiny_tokenizer.toml", &part, &data, CFG);
+    resume.push("--resume".into());
+    let stderr = ok(run_args("sampo-train", &resume, dir.path()), "resume");
+    assert!(stderr.contains("step_00000006/train_state.safetensors: sha256 differs from manifest.json"), "{stderr}");
+    assert!(stderr.contains("step_00000008: no valid manifest.json"), "{stderr}");
+    assert!(stderr.contains("resumed from") && stderr.contains("step_00000004 at step 4"), "{stderr}");
+    assert_same(&step(&straight, 8), &step(&part, 8));
+}
+
+/// Done-when 5: resuming 2 workers → 1 worker with the same global batch continues the same
+/// sample stream and parameters; a different global batch is refused.
+#[test]
+fn resume_on_another_world_size() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let straight = dir.path().join("straight");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+
+    let two = dir.path().join("two");
+    let mut args = short_run_args("tiny_tokenizer.toml", &two, &data, CFG);
+    args.extend(["--workers".into(), "2".into()]);
+    ok(run_args("sampo-launch", &args, dir.path()), "2 workers");
+    for s in [6, 8] {
+        std::fs::remove_dir_all(step(&two, s)).unwrap();
+    }
+    let mut resume = short_run_args("tiny_tokenizer.toml", &two, &data, CFG);
+    resume.push("--resume".into());
+    ok(run_args("sampo-train", &resume, dir.path()), "1 worker resume");
+    assert_same(&step(&straight, 8), &step(&two, 8));
+
+    let mut other = short_run_args("tiny_tokenizer.toml", &two, &data, &[CFG, &["train.batch_size=2"]].concat());
+    other.push("--resume".into());
+    let out = run_args("sampo-train", &other, dir.path());
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("saved with global batch 4, this run has train.batch_size 2"));
+}

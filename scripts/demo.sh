@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # The main job, end to end on the embedded CPU default (burn's pure-Rust flex backend):
-# synthetic mixture → tokenizer training → transformer training → checkpoints → summary.
+# synthetic mixture → 2-worker tokenizer training → 2-worker transformer training (MPI,
+# through sampo-launch) → checkpoints → summary. About 10 minutes on 2 cores.
 # Idempotent: installs nothing twice, regenerates nothing that exists.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup.sh
 
 cargo build --release --bins
 
@@ -11,8 +13,8 @@ data=runs/data/synthetic
 [ -d "$data/synth_push" ] || ./target/release/sampo-data synth --out "$data" --mixture configs/mixtures/synthetic.toml
 
 rm -rf runs/tiny_tokenizer runs/tiny_transformer
-./target/release/sampo-train --config configs/runs/tiny_tokenizer.toml
-./target/release/sampo-train --config configs/runs/tiny_transformer.toml
+./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/tiny_tokenizer.toml
+./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/tiny_transformer.toml
 
 python3 - <<'PY'
 import json

@@ -3,6 +3,7 @@
 # crate's tests. Idempotent and incremental.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+bash scripts/setup.sh
 
 cargo build --release --bins
 cargo test --release --workspace

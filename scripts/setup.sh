@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Installs what the build and the tests need, once: Open MPI (+ libclang for the mpi crate's
+# bindgen) from Debian, numpy + safetensors from PyPI (the Python checks of checkpoints).
+set -euo pipefail
+
+need_apt=()
+for pkg in openmpi-bin libopenmpi-dev libclang-dev clang; do
+    dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
+done
+if [ ${#need_apt[@]} -gt 0 ]; then
+    echo "setup: apt-get install ${need_apt[*]}"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
+fi
+
+if ! python3 -c "import numpy, safetensors" 2>/dev/null; then
+    echo "setup: pip install numpy safetensors"
+    python3 -m pip install -q --disable-pip-version-check numpy safetensors
+fi

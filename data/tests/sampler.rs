@@ -1,0 +1,160 @@
+//! The mixture sampler: world-size independent, weight-faithful, and strict about bad data.
+
+use std::path::Path;
+
+use sampo_config::MixtureConfig;
+use sampo_data::synth::{synth_episode, SynthSpec};
+use sampo_data::{DataError, MixtureIndex, Split};
+
+fn mixture(text: &str) -> MixtureConfig {
+    toml::from_str(text).unwrap()
+}
+
+const MIX: &str = r#"
+[[datasets]]
+name = "a"
+weight = 0.5
+step = 1
+[[datasets]]
+name = "b"
+weight = 0.3
+step = 2
+[[datasets]]
+name = "c"
+weight = 0.2
+step = 66.6
+"#;
+
+fn write_data(root: &Path) {
+    for (i, name) in ["a", "b", "c"].iter().enumerate() {
+        let dir = root.join(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        let spec = SynthSpec { frames: 12 + 4 * i, size: 64, action_dim: 2 + i, blocks: 1 };
+        for e in 0..3u64 {
+            let bytes = synth_episode(100 * i as u64 + e, &spec).to_npz().unwrap();
+            std::fs::write(dir.join(format!("train_eps_{e:08}.npz")), bytes).unwrap();
+        }
+    }
+}
+
+/// Issue 3, done-when 1: over 100 global batches, the union of what W = 1, 2, 3 workers draw
+/// is the W = 1 draw, clip for clip and byte for byte.
+#[test]
+fn union_over_workers_is_the_single_worker_draw() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let index = MixtureIndex::build(dir.path(), &mixture(MIX)).unwrap();
+    let global = 6u64;
+    for step in 0..100u64 {
+        let single: Vec<_> = (0..global)
+            .map(|slot| {
+                let r = index.clip_ref(Split::Train, 9, step, slot, 4);
+                (r.clone(), index.load_clip(Split::Train, &r, 64, 4).unwrap())
+            })
+            .collect();
+        for world in [2u64, 3] {
+            let per = global / world;
+            let mut union = Vec::new();
+            for rank in 0..world {
+                for slot in rank * per..(rank + 1) * per {
+                    let r = index.clip_ref(Split::Train, 9, step, slot, 4);
+                    union.push((r.clone(), index.load_clip(Split::Train, &r, 64, 4).unwrap()));
+                }
+            }
+            assert_eq!(union, single, "step {step}, {world} workers");
+        }
+    }
+}
+
+/// Issue 3, done-when 2: over 100 000 draws, each dataset's frequency is within 4 standard
+/// deviations of its normalised weight.
+#[test]
+fn dataset_frequencies_follow_the_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let cfg = mixture(MIX);
+    let index = MixtureIndex::build(dir.path(), &cfg).unwrap();
+    let n = 100_000u64;
+    let mut counts = [0u64; 3];
+    for i in 0..n {
+        counts[index.clip_ref(Split::Train, 1, i / 64, i % 64, 4).dataset] += 1;
+    }
+    for (d, p) in cfg.normalised_weights().into_iter().enumerate() {
+        let sd = (n as f64 * p * (1.0 - p)).sqrt();
+        let dev = (counts[d] as f64 - n as f64 * p).abs();
+        assert!(dev <= 4.0 * sd, "dataset {d}: {} draws, expected {:.0} ± {sd:.0}", counts[d], n as f64 * p);
+    }
+}
+
+#[test]
+fn strides_and_padding() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let index = MixtureIndex::build(dir.path(), &mixture(MIX)).unwrap();
+    for slot in 0..200 {
+        let r = index.clip_ref(Split::Train, 3, 0, slot, 4);
+        let len = [12, 16, 20][r.dataset];
+        match r.dataset {
+            // Stride 2 on 16 frames: start in 0..=9, frames start + 0, 2, 4, 6.
+            1 => assert_eq!(r.frames.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>(), vec![2, 2, 2]),
+            // Stride 66.6 exceeds the 20 frames: start 0, the last frame repeats (padding).
+            2 => assert_eq!(r.frames, vec![0, len - 1, len - 1, len - 1]),
+            _ => assert!(r.frames.windows(2).all(|w| w[1] == w[0] + 1)),
+        }
+        assert!(r.frames.iter().all(|&f| f < len));
+    }
+}
+
+#[test]
+fn the_paper_mixture_has_43_datasets_and_normalises() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/mixtures/oxe_pretrain.toml");
+    let cfg = mixture(&std::fs::read_to_string(path).unwrap());
+    assert_eq!(cfg.datasets.len(), 43);
+    let w = cfg.normalised_weights();
+    assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    let aaa = cfg.datasets.iter().find(|d| d.name == "agent_aware_affordances").unwrap();
+    assert_eq!(aaa.step, 66.6);
+}
+
+#[test]
+fn bad_data_names_the_file_or_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    // A dataset the mixture names but the root lacks.
+    let err = MixtureIndex::build(dir.path(), &mixture("[[datasets]]\nname = \"nope\"\nweight = 1\n")).unwrap_err();
+    assert!(matches!(err, DataError::Io { .. }) && err.to_string().contains("nope"), "{err}");
+    // An empty dataset folder.
+    std::fs::create_dir_all(dir.path().join("empty")).unwrap();
+    let err = MixtureIndex::build(dir.path(), &mixture("[[datasets]]\nname = \"empty\"\nweight = 1\n")).unwrap_err();
+    assert!(err.to_string().ends_with("empty: no train_eps_*.npz episodes"), "{err}");
+    // A truncated episode.
+    let victim = dir.path().join("a/train_eps_00000001.npz");
+    let bytes = std::fs::read(&victim).unwrap();
+    std::fs::write(&victim, &bytes[..bytes.len() / 3]).unwrap();
+    let err = MixtureIndex::build(dir.path(), &mixture(MIX)).unwrap_err();
+    assert!(err.to_string().contains("a/train_eps_00000001.npz: not a readable .npz episode"), "{err}");
+}
+
+#[test]
+fn wrong_dtype_and_shape_are_named() {
+    let ep = synth_episode(1, &SynthSpec { frames: 4, size: 8, action_dim: 2, blocks: 1 });
+    let bytes = npz_with_actions(&ep, 3); // [3, 2] actions for 4 frames
+    let err = sampo_data::Episode::from_npz(&bytes, "x.npz".as_ref()).unwrap_err().to_string();
+    assert_eq!(err, "x.npz: key `action`: expected float [4,A], found [3, 2]");
+}
+
+/// The episode's full image with only the first `rows` rows of its actions.
+fn npz_with_actions(ep: &sampo_data::Episode, rows: usize) -> Vec<u8> {
+    use npyz::WriterBuilder;
+    let mut w = npyz::npz::NpzWriter::new(std::io::Cursor::new(Vec::new()));
+    let opts = zip::write::FileOptions::default;
+    let shape = [ep.len as u64, ep.height as u64, ep.width as u64, 3];
+    let mut a = w.array::<u8>("image", opts()).unwrap().default_dtype().shape(&shape).begin_nd().unwrap();
+    a.extend(ep.frames.iter().copied()).unwrap();
+    a.finish().unwrap();
+    let shape = [rows as u64, ep.action_dim as u64];
+    let mut b = w.array::<f32>("action", opts()).unwrap().default_dtype().shape(&shape).begin_nd().unwrap();
+    b.extend(ep.actions[..rows * ep.action_dim].iter().copied()).unwrap();
+    b.finish().unwrap();
+    w.zip_writer().finish().unwrap().into_inner()
+}

@@ -114,6 +114,41 @@ pub fn publish(run_dir: &Path, step: u64, files: &[(&str, &[u8])]) -> Result<Pat
     Ok(final_dir)
 }
 
+/// Deletes all but the newest `keep_last` published checkpoints (0 keeps all). Only complete
+/// folders count, so a retention pass can never leave the run without a valid checkpoint.
+pub fn prune(run_dir: &Path, keep_last: usize) -> Result<(), CheckpointError> {
+    if keep_last == 0 {
+        return Ok(());
+    }
+    let mut dirs = published(run_dir);
+    let excess = dirs.len().saturating_sub(keep_last);
+    for dir in dirs.drain(..excess) {
+        std::fs::remove_dir_all(&dir).map_err(io(&dir))?;
+    }
+    Ok(())
+}
+
+/// Published step folders (with a manifest), oldest first.
+fn published(run_dir: &Path) -> Vec<PathBuf> {
+    let mut dirs = step_dirs(run_dir);
+    dirs.retain(|d| d.join("manifest.json").exists());
+    dirs
+}
+
+/// Every `step_XXXXXXXX` folder (not `.tmp`), oldest first.
+fn step_dirs(run_dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(run_dir.join("checkpoints")) else { return Vec::new() };
+    let mut dirs: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            p.is_dir() && name.starts_with("step_") && !name.ends_with(".tmp")
+        })
+        .collect();
+    dirs.sort();
+    dirs
+}
+
 /// Checks every file of a checkpoint folder against its manifest.
 pub fn verify(dir: &Path) -> Result<Manifest, CheckpointError> {
     let manifest_path = dir.join("manifest.json");
@@ -143,14 +178,7 @@ pub fn verify(dir: &Path) -> Result<Manifest, CheckpointError> {
 /// The newest checkpoint folder of a run that passes [`verify`]; invalid ones are skipped
 /// with a warning naming them.
 pub fn newest_valid(run_dir: &Path) -> Option<PathBuf> {
-    let root = run_dir.join("checkpoints");
-    let mut dirs: Vec<PathBuf> = std::fs::read_dir(&root)
-        .ok()?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir() && p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("step_") && !n.to_string_lossy().ends_with(".tmp")))
-        .collect();
-    dirs.sort();
-    dirs.into_iter().rev().find(|d| match verify(d) {
+    step_dirs(run_dir).into_iter().rev().find(|d| match verify(d) {
         Ok(_) => true,
         Err(err) => {
             tracing::warn!("skipping checkpoint: {err}");
@@ -173,6 +201,16 @@ mod tests {
         let err = verify(&second).unwrap_err().to_string();
         assert!(err.contains("sha256 differs"), "{err}");
         assert_eq!(newest_valid(run.path()), Some(step_dir(run.path(), 1)));
+    }
+
+    #[test]
+    fn retention_keeps_the_newest_complete_folders() {
+        let run = tempfile::tempdir().unwrap();
+        for step in 1..=4 {
+            publish(run.path(), step, &[("a.bin", b"x")]).unwrap();
+        }
+        prune(run.path(), 2).unwrap();
+        assert_eq!(published(run.path()), vec![step_dir(run.path(), 3), step_dir(run.path(), 4)]);
     }
 
     #[test]

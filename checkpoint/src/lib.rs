@@ -9,13 +9,17 @@
 //! - [`publish`]: writes files into `step_XXXXXXXX.tmp/`, then `manifest.json` (size and sha256
 //!   of every file) last, then renames the folder into place and updates `latest`.
 //! - [`verify`] / [`newest_valid`]: a torn or corrupt checkpoint is detected and skipped.
+//! - [`BackgroundWriter`]: serialising and writing happen off the training thread;
+//!   [`prune`] keeps the newest N.
 #![deny(missing_docs)]
 
+mod background;
 mod folder;
 mod state;
 mod weights;
 
-pub use folder::{newest_valid, publish, step_dir, verify, CheckpointError, Manifest, ManifestEntry};
+pub use background::BackgroundWriter;
+pub use folder::{newest_valid, prune, publish, step_dir, verify, CheckpointError, Manifest, ManifestEntry};
 pub use state::TrainState;
 pub use weights::{load_model, model_safetensors, read_metadata};
 

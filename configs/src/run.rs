@@ -104,6 +104,9 @@ pub struct TrainConfig {
     /// Write a checkpoint every this many steps (and at the end); 0 = only at the end.
     #[serde(default)]
     pub checkpoint_every: u64,
+    /// Keep only the newest this many checkpoints; 0 keeps all.
+    #[serde(default)]
+    pub keep_last: usize,
 }
 
 fn default_eval_every() -> u64 {

@@ -176,6 +176,7 @@ fn run_loop<O: Objective>(
     progress.set_position(start);
     let mut train_metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
     let mut checkpoint = PathBuf::new();
+    let mut writer = ckpt::BackgroundWriter::default();
     let (mut window_start, mut window_wait, mut window_reduce) = (Instant::now(), 0.0f64, 0.0f64);
     for step in start..steps {
         // 1. fetch
@@ -249,10 +250,18 @@ fn run_loop<O: Objective>(
         }
         let save = done == steps || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0);
         if save && rank == 0 {
-            checkpoint = save_checkpoint::<O>(cfg, &model, &layout, &master, &optim, done, world)?;
+            // Only the copy out of the model happens here; the write runs on its own thread.
+            let files = checkpoint_files::<O>(cfg, &model, &layout, &master, &optim, done, world)?;
+            if let Some(dir) = writer.submit(&cfg.run_dir, done, cfg.train.keep_last, files)? {
+                tracing::info!("checkpoint {}", dir.display());
+            }
         }
     }
     progress.finish_and_clear();
+    if let Some(dir) = writer.finish()? {
+        tracing::info!("checkpoint {}", dir.display());
+        checkpoint = dir;
+    }
     if checkpoint.as_os_str().is_empty() {
         checkpoint = ckpt::newest_valid(&cfg.run_dir).unwrap_or_default();
     }
@@ -325,7 +334,9 @@ fn progress_bar(steps: u64, rank: usize) -> ProgressBar {
     bar
 }
 
-fn save_checkpoint<O: Objective>(
+/// The files of a checkpoint: bf16 weights serialised now (they are read out of the model),
+/// the train state as a closure over copies, serialised on the writer thread.
+fn checkpoint_files<O: Objective>(
     cfg: &RunConfig,
     model: &O::Model,
     layout: &ParamLayout,
@@ -333,7 +344,7 @@ fn save_checkpoint<O: Objective>(
     optim: &AdamW,
     step: u64,
     world: usize,
-) -> anyhow::Result<PathBuf> {
+) -> anyhow::Result<impl FnOnce() -> Vec<(String, Vec<u8>)> + Send + 'static> {
     let mut meta = HashMap::from([
         ("stage".to_string(), O::NAME.to_string()),
         ("step".to_string(), step.to_string()),
@@ -358,7 +369,6 @@ fn save_checkpoint<O: Objective>(
             "config": cfg,
         }),
     };
-    let dir = ckpt::publish(&cfg.run_dir, step, &[(ckpt::MODEL_FILE, &weights), (ckpt::STATE_FILE, &state.to_bytes())])?;
-    tracing::info!("checkpoint {}", dir.display());
-    Ok(dir)
+    Ok(move || vec![(ckpt::MODEL_FILE.to_string(), weights), (ckpt::STATE_FILE.to_string(), state.to_bytes())])
 }
+

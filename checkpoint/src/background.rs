@@ -1,0 +1,47 @@
+//! Writing checkpoints off the training thread: the trainer pays only for copying the state
+//! out of the model; serialising, hashing, fsync and the atomic rename happen on a thread.
+
+use std::path::{Path, PathBuf};
+use std::thread::JoinHandle;
+
+use crate::{publish, prune, CheckpointError};
+
+type Files = Vec<(String, Vec<u8>)>;
+
+/// At most one checkpoint in flight; a new one waits for the previous to land.
+#[derive(Default)]
+pub struct BackgroundWriter {
+    pending: Option<JoinHandle<Result<PathBuf, CheckpointError>>>,
+}
+
+impl BackgroundWriter {
+    /// Starts writing checkpoint `step`: `files` runs on the writer thread and returns the
+    /// (name, bytes) to publish; then keeps the newest `keep_last` checkpoints (0 keeps all).
+    /// Returns the previous checkpoint's folder once it has landed.
+    pub fn submit(
+        &mut self,
+        run_dir: &Path,
+        step: u64,
+        keep_last: usize,
+        files: impl FnOnce() -> Files + Send + 'static,
+    ) -> Result<Option<PathBuf>, CheckpointError> {
+        let previous = self.finish()?;
+        let run_dir = run_dir.to_path_buf();
+        self.pending = Some(std::thread::spawn(move || {
+            let files = files();
+            let refs: Vec<(&str, &[u8])> = files.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
+            let dir = publish(&run_dir, step, &refs)?;
+            prune(&run_dir, keep_last)?;
+            Ok(dir)
+        }));
+        Ok(previous)
+    }
+
+    /// Waits for the checkpoint in flight, if any, and returns its folder.
+    pub fn finish(&mut self) -> Result<Option<PathBuf>, CheckpointError> {
+        match self.pending.take() {
+            Some(handle) => handle.join().expect("checkpoint writer panicked").map(Some),
+            None => Ok(None),
+        }
+    }
+}

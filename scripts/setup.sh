@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs what the build and the tests need, once: Open MPI (+ libclang for the mpi crate's
-# bindgen) from Debian, numpy + safetensors from PyPI (the Python checks of checkpoints).
+# bindgen) from Debian; numpy + safetensors (the Python checks of checkpoints) and moto (a real
+# S3-protocol server for the s3:// tests, on loopback) from PyPI.
 set -euo pipefail
 
 need_apt=()
@@ -13,7 +14,7 @@ if [ ${#need_apt[@]} -gt 0 ]; then
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
 fi
 
-if ! python3 -c "import numpy, safetensors" 2>/dev/null; then
-    echo "setup: pip install numpy safetensors"
-    python3 -m pip install -q --disable-pip-version-check numpy safetensors
+if ! python3 -c "import numpy, safetensors, moto" 2>/dev/null || ! command -v moto_server >/dev/null; then
+    echo "setup: pip install numpy safetensors moto[server]"
+    python3 -m pip install -q --disable-pip-version-check numpy safetensors "moto[server]"
 fi

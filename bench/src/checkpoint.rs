@@ -24,13 +24,19 @@ fn main() -> anyhow::Result<()> {
     let (m, v) = (master.iter().map(|x| x * 0.1).collect::<Vec<_>>(), master.iter().map(|x| x * x).collect::<Vec<_>>());
     println!("SAMPO-B transformer: {} parameters", layout.total);
 
+    // As the trainer does: the training thread copies the flat state and takes a handle on
+    // the model; bf16 conversion and serialisation run in the closure (on the writer thread).
     let files = |step: u64| {
-        let weights = ckpt::model_safetensors(&model, &HashMap::from([("step".to_string(), step.to_string())])).unwrap();
+        let model = model.clone();
         let state = TrainState {
             buffers: vec![("adam_m".into(), m.clone()), ("adam_v".into(), v.clone()), ("master".into(), master.clone())],
             meta: serde_json::json!({ "step": step, "layout": layout }),
         };
-        move || vec![(ckpt::MODEL_FILE.to_string(), weights), (ckpt::STATE_FILE.to_string(), state.to_bytes())]
+        move || {
+            let meta = HashMap::from([("step".to_string(), step.to_string())]);
+            let weights = ckpt::model_safetensors(&model, &meta).unwrap();
+            vec![(ckpt::MODEL_FILE.to_string(), weights), (ckpt::STATE_FILE.to_string(), state.to_bytes())]
+        }
     };
 
     // Synchronous: everything on the training thread.

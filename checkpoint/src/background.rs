@@ -4,7 +4,9 @@
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
 
-use crate::{publish, prune, CheckpointError};
+use sampo_store::Store;
+
+use crate::{mirror, publish, prune, CheckpointError};
 
 type Files = Vec<(String, Vec<u8>)>;
 
@@ -12,9 +14,16 @@ type Files = Vec<(String, Vec<u8>)>;
 #[derive(Default)]
 pub struct BackgroundWriter {
     pending: Option<JoinHandle<Result<PathBuf, CheckpointError>>>,
+    mirror: Option<Store>,
 }
 
 impl BackgroundWriter {
+    /// Also uploads every published checkpoint to `store`.
+    pub fn with_mirror(mut self, store: Option<Store>) -> Self {
+        self.mirror = store;
+        self
+    }
+
     /// Starts writing checkpoint `step`: `files` runs on the writer thread and returns the
     /// (name, bytes) to publish; then keeps the newest `keep_last` checkpoints (0 keeps all).
     /// Returns the previous checkpoint's folder once it has landed.
@@ -27,10 +36,14 @@ impl BackgroundWriter {
     ) -> Result<Option<PathBuf>, CheckpointError> {
         let previous = self.finish()?;
         let run_dir = run_dir.to_path_buf();
+        let store = self.mirror.clone();
         self.pending = Some(std::thread::spawn(move || {
             let files = files();
             let refs: Vec<(&str, &[u8])> = files.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
             let dir = publish(&run_dir, step, &refs)?;
+            if let Some(store) = &store {
+                mirror::upload(store, &dir)?;
+            }
             prune(&run_dir, keep_last)?;
             Ok(dir)
         }));

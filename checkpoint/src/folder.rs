@@ -36,6 +36,9 @@ pub enum CheckpointError {
         /// On disk.
         found: String,
     },
+    /// The remote copy could not be read or written.
+    #[error(transparent)]
+    Store(#[from] sampo_store::StoreError),
     /// Tensors in a file do not fit the module or state.
     #[error("{path}: {message}")]
     Content {
@@ -70,7 +73,7 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_path_buf(), source }
 }
 
-fn sha256_hex(bytes: &[u8]) -> String {
+pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 

@@ -15,6 +15,7 @@
 
 mod background;
 mod folder;
+pub mod mirror;
 mod state;
 mod weights;
 

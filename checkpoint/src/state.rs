@@ -22,15 +22,10 @@ pub struct TrainState {
 impl TrainState {
     /// Serialises to safetensors bytes (buffers as 1-D f32, `meta` in the header).
     pub fn to_bytes(&self) -> Vec<u8> {
-        let bytes: Vec<(String, Vec<u8>)> = self
+        let views: Vec<(String, TensorView<'_>)> = self
             .buffers
             .iter()
-            .map(|(name, v)| (name.clone(), v.iter().flat_map(|x| x.to_le_bytes()).collect()))
-            .collect();
-        let views: Vec<(String, TensorView<'_>)> = bytes
-            .iter()
-            .zip(&self.buffers)
-            .map(|((name, b), (_, v))| (name.clone(), TensorView::new(Dtype::F32, vec![v.len()], b).expect("consistent view")))
+            .map(|(name, v)| (name.clone(), TensorView::new(Dtype::F32, vec![v.len()], f32_bytes(v)).expect("consistent view")))
             .collect();
         let meta = HashMap::from([("meta".to_string(), self.meta.to_string())]);
         safetensors::serialize(views, &Some(meta)).expect("f32 buffers serialise")
@@ -63,6 +58,15 @@ impl TrainState {
     pub fn buffer(&self, name: &str) -> Option<&[f32]> {
         self.buffers.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice())
     }
+}
+
+/// The little-endian bytes of an f32 buffer, borrowed (no per-element copy).
+fn f32_bytes(v: &[f32]) -> &[u8] {
+    #[cfg(target_endian = "big")]
+    compile_error!("checkpoints are written little-endian; add a byte-swapping path for big-endian hosts");
+    // SAFETY: f32 has no padding or invalid bit patterns; u8 has alignment 1; the length is
+    // the buffer's size in bytes.
+    unsafe { std::slice::from_raw_parts(v.as_ptr().cast::<u8>(), std::mem::size_of_val(v)) }
 }
 
 #[cfg(test)]

@@ -107,6 +107,10 @@ pub struct TrainConfig {
     /// Keep only the newest this many checkpoints; 0 keeps all.
     #[serde(default)]
     pub keep_last: usize,
+    /// Also upload every checkpoint here (`s3://bucket/run`, `gs://…`, `az://…`, `file://…`),
+    /// and on resume start from the newest one there when it is newer than the local ones.
+    #[serde(default)]
+    pub checkpoint_url: Option<String>,
 }
 
 fn default_eval_every() -> u64 {

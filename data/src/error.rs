@@ -32,6 +32,9 @@ pub enum DataError {
         /// What was found.
         found: String,
     },
+    /// The storage backend failed (listing or reading).
+    #[error(transparent)]
+    Store(#[from] sampo_store::StoreError),
     /// A dataset directory holds no episodes of a split.
     #[error("{path}: no {split}_eps_*.npz episodes")]
     EmptyDataset {

@@ -14,7 +14,7 @@
 //!     name = "synth_push"
 //!     weight = 1.0
 //! "#).unwrap();
-//! let index = sampo_data::MixtureIndex::build("runs/data".as_ref(), &cfg)?;
+//! let index = sampo_data::MixtureIndex::build("runs/data", &cfg)?;
 //! let r = index.clip_ref(sampo_data::Split::Train, 0, 0, 0, 16);
 //! let clip = index.load_clip(sampo_data::Split::Train, &r, 64, 7)?;
 //! assert_eq!(clip.frames.len(), 16 * 3 * 64 * 64);

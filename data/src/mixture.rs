@@ -6,14 +6,16 @@
 //! the sample stream does not depend on the number of workers, and resuming at step `g`
 //! needs nothing but `g`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use sampo_config::MixtureConfig;
 use serde::{Deserialize, Serialize};
 
-use crate::{read_episode, DataError, Episode};
+use sampo_store::Store;
+
+use crate::{DataError, Episode};
 
 /// `train` or `test` episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -57,11 +59,11 @@ pub struct DatasetIndex {
     pub test: Vec<EpisodeEntry>,
 }
 
-/// Every dataset of a mixture, indexed.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+/// Every dataset of a mixture, indexed, and the store its episodes are read from.
+#[derive(Debug, Clone)]
 pub struct MixtureIndex {
-    /// The data root the files live under.
-    pub root: PathBuf,
+    /// The data root (a path or a `file://`, `s3://`, `gs://`, `az://` URL).
+    pub store: Store,
     /// Datasets in mixture order.
     pub datasets: Vec<DatasetIndex>,
 }
@@ -104,43 +106,48 @@ fn slot_key(seed: u64, split: Split, step: u64, slot: u64) -> u64 {
     splitmix64(splitmix64(splitmix64(seed ^ split_tag) ^ step) ^ slot)
 }
 
-fn list_split(dir: &Path, split: Split) -> Result<Vec<EpisodeEntry>, DataError> {
-    let io = |source| DataError::Io { path: dir.to_path_buf(), source };
+fn list_split(store: &Store, dataset: &str, split: Split) -> Result<Vec<EpisodeEntry>, DataError> {
     let prefix = format!("{}_eps_", split.prefix());
-    let mut files: Vec<String> = std::fs::read_dir(dir)
-        .map_err(io)?
-        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+    let files: Vec<String> = store
+        .list(dataset)?
+        .into_iter()
+        .filter_map(|key| key.rsplit('/').next().map(str::to_string))
         .filter(|n| n.starts_with(&prefix) && n.ends_with(".npz"))
         .collect();
-    files.sort();
     files
         .into_iter()
         .map(|file| {
-            let len = read_episode(&dir.join(&file))?.len;
+            let key = format!("{dataset}/{file}");
+            let len = Episode::from_npz(&store.get(&key)?, &episode_name(store, &key))?.len;
             Ok(EpisodeEntry { file, len })
         })
         .collect()
 }
 
+/// How an episode is named in errors: its full path or URL.
+fn episode_name(store: &Store, key: &str) -> PathBuf {
+    PathBuf::from(format!("{}/{key}", store.url()))
+}
+
 impl MixtureIndex {
-    /// Lists every dataset of `mixture` under `root`; each needs train episodes.
-    pub fn build(root: &Path, mixture: &MixtureConfig) -> Result<Self, DataError> {
+    /// Lists every dataset of `mixture` under `root` (a path or URL); each needs train episodes.
+    pub fn build(root: &str, mixture: &MixtureConfig) -> Result<Self, DataError> {
+        let store = Store::open(root)?;
         let weights = mixture.normalised_weights();
         let datasets = mixture
             .datasets
             .iter()
             .zip(weights)
             .map(|(spec, weight)| {
-                let dir = root.join(&spec.name);
-                let train = list_split(&dir, Split::Train)?;
+                let train = list_split(&store, &spec.name, Split::Train)?;
                 if train.is_empty() {
-                    return Err(DataError::EmptyDataset { path: dir, split: "train".into() });
+                    return Err(DataError::EmptyDataset { path: episode_name(&store, &spec.name), split: "train".into() });
                 }
-                let test = list_split(&dir, Split::Test)?;
+                let test = list_split(&store, &spec.name, Split::Test)?;
                 Ok(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, train, test })
             })
             .collect::<Result<_, _>>()?;
-        Ok(MixtureIndex { root: root.to_path_buf(), datasets })
+        Ok(MixtureIndex { store, datasets })
     }
 
     fn episodes(&self, dataset: usize, split: Split) -> &[EpisodeEntry] {
@@ -178,15 +185,15 @@ impl MixtureIndex {
         ClipRef { dataset, episode, frames }
     }
 
-    /// Path of an episode file.
-    pub fn episode_path(&self, dataset: usize, split: Split, episode: usize) -> PathBuf {
-        let d = &self.datasets[dataset];
-        self.root.join(&d.name).join(&self.episodes(dataset, split)[episode].file)
+    /// Store key of an episode file, `<dataset>/<file>`.
+    pub fn episode_key(&self, dataset: usize, split: Split, episode: usize) -> String {
+        format!("{}/{}", self.datasets[dataset].name, self.episodes(dataset, split)[episode].file)
     }
 
     /// Reads a clip: frames resized to `image_size`, actions padded to `action_dim`.
     pub fn load_clip(&self, split: Split, r: &ClipRef, image_size: usize, action_dim: usize) -> Result<Clip, DataError> {
-        let ep = read_episode(&self.episode_path(r.dataset, split, r.episode))?;
+        let key = self.episode_key(r.dataset, split, r.episode);
+        let ep = Episode::from_npz(&self.store.get(&key)?, &episode_name(&self.store, &key))?;
         Ok(clip_from_episode(&ep, &r.frames, image_size, action_dim))
     }
 }

@@ -43,7 +43,7 @@ fn write_data(root: &Path) {
 fn union_over_workers_is_the_single_worker_draw() {
     let dir = tempfile::tempdir().unwrap();
     write_data(dir.path());
-    let index = MixtureIndex::build(dir.path(), &mixture(MIX)).unwrap();
+    let index = MixtureIndex::build(dir.path().to_str().unwrap(), &mixture(MIX)).unwrap();
     let global = 6u64;
     for step in 0..100u64 {
         let single: Vec<_> = (0..global)
@@ -73,7 +73,7 @@ fn dataset_frequencies_follow_the_weights() {
     let dir = tempfile::tempdir().unwrap();
     write_data(dir.path());
     let cfg = mixture(MIX);
-    let index = MixtureIndex::build(dir.path(), &cfg).unwrap();
+    let index = MixtureIndex::build(dir.path().to_str().unwrap(), &cfg).unwrap();
     let n = 100_000u64;
     let mut counts = [0u64; 3];
     for i in 0..n {
@@ -90,7 +90,7 @@ fn dataset_frequencies_follow_the_weights() {
 fn strides_and_padding() {
     let dir = tempfile::tempdir().unwrap();
     write_data(dir.path());
-    let index = MixtureIndex::build(dir.path(), &mixture(MIX)).unwrap();
+    let index = MixtureIndex::build(dir.path().to_str().unwrap(), &mixture(MIX)).unwrap();
     for slot in 0..200 {
         let r = index.clip_ref(Split::Train, 3, 0, slot, 4);
         let len = [12, 16, 20][r.dataset];
@@ -121,17 +121,20 @@ fn bad_data_names_the_file_or_folder() {
     let dir = tempfile::tempdir().unwrap();
     write_data(dir.path());
     // A dataset the mixture names but the root lacks.
-    let err = MixtureIndex::build(dir.path(), &mixture("[[datasets]]\nname = \"nope\"\nweight = 1\n")).unwrap_err();
-    assert!(matches!(err, DataError::Io { .. }) && err.to_string().contains("nope"), "{err}");
+    let err = MixtureIndex::build(dir.path().to_str().unwrap(), &mixture("[[datasets]]\nname = \"nope\"\nweight = 1\n")).unwrap_err();
+    assert!(matches!(err, DataError::EmptyDataset { .. }) && err.to_string().ends_with("/nope: no train_eps_*.npz episodes"), "{err}");
+    // A data root that does not exist.
+    let err = MixtureIndex::build("/no/such/root", &mixture(MIX)).unwrap_err();
+    assert_eq!(err.to_string(), "/no/such/root: no such folder");
     // An empty dataset folder.
     std::fs::create_dir_all(dir.path().join("empty")).unwrap();
-    let err = MixtureIndex::build(dir.path(), &mixture("[[datasets]]\nname = \"empty\"\nweight = 1\n")).unwrap_err();
+    let err = MixtureIndex::build(dir.path().to_str().unwrap(), &mixture("[[datasets]]\nname = \"empty\"\nweight = 1\n")).unwrap_err();
     assert!(err.to_string().ends_with("empty: no train_eps_*.npz episodes"), "{err}");
     // A truncated episode.
     let victim = dir.path().join("a/train_eps_00000001.npz");
     let bytes = std::fs::read(&victim).unwrap();
     std::fs::write(&victim, &bytes[..bytes.len() / 3]).unwrap();
-    let err = MixtureIndex::build(dir.path(), &mixture(MIX)).unwrap_err();
+    let err = MixtureIndex::build(dir.path().to_str().unwrap(), &mixture(MIX)).unwrap_err();
     assert!(err.to_string().contains("a/train_eps_00000001.npz: not a readable .npz episode"), "{err}");
 }
 

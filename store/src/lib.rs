@@ -8,7 +8,7 @@
 //!
 //! ```
 //! let dir = tempfile::tempdir().unwrap();
-//! let store = sampo_store::Store::open(dir.path().to_str().unwrap()).unwrap();
+//! let store = sampo_store::Store::open_or_create(dir.path().to_str().unwrap()).unwrap();
 //! store.put("a/b.txt", b"hi".to_vec()).unwrap();
 //! assert_eq!(store.get("a/b.txt").unwrap(), b"hi");
 //! assert_eq!(store.list("a").unwrap(), vec!["a/b.txt".to_string()]);
@@ -75,8 +75,17 @@ pub fn is_url(root: &str) -> bool {
 }
 
 impl Store {
-    /// Opens a plain path (created if missing) or a URL.
+    /// Opens a URL or an existing local folder.
     pub fn open(root: &str) -> Result<Self, StoreError> {
+        Self::open_with(root, false)
+    }
+
+    /// Opens a URL or a local folder, creating the folder if missing (for writers).
+    pub fn open_or_create(root: &str) -> Result<Self, StoreError> {
+        Self::open_with(root, true)
+    }
+
+    fn open_with(root: &str, create: bool) -> Result<Self, StoreError> {
         let open_err = |message: String| StoreError::Open { url: root.to_string(), message };
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
@@ -93,7 +102,11 @@ impl Store {
             (Arc::from(store), prefix)
         } else {
             let path = root.strip_prefix("file://").unwrap_or(root);
-            std::fs::create_dir_all(path).map_err(|e| open_err(e.to_string()))?;
+            if create {
+                std::fs::create_dir_all(path).map_err(|e| open_err(e.to_string()))?;
+            } else if !std::path::Path::new(path).is_dir() {
+                return Err(open_err("no such folder".into()));
+            }
             let fs = object_store::local::LocalFileSystem::new_with_prefix(path).map_err(|e| open_err(e.to_string()))?;
             (Arc::new(fs), ObjectPath::default())
         };

@@ -86,3 +86,54 @@ pub fn run_args(name: &str, args: &[String], cwd: &Path) -> Output {
     let refs: Vec<&str> = args.iter().map(String::as_str).collect();
     run(name, &refs, cwd)
 }
+
+/// A real S3-protocol server (moto, from PyPI) on a loopback port, stopped on drop.
+pub struct S3Server {
+    child: std::process::Child,
+    /// `http://127.0.0.1:PORT`.
+    pub endpoint: String,
+}
+
+impl S3Server {
+    /// Starts the server and creates `bucket`.
+    pub fn start(bucket: &str) -> Self {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let child = Command::new("moto_server")
+            .args(["-H", "127.0.0.1", "-p", &port.to_string()])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("moto_server (scripts/setup.sh installs moto[server])");
+        let endpoint = format!("http://127.0.0.1:{port}");
+        let start = std::time::Instant::now();
+        while std::net::TcpStream::connect(("127.0.0.1", port)).is_err() {
+            assert!(start.elapsed() < std::time::Duration::from_secs(30), "moto_server did not start");
+            std::thread::sleep(std::time::Duration::from_millis(100));
+        }
+        let server = S3Server { child, endpoint };
+        let status = Command::new("curl").args(["-sf", "-X", "PUT", &format!("{}/{bucket}", server.endpoint)]).status().unwrap();
+        assert!(status.success(), "creating bucket {bucket}");
+        server
+    }
+
+    /// The environment `object_store` reads to reach this server.
+    pub fn env(&self) -> Vec<(String, String)> {
+        [
+            ("AWS_ACCESS_KEY_ID", "test"),
+            ("AWS_SECRET_ACCESS_KEY", "test"),
+            ("AWS_REGION", "us-east-1"),
+            ("AWS_ENDPOINT", self.endpoint.as_str()),
+            ("AWS_ALLOW_HTTP", "true"),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect()
+    }
+}
+
+impl Drop for S3Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}

@@ -51,8 +51,7 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         let config = serde_json::to_string_pretty(cfg)?;
         std::fs::write(cfg.run_dir.join("config.json"), config).context("writing config.json")?;
     }
-    let root = Path::new(&cfg.data.root);
-    let index = Arc::new(MixtureIndex::build(root, &cfg.data.mixture)?);
+    let index = Arc::new(MixtureIndex::build(&cfg.data.root, &cfg.data.mixture)?);
     let shape = ClipShape::of(cfg);
     match cfg.stage {
         Stage::Tokenizer => {
@@ -121,9 +120,16 @@ fn run_loop<O: Objective>(
     collective.broadcast(&mut master);
     model = flat::scatter_values(model, &master);
     let mut optim = AdamW::new(&cfg.optim, layout.total);
+    let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
     let mut start = 0;
     if resume {
-        if let Some(dir) = ckpt::newest_valid(&cfg.run_dir) {
+        // Rank 0 fetches a newer remote checkpoint into the run dir; the others wait for it.
+        if let (Some(store), 0) = (&mirror, rank) {
+            ckpt::mirror::sync_newest(store, &cfg.run_dir)?;
+        }
+        collective.broadcast(&mut [0.0]); // note: a barrier
+        let newest = ckpt::newest_valid(&cfg.run_dir);
+        if let Some(dir) = newest {
             start = restore(&dir, cfg, &layout, &mut master, &mut optim)?;
             model = flat::scatter_values(model, &master);
             if rank == 0 {
@@ -176,7 +182,7 @@ fn run_loop<O: Objective>(
     progress.set_position(start);
     let mut train_metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
     let mut checkpoint = PathBuf::new();
-    let mut writer = ckpt::BackgroundWriter::default();
+    let mut writer = ckpt::BackgroundWriter::default().with_mirror(if rank == 0 { mirror.clone() } else { None });
     let (mut window_start, mut window_wait, mut window_reduce) = (Instant::now(), 0.0f64, 0.0f64);
     for step in start..steps {
         // 1. fetch
@@ -334,8 +340,9 @@ fn progress_bar(steps: u64, rank: usize) -> ProgressBar {
     bar
 }
 
-/// The files of a checkpoint: bf16 weights serialised now (they are read out of the model),
-/// the train state as a closure over copies, serialised on the writer thread.
+/// The files of a checkpoint as a closure for the writer thread. The training thread only
+/// copies the flat state and takes a handle on the model's (immutable) parameter tensors; the
+/// bf16 conversion and every serialisation run on the writer.
 fn checkpoint_files<O: Objective>(
     cfg: &RunConfig,
     model: &O::Model,
@@ -353,7 +360,7 @@ fn checkpoint_files<O: Objective>(
     if let Some(m) = &cfg.model {
         meta.insert("transformer_config".to_string(), serde_json::to_string(m)?);
     }
-    let weights = ckpt::model_safetensors(model, &meta)?;
+    let model = model.clone();
     let state = TrainState {
         buffers: vec![
             ("adam_m".into(), optim.m.clone()),
@@ -369,6 +376,9 @@ fn checkpoint_files<O: Objective>(
             "config": cfg,
         }),
     };
-    Ok(move || vec![(ckpt::MODEL_FILE.to_string(), weights), (ckpt::STATE_FILE.to_string(), state.to_bytes())])
+    Ok(move || {
+        let weights = ckpt::model_safetensors(&model, &meta).expect("weights serialise");
+        vec![(ckpt::MODEL_FILE.to_string(), weights), (ckpt::STATE_FILE.to_string(), state.to_bytes())]
+    })
 }
 

@@ -15,7 +15,7 @@ use crate::batch::collate;
 /// A stage: its model, its training loss, its validation metrics.
 pub trait Objective {
     /// The trained module.
-    type Model: Module + Clone;
+    type Model: Module + Clone + Send + 'static;
     /// Short name (`tokenizer`, `transformer`).
     const NAME: &'static str;
     /// Training loss on autodiff `device`, plus named parts to log.

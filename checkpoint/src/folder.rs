@@ -103,6 +103,7 @@ pub fn publish(run_dir: &Path, step: u64, files: &[(&str, &[u8])]) -> Result<Pat
     let mut entries = Vec::with_capacity(files.len());
     for (name, bytes) in files {
         write_synced(&tmp.join(name), bytes)?;
+        fault_injection_point(step);
         entries.push(ManifestEntry { file: name.to_string(), size: bytes.len() as u64, sha256: sha256_hex(bytes) });
     }
     let manifest = serde_json::to_vec_pretty(&Manifest { step, files: entries }).expect("manifest serialises");
@@ -150,6 +151,15 @@ fn step_dirs(run_dir: &Path) -> Vec<PathBuf> {
         .collect();
     dirs.sort();
     dirs
+}
+
+/// Crash tests: `SAMPO_FAULT_KILL_DURING_CHECKPOINT=<step>` makes the process SIGKILL itself
+/// after the first file of that step's checkpoint is written, i.e. mid-write.
+fn fault_injection_point(step: u64) {
+    if std::env::var("SAMPO_FAULT_KILL_DURING_CHECKPOINT").ok().and_then(|v| v.parse::<u64>().ok()) == Some(step) {
+        // SAFETY: kill(2) on our own pid; no memory is touched.
+        unsafe { libc::kill(libc::getpid(), libc::SIGKILL) };
+    }
 }
 
 /// Checks every file of a checkpoint folder against its manifest.

@@ -159,6 +159,15 @@ impl RunConfig {
         Self::from_toml_str(path, &text, dir, overrides)
     }
 
+    /// [`RunConfig::load`] for a command-line tool: on error, prints the one line that names
+    /// the file and key and exits with code 2 before anything is written.
+    pub fn load_or_exit(path: &Path, overrides: &[String]) -> Self {
+        Self::load(path, overrides).unwrap_or_else(|err| {
+            eprintln!("error: {err}");
+            std::process::exit(2);
+        })
+    }
+
     /// As [`RunConfig::load`] for text already read; `dir` resolves component paths.
     pub fn from_toml_str(
         path: impl AsRef<Path>,

@@ -282,3 +282,68 @@ impl SampoTransformer {
         TransformerLoss { ce, reward_mse }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn configs() -> (TransformerConfig, TokenizerConfig) {
+        let model: TransformerConfig = toml::from_str("depth = 1\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 3\n").unwrap();
+        let tok: TokenizerConfig = toml::from_str(
+            "image_size = 16\nchannels = [8, 8]\nnorm_groups = 8\nembed_dim = 4\ncodebook_size = 11\n\
+             context_scales = [1, 2, 4, 8]\nfuture_scales = [1, 2, 3]\ncross_attn_heads = 2\n",
+        )
+        .unwrap();
+        (model, tok)
+    }
+
+    fn batch(device: &Device) -> TransformerBatch {
+        let r = |shape: [usize; 4]| Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), device);
+        TransformerBatch {
+            context_f_hat: r([1, 1, 64, 4]),
+            teacher_forcing: r([1, 2, 13, 4]),
+            actions: Tensor::random([1, 2, 3], Distribution::Normal(0.0, 1.0), device),
+            targets: Tensor::zeros([1, 28], device),
+            rewards: None,
+        }
+    }
+
+    fn logits(model: &SampoTransformer, b: &TransformerBatch) -> Vec<f32> {
+        model.forward(b).0.into_data().convert::<f32>().try_into_vec().unwrap()
+    }
+
+    /// Token `i` of the 28 future tokens (2 frames × [1, 4, 9]) changed its logits.
+    fn changed(a: &[f32], b: &[f32], vocab: usize) -> Vec<bool> {
+        a.chunks(vocab).zip(b.chunks(vocab)).map(|(x, y)| x.iter().zip(y).any(|(p, q)| (p - q).abs() > 1e-6)).collect()
+    }
+
+    #[test]
+    fn block_causal_wiring_hides_later_scales_and_frames() {
+        let device = Device::flex();
+        let (cfg, tok) = configs();
+        let model = transformer(&cfg, &tok, &device);
+        let base = batch(&device);
+        let before = logits(&model, &base);
+
+        // Perturb frame 1's scale-3 inputs (teacher-forcing rows 4..13 of frame 1).
+        let mut b = base.clone();
+        let noise = Tensor::<4>::random([1, 1, 9, 4], Distribution::Normal(0.0, 1.0), &device);
+        b.teacher_forcing = b.teacher_forcing.clone().slice_assign([0..1, 1..2, 4..13, 0..4], noise);
+        let hit = changed(&before, &logits(&model, &b), 11);
+        assert!(hit[..14].iter().all(|c| !c), "frame 0 must not see frame 1: {hit:?}");
+        assert!(hit[14..19].iter().all(|c| !c), "frame 1's scales 1-2 must not see its scale 3 inputs: {hit:?}");
+        assert!(hit[19..].iter().all(|c| *c), "scale 3 sees its own inputs (bidirectional within a scale)");
+
+        // Frame 1's action reaches frame 1 only.
+        let mut b = base.clone();
+        b.actions = b.actions.clone().slice_assign([0..1, 1..2, 0..3], Tensor::ones([1, 1, 3], &device));
+        let hit = changed(&before, &logits(&model, &b), 11);
+        assert!(hit[..14].iter().all(|c| !c) && hit[14..].iter().all(|c| *c), "{hit:?}");
+
+        // Every future token sees the context.
+        let mut b = base.clone();
+        b.context_f_hat = b.context_f_hat.clone().add_scalar(1.0);
+        assert!(changed(&before, &logits(&model, &b), 11).iter().all(|c| *c));
+    }
+}

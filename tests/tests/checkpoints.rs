@@ -102,6 +102,37 @@ fn corrupt_and_torn_checkpoints_are_skipped() {
     assert_same(&step(&straight, 8), &step(&part, 8));
 }
 
+/// Done-when 3, first half: `kill -9` during a checkpoint write (the process SIGKILLs itself
+/// after the first file of step 4 is written) leaves step 2 valid and the torn one ignored.
+#[test]
+fn kill_during_checkpoint_write_keeps_the_previous_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let straight = dir.path().join("straight");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+
+    let run = dir.path().join("run");
+    let args = short_run_args("tiny_tokenizer.toml", &run, &data, CFG);
+    let out = std::process::Command::new(bin("sampo-train"))
+        .args(&args)
+        .current_dir(dir.path())
+        .env("SAMPO_FAULT_KILL_DURING_CHECKPOINT", "4")
+        .output()
+        .unwrap();
+    use std::os::unix::process::ExitStatusExt;
+    assert_eq!(out.status.signal(), Some(9), "the run should die by SIGKILL mid-write");
+    let torn = run.join("checkpoints/step_00000004.tmp");
+    assert!(torn.join("model.safetensors").exists() && !torn.join("manifest.json").exists(), "a torn write is left behind");
+    assert!(!step(&run, 4).exists(), "a torn checkpoint never appears under its final name");
+    assert_eq!(std::fs::read_to_string(run.join("checkpoints/latest")).unwrap(), "step_00000002");
+
+    let mut resume = args.clone();
+    resume.push("--resume".into());
+    let stderr = ok(run_args("sampo-train", &resume, dir.path()), "resume");
+    assert!(stderr.contains("step_00000002 at step 2"), "{stderr}");
+    assert_same(&step(&straight, 8), &step(&run, 8));
+}
+
 /// Done-when 5: resuming 2 workers → 1 worker with the same global batch continues the same
 /// sample stream and parameters; a different global batch is refused.
 #[test]

@@ -107,28 +107,29 @@ fn killed_worker_is_restarted_from_the_newest_checkpoint() {
     assert_ok(&run_args("sampo-launch", &args, dir.path()), "uninterrupted");
 
     let killed = dir.path().join("killed");
-    let mut args = short_run_args("tiny_tokenizer.toml", &killed, &data, &cfg);
-    args.extend(["--workers", "2", "--max-restarts", "1", "--timeout", "120"].map(String::from));
-    let child = spawn_launch(&args, dir.path());
-    wait_for_step(&killed, 1, 4, Duration::from_secs(120));
-    unsafe { libc_kill(pid_of(&killed, 1), 9) };
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
+    let (out, stderr) = kill_rank_1_after(dir.path(), &short_run_args("tiny_tokenizer.toml", &killed, &data, &cfg), &killed, 4, "1");
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("sampo-launch: rank 1"), "names the rank: {stderr}");
     assert!(stderr.contains("restart 1/1 from"), "{stderr}");
     assert_bitwise(&last_checkpoint(&straight), &last_checkpoint(&killed));
 
     let failing = dir.path().join("failing");
-    let mut args = short_run_args("tiny_tokenizer.toml", &failing, &data, &cfg);
-    args.extend(["--workers", "2", "--max-restarts", "0", "--timeout", "120"].map(String::from));
-    let child = spawn_launch(&args, dir.path());
-    wait_for_step(&failing, 1, 2, Duration::from_secs(120));
-    unsafe { libc_kill(pid_of(&failing, 1), 9) };
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
+    let (out, stderr) = kill_rank_1_after(dir.path(), &short_run_args("tiny_tokenizer.toml", &failing, &data, &cfg), &failing, 2, "0");
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("sampo-launch: rank 1") && stderr.contains("giving up"), "{stderr}");
+}
+
+/// Launches 2 workers with `max_restarts`, `kill -9`s rank 1 once it finished `step`, and
+/// returns the launcher's output and stderr.
+fn kill_rank_1_after(cwd: &Path, run_args: &[String], run: &Path, step: u64, max_restarts: &str) -> (std::process::Output, String) {
+    let mut args = run_args.to_vec();
+    args.extend(["--workers", "2", "--max-restarts", max_restarts, "--timeout", "120"].map(String::from));
+    let child = spawn_launch(&args, cwd);
+    wait_for_step(run, 1, step, Duration::from_secs(120));
+    unsafe { libc_kill(pid_of(run, 1), 9) };
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    (out, stderr)
 }
 
 /// A worker that stops making progress (SIGSTOP) is a failure after `--timeout`, not a hang.

@@ -39,13 +39,7 @@ fn main() {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into())).init();
     let cli = Cli::parse();
     // Validate once here, so a bad config fails before any worker starts.
-    let cfg = match RunConfig::load(&cli.config, &cli.overrides) {
-        Ok(cfg) => cfg,
-        Err(err) => {
-            eprintln!("error: {err}");
-            std::process::exit(2);
-        }
-    };
+    let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
     let env: BTreeMap<String, String> = std::env::vars().collect();
     let world = match resolve_world(cli.workers, cli.hostfile.as_deref(), &env) {
         Ok(w) => w,

@@ -63,13 +63,7 @@ fn init_logging() {
 fn main() {
     init_logging();
     let cli = Cli::parse();
-    let cfg = match RunConfig::load(&cli.config, &cli.overrides) {
-        Ok(cfg) => cfg,
-        Err(err) => {
-            eprintln!("error: {err}");
-            std::process::exit(2);
-        }
-    };
+    let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
     let collective = collective();
     match train(&cfg, collective.as_ref(), cli.resume) {
         Ok(out) => println!("{}", out.checkpoint.display()),

@@ -1,6 +1,6 @@
 //! Single-worker CPU training on synthetic episodes: the tokenizer's validation PSNR rises
 //! by >= 3 dB and then the transformer's validation CE falls by >= 30 % (issue 2, done-when 3,
-//! on a shortened schedule; the README runs the full 300-step configs).
+//! on a shortened schedule; the README runs the full 200-step configs).
 
 use sampo_tests::{metrics, repo, run_ok, synth_data};
 
@@ -20,7 +20,7 @@ fn tokenizer_then_transformer_learn() {
         "sampo-train",
         &[
             "--config", tok_cfg.to_str().unwrap(), "--set", &tok_run, "--set", &root_arg,
-            "--set", "train.steps=80", "--set", "train.batch_size=4", "--set", "train.eval_every=80",
+            "--set", "train.steps=100", "--set", "train.batch_size=8", "--set", "train.eval_every=100",
             "--set", "train.eval_batches=1", "--set", "optim.warmup_steps=5",
         ],
         dir.path(),
@@ -28,7 +28,7 @@ fn tokenizer_then_transformer_learn() {
     let val = metrics(&tok_dir, "val");
     let (first, last) = (f(&val[0], "psnr"), f(val.last().unwrap(), "psnr"));
     assert!(last - first >= 3.0, "tokenizer PSNR {first:.2} → {last:.2} dB");
-    assert!(tok_dir.join("checkpoints/step_00000080/model.safetensors").exists());
+    assert!(tok_dir.join("checkpoints/step_00000100/model.safetensors").exists());
 
     let tr_dir = dir.path().join("tr");
     let tr_cfg = repo().join("configs/runs/tiny_transformer.toml");

@@ -14,7 +14,7 @@ if [ ${#need_apt[@]} -gt 0 ]; then
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
 fi
 
-if ! python3 -c "import numpy, safetensors, moto" 2>/dev/null || ! command -v moto_server >/dev/null; then
+if ! python3 -c "import numpy, safetensors, moto.server, flask" 2>/dev/null; then
     echo "setup: pip install numpy safetensors moto[server]"
     python3 -m pip install -q --disable-pip-version-check numpy safetensors "moto[server]"
 fi

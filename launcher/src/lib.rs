@@ -6,7 +6,12 @@
 //! - [`supervise`]: runs it, forwards rank 0's console, writes per-rank logs through the
 //!   workers (`run_dir/logs/rank_K.log`), detects a failed or stalled rank, names it, and
 //!   restarts all workers from the newest valid checkpoint up to `--max-restarts` times.
+//! - [`sweep`]: `sampo-launch sweep`, one resumable run per model size, `sweep.csv`, a fitted
+//!   `L(N) = a·N^(−α) + c` ([`fit`]) and `sweep.png`.
 #![deny(missing_docs)]
 
+pub mod fit;
 pub mod plan;
+mod plot;
 pub mod supervise;
+pub mod sweep;

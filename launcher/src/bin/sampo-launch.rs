@@ -1,4 +1,5 @@
 //! `sampo-launch --config FILE --workers N [--hostfile FILE] [--max-restarts K] [--timeout S] [--resume] [--set k=v ...]`
+//! `sampo-launch sweep --config FILE --sizes S,B,L [--tokens T | --steps N] [--workers N] [--sweep-dir DIR] [--set k=v ...]`
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -35,8 +36,74 @@ struct Cli {
     overrides: Vec<String>,
 }
 
+/// `sampo-launch sweep`: one training per model size, then `sweep.csv`, `fit.json`, `sweep.png`.
+#[derive(Parser)]
+#[command(name = "sampo-launch sweep", about = "Train one model per size on the same data and budget, then fit a scaling law")]
+struct SweepCli {
+    /// Run config every size starts from.
+    #[arg(long)]
+    config: PathBuf,
+    /// Comma-separated sizes: names of configs/model/<name>.toml (S,B,L or tiny-1,tiny-2,tiny-3) or paths.
+    #[arg(long, value_delimiter = ',', required = true)]
+    sizes: Vec<String>,
+    /// Token budget per size (steps = ceil(tokens / tokens per step)).
+    #[arg(long, conflicts_with = "steps")]
+    tokens: Option<u64>,
+    /// Optimiser steps per size.
+    #[arg(long)]
+    steps: Option<u64>,
+    /// Worker processes per run.
+    #[arg(long)]
+    workers: Option<usize>,
+    /// Folder of the sweep (one run dir per size, sweep.csv, fit.json, sweep.png).
+    #[arg(long, default_value = "runs/sweep")]
+    sweep_dir: PathBuf,
+    /// Restarts per size after a failure.
+    #[arg(long, default_value_t = 0)]
+    max_restarts: usize,
+    /// Seconds without progress after which a worker counts as failed.
+    #[arg(long, default_value_t = 600)]
+    timeout: u64,
+    /// Overrides for every size.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
+fn worker_binary() -> PathBuf {
+    std::env::current_exe().ok().and_then(|p| Some(p.parent()?.join("sampo-train"))).unwrap_or_else(|| "sampo-train".into())
+}
+
+fn sweep_main(cli: SweepCli) -> ! {
+    let env: BTreeMap<String, String> = std::env::vars().collect();
+    let world = resolve_world(Some(cli.workers.unwrap_or(1)), None, &env).unwrap_or_else(|err| {
+        eprintln!("error: {err}");
+        std::process::exit(2);
+    });
+    // Validate the base config once, so a bad one fails before any size runs.
+    RunConfig::load_or_exit(&cli.config, &cli.overrides);
+    let spec = sampo_launch::sweep::SweepSpec {
+        config: cli.config,
+        overrides: cli.overrides,
+        sizes: cli.sizes,
+        steps: cli.steps,
+        tokens: cli.tokens,
+        sweep_dir: cli.sweep_dir,
+    };
+    let sup = Supervision { timeout: Duration::from_secs(cli.timeout), max_restarts: cli.max_restarts, resume: true };
+    match sampo_launch::sweep::run_sweep(&spec, &world, &worker_binary(), &sup) {
+        Ok(code) => std::process::exit(code),
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::exit(1);
+        }
+    }
+}
+
 fn main() {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into())).init();
+    if std::env::args().nth(1).as_deref() == Some("sweep") {
+        sweep_main(SweepCli::parse_from(std::env::args().skip(1)));
+    }
     let cli = Cli::parse();
     // Validate once here, so a bad config fails before any worker starts.
     let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
@@ -52,7 +119,7 @@ fn main() {
         eprintln!("error: train.batch_size {} is not divisible by {} workers", cfg.train.batch_size, world.workers());
         std::process::exit(2);
     }
-    let worker = std::env::current_exe().ok().and_then(|p| Some(p.parent()?.join("sampo-train"))).unwrap_or_else(|| "sampo-train".into());
+    let worker = worker_binary();
     let mut args = vec!["--config".to_string(), cli.config.display().to_string()];
     for o in &cli.overrides {
         args.extend(["--set".to_string(), o.clone()]);

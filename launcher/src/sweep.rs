@@ -1,0 +1,173 @@
+//! `sampo-launch sweep`: one training per model size on the same data stream and token
+//! budget, each in its own run dir, resumable, then a table and a fitted scaling law.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use sampo_config::{RunConfig, Stage};
+use serde_json::{json, Map, Value};
+
+use crate::fit::{fit_power_law, PowerLaw};
+use crate::plan::World;
+use crate::plot::plot_png;
+use crate::supervise::{supervise, Supervision};
+
+/// What to sweep.
+#[derive(Debug, Clone)]
+pub struct SweepSpec {
+    /// The run config every size starts from.
+    pub config: PathBuf,
+    /// Overrides applied to every size.
+    pub overrides: Vec<String>,
+    /// Size names (`configs/model/<name>.toml`) or model config paths.
+    pub sizes: Vec<String>,
+    /// Optimiser steps per size (exclusive with `tokens`).
+    pub steps: Option<u64>,
+    /// Token budget per size; steps = ceil(tokens / tokens per step).
+    pub tokens: Option<u64>,
+    /// Folder holding one run dir per size and the results.
+    pub sweep_dir: PathBuf,
+}
+
+/// Finds a size's model config: a path as given, else `../model/<name>.toml` beside the run file.
+fn size_file(spec: &SweepSpec, size: &str) -> anyhow::Result<PathBuf> {
+    let direct = PathBuf::from(size);
+    if direct.is_file() {
+        return Ok(direct);
+    }
+    let dir = spec.config.parent().unwrap_or(Path::new("."));
+    let named = dir.join("../model").join(format!("{size}.toml"));
+    if named.is_file() {
+        return Ok(named);
+    }
+    bail!("size `{size}`: neither a file nor {}", named.display())
+}
+
+/// `model.KEY=VALUE` overrides from a model config file.
+fn size_overrides(path: &Path) -> anyhow::Result<Vec<String>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let table: toml::Table = text.parse().with_context(|| format!("parsing {}", path.display()))?;
+    Ok(table.iter().map(|(k, v)| format!("model.{k}={v}")).collect())
+}
+
+fn tokens_per_step(cfg: &RunConfig) -> u64 {
+    let per_clip = match cfg.stage {
+        Stage::Tokenizer => cfg.data.sequence_length,
+        Stage::Transformer => cfg.data.context_frames * cfg.tokenizer.latent_size().pow(2) + cfg.future_frames() * cfg.tokenizer.future_tokens(),
+    };
+    (cfg.train.batch_size * per_clip) as u64
+}
+
+fn metric_lines(run_dir: &Path, split: &str) -> Vec<Map<String, Value>> {
+    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default();
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok()?.as_object().cloned())
+        .filter(|m| m.get("split").and_then(Value::as_str) == Some(split))
+        .collect()
+}
+
+fn parameters(run_dir: &Path) -> anyhow::Result<u64> {
+    let dir = sampo_checkpoint::newest_valid(run_dir).context("no valid checkpoint after training")?;
+    let path = dir.join(sampo_checkpoint::STATE_FILE);
+    let state = sampo_checkpoint::TrainState::from_bytes(&std::fs::read(&path)?, &path)?;
+    state.meta["layout"]["total"].as_u64().context("train state without a layout")
+}
+
+/// One row of `sweep.csv`, as stored in the size's `DONE.json`.
+fn result_row(size: &str, run_dir: &Path, cfg: &RunConfig, steps: u64, wall: f64) -> anyhow::Result<Value> {
+    let train = metric_lines(run_dir, "train");
+    let val = metric_lines(run_dir, "val");
+    let last_val = val.last().context("no validation line in metrics.jsonl")?;
+    let tokens_per_s: Vec<f64> = train.iter().filter_map(|m| m.get("tokens_per_s")?.as_f64()).collect();
+    Ok(json!({
+        "size": size,
+        "parameters": parameters(run_dir)?,
+        "tokens_seen": steps * tokens_per_step(cfg),
+        "train_loss": train.last().and_then(|m| m.get("loss")).cloned().unwrap_or(Value::Null),
+        "val_ce": last_val.get("ce").or_else(|| last_val.get("loss")).cloned().unwrap_or(Value::Null),
+        "val_ce_scale": last_val.get("ce_scale").cloned().unwrap_or(json!([])),
+        "wall_s": wall,
+        "tokens_per_s": tokens_per_s.iter().sum::<f64>() / tokens_per_s.len().max(1) as f64,
+    }))
+}
+
+/// Runs every size not yet done, then writes `sweep.csv`, `fit.json` and `sweep.png`.
+/// Returns the exit code (0 on success).
+pub fn run_sweep(spec: &SweepSpec, world: &World, worker: &Path, sup: &Supervision) -> anyhow::Result<i32> {
+    std::fs::create_dir_all(&spec.sweep_dir)?;
+    let mut rows = Vec::new();
+    for size in &spec.sizes {
+        let run_dir = spec.sweep_dir.join(size);
+        let done = run_dir.join("DONE.json");
+        if done.exists() {
+            eprintln!("sweep: {size} already done, not rerun");
+            rows.push(serde_json::from_slice::<Value>(&std::fs::read(&done)?)?);
+            continue;
+        }
+        let mut overrides = spec.overrides.clone();
+        overrides.extend(size_overrides(&size_file(spec, size)?)?);
+        overrides.push(format!("run_dir={}", run_dir.display()));
+        let cfg0 = RunConfig::load(&spec.config, &overrides)?;
+        let steps = match (spec.steps, spec.tokens) {
+            (Some(s), _) => s,
+            (None, Some(t)) => t.div_ceil(tokens_per_step(&cfg0)).max(1),
+            (None, None) => cfg0.train.steps,
+        };
+        overrides.push(format!("train.steps={steps}"));
+        let cfg = RunConfig::load(&spec.config, &overrides)?;
+        let mut args = vec!["--config".to_string(), spec.config.display().to_string()];
+        for o in &overrides {
+            args.extend(["--set".to_string(), o.clone()]);
+        }
+        eprintln!("sweep: training {size} for {steps} steps in {}", run_dir.display());
+        let start = Instant::now();
+        // An interrupted size resumes from its newest checkpoint (a fresh start if it has none).
+        let code = supervise(world, worker, &args, &run_dir, &Supervision { resume: true, ..sup.clone() });
+        if code != 0 {
+            eprintln!("sweep: {size} failed; rerun the same command to continue");
+            return Ok(code);
+        }
+        let row = result_row(size, &run_dir, &cfg, steps, start.elapsed().as_secs_f64())?;
+        std::fs::write(&done, serde_json::to_vec_pretty(&row)?)?;
+        rows.push(row);
+    }
+    write_results(&spec.sweep_dir, &rows)?;
+    Ok(0)
+}
+
+fn write_results(dir: &Path, rows: &[Value]) -> anyhow::Result<()> {
+    let k = rows.iter().map(|r| r["val_ce_scale"].as_array().map_or(0, Vec::len)).max().unwrap_or(0);
+    let mut csv = String::from("size,parameters,tokens_seen,train_loss,val_ce");
+    for s in 1..=k {
+        csv.push_str(&format!(",val_ce_scale_{s}"));
+    }
+    csv.push_str(",wall_s,tokens_per_s\n");
+    for r in rows {
+        let scales: Vec<String> = (0..k).map(|i| r["val_ce_scale"].get(i).map_or(String::new(), |v| v.to_string())).collect();
+        csv.push_str(&format!(
+            "{},{},{},{},{},{}{}{},{}\n",
+            r["size"].as_str().unwrap_or(""),
+            r["parameters"],
+            r["tokens_seen"],
+            r["train_loss"],
+            r["val_ce"],
+            scales.join(","),
+            if k > 0 { "," } else { "" },
+            r["wall_s"],
+            r["tokens_per_s"]
+        ));
+    }
+    std::fs::write(dir.join("sweep.csv"), csv)?;
+    let points: Vec<(f64, f64)> =
+        rows.iter().filter_map(|r| Some((r["parameters"].as_f64()?, r["val_ce"].as_f64()?))).collect();
+    let law = fit_power_law(&points);
+    let fit = match &law {
+        Some(PowerLaw { a, alpha, c, sse }) => json!({ "law": "L(N) = a * N^(-alpha) + c", "a": a, "alpha": alpha, "c": c, "sse": sse, "points": points.len() }),
+        None => json!({ "law": "L(N) = a * N^(-alpha) + c", "points": points.len(), "note": "fewer than 3 points: a 3-parameter fit is not meaningful" }),
+    };
+    eprintln!("sweep: fit {fit}");
+    std::fs::write(dir.join("fit.json"), serde_json::to_vec_pretty(&fit)?)?;
+    std::fs::write(dir.join("sweep.png"), plot_png(&points, law.as_ref()))?;
+    Ok(())
+}

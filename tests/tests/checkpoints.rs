@@ -13,6 +13,13 @@ fn ok(out: std::process::Output, what: &str) -> String {
     stderr
 }
 
+/// The uninterrupted reference run of `CFG`, in `dir/straight`.
+fn straight_run(dir: &Path, data: &Path) -> std::path::PathBuf {
+    let straight = dir.join("straight");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, data, CFG), dir), "straight");
+    straight
+}
+
 fn step(run: &Path, s: u64) -> std::path::PathBuf {
     run.join(format!("checkpoints/step_{s:08}"))
 }
@@ -49,8 +56,7 @@ fn python_reads_bf16_weights_equal_to_rounded_master() {
 fn kill_and_resume_is_bitwise() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
-    let straight = dir.path().join("straight");
-    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+    let straight = straight_run(dir.path(), &data);
 
     let crashed = dir.path().join("crashed");
     let args = short_run_args("tiny_tokenizer.toml", &crashed, &data, CFG);
@@ -78,8 +84,7 @@ fn kill_and_resume_is_bitwise() {
 fn corrupt_and_torn_checkpoints_are_skipped() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
-    let straight = dir.path().join("straight");
-    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+    let straight = straight_run(dir.path(), &data);
 
     // Checkpoints 2, 4, 6, 8: flip a byte of step 6 and tear step 8 (files but no manifest).
     let part = dir.path().join("part");
@@ -108,8 +113,7 @@ fn corrupt_and_torn_checkpoints_are_skipped() {
 fn kill_during_checkpoint_write_keeps_the_previous_one() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
-    let straight = dir.path().join("straight");
-    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+    let straight = straight_run(dir.path(), &data);
 
     let run = dir.path().join("run");
     let args = short_run_args("tiny_tokenizer.toml", &run, &data, CFG);
@@ -139,8 +143,7 @@ fn kill_during_checkpoint_write_keeps_the_previous_one() {
 fn resume_on_another_world_size() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
-    let straight = dir.path().join("straight");
-    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, &data, CFG), dir.path()), "straight");
+    let straight = straight_run(dir.path(), &data);
 
     let two = dir.path().join("two");
     let mut args = short_run_args("tiny_tokenizer.toml", &two, &data, CFG);

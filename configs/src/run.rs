@@ -242,6 +242,17 @@ impl RunConfig {
         self.model.as_ref().expect("validated: stage transformer has a model")
     }
 
+    /// Tokens one clip puts through the model: frames for the tokenizer; the context prefix
+    /// plus every future frame's codes for the transformer.
+    pub fn tokens_per_clip(&self) -> usize {
+        match self.stage {
+            Stage::Tokenizer => self.data.sequence_length,
+            Stage::Transformer => {
+                self.data.context_frames * self.tokenizer.latent_size().pow(2) + self.future_frames() * self.tokenizer.future_tokens()
+            }
+        }
+    }
+
     /// Future frames per clip.
     pub fn future_frames(&self) -> usize {
         self.data.sequence_length - self.data.context_frames

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use sampo_config::{RunConfig, Stage};
+use sampo_config::RunConfig;
 use serde_json::{json, Map, Value};
 
 use crate::fit::{fit_power_law, PowerLaw};
@@ -52,11 +52,7 @@ fn size_overrides(path: &Path) -> anyhow::Result<Vec<String>> {
 }
 
 fn tokens_per_step(cfg: &RunConfig) -> u64 {
-    let per_clip = match cfg.stage {
-        Stage::Tokenizer => cfg.data.sequence_length,
-        Stage::Transformer => cfg.data.context_frames * cfg.tokenizer.latent_size().pow(2) + cfg.future_frames() * cfg.tokenizer.future_tokens(),
-    };
-    (cfg.train.batch_size * per_clip) as u64
+    (cfg.train.batch_size * cfg.tokens_per_clip()) as u64
 }
 
 fn metric_lines(run_dir: &Path, split: &str) -> Vec<Map<String, Value>> {

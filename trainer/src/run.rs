@@ -60,9 +60,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         }
         Stage::Transformer => {
             let tok = load_tokenizer(cfg)?;
-            let seq_tokens = shape.context * cfg.tokenizer.latent_size().pow(2) + cfg.future_frames() * cfg.tokenizer.future_tokens();
             let model = transformer(cfg.transformer(), &cfg.tokenizer, &device);
-            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape, seq_tokens }, model, index, collective, resume)
+            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape }, model, index, collective, resume)
         }
     }
 }
@@ -151,7 +150,7 @@ fn run_loop<O: Objective>(
     let micro_steps_global = global_batch / micro;
     let slots = rank as u64 * local..(rank as u64 + 1) * local;
     let (decayed, plain) = layout.decay_counts();
-    let tokens_per_step = global_batch * objective.tokens_per_clip();
+    let tokens_per_step = global_batch * cfg.tokens_per_clip();
     if rank == 0 {
         tracing::info!(
             "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {local} clips ({micro} per micro-step); {tokens_per_step} tokens per step",
@@ -164,7 +163,8 @@ fn run_loop<O: Objective>(
         .map(|i| read_step(&index, &stream(cfg, Split::Test, 0..global_batch as u64, shape), i))
         .collect::<Result<_, _>>()?;
     let mut metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
-    let mut evaluate = |model: &O::Model, step: u64| -> anyhow::Result<Map<String, Value>> {
+    // One writer for train and val lines; the closure takes it as an argument.
+    let evaluate = |model: &O::Model, step: u64, metrics: &mut Option<MetricsWriter>| -> anyhow::Result<Map<String, Value>> {
         let fields = objective.evaluate(model, &eval_batches);
         if let Some(m) = metrics.as_mut() {
             let mut line = json!({ "step": step, "split": "val" }).as_object().cloned().unwrap();
@@ -175,12 +175,11 @@ fn run_loop<O: Objective>(
         Ok(fields)
     };
     let steps = cfg.train.steps;
-    let mut final_eval = if start == 0 { evaluate(&model, 0)? } else { Map::new() };
+    let mut final_eval = if start == 0 { evaluate(&model, 0, &mut metrics)? } else { Map::new() };
     let prefetch = Prefetcher::spawn(index.clone(), stream(cfg, Split::Train, slots, shape), start..steps);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     let progress = progress_bar(steps, rank);
     progress.set_position(start);
-    let mut train_metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join("metrics.jsonl"))?) } else { None };
     let mut checkpoint = PathBuf::new();
     let mut writer = ckpt::BackgroundWriter::default().with_mirror(if rank == 0 { mirror.clone() } else { None });
     let (mut window_start, mut window_wait, mut window_reduce) = (Instant::now(), 0.0f64, 0.0f64);
@@ -229,7 +228,7 @@ fn run_loop<O: Objective>(
         if done % cfg.train.log_every == 0 || done == steps {
             let elapsed = window_start.elapsed().as_secs_f64();
             let n = (done - 1) % cfg.train.log_every + 1;
-            if let Some(m) = train_metrics.as_mut() {
+            if let Some(m) = metrics.as_mut() {
                 let mut line = json!({
                     "step": done,
                     "split": "train",
@@ -252,7 +251,7 @@ fn run_loop<O: Objective>(
             window_reduce = 0.0;
         }
         if done % cfg.train.eval_every == 0 || done == steps {
-            final_eval = evaluate(&model, done)?;
+            final_eval = evaluate(&model, done, &mut metrics)?;
         }
         let save = done == steps || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0);
         if save && rank == 0 {

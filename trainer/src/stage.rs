@@ -22,8 +22,6 @@ pub trait Objective {
     fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>);
     /// Validation metrics over held-out batches (no dropout, no autodiff).
     fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value>;
-    /// Tokens one clip contributes to a step (for tokens/s).
-    fn tokens_per_clip(&self) -> usize;
 }
 
 fn scalar(t: Tensor<1>) -> f64 {
@@ -129,10 +127,6 @@ impl Objective for TokenizerObjective {
         .cloned()
         .unwrap()
     }
-
-    fn tokens_per_clip(&self) -> usize {
-        self.shape.frames
-    }
 }
 
 /// Stage `transformer`: scale-weighted CE on a frozen tokenizer's codes.
@@ -141,8 +135,6 @@ pub struct TransformerObjective {
     pub tokenizer: AsymmetricTokenizer,
     /// Clip layout.
     pub shape: ClipShape,
-    /// Sequence length of one clip (context prefix + future tokens).
-    pub seq_tokens: usize,
 }
 
 impl TransformerObjective {
@@ -209,9 +201,5 @@ impl Objective for TransformerObjective {
         }
         let n = batches.len().max(1) as f64;
         ce_fields(total / n, per_scale.into_iter().map(|c| c / n).collect(), reward.map(|r| r / n))
-    }
-
-    fn tokens_per_clip(&self) -> usize {
-        self.seq_tokens
     }
 }

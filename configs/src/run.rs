@@ -29,6 +29,41 @@ pub struct DataConfig {
     pub context_frames: usize,
     /// Frames are resized to this side length.
     pub image_size: usize,
+    /// Training-clip augmentation; absent means none. Validation clips are never augmented.
+    #[serde(default)]
+    pub augment: Option<AugmentConfig>,
+    /// Skip an unreadable episode with a warning (counted in the metrics) instead of failing.
+    #[serde(default)]
+    pub skip_corrupt: bool,
+}
+
+/// Random resized crop and colour jitter, drawn per clip (the same for all its frames, so
+/// motion is preserved) from the clip's own `(seed, step, slot)` stream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AugmentConfig {
+    /// Crop area as a fraction of the frame, drawn uniformly from `[lo, hi]`.
+    #[serde(default = "default_crop_scale")]
+    pub crop_scale: [f64; 2],
+    /// Crop aspect ratio (width / height), drawn log-uniformly from `[lo, hi]`.
+    #[serde(default = "default_crop_ratio")]
+    pub crop_ratio: [f64; 2],
+    /// Brightness factor drawn from `[1 - b, 1 + b]`.
+    #[serde(default)]
+    pub brightness: f64,
+    /// Contrast factor drawn from `[1 - c, 1 + c]` (around the frame's mean grey).
+    #[serde(default)]
+    pub contrast: f64,
+    /// Saturation factor drawn from `[1 - s, 1 + s]` (around each pixel's grey).
+    #[serde(default)]
+    pub saturation: f64,
+}
+
+fn default_crop_scale() -> [f64; 2] {
+    [0.8, 1.0]
+}
+fn default_crop_ratio() -> [f64; 2] {
+    [0.9, 1.1]
 }
 
 /// The optimiser and its schedule (paper table C).
@@ -208,6 +243,15 @@ impl RunConfig {
             "data.image_size",
             format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
         );
+        if let Some(a) = &d.augment {
+            let [s0, s1] = a.crop_scale;
+            c.require(s0 > 0.0 && s0 <= s1 && s1 <= 1.0, "data.augment.crop_scale", "must satisfy 0 < lo <= hi <= 1");
+            let [r0, r1] = a.crop_ratio;
+            c.require(r0 > 0.0 && r0 <= r1, "data.augment.crop_ratio", "must satisfy 0 < lo <= hi");
+            for (v, key) in [(a.brightness, "brightness"), (a.contrast, "contrast"), (a.saturation, "saturation")] {
+                c.require((0.0..1.0).contains(&v), &format!("data.augment.{key}"), "must be in [0, 1)");
+            }
+        }
         c.require(self.optim.lr > 0.0 && self.optim.lr.is_finite(), "optim.lr", "must be > 0");
         c.require((0.0..1.0).contains(&self.optim.beta1), "optim.beta1", "must be in [0, 1)");
         c.require((0.0..1.0).contains(&self.optim.beta2), "optim.beta2", "must be in [0, 1)");

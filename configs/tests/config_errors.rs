@@ -81,3 +81,13 @@ fn paper_configs_resolve_the_scaling_rule() {
     assert_eq!((tok.latent_size(), tok.context_tokens(), tok.future_tokens()), (16, 680, 91));
     let _ = Path::new(".");
 }
+
+#[test]
+fn bad_augmentation_ranges_are_named() {
+    let err = load("tiny_tokenizer.toml", &["data.augment.crop_scale=[0.9, 0.5]"]).unwrap_err();
+    assert!(err.contains("data.augment.crop_scale: must satisfy 0 < lo <= hi <= 1"), "{err}");
+    let err = load("tiny_tokenizer.toml", &["data.augment.brightness=1.5"]).unwrap_err();
+    assert!(err.contains("data.augment.brightness: must be in [0, 1)"), "{err}");
+    let err = load("tiny_tokenizer.toml", &["data.augment.hue=0.1"]).unwrap_err();
+    assert!(err.contains("unknown field `hue`"), "{err}");
+}

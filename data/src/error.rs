@@ -44,3 +44,11 @@ pub enum DataError {
         split: String,
     },
 }
+
+impl DataError {
+    /// The episode file itself is bad (not a storage or configuration failure): what
+    /// `skip_corrupt` may skip.
+    pub fn is_bad_episode(&self) -> bool {
+        matches!(self, DataError::Corrupt { .. } | DataError::BadArray { .. })
+    }
+}

@@ -22,6 +22,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod augment;
 mod episode;
 mod error;
 mod mixture;
@@ -29,4 +30,4 @@ pub mod synth;
 
 pub use episode::{read_episode, Episode};
 pub use error::DataError;
-pub use mixture::{clip_from_episode, Clip, ClipRef, DatasetIndex, EpisodeEntry, MixtureIndex, Split};
+pub use mixture::{clip_from_episode, Clip, ClipRef, DatasetIndex, EpisodeEntry, IndexOptions, MixtureIndex, Split};

@@ -6,16 +6,35 @@
 //! the sample stream does not depend on the number of workers, and resuming at step `g`
 //! needs nothing but `g`.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sampo_config::MixtureConfig;
+use sampo_config::{AugmentConfig, MixtureConfig};
 use serde::{Deserialize, Serialize};
 
 use sampo_store::Store;
 
+use crate::augment::{resize_rgb, Augmentation, Rect};
 use crate::{DataError, Episode};
+
+/// How a [`MixtureIndex`] is built and what its clips get.
+#[derive(Debug, Clone, Default)]
+pub struct IndexOptions {
+    /// A JSON file keeping every episode's length between runs (the trainer uses
+    /// `<run_dir>/data_index.json`); episodes whose size changed are read again.
+    pub cache: Option<PathBuf>,
+    /// Skip unreadable episodes with a warning and a count instead of failing.
+    pub skip_corrupt: bool,
+    /// Augmentation of training clips.
+    pub augment: Option<AugmentConfig>,
+}
+
+/// Redraws allowed for a slot whose episode turns out unreadable (with `skip_corrupt`).
+const MAX_REDRAWS: u64 = 16;
 
 /// `train` or `test` episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -66,10 +85,12 @@ pub struct MixtureIndex {
     pub store: Store,
     /// Datasets in mixture order.
     pub datasets: Vec<DatasetIndex>,
+    options: IndexOptions,
+    skipped: Arc<AtomicU64>,
 }
 
-/// Which frames of which episode make a clip.
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+/// Which frames of which episode make a clip, and how it is augmented.
+#[derive(Debug, Clone, PartialEq)]
 pub struct ClipRef {
     /// Dataset index in the mixture.
     pub dataset: usize,
@@ -77,6 +98,51 @@ pub struct ClipRef {
     pub episode: usize,
     /// Frame indices into the episode (the last frame repeats past the end).
     pub frames: Vec<usize>,
+    /// Crop and colour jitter (training clips of an augmenting index only).
+    pub augment: Option<Augmentation>,
+}
+
+/// One episode's entry in the cached index: its size tells whether the file changed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct CachedEpisode {
+    size: u64,
+    len: usize,
+}
+
+/// The on-disk index cache: episode lengths by store key, for one data root.
+#[derive(Debug, Default, Serialize, Deserialize)]
+struct IndexCache {
+    root: String,
+    episodes: BTreeMap<String, CachedEpisode>,
+}
+
+impl IndexCache {
+    /// The cache at `path` if it exists, is readable and describes `root`; else empty.
+    fn load(path: &Path, root: &str) -> Self {
+        let cache = std::fs::read(path).ok().and_then(|bytes| match serde_json::from_slice::<IndexCache>(&bytes) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                tracing::warn!("{}: unreadable index cache ({e}); rebuilding it", path.display());
+                None
+            }
+        });
+        match cache {
+            Some(c) if c.root == root => c,
+            _ => IndexCache { root: root.to_string(), episodes: BTreeMap::new() },
+        }
+    }
+
+    /// Writes through a temporary file, so a crash never leaves a torn cache.
+    fn save(&self, path: &Path) -> Result<(), DataError> {
+        let io = |source| DataError::Io { path: path.to_path_buf(), source };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).map_err(io)?;
+        }
+        // Per-process temporary name: every rank of a run may refresh the cache at once.
+        let tmp = path.with_extension(format!("json.tmp{}", std::process::id()));
+        std::fs::write(&tmp, serde_json::to_vec(self).expect("index cache serialises")).map_err(io)?;
+        std::fs::rename(&tmp, path).map_err(io)
+    }
 }
 
 /// A clip ready for a model.
@@ -106,22 +172,47 @@ fn slot_key(seed: u64, split: Split, step: u64, slot: u64) -> u64 {
     splitmix64(splitmix64(splitmix64(seed ^ split_tag) ^ step) ^ slot)
 }
 
-fn list_split(store: &Store, dataset: &str, split: Split) -> Result<Vec<EpisodeEntry>, DataError> {
+/// What listing a dataset's split found: its readable episodes, and how many were read
+/// (not taken from the cache) or skipped as unreadable.
+struct Listing {
+    entries: Vec<EpisodeEntry>,
+    read: usize,
+    skipped: usize,
+}
+
+fn list_split(
+    store: &Store,
+    dataset: &str,
+    split: Split,
+    cache: &mut IndexCache,
+    skip_corrupt: bool,
+) -> Result<Listing, DataError> {
     let prefix = format!("{}_eps_", split.prefix());
-    let files: Vec<String> = store
-        .list(dataset)?
-        .into_iter()
-        .filter_map(|key| key.rsplit('/').next().map(str::to_string))
-        .filter(|n| n.starts_with(&prefix) && n.ends_with(".npz"))
-        .collect();
-    files
-        .into_iter()
-        .map(|file| {
-            let key = format!("{dataset}/{file}");
-            let len = Episode::from_npz(&store.get(&key)?, &episode_name(store, &key))?.len;
-            Ok(EpisodeEntry { file, len })
-        })
-        .collect()
+    let mut listing = Listing { entries: Vec::new(), read: 0, skipped: 0 };
+    for (key, size) in store.list_sized(dataset)? {
+        let Some(file) = key.rsplit('/').next().filter(|n| n.starts_with(&prefix) && n.ends_with(".npz")) else {
+            continue;
+        };
+        let file = file.to_string();
+        let key = format!("{dataset}/{file}");
+        if let Some(c) = cache.episodes.get(&key).filter(|c| c.size == size) {
+            listing.entries.push(EpisodeEntry { file, len: c.len });
+            continue;
+        }
+        listing.read += 1;
+        match store.get(&key).map_err(DataError::from).and_then(|b| Episode::from_npz(&b, &episode_name(store, &key))) {
+            Ok(ep) => {
+                cache.episodes.insert(key, CachedEpisode { size, len: ep.len });
+                listing.entries.push(EpisodeEntry { file, len: ep.len });
+            }
+            Err(e) if skip_corrupt && e.is_bad_episode() => {
+                tracing::warn!("skipping unreadable episode: {e}");
+                listing.skipped += 1;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(listing)
 }
 
 /// How an episode is named in errors: its full path or URL.
@@ -132,22 +223,47 @@ fn episode_name(store: &Store, key: &str) -> PathBuf {
 impl MixtureIndex {
     /// Lists every dataset of `mixture` under `root` (a path or URL); each needs train episodes.
     pub fn build(root: &str, mixture: &MixtureConfig) -> Result<Self, DataError> {
+        Self::build_with(root, mixture, IndexOptions::default())
+    }
+
+    /// [`MixtureIndex::build`] with a cache, corrupt-episode skipping and augmentation.
+    pub fn build_with(root: &str, mixture: &MixtureConfig, options: IndexOptions) -> Result<Self, DataError> {
+        let started = std::time::Instant::now();
         let store = Store::open(root)?;
-        let weights = mixture.normalised_weights();
-        let datasets = mixture
-            .datasets
-            .iter()
-            .zip(weights)
-            .map(|(spec, weight)| {
-                let train = list_split(&store, &spec.name, Split::Train)?;
-                if train.is_empty() {
-                    return Err(DataError::EmptyDataset { path: episode_name(&store, &spec.name), split: "train".into() });
-                }
-                let test = list_split(&store, &spec.name, Split::Test)?;
-                Ok(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, train, test })
-            })
-            .collect::<Result<_, _>>()?;
-        Ok(MixtureIndex { store, datasets })
+        let mut cache = match &options.cache {
+            Some(path) => IndexCache::load(path, store.url()),
+            None => IndexCache::default(),
+        };
+        let (mut read, mut skipped, mut total) = (0, 0, 0);
+        let mut datasets = Vec::with_capacity(mixture.datasets.len());
+        for (spec, weight) in mixture.datasets.iter().zip(mixture.normalised_weights()) {
+            let mut split = |s| {
+                let l = list_split(&store, &spec.name, s, &mut cache, options.skip_corrupt)?;
+                (read, skipped, total) = (read + l.read, skipped + l.skipped, total + l.entries.len());
+                Ok::<_, DataError>(l.entries)
+            };
+            let train = split(Split::Train)?;
+            let test = split(Split::Test)?;
+            if train.is_empty() {
+                return Err(DataError::EmptyDataset { path: episode_name(&store, &spec.name), split: "train".into() });
+            }
+            datasets.push(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, train, test });
+        }
+        if let Some(path) = options.cache.as_ref().filter(|_| read > 0) {
+            cache.save(path)?;
+        }
+        tracing::info!(
+            "indexed {total} episodes of {} datasets in {:.1?} ({read} read, {} from the cache, {skipped} skipped)",
+            datasets.len(),
+            started.elapsed(),
+            total - read.min(total),
+        );
+        Ok(MixtureIndex { store, datasets, options, skipped: Arc::new(AtomicU64::new(skipped as u64)) })
+    }
+
+    /// Unreadable episodes skipped so far (at indexing and when loading clips).
+    pub fn skipped(&self) -> u64 {
+        self.skipped.load(Ordering::Relaxed)
     }
 
     fn episodes(&self, dataset: usize, split: Split) -> &[EpisodeEntry] {
@@ -162,7 +278,17 @@ impl MixtureIndex {
 
     /// The clip of slot `slot` of global batch `step`: a pure function of its arguments.
     pub fn clip_ref(&self, split: Split, seed: u64, step: u64, slot: u64, seq_len: usize) -> ClipRef {
-        let mut rng = ChaCha8Rng::seed_from_u64(slot_key(seed, split, step, slot));
+        self.draw(split, slot_key(seed, split, step, slot), seq_len)
+    }
+
+    /// The `n`-th redraw of a slot whose clip could not be read (`n = 0` is the first draw).
+    fn redraw(&self, split: Split, seed: u64, step: u64, slot: u64, seq_len: usize, n: u64) -> ClipRef {
+        let key = slot_key(seed, split, step, slot);
+        self.draw(split, if n == 0 { key } else { splitmix64(key ^ n) }, seq_len)
+    }
+
+    fn draw(&self, split: Split, key: u64, seq_len: usize) -> ClipRef {
+        let mut rng = ChaCha8Rng::seed_from_u64(key);
         let u: f64 = rng.random();
         let mut acc = 0.0;
         let mut dataset = self.datasets.len() - 1;
@@ -182,7 +308,38 @@ impl MixtureIndex {
         let span = offsets.last().copied().unwrap_or(0) + 1;
         let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
         let frames = offsets.iter().map(|o| (start + o).min(len - 1)).collect();
-        ClipRef { dataset, episode, frames }
+        let augment = match (&self.options.augment, split) {
+            (Some(cfg), Split::Train) => Some(Augmentation::draw(cfg, &mut rng)),
+            _ => None,
+        };
+        ClipRef { dataset, episode, frames, augment }
+    }
+
+    /// Draws and reads the clip of a slot. With `skip_corrupt`, an unreadable episode is
+    /// counted and the slot redrawn, deterministically, so every worker still agrees.
+    #[allow(clippy::too_many_arguments)]
+    pub fn load_slot(
+        &self,
+        split: Split,
+        seed: u64,
+        step: u64,
+        slot: u64,
+        seq_len: usize,
+        image_size: usize,
+        action_dim: usize,
+    ) -> Result<Clip, DataError> {
+        let mut n = 0;
+        loop {
+            let r = self.redraw(split, seed, step, slot, seq_len, n);
+            match self.load_clip(split, &r, image_size, action_dim) {
+                Err(e) if self.options.skip_corrupt && e.is_bad_episode() && n < MAX_REDRAWS => {
+                    tracing::warn!("skipping unreadable episode: {e}");
+                    self.skipped.fetch_add(1, Ordering::Relaxed);
+                    n += 1;
+                }
+                result => return result,
+            }
+        }
     }
 
     /// Store key of an episode file, `<dataset>/<file>`.
@@ -194,47 +351,27 @@ impl MixtureIndex {
     pub fn load_clip(&self, split: Split, r: &ClipRef, image_size: usize, action_dim: usize) -> Result<Clip, DataError> {
         let key = self.episode_key(r.dataset, split, r.episode);
         let ep = Episode::from_npz(&self.store.get(&key)?, &episode_name(&self.store, &key))?;
-        Ok(clip_from_episode(&ep, &r.frames, image_size, action_dim))
+        Ok(clip_from_episode(&ep, &r.frames, image_size, action_dim, r.augment.as_ref()))
     }
 }
 
-/// Cuts `frames` out of an episode into model layout.
-pub fn clip_from_episode(ep: &Episode, frames: &[usize], image_size: usize, action_dim: usize) -> Clip {
+/// Cuts `frames` out of an episode into model layout, cropped and jittered by `augment`.
+pub fn clip_from_episode(ep: &Episode, frames: &[usize], image_size: usize, action_dim: usize, augment: Option<&Augmentation>) -> Clip {
     let n = image_size * image_size;
+    let rect = augment.map_or(Rect::full(ep.height, ep.width), |a| a.crop_rect(ep.height, ep.width));
     let mut out = Vec::with_capacity(frames.len() * 3 * n);
     let mut actions = Vec::with_capacity(frames.len() * action_dim);
     for &t in frames {
-        let rgb = resize_rgb(ep.frame(t), ep.height, ep.width, image_size);
+        let mut rgb = resize_rgb(ep.frame(t), ep.width, rect, image_size);
+        if let Some(a) = augment {
+            a.jitter(&mut rgb);
+        }
         for c in 0..3 {
-            out.extend((0..n).map(|i| rgb[i * 3 + c] as f32 / 127.5 - 1.0));
+            out.extend((0..n).map(|i| rgb[i * 3 + c] / 127.5 - 1.0));
         }
         let a = &ep.actions[t * ep.action_dim..(t + 1) * ep.action_dim];
         actions.extend((0..action_dim).map(|i| a.get(i).copied().unwrap_or(0.0)));
     }
     let rewards = ep.rewards.as_ref().map(|r| frames.iter().map(|&t| r[t]).collect());
     Clip { frames: out, actions, rewards }
-}
-
-/// Box-filter resize of an RGB frame to `size × size` (each output averages its source cell).
-fn resize_rgb(src: &[u8], h: usize, w: usize, size: usize) -> Vec<u8> {
-    if h == size && w == size {
-        return src.to_vec();
-    }
-    let mut out = vec![0u8; size * size * 3];
-    for y in 0..size {
-        let (y0, y1) = (y * h / size, ((y + 1) * h).div_ceil(size).max(y * h / size + 1));
-        for x in 0..size {
-            let (x0, x1) = (x * w / size, ((x + 1) * w).div_ceil(size).max(x * w / size + 1));
-            for c in 0..3 {
-                let mut acc = 0u32;
-                for sy in y0..y1 {
-                    for sx in x0..x1 {
-                        acc += src[(sy * w + sx) * 3 + c] as u32;
-                    }
-                }
-                out[(y * size + x) * 3 + c] = (acc as f32 / ((y1 - y0) * (x1 - x0)) as f32).round() as u8;
-            }
-        }
-    }
-    out
 }

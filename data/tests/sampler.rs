@@ -4,7 +4,7 @@ use std::path::Path;
 
 use sampo_config::MixtureConfig;
 use sampo_data::synth::{synth_episode, SynthSpec};
-use sampo_data::{DataError, MixtureIndex, Split};
+use sampo_data::{DataError, IndexOptions, MixtureIndex, Split};
 
 fn mixture(text: &str) -> MixtureConfig {
     toml::from_str(text).unwrap()
@@ -160,4 +160,115 @@ fn npz_with_actions(ep: &sampo_data::Episode, rows: usize) -> Vec<u8> {
     b.extend(ep.actions[..rows * ep.action_dim].iter().copied()).unwrap();
     b.finish().unwrap();
     w.zip_writer().finish().unwrap().into_inner()
+}
+
+fn build(root: &Path, options: IndexOptions) -> Result<MixtureIndex, DataError> {
+    MixtureIndex::build_with(root.to_str().unwrap(), &mixture(MIX), options)
+}
+
+/// The cached index is trusted for files whose size is unchanged (they are not opened: a
+/// same-size overwrite goes unnoticed at indexing) and re-read for files whose size changed.
+#[test]
+fn cached_index_skips_unchanged_files_and_rereads_changed_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    write_data(&data);
+    let cache = dir.path().join("run/data_index.json");
+    let options = IndexOptions { cache: Some(cache.clone()), ..Default::default() };
+    let first = build(&data, options.clone()).unwrap();
+    assert!(cache.exists());
+    let victim = data.join("b/train_eps_00000002.npz");
+    let len = std::fs::metadata(&victim).unwrap().len() as usize;
+    std::fs::write(&victim, vec![0u8; len]).unwrap();
+    let second = build(&data, options.clone()).unwrap();
+    assert_eq!(second.datasets, first.datasets, "same-size file served from the cache");
+    std::fs::write(&victim, vec![0u8; len - 1]).unwrap();
+    let err = build(&data, options.clone()).unwrap_err();
+    assert!(err.to_string().contains("b/train_eps_00000002.npz: not a readable .npz episode"), "{err}");
+    // A cache written for another root is ignored, not trusted.
+    std::fs::write(&victim, vec![0u8; len]).unwrap();
+    let text = std::fs::read_to_string(&cache).unwrap().replace(data.to_str().unwrap(), "/elsewhere");
+    std::fs::write(&cache, text).unwrap();
+    assert!(build(&data, options.clone()).is_err());
+    // A torn cache is rebuilt (and the corrupt episode found).
+    std::fs::write(&cache, "{").unwrap();
+    assert!(build(&data, options).is_err());
+}
+
+/// With `skip_corrupt`, an unreadable episode is left out of the index with a count, and one
+/// that goes bad after indexing is redrawn, deterministically.
+#[test]
+fn skip_corrupt_counts_and_redraws() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let bad = dir.path().join("a/train_eps_00000001.npz");
+    let bytes = std::fs::read(&bad).unwrap();
+    std::fs::write(&bad, &bytes[..100]).unwrap();
+    let skip = IndexOptions { skip_corrupt: true, ..Default::default() };
+    let index = build(dir.path(), skip.clone()).unwrap();
+    assert_eq!(index.skipped(), 1);
+    assert_eq!(index.datasets[0].train.len(), 2);
+
+    std::fs::write(&bad, &bytes).unwrap();
+    let index = build(dir.path(), skip.clone()).unwrap();
+    assert_eq!(index.skipped(), 0);
+    // Now break it after indexing: slots that drew it are redrawn, the rest unchanged.
+    std::fs::write(&bad, &bytes[..100]).unwrap();
+    let key = |r: &sampo_data::ClipRef| index.episode_key(r.dataset, Split::Train, r.episode);
+    let hit = (0..64).find(|&s| key(&index.clip_ref(Split::Train, 4, 0, s, 4)) == "a/train_eps_00000001.npz").unwrap();
+    let clip = index.load_slot(Split::Train, 4, 0, hit, 4, 64, 4).unwrap();
+    let redraws = index.skipped();
+    assert!(redraws >= 1);
+    assert_eq!(index.load_slot(Split::Train, 4, 0, hit, 4, 64, 4).unwrap(), clip, "the redraw is deterministic");
+    assert_eq!(index.skipped(), 2 * redraws);
+    let other = (0..64).find(|&s| s != hit && key(&index.clip_ref(Split::Train, 4, 0, s, 4)) != "a/train_eps_00000001.npz").unwrap();
+    let r = index.clip_ref(Split::Train, 4, 0, other, 4);
+    assert_eq!(index.load_slot(Split::Train, 4, 0, other, 4, 64, 4).unwrap(), index.load_clip(Split::Train, &r, 64, 4).unwrap());
+    // Without the option the same slot is an error naming the file.
+    let strict = build(dir.path(), IndexOptions::default());
+    assert!(strict.unwrap_err().to_string().contains("a/train_eps_00000001.npz"));
+}
+
+/// Augmented training clips are the crop of the episode's frames, resized, with the drawn
+/// colour factors — the same crop on every frame; validation clips are not augmented.
+#[test]
+fn augmentation_crops_every_frame_alike_and_spares_validation() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let cfg = sampo_config::AugmentConfig {
+        crop_scale: [0.5, 0.9],
+        crop_ratio: [0.8, 1.25],
+        brightness: 0.2,
+        contrast: 0.2,
+        saturation: 0.2,
+    };
+    let plain = build(dir.path(), IndexOptions::default()).unwrap();
+    let aug = build(dir.path(), IndexOptions { augment: Some(cfg), ..Default::default() }).unwrap();
+    let mut rects = std::collections::HashSet::new();
+    for slot in 0..20 {
+        let r = aug.clip_ref(Split::Train, 2, 7, slot, 4);
+        let p = plain.clip_ref(Split::Train, 2, 7, slot, 4);
+        assert_eq!((r.dataset, r.episode, &r.frames), (p.dataset, p.episode, &p.frames), "same clip, only augmented");
+        let a = r.augment.unwrap();
+        let rect = a.crop_rect(64, 64);
+        rects.insert((rect.x0, rect.y0, rect.w, rect.h));
+        let area = (rect.w * rect.h) as f64 / 4096.0;
+        assert!((0.45..=0.95).contains(&area), "crop area {area}");
+
+        let ep = sampo_data::read_episode(&dir.path().join(aug.episode_key(r.dataset, Split::Train, r.episode))).unwrap();
+        let clip = aug.load_clip(Split::Train, &r, 32, 4).unwrap();
+        for (i, &t) in r.frames.iter().enumerate() {
+            // Independent reference: crop by hand, 2×-or-so box resize, then jitter.
+            let mut want = sampo_data::augment::resize_rgb(ep.frame(t), 64, rect, 32);
+            a.jitter(&mut want);
+            let got = &clip.frames[i * 3 * 1024..(i + 1) * 3 * 1024];
+            for c in 0..3 {
+                for px in 0..1024 {
+                    assert_eq!(got[c * 1024 + px], want[px * 3 + c] / 127.5 - 1.0);
+                }
+            }
+        }
+        assert!(aug.clip_ref(Split::Test, 2, 7, slot, 4).augment.is_none());
+    }
+    assert!(rects.len() > 10, "crops vary from clip to clip");
 }

@@ -172,14 +172,23 @@ impl Store {
 
     /// Every key under `prefix`, relative to the root, sorted.
     pub fn list(&self, prefix: &str) -> Result<Vec<String>, StoreError> {
+        Ok(self.list_sized(prefix)?.into_iter().map(|(key, _)| key).collect())
+    }
+
+    /// Every key under `prefix` with its size in bytes, sorted by key. One listing call:
+    /// the size lets a cached index tell a changed file from an unchanged one without
+    /// reading it.
+    pub fn list_sized(&self, prefix: &str) -> Result<Vec<(String, u64)>, StoreError> {
         let path = self.key(prefix);
         let root = self.prefix.as_ref().to_string();
-        let mut keys: Vec<String> = self
+        let mut keys: Vec<(String, u64)> = self
             .runtime
-            .block_on(async { self.inner.list(Some(&path)).map_ok(|m| m.location.to_string()).try_collect::<Vec<_>>().await })
+            .block_on(async {
+                self.inner.list(Some(&path)).map_ok(|m| (m.location.to_string(), m.size)).try_collect::<Vec<_>>().await
+            })
             .map_err(|e| self.op_err(prefix, e))?
             .into_iter()
-            .map(|k| k.strip_prefix(&root).unwrap_or(&k).trim_start_matches('/').to_string())
+            .map(|(k, size)| (k.strip_prefix(&root).unwrap_or(&k).trim_start_matches('/').to_string(), size))
             .collect();
         keys.sort();
         Ok(keys)

@@ -55,10 +55,7 @@ pub struct StreamSpec {
 pub fn read_step(index: &MixtureIndex, spec: &StreamSpec, step: u64) -> Result<Vec<Clip>, DataError> {
     spec.slots
         .clone()
-        .map(|slot| {
-            let r = index.clip_ref(spec.split, spec.seed, step, slot, spec.seq_len);
-            index.load_clip(spec.split, &r, spec.image_size, spec.action_dim)
-        })
+        .map(|slot| index.load_slot(spec.split, spec.seed, step, slot, spec.seq_len, spec.image_size, spec.action_dim))
         .collect()
 }
 

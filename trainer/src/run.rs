@@ -11,7 +11,7 @@ use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use sampo_checkpoint::{self as ckpt, TrainState};
 use sampo_config::{RunConfig, Stage};
-use sampo_data::{MixtureIndex, Split};
+use sampo_data::{IndexOptions, MixtureIndex, Split};
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::transformer;
 use serde_json::{json, Map, Value};
@@ -51,7 +51,12 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         let config = serde_json::to_string_pretty(cfg)?;
         std::fs::write(cfg.run_dir.join("config.json"), config).context("writing config.json")?;
     }
-    let index = Arc::new(MixtureIndex::build(&cfg.data.root, &cfg.data.mixture)?);
+    let options = IndexOptions {
+        cache: Some(cfg.run_dir.join("data_index.json")),
+        skip_corrupt: cfg.data.skip_corrupt,
+        augment: cfg.data.augment.clone(),
+    };
+    let index = Arc::new(MixtureIndex::build_with(&cfg.data.root, &cfg.data.mixture, options)?);
     let shape = ClipShape::of(cfg);
     match cfg.stage {
         Stage::Tokenizer => {
@@ -239,6 +244,7 @@ fn run_loop<O: Objective>(
                     "step_s": elapsed / n as f64,
                     "data_wait_share": window_wait / elapsed,
                     "allreduce_share": window_reduce / elapsed,
+                    "skipped_episodes": index.skipped(),
                 })
                 .as_object()
                 .cloned()

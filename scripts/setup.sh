@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
 # Installs what the build and the tests need, once: Open MPI (+ libclang for the mpi crate's
-# bindgen) from Debian; numpy + safetensors (the Python checks of checkpoints) and moto (a real
+# bindgen) and ffmpeg (decodes 1X videos in `sampo-data import-1x`) from Debian; numpy + safetensors (the Python checks of checkpoints) and moto (a real
 # S3-protocol server for the s3:// tests, on loopback) from PyPI.
 set -euo pipefail
 
 need_apt=()
-for pkg in openmpi-bin libopenmpi-dev libclang-dev clang; do
+for pkg in openmpi-bin libopenmpi-dev libclang-dev clang ffmpeg; do
     dpkg -s "$pkg" >/dev/null 2>&1 || need_apt+=("$pkg")
 done
 if [ ${#need_apt[@]} -gt 0 ]; then

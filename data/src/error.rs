@@ -20,6 +20,14 @@ pub enum DataError {
         /// What failed.
         message: String,
     },
+    /// A raw source file (a video, a binary index) is unreadable or inconsistent.
+    #[error("{path}: {message}")]
+    BadSource {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
     /// An array is missing or has the wrong dtype or shape.
     #[error("{path}: key `{key}`: expected {expected}, found {found}")]
     BadArray {

@@ -24,6 +24,7 @@
 
 pub mod augment;
 mod episode;
+pub mod import_1x;
 mod error;
 mod mixture;
 pub mod synth;

@@ -1,9 +1,11 @@
 //! `sampo-data synth`: writes the synthetic pushing mixture in the per-episode `.npz` layout.
+//! `sampo-data import-1x`: converts the 1X World Model raw videos to that layout.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use sampo_data::import_1x::{import_split, Import1x};
 use sampo_data::synth::{synth_episode, SynthSpec};
 
 #[derive(Parser)]
@@ -39,6 +41,28 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Convert the 1X World Model raw layout (video_i.mp4, segment_idx_i.bin, states_i.bin)
+    /// into `<out>/<name>/{train,test}_eps_*.npz` by the paper's Algorithm 1. Needs ffmpeg.
+    Import1x {
+        /// The raw training split folder (e.g. `train_v2.0`).
+        #[arg(long)]
+        train: PathBuf,
+        /// The raw validation split folder (e.g. `val_v2.0`), written as test episodes.
+        #[arg(long)]
+        val: Option<PathBuf>,
+        /// Output data root.
+        #[arg(long)]
+        out: PathBuf,
+        /// Dataset folder name under the root.
+        #[arg(long, default_value = "1x_world_model")]
+        name: String,
+        /// Target frame rate (the source is 30 Hz; every ⌊30/fps⌋-th frame is kept).
+        #[arg(long, default_value_t = 30)]
+        fps: u32,
+        /// Stored frame side length.
+        #[arg(long, default_value_t = 256)]
+        size: usize,
+    },
 }
 
 fn main() {
@@ -73,6 +97,26 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     }
                 }
                 println!("{}: {episodes} train + {test_episodes} test episodes ({frames} frames, {size} px, {} action dims)", dir.display(), spec.action_dim);
+            }
+            Ok(())
+        }
+        Command::Import1x { train, val, out, name, fps, size } => {
+            anyhow::ensure!((1..=30).contains(&fps), "--fps must be in 1..=30 (the source is 30 Hz)");
+            anyhow::ensure!(size >= 8, "--size must be >= 8");
+            let params = Import1x { fps, size, ..Import1x::default() };
+            let dir = out.join(&name);
+            for (src, split) in std::iter::once((train, "train")).chain(val.map(|v| (v, "test"))) {
+                let s = import_split(&src, &dir, split, &params)?;
+                println!(
+                    "{}: {} shards → {} {split} episodes from {} segments ({} segments under {} frames skipped) in {}",
+                    src.display(),
+                    s.shards,
+                    s.episodes,
+                    s.segments,
+                    s.short_segments,
+                    params.min_segment,
+                    dir.display()
+                );
             }
             Ok(())
         }

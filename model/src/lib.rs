@@ -11,5 +11,6 @@
 #![deny(missing_docs)]
 
 pub mod params;
+pub mod rollout;
 pub mod tokenizer;
 pub mod transformer;

@@ -438,17 +438,9 @@ impl AsymmetricTokenizer {
     pub fn encode_clip(&self, frames: Tensor<5>, context_frames: usize) -> ClipCodes {
         let [b, t, _, _, _] = frames.dims();
         let tf = t - context_frames;
-        let n_lat = self.latent * self.latent;
-        let ctx = frames.clone().slice([0..b, 0..context_frames]);
-        let fut = frames.slice([0..b, context_frames..t]);
-
-        let (z_ctx, mid_ctx) = self.context.encoder.forward(frames_to_batch(ctx), None);
-        let f_hat = self.context.quantize.forward(z_ctx).f_hat.detach(); // [b·Tc, C, h, w]
-        let e = f_hat.dims()[1];
-        let context_f_hat = f_hat.reshape([b, context_frames, e, n_lat]).swap_dims(2, 3);
-
-        let [_, c_top, _, _] = mid_ctx.dims();
-        let context_memory = mid_ctx.clone().reshape([b, context_frames, c_top, n_lat]).swap_dims(2, 3).reshape([b, context_frames * n_lat, c_top]);
+        let e = self.future.quantize.embedding.weight.val().dims()[1];
+        let fut = frames.clone().slice([0..b, context_frames..t]);
+        let (context_f_hat, context_memory, mid_ctx) = self.context_codes(frames.slice([0..b, 0..context_frames]));
         let memory = Self::memory_per_future_frame(mid_ctx, b, tf);
         let (z_fut, _) = self.future.encoder.forward(frames_to_batch(fut), Some(memory));
         let future_indices = self.future.quantize.forward(z_fut).indices;
@@ -457,7 +449,29 @@ impl AsymmetricTokenizer {
         let n_tf = tf_inputs.dims()[1];
         let teacher_forcing = tf_inputs.reshape([b, tf, n_tf, e]);
         let targets = Tensor::cat(future_indices.clone(), 1).reshape([b, tf * (n_tf + 1)]);
-        ClipCodes { context_f_hat, future_indices, teacher_forcing, targets, context_memory: context_memory.detach() }
+        ClipCodes { context_f_hat, future_indices, teacher_forcing, targets, context_memory }
+    }
+
+    /// Tokenizes observed frames alone, as a rollout starts: (`context_f_hat`, `context_memory`).
+    ///
+    /// # Shapes
+    /// `frames: [batch, Tc, 3, H, W]` → (`[batch, Tc, latent², embed_dim]`, `[batch, Tc·latent², C_top]`)
+    pub fn encode_context(&self, frames: Tensor<5>) -> (Tensor<4>, Tensor<3>) {
+        let (f_hat, memory, _) = self.context_codes(frames);
+        (f_hat, memory)
+    }
+
+    /// Context `f_hat`, its cross-attention memory, and the raw mid features `[batch·Tc, C, h, w]`.
+    fn context_codes(&self, ctx: Tensor<5>) -> (Tensor<4>, Tensor<3>, Tensor<4>) {
+        let [b, tc, _, _, _] = ctx.dims();
+        let n_lat = self.latent * self.latent;
+        let (z_ctx, mid_ctx) = self.context.encoder.forward(frames_to_batch(ctx), None);
+        let f_hat = self.context.quantize.forward(z_ctx).f_hat.detach(); // [b·Tc, C, h, w]
+        let e = f_hat.dims()[1];
+        let context_f_hat = f_hat.reshape([b, tc, e, n_lat]).swap_dims(2, 3);
+        let [_, c_top, _, _] = mid_ctx.dims();
+        let memory = mid_ctx.clone().reshape([b, tc, c_top, n_lat]).swap_dims(2, 3).reshape([b, tc * n_lat, c_top]);
+        (context_f_hat, memory.detach(), mid_ctx)
     }
 
     /// Decodes future codes into frames.

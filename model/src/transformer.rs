@@ -37,7 +37,45 @@ pub struct SelfAttention {
     heads: usize,
 }
 
+/// Keys and values of every position run so far, per block: what lets a rollout feed one
+/// scale at a time instead of the whole sequence.
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    layers: Vec<Option<(Tensor<4>, Tensor<4>)>>,
+}
+
+impl KvCache {
+    /// Positions cached.
+    pub fn len(&self) -> usize {
+        self.layers.first().and_then(|l| l.as_ref()).map_or(0, |(k, _)| k.dims()[2])
+    }
+
+    /// Whether nothing is cached yet.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
 impl SelfAttention {
+    /// Attention of new positions `x` to the cached ones and to each other (all of them:
+    /// a chunk is one block of the block-causal mask), appending their keys and values.
+    ///
+    /// # Shapes
+    /// `x: [batch, L_new, width]` → `[batch, L_new, width]`
+    fn forward_cached(&self, x: Tensor<3>, cache: &mut Option<(Tensor<4>, Tensor<4>)>) -> Tensor<3> {
+        let [b, l, w] = x.dims();
+        let qkv = self.qkv.forward(x).reshape([b, l, 3, w]);
+        let part = |i: usize| split_heads(qkv.clone().slice([0..b, 0..l, i..i + 1]).reshape([b, l, w]), self.heads);
+        let (mut k, mut v) = (part(1), part(2));
+        if let Some((k0, v0)) = cache.take() {
+            k = Tensor::cat(vec![k0, k], 2);
+            v = Tensor::cat(vec![v0, v], 2);
+        }
+        let out = scaled_dot_product(part(0), k.clone(), v.clone(), None);
+        *cache = Some((k, v));
+        self.proj.forward(merge_heads(out))
+    }
+
     /// # Shapes
     /// `x: [batch, L, width]`, `blocked: [L, L]` → `[batch, L, width]`
     fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
@@ -75,6 +113,15 @@ impl Block {
 
     fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
         let x = x.clone() + self.drop.forward(self.attn.forward(self.ln1.forward(x), blocked));
+        self.mlp(x)
+    }
+
+    fn forward_cached(&self, x: Tensor<3>, cache: &mut Option<(Tensor<4>, Tensor<4>)>) -> Tensor<3> {
+        let x = x.clone() + self.drop.forward(self.attn.forward_cached(self.ln1.forward(x), cache));
+        self.mlp(x)
+    }
+
+    fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
         let h = self.fc2.forward(gelu(self.fc1.forward(self.ln2.forward(x.clone()))));
         x + self.drop.forward(h)
     }
@@ -231,6 +278,39 @@ impl SampoTransformer {
         let frames: Vec<usize> = (first_frame..first_frame + tf).collect();
         let time = sincos_time_embedding(&frames, w, &device).reshape([1, tf, 1, w]);
         (x + level + pos + time).reshape([b, tf * n, w])
+    }
+
+    /// Embeds the inputs of scale `si` of the future frame with index `frame` (counting the
+    /// context frames): the start token plus the action for `si = 0`, else the scale's
+    /// teacher-forcing vectors — the same sums [`Self::embed_future`] forms for that block.
+    ///
+    /// # Shapes
+    /// `action: [batch, A]`, `inputs: [batch, pn_si², embed_dim]` (ignored for `si = 0`) → `[batch, pn_si², width]`
+    pub fn embed_future_scale(&self, action: Tensor<2>, inputs: Option<Tensor<3>>, si: usize, frame: usize) -> Tensor<3> {
+        let b = action.dims()[0];
+        let device = action.device();
+        let w = self.width;
+        let offset: usize = self.scales[..si].iter().map(|p| p * p).sum();
+        let n = self.scales[si] * self.scales[si];
+        let x = match inputs {
+            Some(z) if si > 0 => self.word_embed.forward(z),
+            _ => self.start_token.val().reshape([1, 1, w]) + self.action_embed.forward(action).reshape([b, 1, w]),
+        };
+        let ids = Tensor::<1, Int>::from_data(TensorData::new(vec![1 + si as i64], [1]), &device).reshape([1, 1]);
+        let level = self.level_embed.forward(ids).reshape([1, 1, w]);
+        let pos = self.pos_future.val().slice(offset..offset + n).reshape([1, n, w]);
+        let time = sincos_time_embedding(&[frame], w, &device).reshape([1, 1, w]);
+        x + level + pos + time
+    }
+
+    /// Runs the blocks over the next chunk of the sequence, which attends to everything in
+    /// `cache` and to itself, and appends its keys and values.
+    pub fn blocks_forward_cached(&self, mut x: Tensor<3>, cache: &mut KvCache) -> Tensor<3> {
+        cache.layers.resize(self.blocks.len(), None);
+        for (block, layer) in self.blocks.iter().zip(cache.layers.iter_mut()) {
+            x = block.forward_cached(x, layer);
+        }
+        x
     }
 
     /// Runs the blocks over an embedded sequence.

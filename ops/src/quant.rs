@@ -195,13 +195,21 @@ impl MultiScaleQuantizer {
                 Some(acc) => acc + h,
                 None => h,
             };
-            let next = self.scales[si + 1];
-            let [b, c, _, _] = acc.dims();
-            let z = area_resize(acc.clone(), next).reshape([b, c, next * next]).swap_dims(1, 2);
-            inputs.push(z);
+            inputs.push(self.scale_input(acc.clone(), si + 1));
             f_hat = Some(acc);
         }
         inputs
+    }
+
+    /// The input of scale `si` given the running `f_hat` of the scales before it: `f_hat`
+    /// area-resized to scale `si`, one row per position.
+    ///
+    /// # Shapes
+    /// `f_hat: [batch, C, latent, latent]` → `[batch, pn_si², C]`
+    pub fn scale_input(&self, f_hat: Tensor<4>, si: usize) -> Tensor<3> {
+        let pn = self.scales[si];
+        let [b, c, _, _] = f_hat.dims();
+        area_resize(f_hat, pn).reshape([b, c, pn * pn]).swap_dims(1, 2)
     }
 
     /// Continues teacher forcing at inference: given the running `f_hat` after scale `si`'s codes,

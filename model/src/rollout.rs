@@ -1,0 +1,233 @@
+//! Action-conditioned rollouts: observed frames in, predicted frames out, scale by scale.
+//!
+//! For each future frame the transformer first sees the start token carrying that frame's
+//! action and predicts the codes of the coarsest scale; those codes join the running `f_hat`,
+//! whose resize to the next scale is that scale's input; and so on to the finest scale, after
+//! which the future decoder turns the frame's codes into pixels. Each step's inputs form one
+//! block of the training sequence's block-causal mask, so a [`KvCache`] can run them one
+//! block at a time ([`Attention::Cached`]); [`Attention::Recompute`] instead runs the whole
+//! sequence so far under the mask at every scale, the reference the cache must match.
+
+use burn::prelude::*;
+use rand::Rng;
+use sampo_ops::sample::{sample_codes, SamplingConfig};
+
+use crate::tokenizer::AsymmetricTokenizer;
+use crate::transformer::{KvCache, SampoTransformer, TransformerBatch};
+
+/// How the transformer is run during a rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Attention {
+    /// One block at a time against the cached keys and values.
+    Cached,
+    /// The whole sequence so far at every scale (no cache).
+    Recompute,
+}
+
+/// A rollout's result.
+#[derive(Debug, Clone)]
+pub struct Rollout {
+    /// Predicted frames, `[batch, H, 3, image, image]` in `[-1, 1]`.
+    pub frames: Tensor<5>,
+    /// Sampled codes, `codes[frame][scale]: [batch, pn²]`.
+    pub codes: Vec<Vec<Tensor<2, Int>>>,
+}
+
+/// Predicts `actions.dims()[1]` frames after `context`.
+///
+/// # Shapes
+/// `context: [batch, Tc, 3, H, W]` in `[-1, 1]`, `actions: [batch, horizon, A]` (the action
+/// leading into each predicted frame; zeros when action-free)
+pub fn rollout<R: Rng>(
+    tok: &AsymmetricTokenizer,
+    model: &SampoTransformer,
+    context: Tensor<5>,
+    actions: Tensor<3>,
+    sampling: &SamplingConfig,
+    attention: Attention,
+    rng: &mut R,
+) -> Rollout {
+    let [b, tc, _, _, _] = context.dims();
+    let [_, horizon, a] = actions.dims();
+    let (context_f_hat, memory) = tok.encode_context(context);
+    let quant = &tok.future.quantize;
+    let latent = tok.latent();
+    let e = context_f_hat.dims()[3];
+    let device = actions.device();
+    let mut runner = Runner::new(model, context_f_hat, attention);
+    let mut frames = Vec::with_capacity(horizon);
+    let mut codes = Vec::with_capacity(horizon);
+    for k in 0..horizon {
+        let action = actions.clone().slice([0..b, k..k + 1, 0..a]).reshape([b, a]);
+        let mut f_hat = Tensor::<4>::zeros([b, e, latent, latent], &device);
+        let mut frame_codes = Vec::with_capacity(model.scales().len());
+        for si in 0..model.scales().len() {
+            let inputs = (si > 0).then(|| quant.scale_input(f_hat.clone(), si));
+            let logits = runner.scale_logits(action.clone(), inputs, k, si, tc);
+            let [_, n, v] = logits.dims();
+            let host: Vec<f32> = logits.into_data().convert::<f32>().try_into_vec().expect("f32 logits");
+            let picked: Vec<i64> = sample_codes(&host, v, sampling, rng).into_iter().map(|c| c as i64).collect();
+            let idx = Tensor::<2, Int>::from_data(TensorData::new(picked, [b, n]), &device);
+            f_hat = quant.add_scale(f_hat, idx.clone(), si);
+            frame_codes.push(idx);
+        }
+        frames.push(tok.decode_future(&frame_codes, memory.clone()));
+        runner.finish_frame(action);
+        codes.push(frame_codes);
+    }
+    Rollout { frames: Tensor::cat(frames, 1), codes }
+}
+
+/// The transformer side of a rollout under either attention mode.
+enum Runner<'a> {
+    Cached { model: &'a SampoTransformer, cache: KvCache },
+    Recompute(Recompute<'a>),
+}
+
+/// What the no-cache path re-runs: the context and every future frame's inputs so far.
+struct Recompute<'a> {
+    model: &'a SampoTransformer,
+    context_f_hat: Tensor<4>,
+    /// Finished frames' actions `[batch, A]` and inputs `[batch, N − 1, embed_dim]`.
+    done: Vec<(Tensor<2>, Tensor<3>)>,
+    /// The current frame's inputs of scales `1..`, in order.
+    current: Vec<Tensor<3>>,
+}
+
+impl<'a> Runner<'a> {
+    fn new(model: &'a SampoTransformer, context_f_hat: Tensor<4>, attention: Attention) -> Self {
+        match attention {
+            Attention::Cached => {
+                let mut cache = KvCache::default();
+                model.blocks_forward_cached(model.embed_context(context_f_hat), &mut cache);
+                Runner::Cached { model, cache }
+            }
+            Attention::Recompute => Runner::Recompute(Recompute { model, context_f_hat, done: Vec::new(), current: Vec::new() }),
+        }
+    }
+
+    /// Logits `[batch, pn_si², V]` for scale `si` of future frame `k`.
+    fn scale_logits(&mut self, action: Tensor<2>, inputs: Option<Tensor<3>>, k: usize, si: usize, tc: usize) -> Tensor<3> {
+        match self {
+            Runner::Cached { model, cache } => {
+                let x = model.embed_future_scale(action, inputs, si, tc + k);
+                model.logits(model.blocks_forward_cached(x, cache))
+            }
+            Runner::Recompute(r) => {
+                r.current.extend(inputs);
+                r.logits(action, si)
+            }
+        }
+    }
+
+    fn finish_frame(&mut self, action: Tensor<2>) {
+        if let Runner::Recompute(r) = self {
+            let inputs = std::mem::take(&mut r.current);
+            let [b, _] = action.dims();
+            let e = r.context_f_hat.dims()[3];
+            let inputs = if inputs.is_empty() { Tensor::zeros([b, 0, e], &action.device()) } else { Tensor::cat(inputs, 1) };
+            r.done.push((action, inputs));
+        }
+    }
+}
+
+impl Recompute<'_> {
+    /// The full masked forward over the finished frames and the current one (its inputs past
+    /// scale `si` zero: the mask hides them from scale `si`), sliced to scale `si`.
+    fn logits(&self, action: Tensor<2>, si: usize) -> Tensor<3> {
+        let m = self.model;
+        let [b, a] = action.dims();
+        let n = m.tokens_per_frame();
+        let e = self.context_f_hat.dims()[3];
+        let device = action.device();
+        let known: usize = m.scales()[1..=si].iter().map(|p| p * p).sum();
+        let mut current = self.current.clone();
+        current.push(Tensor::zeros([b, n - 1 - known, e], &device));
+        let current = Tensor::cat(current, 1);
+        let frames = self.done.len() + 1;
+        let actions = self.done.iter().map(|(a, _)| a.clone()).chain([action]).map(|x| x.reshape([b, 1, a]));
+        let inputs = self.done.iter().map(|(_, z)| z.clone()).chain([current]).map(|z| z.reshape([b, 1, n - 1, e]));
+        let batch = TransformerBatch {
+            context_f_hat: self.context_f_hat.clone(),
+            teacher_forcing: Tensor::cat(inputs.collect(), 1),
+            actions: Tensor::cat(actions.collect(), 1),
+            targets: Tensor::zeros([b, frames * n], &device),
+            rewards: None,
+        };
+        let (logits, _) = m.forward(&batch);
+        let v = logits.dims()[2];
+        let start = (frames - 1) * n + m.scales()[..si].iter().map(|p| p * p).sum::<usize>();
+        let len = m.scales()[si] * m.scales()[si];
+        logits.slice([0..b, start..start + len, 0..v])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::tokenizer::tokenizer;
+    use crate::transformer::transformer;
+    use burn::tensor::Distribution;
+    use rand::SeedableRng;
+    use sampo_config::{TokenizerConfig, TransformerConfig};
+
+    fn models(device: &Device, sharpen: bool) -> (AsymmetricTokenizer, SampoTransformer) {
+        let model: TransformerConfig = toml::from_str("depth = 2\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 3\n").unwrap();
+        let tok: TokenizerConfig = toml::from_str(
+            "image_size = 16\nchannels = [8, 8]\nnorm_groups = 8\nembed_dim = 4\ncodebook_size = 11\n\
+             context_scales = [1, 2, 4, 8]\nfuture_scales = [1, 2, 3]\ncross_attn_heads = 2\n",
+        )
+        .unwrap();
+        // Weights 25× their init (std 0.5): a freshly initialised head is nearly flat and
+        // its greedy picks would all be one code.
+        struct Sharpen;
+        impl burn::module::ModuleMapper for Sharpen {
+            fn map_float<const D: usize>(&mut self, p: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+                p.map(|t| t.mul_scalar(25.0))
+            }
+        }
+        let model = transformer(&model, &tok, device);
+        (tokenizer(&tok, device), if sharpen { model.map(&mut Sharpen) } else { model })
+    }
+
+    fn codes(r: &Rollout) -> Vec<i64> {
+        r.codes.iter().flatten().flat_map(|c| c.clone().into_data().convert::<i64>().try_into_vec::<i64>().unwrap()).collect()
+    }
+
+    /// Issue 6, done-when 2: the greedy rollout through the KV cache picks exactly the codes
+    /// of the same rollout recomputed without it, frame after frame, scale after scale.
+    #[test]
+    fn greedy_rollout_with_cache_equals_recomputation() {
+        let device = Device::flex();
+        let (tok, model) = models(&device, true);
+        let context = Tensor::<5>::random([2, 2, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
+        let actions = Tensor::<3>::random([2, 3, 3], Distribution::Normal(0.0, 1.0), &device);
+        let run = |attention| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+            rollout(&tok, &model, context.clone(), actions.clone(), &SamplingConfig::greedy(), attention, &mut rng)
+        };
+        let (cached, recomputed) = (run(Attention::Cached), run(Attention::Recompute));
+        assert_eq!(codes(&cached).len(), 2 * 3 * (1 + 4 + 9));
+        assert_eq!(codes(&cached), codes(&recomputed));
+        assert_eq!(cached.frames.dims(), [2, 3, 3, 16, 16]);
+        // The greedy codes are not all one value (the test would be vacuous).
+        let distinct: std::collections::BTreeSet<i64> = codes(&cached).into_iter().collect();
+        assert!(distinct.len() > 2, "{distinct:?}");
+    }
+
+    /// Sampling (top-k 100) draws from the same seeded stream in both modes.
+    #[test]
+    fn sampled_rollout_is_seeded() {
+        let device = Device::flex();
+        let (tok, model) = models(&device, false);
+        let context = Tensor::<5>::random([1, 1, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
+        let actions = Tensor::<3>::zeros([1, 2, 3], &device);
+        let run = |seed| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let r = rollout(&tok, &model, context.clone(), actions.clone(), &SamplingConfig::default(), Attention::Cached, &mut rng);
+            codes(&r)
+        };
+        assert!(run(1) == run(1), "same seed, same codes");
+        assert!(run(1) != run(2), "another seed, other codes");
+    }
+}

@@ -162,30 +162,47 @@ fn fault_injection_point(step: u64) {
     }
 }
 
+fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
+    let text = std::fs::read(dir.join("manifest.json"))
+        .map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })?;
+    serde_json::from_slice(&text).map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })
+}
+
+/// Checks `bytes`, read from `path`, against its manifest entry.
+pub(crate) fn check_entry(path: PathBuf, bytes: &[u8], entry: &ManifestEntry) -> Result<(), CheckpointError> {
+    if bytes.len() as u64 != entry.size {
+        return Err(CheckpointError::Mismatch { path, what: "size", expected: entry.size.to_string(), found: bytes.len().to_string() });
+    }
+    let found = sha256_hex(bytes);
+    if found != entry.sha256 {
+        return Err(CheckpointError::Mismatch { path, what: "sha256", expected: entry.sha256.clone(), found });
+    }
+    Ok(())
+}
+
 /// Checks every file of a checkpoint folder against its manifest.
 pub fn verify(dir: &Path) -> Result<Manifest, CheckpointError> {
-    let manifest_path = dir.join("manifest.json");
-    let text = std::fs::read(&manifest_path)
-        .map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })?;
-    let manifest: Manifest = serde_json::from_slice(&text)
-        .map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })?;
+    let manifest = read_manifest(dir)?;
     for entry in &manifest.files {
         let path = dir.join(&entry.file);
         let bytes = std::fs::read(&path).map_err(io(&path))?;
-        if bytes.len() as u64 != entry.size {
-            return Err(CheckpointError::Mismatch {
-                path,
-                what: "size",
-                expected: entry.size.to_string(),
-                found: bytes.len().to_string(),
-            });
-        }
-        let found = sha256_hex(&bytes);
-        if found != entry.sha256 {
-            return Err(CheckpointError::Mismatch { path, what: "sha256", expected: entry.sha256.clone(), found });
-        }
+        check_entry(path, &bytes, entry)?;
     }
     Ok(manifest)
+}
+
+/// Checks one file of a checkpoint folder against its manifest (an evaluator reads only
+/// the model weights, not the much larger train state).
+pub fn verify_file(dir: &Path, file: &str) -> Result<PathBuf, CheckpointError> {
+    let manifest = read_manifest(dir)?;
+    let entry = manifest.files.iter().find(|e| e.file == file).ok_or_else(|| CheckpointError::NoManifest {
+        path: dir.to_path_buf(),
+        message: format!("the manifest lists no {file}"),
+    })?;
+    let path = dir.join(file);
+    let bytes = std::fs::read(&path).map_err(io(&path))?;
+    check_entry(path.clone(), &bytes, entry)?;
+    Ok(path)
 }
 
 /// The newest checkpoint folder of a run that passes [`verify`]; invalid ones are skipped

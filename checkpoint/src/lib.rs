@@ -20,7 +20,7 @@ mod state;
 mod weights;
 
 pub use background::BackgroundWriter;
-pub use folder::{newest_valid, prune, publish, step_dir, verify, CheckpointError, Manifest, ManifestEntry};
+pub use folder::{newest_valid, prune, publish, step_dir, verify, verify_file, CheckpointError, Manifest, ManifestEntry};
 pub use state::TrainState;
 pub use weights::{load_model, model_safetensors, read_metadata};
 

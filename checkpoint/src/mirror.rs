@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use sampo_store::Store;
 
-use crate::folder::{sha256_hex, CheckpointError, Manifest};
+use crate::folder::{check_entry, CheckpointError, Manifest};
 use crate::{newest_valid, publish, verify};
 
 /// Uploads a published checkpoint folder to `store/step_XXXXXXXX/`.
@@ -36,16 +36,7 @@ fn step_of(name: &str) -> Option<u64> {
 pub fn sync_newest(store: &Store, run_dir: &Path) -> Result<Option<PathBuf>, CheckpointError> {
     let local = newest_valid(run_dir);
     let local_step = local.as_ref().and_then(|d| step_of(&d.file_name()?.to_string_lossy()));
-    let mut remote: Vec<(u64, String)> = store
-        .list("")?
-        .into_iter()
-        .filter_map(|key| {
-            let (dir, file) = key.split_once('/')?;
-            (file == "manifest.json").then(|| Some((step_of(dir)?, dir.to_string()))).flatten()
-        })
-        .collect();
-    remote.sort();
-    for (step, dir) in remote.into_iter().rev() {
+    for (step, dir) in remote_steps(store)?.into_iter().rev() {
         if local_step.is_some_and(|l| l >= step) {
             break;
         }
@@ -62,6 +53,50 @@ pub fn sync_newest(store: &Store, run_dir: &Path) -> Result<Option<PathBuf>, Che
     Ok(local)
 }
 
+/// Remote steps with a manifest, oldest first.
+fn remote_steps(store: &Store) -> Result<Vec<(u64, String)>, CheckpointError> {
+    let mut remote: Vec<(u64, String)> = store
+        .list("")?
+        .into_iter()
+        .filter_map(|key| {
+            let (dir, file) = key.split_once('/')?;
+            (file == "manifest.json").then(|| Some((step_of(dir)?, dir.to_string()))).flatten()
+        })
+        .collect();
+    remote.sort();
+    Ok(remote)
+}
+
+/// Downloads only `model.safetensors` of a remote checkpoint into `local/<step>/`, checked
+/// against its manifest: of the step folder `store` names, or of its newest step when it
+/// names a mirror of a whole run.
+pub fn fetch_model(store: &Store, local: &Path) -> Result<PathBuf, CheckpointError> {
+    let (prefix, name) = match store.get("manifest.json") {
+        Ok(_) => (String::new(), store.url().rsplit('/').next().unwrap_or("step").to_string()),
+        Err(_) => {
+            let (_, dir) = remote_steps(store)?.pop().ok_or_else(|| CheckpointError::NoManifest {
+                path: store.url().into(),
+                message: "no step_*/manifest.json under it".into(),
+            })?;
+            (format!("{dir}/"), dir)
+        }
+    };
+    let manifest: Manifest = serde_json::from_slice(&store.get(&format!("{prefix}manifest.json"))?)
+        .map_err(|e| CheckpointError::NoManifest { path: store.url().into(), message: e.to_string() })?;
+    let entry = manifest.files.iter().find(|e| e.file == crate::MODEL_FILE).ok_or_else(|| CheckpointError::NoManifest {
+        path: store.url().into(),
+        message: format!("the manifest lists no {}", crate::MODEL_FILE),
+    })?;
+    let bytes = store.get(&format!("{prefix}{}", crate::MODEL_FILE))?;
+    let url = PathBuf::from(format!("{}/{prefix}{}", store.url(), crate::MODEL_FILE));
+    check_entry(url, &bytes, entry)?;
+    let dir = local.join(name);
+    std::fs::create_dir_all(&dir).map_err(|source| CheckpointError::Io { path: dir.clone(), source })?;
+    let path = dir.join(crate::MODEL_FILE);
+    std::fs::write(&path, bytes).map_err(|source| CheckpointError::Io { path: path.clone(), source })?;
+    Ok(path)
+}
+
 /// Downloads one remote step and checks it against its manifest.
 fn fetch(store: &Store, dir: &str, step: u64) -> Result<Vec<(String, Vec<u8>)>, CheckpointError> {
     let manifest: Manifest = serde_json::from_slice(&store.get(&format!("{dir}/manifest.json"))?)
@@ -74,15 +109,7 @@ fn fetch(store: &Store, dir: &str, step: u64) -> Result<Vec<(String, Vec<u8>)>, 
         .iter()
         .map(|entry| {
             let bytes = store.get(&format!("{dir}/{}", entry.file))?;
-            let found = sha256_hex(&bytes);
-            if found != entry.sha256 {
-                return Err(CheckpointError::Mismatch {
-                    path: format!("{}/{dir}/{}", store.url(), entry.file).into(),
-                    what: "sha256",
-                    expected: entry.sha256.clone(),
-                    found,
-                });
-            }
+            check_entry(format!("{}/{dir}/{}", store.url(), entry.file).into(), &bytes, entry)?;
             Ok((entry.file.clone(), bytes))
         })
         .collect()

@@ -302,17 +302,43 @@ impl MixtureIndex {
         let episodes = self.episodes(dataset, split);
         let episode = rng.random_range(0..episodes.len());
         let len = episodes[episode].len;
-        let step_size = self.datasets[dataset].step;
-        // Offsets round(i·step) so fractional strides (66.6) keep their average rate.
-        let offsets: Vec<usize> = (0..seq_len).map(|i| (i as f64 * step_size).round() as usize).collect();
-        let span = offsets.last().copied().unwrap_or(0) + 1;
+        let span = self.clip_span(dataset, seq_len);
         let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
-        let frames = offsets.iter().map(|o| (start + o).min(len - 1)).collect();
+        let frames = self.clip_frames(dataset, len, start, seq_len);
         let augment = match (&self.options.augment, split) {
             (Some(cfg), Split::Train) => Some(Augmentation::draw(cfg, &mut rng)),
             _ => None,
         };
         ClipRef { dataset, episode, frames, augment }
+    }
+
+    /// Source frames a clip of `seq_len` frames spans in `dataset` (its stride applied).
+    fn clip_span(&self, dataset: usize, seq_len: usize) -> usize {
+        self.offsets(dataset, seq_len).last().copied().unwrap_or(0) + 1
+    }
+
+    /// Offsets `round(i·step)`, so fractional strides (66.6) keep their average rate.
+    fn offsets(&self, dataset: usize, seq_len: usize) -> Vec<usize> {
+        let step = self.datasets[dataset].step;
+        (0..seq_len).map(|i| (i as f64 * step).round() as usize).collect()
+    }
+
+    /// The frames of a clip from `start` of an episode of `len` frames; past the end the
+    /// last frame repeats.
+    fn clip_frames(&self, dataset: usize, len: usize, start: usize, seq_len: usize) -> Vec<usize> {
+        self.offsets(dataset, seq_len).iter().map(|o| (start + o).min(len - 1)).collect()
+    }
+
+    /// Episodes of a split of `dataset` (the training ones for a dataset without test episodes).
+    pub fn episode_count(&self, dataset: usize, split: Split) -> usize {
+        self.episodes(dataset, split).len()
+    }
+
+    /// The evaluation clip of an episode: from its first frame, at the dataset's stride,
+    /// never augmented.
+    pub fn first_clip(&self, dataset: usize, split: Split, episode: usize, seq_len: usize) -> ClipRef {
+        let len = self.episodes(dataset, split)[episode].len;
+        ClipRef { dataset, episode, frames: self.clip_frames(dataset, len, 0, seq_len), augment: None }
     }
 
     /// Draws and reads the clip of a slot. With `skip_corrupt`, an unreadable episode is

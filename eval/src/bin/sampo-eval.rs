@@ -1,0 +1,224 @@
+//! `sampo-eval`: rollouts from a trained transformer + tokenizer (their bf16
+//! `model.safetensors` only) on test videos, scored as the paper does; writes `report.json`
+//! and `grid.png` to `--out`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{ensure, Context};
+use burn::prelude::*;
+use clap::Parser;
+use sampo_checkpoint as ckpt;
+use sampo_config::{MixtureConfig, TokenizerConfig, TransformerConfig};
+use sampo_data::{ClipRef, MixtureIndex, Split};
+use sampo_eval::i3d::I3d;
+use sampo_eval::lpips::Lpips;
+use sampo_eval::protocol::{evaluate, MetricNets, Protocol};
+use sampo_eval::report::{report, write_grid};
+use sampo_model::rollout::Attention;
+use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
+use sampo_model::transformer::{transformer, SampoTransformer};
+use sampo_ops::sample::SamplingConfig;
+use serde_json::{json, Value};
+
+#[derive(Parser)]
+#[command(name = "sampo-eval", about = "Video-prediction metrics of a SAMPO checkpoint")]
+struct Cli {
+    /// Transformer checkpoint: a checkpoint folder, a run dir (its newest valid checkpoint),
+    /// or an object-store URL of either.
+    #[arg(long)]
+    checkpoint: String,
+    /// Tokenizer checkpoint (same forms); default: the `tokenizer_checkpoint` of the
+    /// transformer's run (`config.json` beside its checkpoints).
+    #[arg(long)]
+    tokenizer: Option<String>,
+    /// Test data: a data root (path or URL) or a mixture `.toml`; default: the run's.
+    #[arg(long)]
+    data: Option<String>,
+    /// Data root for a `--data` mixture file (default: the run's `data.root`).
+    #[arg(long)]
+    data_root: Option<String>,
+    /// Samples per test video.
+    #[arg(long, default_value_t = 100)]
+    samples: usize,
+    /// Observed frames (BAIR 1; RoboNet and 1X 2).
+    #[arg(long, default_value_t = 2)]
+    context: usize,
+    /// Predicted frames (BAIR 15; RoboNet and 1X 10).
+    #[arg(long, default_value_t = 10)]
+    horizon: usize,
+    /// Rollouts per batch.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Test videos to use (default: every test episode).
+    #[arg(long)]
+    videos: Option<usize>,
+    /// Keep the `k` most likely codes.
+    #[arg(long, default_value_t = 100)]
+    top_k: usize,
+    /// Nucleus mass.
+    #[arg(long, default_value_t = 1.0)]
+    top_p: f64,
+    /// Sampling temperature (0 = greedy).
+    #[arg(long, default_value_t = 1.0)]
+    temperature: f64,
+    /// Sampling seed.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Recompute the whole sequence at every scale instead of using the KV cache.
+    #[arg(long)]
+    no_cache: bool,
+    /// Folder with `lpips_alexnet.safetensors` and `i3d_kinetics400.safetensors`.
+    #[arg(long, default_value = "weights")]
+    weights: PathBuf,
+    /// Output folder.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn main() {
+    tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into())).init();
+    if let Err(err) = run(Cli::parse()) {
+        eprintln!("error: {err:#}");
+        std::process::exit(2);
+    }
+}
+
+/// A checkpoint's `model.safetensors`, checked against its manifest, and the run dir it
+/// belongs to when local.
+fn model_file(source: &str, scratch: &Path) -> anyhow::Result<(PathBuf, Option<PathBuf>)> {
+    if sampo_store::is_url(source) && !source.starts_with("file://") {
+        let store = sampo_store::Store::open(source)?;
+        return Ok((ckpt::mirror::fetch_model(&store, scratch)?, None));
+    }
+    let path = Path::new(source.strip_prefix("file://").unwrap_or(source));
+    ensure!(path.is_dir(), "{}: no such checkpoint folder or run dir", path.display());
+    let dir = if path.join("manifest.json").exists() {
+        path.to_path_buf()
+    } else {
+        ckpt::newest_valid(path).with_context(|| format!("{}: no valid checkpoint", path.display()))?
+    };
+    let run_dir = dir.parent().and_then(Path::parent).map(Path::to_path_buf);
+    Ok((ckpt::verify_file(&dir, ckpt::MODEL_FILE)?, run_dir))
+}
+
+fn stored<T: serde::de::DeserializeOwned>(file: &Path, key: &str) -> anyhow::Result<T> {
+    let meta = ckpt::read_metadata(file)?;
+    let text = meta.get(key).with_context(|| format!("{}: no {key} in its metadata (not a checkpoint of this stage?)", file.display()))?;
+    serde_json::from_str(text).with_context(|| format!("{}: metadata {key}", file.display()))
+}
+
+struct Models {
+    tok: AsymmetricTokenizer,
+    model: SampoTransformer,
+    tok_cfg: TokenizerConfig,
+    model_cfg: TransformerConfig,
+    run_config: Option<Value>,
+    sources: Value,
+}
+
+fn load_models(cli: &Cli, device: &Device) -> anyhow::Result<Models> {
+    let scratch = cli.out.join("downloads");
+    let (model_path, run_dir) = model_file(&cli.checkpoint, &scratch)?;
+    let model_cfg: TransformerConfig = stored(&model_path, "transformer_config")?;
+    let tok_cfg: TokenizerConfig = stored(&model_path, "tokenizer_config")?;
+    let run_config: Option<Value> = run_dir
+        .map(|d| d.join("config.json"))
+        .filter(|p| p.exists())
+        .map(|p| -> anyhow::Result<Value> { Ok(serde_json::from_slice(&std::fs::read(&p)?).with_context(|| p.display().to_string())?) })
+        .transpose()?;
+    let tok_source = match (&cli.tokenizer, &run_config) {
+        (Some(t), _) => t.clone(),
+        (None, Some(c)) => c["tokenizer_checkpoint"].as_str().context("the run's config.json has no tokenizer_checkpoint")?.to_string(),
+        (None, None) => anyhow::bail!("{}: no run config beside it; pass --tokenizer", cli.checkpoint),
+    };
+    let (tok_path, _) = model_file(&tok_source, &scratch)?;
+    let tok_stored: TokenizerConfig = stored(&tok_path, "tokenizer_config")?;
+    ensure!(tok_stored == tok_cfg, "{}: a different tokenizer than the one {} was trained on", tok_path.display(), model_path.display());
+    tracing::info!("transformer {} over tokenizer {}", model_path.display(), tok_path.display());
+    let tok = ckpt::load_model(tokenizer(&tok_cfg, device), &tok_path)?;
+    let model = ckpt::load_model(transformer(&model_cfg, &tok_cfg, device), &model_path)?;
+    let sources = json!({ "transformer": model_path, "tokenizer": tok_path });
+    Ok(Models { tok, model, tok_cfg, model_cfg, run_config, sources })
+}
+
+/// The test index: `--data` as a root or a mixture file, the run's otherwise.
+fn test_index(cli: &Cli, run_config: Option<&Value>) -> anyhow::Result<MixtureIndex> {
+    let run_data = run_config.map(|c| &c["data"]);
+    let run_root = run_data.and_then(|d| d["root"].as_str()).map(str::to_string);
+    let run_mixture = || -> anyhow::Result<MixtureConfig> {
+        let m = run_data.map(|d| d["mixture"].clone()).context("no --data and no run config to take the mixture from")?;
+        Ok(serde_json::from_value(m)?)
+    };
+    let (root, mixture) = match &cli.data {
+        Some(d) if d.ends_with(".toml") => {
+            let text = std::fs::read_to_string(d).with_context(|| format!("reading {d}"))?;
+            let mixture: MixtureConfig = toml::from_str(&text).with_context(|| format!("parsing {d}"))?;
+            let root = cli.data_root.clone().or(run_root).context("--data is a mixture file: pass --data-root")?;
+            (root, mixture)
+        }
+        Some(root) => (root.clone(), run_mixture()?),
+        None => (run_root.context("no --data and no run config to take data.root from")?, run_mixture()?),
+    };
+    Ok(MixtureIndex::build(&root, &mixture)?)
+}
+
+fn metric_nets(weights: &Path, device: &Device, missing: &mut Vec<(String, String)>) -> MetricNets {
+    let lpips = Lpips::load(&weights.join("lpips_alexnet.safetensors"), device)
+        .map_err(|e| missing.push(("lpips".into(), e.to_string())))
+        .ok();
+    let i3d = I3d::load(&weights.join("i3d_kinetics400.safetensors"), device).map_err(|e| missing.push(("fvd".into(), e.to_string()))).ok();
+    for (metric, why) in missing.iter() {
+        tracing::warn!("{metric} will be reported as missing: {why}");
+    }
+    MetricNets { lpips, i3d }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    ensure!(cli.samples >= 1 && cli.batch >= 1, "--samples and --batch must be >= 1");
+    ensure!(cli.context >= 1 && cli.horizon >= 1, "--context and --horizon must be >= 1");
+    std::fs::create_dir_all(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
+    let device = Device::flex();
+    let m = load_models(&cli, &device)?;
+    let index = test_index(&cli, m.run_config.as_ref())?;
+    let t = cli.context + cli.horizon;
+    let mut videos: Vec<ClipRef> = (0..index.datasets.len())
+        .flat_map(|d| (0..index.episode_count(d, Split::Test)).map(move |e| (d, e)))
+        .map(|(d, e)| index.first_clip(d, Split::Test, e, t))
+        .collect();
+    if let Some(n) = cli.videos {
+        videos.truncate(n);
+    }
+    ensure!(!videos.is_empty(), "no test videos");
+    let mut missing = Vec::new();
+    let nets = metric_nets(&cli.weights, &device, &mut missing);
+    let protocol = Protocol {
+        samples: cli.samples,
+        context: cli.context,
+        horizon: cli.horizon,
+        batch: cli.batch,
+        sampling: SamplingConfig { top_k: cli.top_k, top_p: cli.top_p, temperature: cli.temperature },
+        seed: cli.seed,
+        attention: if cli.no_cache { Attention::Recompute } else { Attention::Cached },
+    };
+    tracing::info!("{} test videos × {} samples, {} + {} frames", videos.len(), cli.samples, cli.context, cli.horizon);
+    let size = m.tok_cfg.image_size;
+    let outcome = evaluate(&m.tok, &m.model, &nets, &index, &videos, size, m.model_cfg.action_dim, &protocol, &device)?;
+    let mut sources = m.sources;
+    sources["data"] = json!(index.store.url());
+    let rep = report(&outcome, &protocol, sources, &missing);
+    std::fs::write(cli.out.join("report.json"), serde_json::to_string_pretty(&rep)?)?;
+    write_grid(&cli.out.join("grid.png"), &outcome.shown, t, size)?;
+    let show = |k: &str| rep[k].as_f64().map_or("missing".to_string(), |v| format!("{v:.4}"));
+    println!(
+        "PSNR {} SSIM {} LPIPS {} FVD {} ({} videos × {} samples, {:.2} s/video) → {}",
+        show("psnr"),
+        show("ssim"),
+        show("lpips"),
+        show("fvd"),
+        videos.len(),
+        cli.samples,
+        outcome.rollout_s_per_video,
+        cli.out.join("report.json").display()
+    );
+    Ok(())
+}

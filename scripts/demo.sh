@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job, end to end on the embedded CPU default (burn's pure-Rust flex backend):
 # synthetic mixture → 2-worker tokenizer training → 2-worker transformer training (MPI,
-# through sampo-launch) → checkpoints → summary. About 10 minutes on 2 cores.
+# through sampo-launch) → checkpoints → evaluation report (sampo-eval: rollouts, PSNR, SSIM,
+# LPIPS, FVD, PNG grid). About 12 minutes on 2 cores after the build.
 # Idempotent: installs nothing twice, regenerates nothing that exists.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -12,7 +13,7 @@ cargo build --release --bins
 data=runs/data/synthetic
 [ -d "$data/synth_push" ] || ./target/release/sampo-data synth --out "$data" --mixture configs/mixtures/synthetic.toml
 
-rm -rf runs/tiny_tokenizer runs/tiny_transformer
+rm -rf runs/tiny_tokenizer runs/tiny_transformer runs/tiny_eval
 ./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/tiny_tokenizer.toml
 ./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/tiny_transformer.toml
 
@@ -27,3 +28,8 @@ print(f"transformer validation CE  {m[0]['ce']:.3f} (step 0) -> {m[-1]['ce']:.3f
 print("per-scale CE at the end:", ", ".join(f"{c:.3f}" for c in m[-1]["ce_scale"]))
 PY
 echo "checkpoints: runs/tiny_tokenizer/checkpoints/latest, runs/tiny_transformer/checkpoints/latest"
+
+# Every test video of the mixture (4 per dataset), 4 sampled rollouts each, 2 observed + 2
+# predicted frames (the clip length the tiny configs train on).
+./target/release/sampo-eval --checkpoint runs/tiny_transformer --samples 4 --context 2 --horizon 2 --out runs/tiny_eval
+echo "evaluation: runs/tiny_eval/report.json, runs/tiny_eval/grid.png (rows: truth, best sample, random sample)"

@@ -1,6 +1,7 @@
 //! Single-worker CPU training on synthetic episodes: the tokenizer's validation PSNR rises
 //! by >= 3 dB and then the transformer's validation CE falls by >= 30 % (issue 2, done-when 3,
-//! on a shortened schedule; the README runs the full 200-step configs).
+//! on a shortened schedule; the README runs the full 200-step configs); then `sampo-eval` on
+//! the checkpoints it wrote (issue 6).
 
 use sampo_tests::{metrics, repo, run_ok, synth_data};
 
@@ -57,4 +58,47 @@ fn tokenizer_then_transformer_learn() {
     );
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("trained with a different tokenizer config"));
+
+    evaluation_of_the_trained_checkpoints(dir.path(), &tr_dir);
+}
+
+fn eval(cwd: &std::path::Path, tr_dir: &std::path::Path, out: &std::path::Path, weights: &std::path::Path, extra: &[&str]) -> serde_json::Value {
+    let mut args = vec![
+        "--checkpoint", tr_dir.to_str().unwrap(), "--context", "2", "--horizon", "2", "--out", out.to_str().unwrap(),
+        "--weights", weights.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run_ok("sampo-eval", &args, cwd);
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
+}
+
+fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::path::Path) {
+    // Every metric present and in range; the grid is 3 rows per shown video × 4 frames.
+    let out = cwd.join("eval");
+    let rep = eval(cwd, tr_dir, &out, &repo().join("weights"), &["--samples", "2", "--videos", "3", "--batch", "6"]);
+    let num = |k: &str| rep[k].as_f64().unwrap_or_else(|| panic!("{k} in {rep}"));
+    assert!((5.0..60.0).contains(&num("psnr")) && (0.0..=1.0).contains(&num("ssim")), "{rep}");
+    assert!((0.0..2.0).contains(&num("lpips")) && num("fvd").is_finite() && num("fvd") >= 0.0, "{rep}");
+    assert_eq!(rep["per_video"].as_array().unwrap().len(), 3);
+    assert!(rep["missing"].as_object().unwrap().is_empty());
+    let png = std::fs::read(out.join("grid.png")).unwrap();
+    let dim = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
+    assert_eq!(&png[1..4], b"PNG");
+    assert_eq!((dim(16), dim(20)), (4 * 66 + 2, 9 * 66 + 2 + 2 * 6), "3 videos × (truth, best, random) rows, 4 frames");
+
+    // Greedy: the KV-cache rollout and the recomputed one give the same frames, hence the
+    // same scores. Without the metric weights LPIPS and FVD are reported missing, not zero.
+    let greedy = ["--samples", "1", "--videos", "2", "--temperature", "0"];
+    let none = std::path::Path::new("/no/weights");
+    let cached = eval(cwd, tr_dir, &cwd.join("g1"), none, &greedy);
+    let recomputed = eval(cwd, tr_dir, &cwd.join("g2"), none, &[&greedy[..], &["--no-cache"]].concat());
+    assert_eq!(cached["per_video"], recomputed["per_video"]);
+    assert!(cached["lpips"].is_null() && cached["fvd"].is_null());
+    let why = cached["missing"]["fvd"].as_str().unwrap();
+    assert!(why.contains("i3d_kinetics400.safetensors") && why.contains("setup.sh"), "{why}");
+
+    // A checkpoint that is not there: one line, exit 2.
+    let bad = sampo_tests::run("sampo-eval", &["--checkpoint", "/no/such/run", "--out", out.to_str().unwrap()], cwd);
+    assert_eq!(bad.status.code(), Some(2));
+    assert_eq!(String::from_utf8_lossy(&bad.stderr).trim(), "error: /no/such/run: no such checkpoint folder or run dir");
 }

@@ -23,6 +23,7 @@ pub mod mask;
 pub mod quant;
 pub mod resize;
 pub mod sample;
+pub mod track;
 #[cfg(test)]
 mod testing;
 

@@ -42,7 +42,7 @@ fn main() -> anyhow::Result<()> {
         let time = |attention| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
             let start = Instant::now();
-            let out = rollout(&tok, &model, context.clone(), actions.clone(), &SamplingConfig::default(), attention, &mut rng);
+            let out = rollout(&tok, &model, context.clone(), actions.clone(), None, &SamplingConfig::default(), attention, &mut rng);
             let _ = out.frames.into_data(); // wait for the last frame
             start.elapsed().as_secs_f64() / batch as f64
         };

@@ -28,4 +28,4 @@ mod run;
 pub use error::ConfigError;
 pub use mixture::{DatasetSpec, MixtureConfig};
 pub use model::{TokenizerConfig, TransformerConfig};
-pub use run::{AugmentConfig, DataConfig, OptimConfig, RunConfig, Stage, TrainConfig};
+pub use run::{AugmentConfig, DataConfig, MotionPromptConfig, OptimConfig, RunConfig, Stage, TrainConfig};

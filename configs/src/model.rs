@@ -27,6 +27,10 @@ pub struct TransformerConfig {
     /// Adds the linear reward head on each frame's last hidden state (MSE loss).
     #[serde(default)]
     pub reward_head: bool,
+    /// Reserves the motion-prompt slot after the context (paper §3.3): a learned separator
+    /// token and the tokens of the prompt image.
+    #[serde(default)]
+    pub motion_prompt: bool,
 }
 
 fn default_mlp_ratio() -> f64 {

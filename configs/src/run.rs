@@ -35,6 +35,50 @@ pub struct DataConfig {
     /// Skip an unreadable episode with a warning (counted in the metrics) instead of failing.
     #[serde(default)]
     pub skip_corrupt: bool,
+    /// Trajectory-aware motion prompts built from each clip's observed frames (the model
+    /// needs `motion_prompt = true`); absent means none.
+    #[serde(default)]
+    pub motion_prompt: Option<MotionPromptConfig>,
+}
+
+/// How motion prompts are built (paper §3.3) and dropped in training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MotionPromptConfig {
+    /// Share of training clips whose prompt is withheld (masked out, same sequence length).
+    #[serde(default = "default_prompt_dropout")]
+    pub dropout: f64,
+    /// Tracks whose mean confidence is below this are dropped (τ_c).
+    #[serde(default = "default_min_conf")]
+    pub min_conf: f64,
+    /// Tracks that never move this fraction of the image diagonal over `dt` frames are dropped.
+    #[serde(default = "default_min_motion")]
+    pub min_motion: f64,
+    /// Frames over which displacement is measured (Δt).
+    #[serde(default = "default_dt")]
+    pub dt: usize,
+    /// Query grid side `G`; default 12 below 256 px, 16 from 256 px.
+    #[serde(default)]
+    pub grid: Option<usize>,
+}
+
+impl Default for MotionPromptConfig {
+    fn default() -> Self {
+        MotionPromptConfig { dropout: default_prompt_dropout(), min_conf: default_min_conf(), min_motion: default_min_motion(), dt: default_dt(), grid: None }
+    }
+}
+
+fn default_prompt_dropout() -> f64 {
+    0.5
+}
+fn default_min_conf() -> f64 {
+    0.8
+}
+fn default_min_motion() -> f64 {
+    0.02
+}
+fn default_dt() -> usize {
+    4
 }
 
 /// Random resized crop and colour jitter, drawn per clip (the same for all its frames, so
@@ -252,6 +296,19 @@ impl RunConfig {
                 c.require((0.0..1.0).contains(&v), &format!("data.augment.{key}"), "must be in [0, 1)");
             }
         }
+        if let Some(m) = &d.motion_prompt {
+            c.require((0.0..=1.0).contains(&m.dropout), "data.motion_prompt.dropout", "must be in [0, 1]");
+            c.require((0.0..=1.0).contains(&m.min_conf), "data.motion_prompt.min_conf", "must be in [0, 1]");
+            c.require(m.dt >= 1, "data.motion_prompt.dt", "must be >= 1");
+            c.require(m.grid.is_none_or(|g| g >= 1), "data.motion_prompt.grid", "must be >= 1");
+        }
+        if let (Stage::Transformer, Some(model)) = (self.stage, &self.model) {
+            c.require(
+                model.motion_prompt == d.motion_prompt.is_some(),
+                "data.motion_prompt",
+                "a [data.motion_prompt] table and `model.motion_prompt = true` go together",
+            );
+        }
         c.require(self.optim.lr > 0.0 && self.optim.lr.is_finite(), "optim.lr", "must be > 0");
         c.require((0.0..1.0).contains(&self.optim.beta1), "optim.beta1", "must be in [0, 1)");
         c.require((0.0..1.0).contains(&self.optim.beta2), "optim.beta2", "must be in [0, 1)");
@@ -292,7 +349,9 @@ impl RunConfig {
         match self.stage {
             Stage::Tokenizer => self.data.sequence_length,
             Stage::Transformer => {
-                self.data.context_frames * self.tokenizer.latent_size().pow(2) + self.future_frames() * self.tokenizer.future_tokens()
+                let latent = self.tokenizer.latent_size().pow(2);
+                let prompt = if self.transformer().motion_prompt { 1 + latent } else { 0 };
+                self.data.context_frames * latent + prompt + self.future_frames() * self.tokenizer.future_tokens()
             }
         }
     }

@@ -1,5 +1,7 @@
 //! One episode in the per-episode `.npz` layout the public iVideoGPT/SAMPO converters write:
-//! `image` uint8 `[T, H, W, 3]`, `action` float `[T, A]`, optional `reward` float `[T]`.
+//! `image` uint8 `[T, H, W, 3]`, `action` float `[T, A]`, optional `reward` float `[T]`, and
+//! optional point tracks `tracks` float `[T, N, 2]` (pixel `x, y`) with `track_conf` `[T, N]`
+//! (e.g. from CoTracker3 run offline).
 
 use std::io::Cursor;
 use std::path::Path;
@@ -26,6 +28,19 @@ pub struct Episode {
     pub action_dim: usize,
     /// `[T]` rewards, when recorded.
     pub rewards: Option<Vec<f32>>,
+    /// Point tracks stored with the episode, when present.
+    pub tracks: Option<StoredTracks>,
+}
+
+/// Tracks of `n` points over every frame of an episode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StoredTracks {
+    /// Points per frame.
+    pub n: usize,
+    /// `[T, n, 2]` pixel positions `(x, y)` in the episode's resolution.
+    pub points: Vec<f32>,
+    /// `[T, n]` confidence in `[0, 1]` (1 where the file has no `track_conf`).
+    pub conf: Vec<f32>,
 }
 
 impl Episode {
@@ -73,7 +88,33 @@ impl Episode {
                 Some(read_floats(reward, "reward", path)?)
             }
         };
-        Ok(Episode { frames, len, height, width, actions, action_dim, rewards })
+        let points = match npz.by_name("tracks").map_err(corrupt)? {
+            None => None,
+            Some(tracks) => {
+                let t_shape: Vec<usize> = tracks.shape().iter().map(|&d| d as usize).collect();
+                if t_shape.len() != 3 || t_shape[0] != len || t_shape[2] != 2 {
+                    return Err(bad("tracks", &format!("float [{len},N,2]"), format!("{t_shape:?}")));
+                }
+                Some((t_shape[1], read_floats(tracks, "tracks", path)?))
+            }
+        };
+        let tracks = match points {
+            None => None,
+            Some((n, points)) => {
+                let conf = match npz.by_name("track_conf").map_err(corrupt)? {
+                    None => vec![1.0; len * n],
+                    Some(c) => {
+                        let c_shape: Vec<usize> = c.shape().iter().map(|&d| d as usize).collect();
+                        if c_shape != [len, n] {
+                            return Err(bad("track_conf", &format!("float [{len},{n}]"), format!("{c_shape:?}")));
+                        }
+                        read_floats(c, "track_conf", path)?
+                    }
+                };
+                Some(StoredTracks { n, points, conf })
+            }
+        };
+        Ok(Episode { frames, len, height, width, actions, action_dim, rewards, tracks })
     }
 
     /// Encodes the episode as a deflated `.npz`.
@@ -91,6 +132,14 @@ impl Episode {
         if let Some(rewards) = &self.rewards {
             let mut w = npz.array::<f32>("reward", opts())?.default_dtype().shape(&[self.len as u64]).begin_nd()?;
             w.extend(rewards.iter().copied())?;
+            w.finish()?;
+        }
+        if let Some(t) = &self.tracks {
+            let mut w = npz.array::<f32>("tracks", opts())?.default_dtype().shape(&[self.len as u64, t.n as u64, 2]).begin_nd()?;
+            w.extend(t.points.iter().copied())?;
+            w.finish()?;
+            let mut w = npz.array::<f32>("track_conf", opts())?.default_dtype().shape(&[self.len as u64, t.n as u64]).begin_nd()?;
+            w.extend(t.conf.iter().copied())?;
             w.finish()?;
         }
         Ok(npz.zip_writer().finish()?.into_inner())

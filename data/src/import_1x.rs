@@ -234,7 +234,7 @@ fn write_windows(
         }
         let rows: Vec<f32> = kept[a..b].iter().flat_map(|&i| states[i * STATE_DIM..(i + 1) * STATE_DIM].iter().copied()).collect();
         // The robot state is the 1X action signal (as in the paper's 1X setting).
-        let ep = Episode { len: b - a, height: p.size, width: p.size, frames, action_dim: STATE_DIM, actions: rows, rewards: None };
+        let ep = Episode { len: b - a, height: p.size, width: p.size, frames, action_dim: STATE_DIM, actions: rows, rewards: None, tracks: None };
         let path = out.join(format!("{split}_eps_{:08}.npz", first + written));
         let tmp = path.with_extension("npz.tmp");
         let bytes = ep.to_npz().map_err(|source| DataError::Io { path: path.clone(), source })?;

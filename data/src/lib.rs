@@ -25,10 +25,11 @@
 pub mod augment;
 mod episode;
 pub mod import_1x;
+pub mod prompt;
 mod error;
 mod mixture;
 pub mod synth;
 
-pub use episode::{read_episode, Episode};
+pub use episode::{read_episode, Episode, StoredTracks};
 pub use error::DataError;
 pub use mixture::{clip_from_episode, Clip, ClipRef, DatasetIndex, EpisodeEntry, IndexOptions, MixtureIndex, Split};

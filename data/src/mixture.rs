@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 use sampo_store::Store;
 
 use crate::augment::{resize_rgb, Augmentation, Rect};
+use crate::prompt::{motion_prompt, PromptSpec};
 use crate::{DataError, Episode};
 
 /// How a [`MixtureIndex`] is built and what its clips get.
@@ -31,6 +32,8 @@ pub struct IndexOptions {
     pub skip_corrupt: bool,
     /// Augmentation of training clips.
     pub augment: Option<AugmentConfig>,
+    /// Motion prompts from each clip's observed frames.
+    pub motion_prompt: Option<PromptSpec>,
 }
 
 /// Redraws allowed for a slot whose episode turns out unreadable (with `skip_corrupt`).
@@ -100,6 +103,9 @@ pub struct ClipRef {
     pub frames: Vec<usize>,
     /// Crop and colour jitter (training clips of an augmenting index only).
     pub augment: Option<Augmentation>,
+    /// Whether the clip carries a motion prompt (prompting index; training clips lose it
+    /// with the configured dropout).
+    pub prompt: bool,
 }
 
 /// One episode's entry in the cached index: its size tells whether the file changed.
@@ -154,6 +160,8 @@ pub struct Clip {
     pub actions: Vec<f32>,
     /// `[T]`, when the dataset records rewards.
     pub rewards: Option<Vec<f32>>,
+    /// The motion prompt `[3, H, W]` in `[-1, 1]`, when the clip has one.
+    pub prompt: Option<Vec<f32>>,
 }
 
 fn splitmix64(mut z: u64) -> u64 {
@@ -309,7 +317,12 @@ impl MixtureIndex {
             (Some(cfg), Split::Train) => Some(Augmentation::draw(cfg, &mut rng)),
             _ => None,
         };
-        ClipRef { dataset, episode, frames, augment }
+        let prompt = match (&self.options.motion_prompt, split) {
+            (Some(spec), Split::Train) => rng.random::<f64>() >= spec.config.dropout,
+            (Some(_), Split::Test) => true,
+            (None, _) => false,
+        };
+        ClipRef { dataset, episode, frames, augment, prompt }
     }
 
     /// Source frames a clip of `seq_len` frames spans in `dataset` (its stride applied).
@@ -338,7 +351,7 @@ impl MixtureIndex {
     /// never augmented.
     pub fn first_clip(&self, dataset: usize, split: Split, episode: usize, seq_len: usize) -> ClipRef {
         let len = self.episodes(dataset, split)[episode].len;
-        ClipRef { dataset, episode, frames: self.clip_frames(dataset, len, 0, seq_len), augment: None }
+        ClipRef { dataset, episode, frames: self.clip_frames(dataset, len, 0, seq_len), augment: None, prompt: self.options.motion_prompt.is_some() }
     }
 
     /// Draws and reads the clip of a slot. With `skip_corrupt`, an unreadable episode is
@@ -377,12 +390,15 @@ impl MixtureIndex {
     pub fn load_clip(&self, split: Split, r: &ClipRef, image_size: usize, action_dim: usize) -> Result<Clip, DataError> {
         let key = self.episode_key(r.dataset, split, r.episode);
         let ep = Episode::from_npz(&self.store.get(&key)?, &episode_name(&self.store, &key))?;
-        Ok(clip_from_episode(&ep, &r.frames, image_size, action_dim, r.augment.as_ref()))
+        let prompt = self.options.motion_prompt.as_ref().filter(|_| r.prompt);
+        Ok(clip_from_episode(&ep, r, image_size, action_dim, prompt))
     }
 }
 
-/// Cuts `frames` out of an episode into model layout, cropped and jittered by `augment`.
-pub fn clip_from_episode(ep: &Episode, frames: &[usize], image_size: usize, action_dim: usize, augment: Option<&Augmentation>) -> Clip {
+/// Cuts a clip's frames out of an episode into model layout, cropped and jittered by its
+/// augmentation, with its motion prompt when `prompt` is given.
+pub fn clip_from_episode(ep: &Episode, r: &ClipRef, image_size: usize, action_dim: usize, prompt: Option<&PromptSpec>) -> Clip {
+    let (frames, augment) = (&r.frames, r.augment.as_ref());
     let n = image_size * image_size;
     let rect = augment.map_or(Rect::full(ep.height, ep.width), |a| a.crop_rect(ep.height, ep.width));
     let mut out = Vec::with_capacity(frames.len() * 3 * n);
@@ -398,6 +414,7 @@ pub fn clip_from_episode(ep: &Episode, frames: &[usize], image_size: usize, acti
         let a = &ep.actions[t * ep.action_dim..(t + 1) * ep.action_dim];
         actions.extend((0..action_dim).map(|i| a.get(i).copied().unwrap_or(0.0)));
     }
+    let prompt = prompt.and_then(|spec| motion_prompt(ep, frames, rect, &out[..spec.context_frames * 3 * n], image_size, spec));
     let rewards = ep.rewards.as_ref().map(|r| frames.iter().map(|&t| r[t]).collect());
-    Clip { frames: out, actions, rewards }
+    Clip { frames: out, actions, rewards, prompt }
 }

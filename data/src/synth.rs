@@ -99,6 +99,7 @@ pub fn synth_episode(seed: u64, spec: &SynthSpec) -> Episode {
         actions,
         action_dim: spec.action_dim,
         rewards: None,
+        tracks: None,
     }
 }
 

@@ -272,3 +272,53 @@ fn augmentation_crops_every_frame_alike_and_spares_validation() {
     }
     assert!(rects.len() > 10, "crops vary from clip to clip");
 }
+
+fn prompting(dropout: f64) -> IndexOptions {
+    let config = sampo_config::MotionPromptConfig { dropout, ..Default::default() };
+    IndexOptions { motion_prompt: Some(sampo_data::prompt::PromptSpec { config, context_frames: 2 }), ..Default::default() }
+}
+
+/// Prompt dropout is drawn per slot: 1.0 withholds every training prompt, 0.0 none;
+/// validation clips always have theirs; dropout never changes which clip a slot gets.
+#[test]
+fn prompt_dropout_per_slot_and_never_on_validation() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let (all, none, half) = (build(dir.path(), prompting(0.0)).unwrap(), build(dir.path(), prompting(1.0)).unwrap(), build(dir.path(), prompting(0.5)).unwrap());
+    let mut kept = 0;
+    for slot in 0..40 {
+        let c = |i: &MixtureIndex| i.load_slot(Split::Train, 1, 2, slot, 4, 64, 4).unwrap();
+        let (a, n, h) = (c(&all), c(&none), c(&half));
+        assert!(a.prompt.is_some() && n.prompt.is_none());
+        assert_eq!((a.frames.clone(), a.actions.clone()), (n.frames, n.actions), "same clip either way");
+        kept += h.prompt.is_some() as usize;
+        assert!(none.load_slot(Split::Test, 1, 2, slot, 4, 64, 4).unwrap().prompt.is_some());
+    }
+    assert!((10..=30).contains(&kept), "about half of 40 kept: {kept}");
+}
+
+/// Tracks stored with an episode are drawn instead of the built-in tracker's: a stored point
+/// moving right along row 10 shows up as a line on the last observed frame.
+#[test]
+fn stored_tracks_are_used_when_present() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = dir.path().join("tracked");
+    std::fs::create_dir_all(&ds).unwrap();
+    let mut ep = synth_episode(3, &SynthSpec { frames: 8, size: 64, action_dim: 2, blocks: 1 });
+    // Point 0 moves 6 px per frame along row 10; point 1 stays put.
+    let points: Vec<f32> = (0..8).flat_map(|t| [4.0 + 6.0 * t as f32, 10.0, 50.0, 50.0]).collect();
+    ep.tracks = Some(sampo_data::StoredTracks { n: 2, points, conf: vec![1.0; 16] });
+    std::fs::write(ds.join("train_eps_00000000.npz"), ep.to_npz().unwrap()).unwrap();
+    let mix = mixture("[[datasets]]\nname = \"tracked\"\nweight = 1\n");
+    let index = MixtureIndex::build_with(dir.path().to_str().unwrap(), &mix, prompting(0.0)).unwrap();
+    assert_eq!(sampo_data::read_episode(&ds.join("train_eps_00000000.npz")).unwrap().tracks, ep.tracks, "tracks round-trip");
+    let r = index.first_clip(0, Split::Test, 0, 4);
+    let clip = index.load_clip(Split::Test, &r, 64, 2).unwrap();
+    let prompt = clip.prompt.unwrap();
+    let last = &clip.frames[3 * 4096..2 * 3 * 4096]; // observed frame 1
+    let differs = |i: usize| (0..3).any(|c| prompt[c * 4096 + i] != last[c * 4096 + i]);
+    // Frames 0 → 1 of the clip: x from 4 to 10 on row 10 is drawn; the static point is not.
+    assert!((4..=10).all(|x| differs(10 * 64 + x)), "the moving track is drawn");
+    assert!(!differs(50 * 64 + 50), "the static track is filtered out");
+    assert_eq!((0..4096).filter(|&i| differs(i)).count(), 7);
+}

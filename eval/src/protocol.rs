@@ -132,9 +132,13 @@ pub fn evaluate(
         // The action leading into future frame k is the one recorded at frame k − 1.
         let actions = stack(&|c| c.actions[(p.context - 1) * action_dim..(t - 1) * action_dim].to_vec(), [b, p.horizon, action_dim, 1, 1])
             .reshape([b, p.horizon, action_dim]);
+        // Motion prompts when every clip of the batch has one (the index makes them for a
+        // prompted model; a single observed frame has none).
+        let prompts: Option<Vec<f32>> = chunk.iter().map(|&(v, _)| clips[v].prompt.clone()).collect::<Option<Vec<_>>>().map(|p| p.concat());
+        let prompt = prompts.map(|p| Tensor::<4>::from_data(TensorData::new(p, [b, 3, image_size, image_size]), device));
         let started = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(p.seed.wrapping_add(chunk_index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
-        let out = rollout(tok, model, context, actions, &p.sampling, p.attention, &mut rng);
+        let out = rollout(tok, model, context, actions, prompt, &p.sampling, p.attention, &mut rng);
         let pred: Vec<f32> = out.frames.clamp(-1.0, 1.0).into_data().convert::<f32>().try_into_vec().expect("f32 frames");
         rollout_s += started.elapsed().as_secs_f64();
 

@@ -13,7 +13,7 @@ use rand::Rng;
 use sampo_ops::sample::{sample_codes, SamplingConfig};
 
 use crate::tokenizer::AsymmetricTokenizer;
-use crate::transformer::{KvCache, SampoTransformer, TransformerBatch};
+use crate::transformer::{KvCache, PromptBatch, SampoTransformer, TransformerBatch};
 
 /// How the transformer is run during a rollout.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -33,16 +33,19 @@ pub struct Rollout {
     pub codes: Vec<Vec<Tensor<2, Int>>>,
 }
 
-/// Predicts `actions.dims()[1]` frames after `context`.
+/// Predicts `actions.dims()[1]` frames after `context`, with the motion prompts `prompt`
+/// when given (a model without the prompt slot ignores them).
 ///
 /// # Shapes
 /// `context: [batch, Tc, 3, H, W]` in `[-1, 1]`, `actions: [batch, horizon, A]` (the action
-/// leading into each predicted frame; zeros when action-free)
+/// leading into each predicted frame; zeros when action-free), `prompt: [batch, 3, H, W]`
+#[allow(clippy::too_many_arguments)]
 pub fn rollout<R: Rng>(
     tok: &AsymmetricTokenizer,
     model: &SampoTransformer,
     context: Tensor<5>,
     actions: Tensor<3>,
+    prompt: Option<Tensor<4>>,
     sampling: &SamplingConfig,
     attention: Attention,
     rng: &mut R,
@@ -50,11 +53,17 @@ pub fn rollout<R: Rng>(
     let [b, tc, _, _, _] = context.dims();
     let [_, horizon, a] = actions.dims();
     let (context_f_hat, memory) = tok.encode_context(context);
+    let prompt = prompt.filter(|_| model.has_prompt_slot()).map(|p| {
+        let [b, c, h, w] = p.dims();
+        let (f_hat, _) = tok.encode_context(p.reshape([b, 1, c, h, w]));
+        let [_, _, n, e] = f_hat.dims();
+        f_hat.reshape([b, n, e])
+    });
     let quant = &tok.future.quantize;
     let latent = tok.latent();
     let e = context_f_hat.dims()[3];
     let device = actions.device();
-    let mut runner = Runner::new(model, context_f_hat, attention);
+    let mut runner = Runner::new(model, context_f_hat, prompt, attention);
     let mut frames = Vec::with_capacity(horizon);
     let mut codes = Vec::with_capacity(horizon);
     for k in 0..horizon {
@@ -88,6 +97,7 @@ enum Runner<'a> {
 struct Recompute<'a> {
     model: &'a SampoTransformer,
     context_f_hat: Tensor<4>,
+    prompt: Option<Tensor<3>>,
     /// Finished frames' actions `[batch, A]` and inputs `[batch, N − 1, embed_dim]`.
     done: Vec<(Tensor<2>, Tensor<3>)>,
     /// The current frame's inputs of scales `1..`, in order.
@@ -95,14 +105,14 @@ struct Recompute<'a> {
 }
 
 impl<'a> Runner<'a> {
-    fn new(model: &'a SampoTransformer, context_f_hat: Tensor<4>, attention: Attention) -> Self {
+    fn new(model: &'a SampoTransformer, context_f_hat: Tensor<4>, prompt: Option<Tensor<3>>, attention: Attention) -> Self {
         match attention {
             Attention::Cached => {
                 let mut cache = KvCache::default();
-                model.blocks_forward_cached(model.embed_context(context_f_hat), &mut cache);
+                model.prefix_cached(context_f_hat, prompt, &mut cache);
                 Runner::Cached { model, cache }
             }
-            Attention::Recompute => Runner::Recompute(Recompute { model, context_f_hat, done: Vec::new(), current: Vec::new() }),
+            Attention::Recompute => Runner::Recompute(Recompute { model, context_f_hat, prompt, done: Vec::new(), current: Vec::new() }),
         }
     }
 
@@ -153,6 +163,7 @@ impl Recompute<'_> {
             actions: Tensor::cat(actions.collect(), 1),
             targets: Tensor::zeros([b, frames * n], &device),
             rewards: None,
+            prompt: self.prompt.clone().map(|f_hat| PromptBatch { f_hat, keep: vec![true; b] }),
         };
         let (logits, _) = m.forward(&batch);
         let v = logits.dims()[2];
@@ -172,7 +183,12 @@ mod tests {
     use sampo_config::{TokenizerConfig, TransformerConfig};
 
     fn models(device: &Device, sharpen: bool) -> (AsymmetricTokenizer, SampoTransformer) {
-        let model: TransformerConfig = toml::from_str("depth = 2\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 3\n").unwrap();
+        models_with(device, sharpen, false)
+    }
+
+    fn models_with(device: &Device, sharpen: bool, motion_prompt: bool) -> (AsymmetricTokenizer, SampoTransformer) {
+        let mut model: TransformerConfig = toml::from_str("depth = 2\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 3\n").unwrap();
+        model.motion_prompt = motion_prompt;
         let tok: TokenizerConfig = toml::from_str(
             "image_size = 16\nchannels = [8, 8]\nnorm_groups = 8\nembed_dim = 4\ncodebook_size = 11\n\
              context_scales = [1, 2, 4, 8]\nfuture_scales = [1, 2, 3]\ncross_attn_heads = 2\n",
@@ -204,7 +220,7 @@ mod tests {
         let actions = Tensor::<3>::random([2, 3, 3], Distribution::Normal(0.0, 1.0), &device);
         let run = |attention| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-            rollout(&tok, &model, context.clone(), actions.clone(), &SamplingConfig::greedy(), attention, &mut rng)
+            rollout(&tok, &model, context.clone(), actions.clone(), None, &SamplingConfig::greedy(), attention, &mut rng)
         };
         let (cached, recomputed) = (run(Attention::Cached), run(Attention::Recompute));
         assert_eq!(codes(&cached).len(), 2 * 3 * (1 + 4 + 9));
@@ -213,6 +229,23 @@ mod tests {
         // The greedy codes are not all one value (the test would be vacuous).
         let distinct: std::collections::BTreeSet<i64> = codes(&cached).into_iter().collect();
         assert!(distinct.len() > 2, "{distinct:?}");
+    }
+
+    /// The same with a motion prompt in the context prefix; and the prompt changes the codes.
+    #[test]
+    fn greedy_rollout_with_a_prompt_matches_too() {
+        let device = Device::flex();
+        let (tok, model) = models_with(&device, true, true);
+        let context = Tensor::<5>::random([1, 2, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
+        let actions = Tensor::<3>::random([1, 2, 3], Distribution::Normal(0.0, 1.0), &device);
+        let prompt = Tensor::<4>::random([1, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
+        let run = |attention, prompt: Option<Tensor<4>>| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+            codes(&rollout(&tok, &model, context.clone(), actions.clone(), prompt, &SamplingConfig::greedy(), attention, &mut rng))
+        };
+        let cached = run(Attention::Cached, Some(prompt.clone()));
+        assert_eq!(cached, run(Attention::Recompute, Some(prompt)));
+        assert_eq!(run(Attention::Cached, None), run(Attention::Recompute, None));
     }
 
     /// Sampling (top-k 100) draws from the same seeded stream in both modes.
@@ -224,7 +257,7 @@ mod tests {
         let actions = Tensor::<3>::zeros([1, 2, 3], &device);
         let run = |seed| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-            let r = rollout(&tok, &model, context.clone(), actions.clone(), &SamplingConfig::default(), Attention::Cached, &mut rng);
+            let r = rollout(&tok, &model, context.clone(), actions.clone(), None, &SamplingConfig::default(), Attention::Cached, &mut rng);
             codes(&r)
         };
         assert!(run(1) == run(1), "same seed, same codes");

@@ -77,8 +77,8 @@ impl SelfAttention {
     }
 
     /// # Shapes
-    /// `x: [batch, L, width]`, `blocked: [L, L]` → `[batch, L, width]`
-    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
+    /// `x: [batch, L, width]`, `blocked: [1 or batch, L, L]` → `[batch, L, width]`
+    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<3, Bool>>) -> Tensor<3> {
         let [b, l, w] = x.dims();
         let qkv = self.qkv.forward(x).reshape([b, l, 3, w]);
         let part = |i: usize| split_heads(qkv.clone().slice([0..b, 0..l, i..i + 1]).reshape([b, l, w]), self.heads);
@@ -111,7 +111,7 @@ impl Block {
         }
     }
 
-    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
+    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<3, Bool>>) -> Tensor<3> {
         let x = x.clone() + self.drop.forward(self.attn.forward(self.ln1.forward(x), blocked));
         self.mlp(x)
     }
@@ -140,6 +140,18 @@ pub struct TransformerBatch {
     pub targets: Tensor<2, Int>,
     /// Reward of each future frame, `[batch, Tf]`, when the data has rewards.
     pub rewards: Option<Tensor<2>>,
+    /// The motion prompts, for a model with the prompt slot; `None` is every prompt withheld.
+    pub prompt: Option<PromptBatch>,
+}
+
+/// Tokenized motion prompts and which samples keep theirs.
+#[derive(Debug, Clone)]
+pub struct PromptBatch {
+    /// The prompt images' context-tokenizer `f_hat`, `[batch, latent², embed_dim]`.
+    pub f_hat: Tensor<3>,
+    /// Per sample: `false` masks its separator and prompt tokens out of every attention
+    /// (prompt dropout, at a fixed sequence length).
+    pub keep: Vec<bool>,
 }
 
 /// Losses of one transformer forward.
@@ -170,6 +182,9 @@ pub struct SampoTransformer {
     // 2. the per-frame start token [S] and the action projection added to it
     start_token: Param<Tensor<2>>,
     action_embed: Linear,
+    // 2b. the motion-prompt slot: separator token [P] and a marker added to prompt tokens
+    separator: Option<Param<Tensor<2>>>,
+    prompt_marker: Option<Param<Tensor<2>>>,
     // 3. learned level (0 = context, 1 + s = scale s) and within-frame positions
     level_embed: Embedding,
     pos_context: Param<Tensor<2>>,
@@ -199,6 +214,8 @@ pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Devi
         word_embed: linear(tok.embed_dim, w, device),
         start_token: normal([1, w]),
         action_embed: linear(cfg.action_dim, w, device),
+        separator: cfg.motion_prompt.then(|| normal([1, w])),
+        prompt_marker: cfg.motion_prompt.then(|| normal([1, w])),
         level_embed: EmbeddingConfig::new(tok.future_scales.len() + 1, w)
             .with_initializer(Initializer::Normal { mean: 0.0, std: INIT_STD })
             .init(device),
@@ -262,6 +279,45 @@ impl SampoTransformer {
         (x + level + pos + time).reshape([b, tc * n, w])
     }
 
+    /// Whether the sequence has the motion-prompt slot.
+    pub fn has_prompt_slot(&self) -> bool {
+        self.separator.is_some()
+    }
+
+    /// Embeds the prompt slot: `[P]`, then the prompt image's tokens, which carry the context
+    /// level, the within-frame positions, the time of the last observed frame and the marker.
+    ///
+    /// # Shapes
+    /// `f_hat: [batch, latent², embed_dim]` → `[batch, 1 + latent², width]`
+    pub fn embed_prompt(&self, f_hat: Tensor<3>, context_frames: usize) -> Tensor<3> {
+        let (separator, marker) = match (&self.separator, &self.prompt_marker) {
+            (Some(s), Some(m)) => (s.val(), m.val()),
+            _ => panic!("embed_prompt on a model without the motion-prompt slot"),
+        };
+        let [b, n, _] = f_hat.dims();
+        let device = f_hat.device();
+        let w = self.width;
+        let level = self.level_embed.weight.val().slice(0..1).reshape([1, 1, w]);
+        let time = sincos_time_embedding(&[context_frames - 1], w, &device).reshape([1, 1, w]);
+        let sep = (separator.reshape([1, 1, w]) + level.clone() + time.clone()).expand([b, 1, w]);
+        let pos = self.pos_context.val().reshape([1, n, w]);
+        let tokens = self.context_embed.forward(f_hat) + level + pos + time + marker.reshape([1, 1, w]);
+        Tensor::cat(vec![sep, tokens], 1)
+    }
+
+    /// The context prefix: context tokens, then the prompt slot when the model has one, and
+    /// the prompt slot's position range.
+    fn prefix(&self, context_f_hat: Tensor<4>, prompt: Option<&PromptBatch>) -> (Tensor<3>, std::ops::Range<usize>) {
+        let [b, tc, n, e] = context_f_hat.dims();
+        let device = context_f_hat.device();
+        let ctx = self.embed_context(context_f_hat);
+        if !self.has_prompt_slot() {
+            return (ctx, tc * n..tc * n);
+        }
+        let f_hat = prompt.map_or_else(|| Tensor::zeros([b, n, e], &device), |p| p.f_hat.clone());
+        (Tensor::cat(vec![ctx, self.embed_prompt(f_hat, tc)], 1), tc * n..tc * n + 1 + n)
+    }
+
     /// Embeds future frames `first_frame..` from their actions and teacher-forcing inputs.
     ///
     /// # Shapes
@@ -314,7 +370,7 @@ impl SampoTransformer {
     }
 
     /// Runs the blocks over an embedded sequence.
-    pub fn blocks_forward(&self, mut x: Tensor<3>, blocked: Option<Tensor<2, Bool>>) -> Tensor<3> {
+    pub fn blocks_forward(&self, mut x: Tensor<3>, blocked: Option<Tensor<3, Bool>>) -> Tensor<3> {
         for block in &self.blocks {
             x = block.forward(x, blocked.clone());
         }
@@ -331,17 +387,41 @@ impl SampoTransformer {
     /// # Shapes
     /// → (`[batch, Tf·N, V]`, future hidden states `[batch, Tf·N, width]`)
     pub fn forward(&self, batch: &TransformerBatch) -> (Tensor<3>, Tensor<3>) {
-        let [_, tc, n_ctx, _] = batch.context_f_hat.dims();
+        let tc = batch.context_f_hat.dims()[1];
         let tf = batch.actions.dims()[1];
         let device = batch.actions.device();
-        let ctx = self.embed_context(batch.context_f_hat.clone());
+        let (ctx, slot) = self.prefix(batch.context_f_hat.clone(), batch.prompt.as_ref());
         let fut = self.embed_future(batch.actions.clone(), batch.teacher_forcing.clone(), tc);
-        let prefix = tc * n_ctx;
+        let prefix = ctx.dims()[1];
         let x = Tensor::cat(vec![ctx, fut], 1);
         let [b, l, w] = x.dims();
-        let blocked = block_causal_mask(&token_levels(prefix, &self.scales, tf), &device);
+        let blocked = block_causal_mask(&token_levels(prefix, &self.scales, tf), &device).reshape([1, l, l]);
+        let blocked = match (slot.is_empty(), batch.prompt.as_ref().map(|p| p.keep.as_slice())) {
+            (true, _) => blocked,
+            (false, Some(keep)) if keep.iter().all(|&k| k) => blocked,
+            (false, keep) => {
+                // Withheld prompts: nobody attends to their slot's keys.
+                let keep = keep.map_or_else(|| vec![false; b], <[bool]>::to_vec);
+                let slot = &slot;
+                let hide: Vec<bool> = keep.iter().flat_map(|&k| (0..l).map(move |j| !k && slot.contains(&j))).collect();
+                let hide = Tensor::<1, Bool>::from_data(TensorData::new(hide, [b * l]), &device).reshape([b, 1, l]).expand([b, l, l]);
+                blocked.expand([b, l, l]).bool_or(hide)
+            }
+        };
         let hidden = self.blocks_forward(x, Some(blocked)).slice([0..b, prefix..l, 0..w]);
         (self.logits(hidden.clone()), hidden)
+    }
+
+    /// Runs the context prefix into `cache` at the start of a rollout: the context tokens,
+    /// then `[P]` and the prompt when one is given (a withheld prompt is left out, which is
+    /// what masking its slot amounts to).
+    pub fn prefix_cached(&self, context_f_hat: Tensor<4>, prompt: Option<Tensor<3>>, cache: &mut KvCache) {
+        let tc = context_f_hat.dims()[1];
+        let mut x = self.embed_context(context_f_hat);
+        if let Some(f_hat) = prompt.filter(|_| self.has_prompt_slot()) {
+            x = Tensor::cat(vec![x, self.embed_prompt(f_hat, tc)], 1);
+        }
+        self.blocks_forward_cached(x, cache);
     }
 
     /// Scale-weighted cross-entropy (plus reward MSE when the head and rewards exist).
@@ -386,6 +466,7 @@ mod tests {
             actions: Tensor::random([1, 2, 3], Distribution::Normal(0.0, 1.0), device),
             targets: Tensor::zeros([1, 28], device),
             rewards: None,
+            prompt: None,
         }
     }
 
@@ -396,6 +477,74 @@ mod tests {
     /// Token `i` of the 28 future tokens (2 frames × [1, 4, 9]) changed its logits.
     fn changed(a: &[f32], b: &[f32], vocab: usize) -> Vec<bool> {
         a.chunks(vocab).zip(b.chunks(vocab)).map(|(x, y)| x.iter().zip(y).any(|(p, q)| (p - q).abs() > 1e-6)).collect()
+    }
+
+    fn prompt_model(device: &Device) -> SampoTransformer {
+        let (mut cfg, tok) = configs();
+        cfg.motion_prompt = true;
+        transformer(&cfg, &tok, device)
+    }
+
+    fn with_prompt(b: &TransformerBatch, keep: Vec<bool>, device: &Device) -> TransformerBatch {
+        let f_hat = Tensor::<3>::random([keep.len(), 64, 4], Distribution::Normal(0.0, 1.0), device);
+        TransformerBatch { prompt: Some(PromptBatch { f_hat, keep }), ..b.clone() }
+    }
+
+    fn close(a: &[f32], b: &[f32]) -> bool {
+        a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + x.abs()))
+    }
+
+    /// Issue 7, done-when 2: a withheld prompt (what dropout 1.0 gives every sample) leaves
+    /// the loss of the same weights without the prompt slot; a kept one changes it.
+    #[test]
+    fn withheld_prompt_equals_the_model_without_the_slot() {
+        let device = Device::flex();
+        let with_slot = prompt_model(&device);
+        let mut without = with_slot.clone();
+        (without.separator, without.prompt_marker) = (None, None);
+        let base = batch(&device);
+        let dropped = with_prompt(&base, vec![false], &device);
+        let kept = TransformerBatch { prompt: dropped.prompt.clone().map(|p| PromptBatch { keep: vec![true], ..p }), ..base.clone() };
+        let loss = |m: &SampoTransformer, b: &TransformerBatch| -> f32 { m.loss(b).total().into_scalar() };
+        let (l_drop, l_none) = (loss(&with_slot, &dropped), loss(&without, &base));
+        assert!((l_drop - l_none).abs() <= 1e-5 * l_none.abs(), "{l_drop} vs {l_none}");
+        assert!(close(&logits(&with_slot, &dropped), &logits(&without, &base)));
+        // No prompt at all on the prompted model is the withheld prompt.
+        assert!(close(&logits(&with_slot, &base), &logits(&with_slot, &dropped)));
+        let l_kept = loss(&with_slot, &kept);
+        assert!((l_kept - l_drop).abs() > 1e-6, "a kept prompt reaches the future tokens");
+    }
+
+    /// Dropout is per sample inside one batch (one sequence length for all).
+    #[test]
+    fn prompt_dropout_is_per_sample() {
+        let device = Device::flex();
+        let model = prompt_model(&device);
+        let r = |shape: [usize; 4]| Tensor::<4>::random(shape, Distribution::Normal(0.0, 1.0), &device);
+        let two = TransformerBatch {
+            context_f_hat: r([2, 1, 64, 4]),
+            teacher_forcing: r([2, 2, 13, 4]),
+            actions: Tensor::random([2, 2, 3], Distribution::Normal(0.0, 1.0), &device),
+            targets: Tensor::zeros([2, 28], &device),
+            rewards: None,
+            prompt: None,
+        };
+        let mixed = with_prompt(&two, vec![true, false], &device);
+        let pick = |b: &TransformerBatch, i: usize| {
+            let p = b.prompt.as_ref().unwrap();
+            TransformerBatch {
+                context_f_hat: b.context_f_hat.clone().slice(i..i + 1),
+                teacher_forcing: b.teacher_forcing.clone().slice(i..i + 1),
+                actions: b.actions.clone().slice(i..i + 1),
+                targets: b.targets.clone().slice(i..i + 1),
+                rewards: None,
+                prompt: Some(PromptBatch { f_hat: p.f_hat.clone().slice(i..i + 1), keep: vec![p.keep[i]] }),
+            }
+        };
+        let both = logits(&model, &mixed);
+        let half = both.len() / 2;
+        assert!(close(&both[..half], &logits(&model, &pick(&mixed, 0))));
+        assert!(close(&both[half..], &logits(&model, &pick(&mixed, 1))));
     }
 
     #[test]

@@ -9,11 +9,15 @@ use burn::tensor::ops::AttentionModuleOptions;
 ///
 /// # Shapes
 /// `q: [batch, heads, len_q, d]`, `k, v: [batch, heads, len_k, d]`,
-/// `blocked: [len_q, len_k]` (`true` = may not attend) → `[batch, heads, len_q, d]`
-pub fn scaled_dot_product(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, blocked: Option<Tensor<2, Bool>>) -> Tensor<4> {
+/// `blocked: [1 or batch, len_q, len_k]` (`true` = may not attend; one mask for the whole
+/// batch or one per sample) → `[batch, heads, len_q, d]`
+pub fn scaled_dot_product(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, blocked: Option<Tensor<3, Bool>>) -> Tensor<4> {
     let [b, h, lq, _] = q.dims();
     let lk = k.dims()[2];
-    let mask = blocked.map(|m| m.reshape([1, 1, lq, lk]).expand([b, h, lq, lk]));
+    let mask = blocked.map(|m| {
+        let mb = m.dims()[0];
+        m.reshape([mb, 1, lq, lk]).expand([b, h, lq, lk])
+    });
     attention(q, k, v, mask, None, AttentionModuleOptions::default())
 }
 
@@ -40,7 +44,7 @@ mod tests {
         let q = Tensor::<4>::from_data([[[[1.0f32], [1.0]]]], &device);
         let k = Tensor::<4>::from_data([[[[0.0f32], [0.0]]]], &device);
         let v = Tensor::<4>::from_data([[[[1.0f32], [5.0]]]], &device);
-        let blocked = Tensor::<2, Bool>::from_data([[false, true], [false, false]], &device);
+        let blocked = Tensor::<3, Bool>::from_data([[[false, true], [false, false]]], &device);
         let out: Vec<f32> = scaled_dot_product(q, k, v, Some(blocked)).to_data().try_to_vec().unwrap();
         // Equal scores: query 0 → 1, query 1 → mean(1, 5) = 3.
         assert!((out[0] - 1.0).abs() < 1e-6 && (out[1] - 3.0).abs() < 1e-6, "{out:?}");

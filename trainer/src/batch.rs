@@ -15,6 +15,9 @@ pub struct ClipBatch {
     pub actions: Tensor<3>,
     /// `[batch, T]`, when every clip has rewards.
     pub rewards: Option<Tensor<2>>,
+    /// Motion prompts `[batch, 3, H, W]` (zeros where withheld) and which clips have one;
+    /// `None` when no clip of the batch has a prompt.
+    pub prompts: Option<(Tensor<4>, Vec<bool>)>,
 }
 
 /// Stacks clips of `t` frames of `size`² pixels and `a`-wide actions.
@@ -27,10 +30,17 @@ pub fn collate(clips: &[Clip], t: usize, size: usize, a: usize, device: &Device)
         .map(|c| c.rewards.clone())
         .collect::<Option<Vec<_>>>()
         .map(|r| Tensor::from_data(TensorData::new(r.concat(), [b, t]), device));
+    let prompts = clips.iter().any(|c| c.prompt.is_some()).then(|| {
+        let n = 3 * size * size;
+        let images: Vec<f32> = clips.iter().flat_map(|c| c.prompt.clone().unwrap_or_else(|| vec![0.0; n])).collect();
+        let keep = clips.iter().map(|c| c.prompt.is_some()).collect();
+        (Tensor::from_data(TensorData::new(images, [b, 3, size, size]), device), keep)
+    });
     ClipBatch {
         frames: Tensor::from_data(TensorData::new(frames, [b, t, 3, size, size]), device),
         actions: Tensor::from_data(TensorData::new(actions, [b, t, a]), device),
         rewards,
+        prompts,
     }
 }
 

@@ -11,6 +11,7 @@ use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use sampo_checkpoint::{self as ckpt, TrainState};
 use sampo_config::{RunConfig, Stage};
+use sampo_data::prompt::PromptSpec;
 use sampo_data::{IndexOptions, MixtureIndex, Split};
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::transformer;
@@ -55,6 +56,12 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         cache: Some(cfg.run_dir.join("data_index.json")),
         skip_corrupt: cfg.data.skip_corrupt,
         augment: cfg.data.augment.clone(),
+        motion_prompt: cfg
+            .data
+            .motion_prompt
+            .clone()
+            .filter(|_| cfg.stage == Stage::Transformer)
+            .map(|config| PromptSpec { config, context_frames: cfg.data.context_frames }),
     };
     let index = Arc::new(MixtureIndex::build_with(&cfg.data.root, &cfg.data.mixture, options)?);
     let shape = ClipShape::of(cfg);

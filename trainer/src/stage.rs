@@ -7,7 +7,7 @@ use burn::prelude::*;
 use sampo_config::RunConfig;
 use sampo_data::Clip;
 use sampo_model::tokenizer::AsymmetricTokenizer;
-use sampo_model::transformer::{SampoTransformer, TransformerBatch};
+use sampo_model::transformer::{PromptBatch, SampoTransformer, TransformerBatch};
 use serde_json::{json, Map, Value};
 
 use crate::batch::collate;
@@ -148,13 +148,13 @@ impl TransformerObjective {
         // The action applied after frame t − 1 leads into future frame t.
         let actions = clip.actions.slice([0..b, s.context - 1..s.frames - 1]);
         let rewards = clip.rewards.map(|r| r.slice([0..b, s.context..s.frames]));
-        TransformerBatch {
-            context_f_hat: codes.context_f_hat,
-            teacher_forcing: codes.teacher_forcing,
-            actions,
-            targets: codes.targets,
-            rewards,
-        }
+        let prompt = clip.prompts.map(|(images, keep)| {
+            let [_, c, h, w] = images.dims();
+            let (f_hat, _) = self.tokenizer.encode_context(images.reshape([b, 1, c, h, w]));
+            let [_, _, n, e] = f_hat.dims();
+            PromptBatch { f_hat: f_hat.reshape([b, n, e]), keep }
+        });
+        TransformerBatch { context_f_hat: codes.context_f_hat, teacher_forcing: codes.teacher_forcing, actions, targets: codes.targets, rewards, prompt }
     }
 }
 
@@ -178,6 +178,7 @@ impl Objective for TransformerObjective {
             actions: batch.actions.autodiff(),
             targets: batch.targets.autodiff(),
             rewards: batch.rewards.map(Tensor::autodiff),
+            prompt: batch.prompt.map(|p| PromptBatch { f_hat: p.f_hat.autodiff(), keep: p.keep }),
         };
         let loss = model.loss(&batch);
         let per_scale = loss.ce.per_scale.iter().cloned().map(scalar).collect();

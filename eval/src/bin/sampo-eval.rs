@@ -8,8 +8,9 @@ use anyhow::{ensure, Context};
 use burn::prelude::*;
 use clap::Parser;
 use sampo_checkpoint as ckpt;
-use sampo_config::{MixtureConfig, TokenizerConfig, TransformerConfig};
-use sampo_data::{ClipRef, MixtureIndex, Split};
+use sampo_config::{MixtureConfig, MotionPromptConfig, TokenizerConfig, TransformerConfig};
+use sampo_data::prompt::PromptSpec;
+use sampo_data::{ClipRef, IndexOptions, MixtureIndex, Split};
 use sampo_eval::i3d::I3d;
 use sampo_eval::lpips::Lpips;
 use sampo_eval::protocol::{evaluate, MetricNets, Protocol};
@@ -67,6 +68,9 @@ struct Cli {
     /// Recompute the whole sequence at every scale instead of using the KV cache.
     #[arg(long)]
     no_cache: bool,
+    /// Evaluate a prompted model without its motion prompts.
+    #[arg(long)]
+    no_prompt: bool,
     /// Folder with `lpips_alexnet.safetensors` and `i3d_kinetics400.safetensors`.
     #[arg(long, default_value = "weights")]
     weights: PathBuf,
@@ -141,8 +145,10 @@ fn load_models(cli: &Cli, device: &Device) -> anyhow::Result<Models> {
     Ok(Models { tok, model, tok_cfg, model_cfg, run_config, sources })
 }
 
-/// The test index: `--data` as a root or a mixture file, the run's otherwise.
-fn test_index(cli: &Cli, run_config: Option<&Value>) -> anyhow::Result<MixtureIndex> {
+/// The test index: `--data` as a root or a mixture file, the run's otherwise; with motion
+/// prompts (the run's settings, or the defaults) for a prompted model.
+fn test_index(cli: &Cli, m: &Models) -> anyhow::Result<MixtureIndex> {
+    let run_config = m.run_config.as_ref();
     let run_data = run_config.map(|c| &c["data"]);
     let run_root = run_data.and_then(|d| d["root"].as_str()).map(str::to_string);
     let run_mixture = || -> anyhow::Result<MixtureConfig> {
@@ -159,7 +165,15 @@ fn test_index(cli: &Cli, run_config: Option<&Value>) -> anyhow::Result<MixtureIn
         Some(root) => (root.clone(), run_mixture()?),
         None => (run_root.context("no --data and no run config to take data.root from")?, run_mixture()?),
     };
-    Ok(MixtureIndex::build(&root, &mixture)?)
+    let motion_prompt = (m.model.has_prompt_slot() && !cli.no_prompt).then(|| -> anyhow::Result<PromptSpec> {
+        let config = match run_data.map(|d| d["motion_prompt"].clone()).filter(|v| !v.is_null()) {
+            Some(v) => serde_json::from_value(v)?,
+            None => MotionPromptConfig::default(),
+        };
+        Ok(PromptSpec { config, context_frames: cli.context })
+    });
+    let options = IndexOptions { motion_prompt: motion_prompt.transpose()?, ..Default::default() };
+    Ok(MixtureIndex::build_with(&root, &mixture, options)?)
 }
 
 fn metric_nets(weights: &Path, device: &Device, missing: &mut Vec<(String, String)>) -> MetricNets {
@@ -179,7 +193,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     std::fs::create_dir_all(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
     let device = Device::flex();
     let m = load_models(&cli, &device)?;
-    let index = test_index(&cli, m.run_config.as_ref())?;
+    let index = test_index(&cli, &m)?;
     let t = cli.context + cli.horizon;
     let mut videos: Vec<ClipRef> = (0..index.datasets.len())
         .flat_map(|d| (0..index.episode_count(d, Split::Test)).map(move |e| (d, e)))

@@ -33,3 +33,5 @@ echo "checkpoints: runs/tiny_tokenizer/checkpoints/latest, runs/tiny_transformer
 # predicted frames (the clip length the tiny configs train on).
 ./target/release/sampo-eval --checkpoint runs/tiny_transformer --samples 4 --context 2 --horizon 2 --out runs/tiny_eval
 echo "evaluation: runs/tiny_eval/report.json, runs/tiny_eval/grid.png (rows: truth, best sample, random sample)"
+
+./target/release/sampo-data prompts --data "$data" --mixture configs/mixtures/synthetic.toml --context 4 --clips 6 --out runs/prompts.png

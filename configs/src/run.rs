@@ -227,6 +227,13 @@ pub struct RunConfig {
     pub optim: OptimConfig,
     /// Loop.
     pub train: TrainConfig,
+    /// `cpu`, `cuda` (each rank on the GPU of its local rank) or `cuda:N`.
+    #[serde(default = "default_device")]
+    pub device: String,
+}
+
+fn default_device() -> String {
+    "cpu".into()
 }
 
 impl RunConfig {
@@ -287,6 +294,9 @@ impl RunConfig {
             "data.image_size",
             format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
         );
+        let device_ok = self.device == "cpu"
+            || self.device.strip_prefix("cuda").is_some_and(|r| r.is_empty() || r.strip_prefix(':').is_some_and(|n| n.parse::<usize>().is_ok()));
+        c.require(device_ok, "device", format!("`{}`: expected cpu, cuda or cuda:N", self.device));
         if let Some(a) = &d.augment {
             let [s0, s1] = a.crop_scale;
             c.require(s0 > 0.0 && s0 <= s1 && s1 <= 1.0, "data.augment.crop_scale", "must satisfy 0 < lo <= hi <= 1");

@@ -162,3 +162,75 @@ pub fn scatter_values<M: Module>(module: M, values: &[f32]) -> M {
     assert_eq!(s.offset, values.len(), "flat buffer does not match the module");
     module
 }
+
+struct DeviceGradGatherer<'a> {
+    grads: &'a GradientsParams,
+    parts: Vec<Tensor<1>>,
+    device: Device,
+}
+
+impl ModuleVisitor for DeviceGradGatherer<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let n = param.shape().num_elements();
+        self.parts.push(match self.grads.get::<D>(param.id) {
+            Some(g) => g.reshape([n]),
+            None => Tensor::zeros([n], &self.device),
+        });
+    }
+}
+
+/// [`gather_grads`] without leaving the device: one flat `[total]` tensor on `device`.
+pub fn gather_grads_device<M: Module>(module: &M, grads: &GradientsParams, device: &Device) -> Tensor<1> {
+    let mut g = DeviceGradGatherer { grads, parts: Vec::new(), device: device.clone() };
+    module.visit(&mut g);
+    Tensor::cat(g.parts, 0)
+}
+
+struct DeviceScatter<'a> {
+    values: &'a Tensor<1>,
+    offset: usize,
+}
+
+impl ModuleMapper for DeviceScatter<'_> {
+    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, tensor, mapper) = param.consume();
+        let shape = tensor.shape();
+        let n = shape.num_elements();
+        let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape);
+        self.offset += n;
+        if tensor.is_require_grad() {
+            value = value.require_grad();
+        }
+        Param::from_mapped_value(id, value, mapper)
+    }
+}
+
+/// [`scatter_values`] from a flat tensor on the parameters' device (no host round trip).
+pub fn scatter_device<M: Module>(module: M, values: &Tensor<1>) -> M {
+    module.map(&mut DeviceScatter { values, offset: 0 })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::{Linear, LinearConfig};
+
+    /// The device-resident gather and scatter move the same numbers as the host ones.
+    #[test]
+    fn device_gather_and_scatter_match_the_host_path() {
+        let device = Device::flex().autodiff();
+        let model: Linear = LinearConfig::new(3, 2).init(&device);
+        let x = Tensor::<2>::from_data([[1.0f32, -2.0, 0.5], [0.3, 0.1, -1.0]], &device);
+        let loss = model.forward(x).square().sum();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let host = gather_grads(&model, &grads);
+        let dev: Vec<f32> = gather_grads_device(&model, &grads, &device).into_data().try_into_vec().unwrap();
+        assert_eq!(host, dev);
+        assert!(host.iter().any(|g| *g != 0.0));
+        let values: Vec<f32> = (0..8).map(|i| i as f32 * 0.25).collect();
+        let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &device);
+        let moved = scatter_device(model.clone(), &flat);
+        assert_eq!(gather_values(&moved), values);
+        assert_eq!(gather_values(&scatter_values(model, &values)), values);
+    }
+}

@@ -12,6 +12,8 @@
 
 pub mod batch;
 pub mod collective;
+pub mod device;
+pub mod device_optim;
 pub mod flat;
 pub mod metrics;
 #[cfg(feature = "mpi")]

@@ -7,6 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, ensure, Context};
 use burn::optim::GradientsParams;
+use burn::prelude::{Tensor, TensorData};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use sampo_checkpoint::{self as ckpt, TrainState};
@@ -21,6 +22,7 @@ use crate::batch::{read_step, Prefetcher, StreamSpec};
 use crate::collective::Collective;
 use crate::flat::{self, ParamLayout};
 use crate::metrics::MetricsWriter;
+use crate::device_optim::{clip_grad_norm_device, DeviceAdamW};
 use crate::optim::{clip_grad_norm, lr_at, AdamW};
 use crate::stage::{ClipShape, Objective, TokenizerObjective, TransformerObjective};
 
@@ -45,7 +47,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         "train.batch_size {} is not divisible by the {world} workers",
         cfg.train.batch_size
     );
-    let device = Device::flex().autodiff();
+    let base = crate::device::select(&cfg.device, crate::device::local_rank())?;
+    let device = base.clone().autodiff();
     device.seed(cfg.seed);
     std::fs::create_dir_all(&cfg.run_dir).with_context(|| format!("creating {}", cfg.run_dir.display()))?;
     if collective.rank() == 0 {
@@ -68,12 +71,12 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     match cfg.stage {
         Stage::Tokenizer => {
             let model = tokenizer(&cfg.tokenizer, &device);
-            run_loop(cfg, &TokenizerObjective { shape }, model, index, collective, resume)
+            run_loop(cfg, &TokenizerObjective { shape, device: base.clone() }, model, index, collective, resume, &base)
         }
         Stage::Transformer => {
-            let tok = load_tokenizer(cfg)?;
+            let tok = load_tokenizer(cfg, &base)?;
             let model = transformer(cfg.transformer(), &cfg.tokenizer, &device);
-            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape }, model, index, collective, resume)
+            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape, device: base.clone() }, model, index, collective, resume, &base)
         }
     }
 }
@@ -87,7 +90,7 @@ fn resolve_checkpoint(path: &Path) -> anyhow::Result<PathBuf> {
     ckpt::newest_valid(path).with_context(|| format!("{}: no valid checkpoint (train the tokenizer first)", path.display()))
 }
 
-fn load_tokenizer(cfg: &RunConfig) -> anyhow::Result<AsymmetricTokenizer> {
+fn load_tokenizer(cfg: &RunConfig, device: &Device) -> anyhow::Result<AsymmetricTokenizer> {
     let dir = resolve_checkpoint(cfg.tokenizer_checkpoint.as_ref().expect("validated"))?;
     let file = dir.join(ckpt::MODEL_FILE);
     let meta = ckpt::read_metadata(&file)?;
@@ -99,7 +102,7 @@ fn load_tokenizer(cfg: &RunConfig) -> anyhow::Result<AsymmetricTokenizer> {
         file.display()
     );
     tracing::info!("tokenizer from {}", dir.display());
-    Ok(ckpt::load_model(tokenizer(&cfg.tokenizer, &Device::flex()), &file)?)
+    Ok(ckpt::load_model(tokenizer(&cfg.tokenizer, device), &file)?)
 }
 
 fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: ClipShape) -> StreamSpec {
@@ -120,10 +123,11 @@ fn run_loop<O: Objective>(
     index: Arc<MixtureIndex>,
     collective: &dyn Collective,
     resume: bool,
+    base: &Device,
 ) -> anyhow::Result<TrainOutcome> {
     let (rank, world) = (collective.rank(), collective.world_size());
     let shape = ClipShape::of(cfg);
-    let device = Device::flex().autodiff();
+    let device = base.clone().autodiff();
 
     // Parameters as one flat buffer; rank 0's initial values everywhere.
     let layout = flat::layout(&model);
@@ -150,6 +154,11 @@ fn run_loop<O: Objective>(
             tracing::info!("no valid checkpoint in {}: starting at step 0", cfg.run_dir.display());
         }
     }
+
+    // On an accelerator the master weights, moments and gradients stay there; the host
+    // buffers above are the checkpoint's view, refreshed before each save.
+    let mut on_device = (!crate::device::is_host(&cfg.device))
+        .then(|| DeviceAdamW::upload(&cfg.optim, &layout, &master, &optim.m, &optim.v, optim.t, base));
 
     let global_batch = cfg.train.batch_size;
     let local = (global_batch / world) as u64;
@@ -202,7 +211,7 @@ fn run_loop<O: Objective>(
         window_wait += wait.elapsed().as_secs_f64();
         // 2. forward, loss, backward per micro-batch; gradients summed in slot order
         let lr = lr_at(&cfg.optim, step, steps);
-        let mut grad = vec![0.0f32; layout.total];
+        let mut grad = Gradient::new(on_device.is_some(), layout.total, base);
         let mut loss_sum = 0.0f64;
         let mut parts = Map::new();
         for (i, mb) in clips.chunks(micro).enumerate() {
@@ -212,26 +221,35 @@ fn run_loop<O: Objective>(
             let (loss, mb_parts) = objective.loss(&model, mb, &device);
             loss_sum += loss.clone().into_scalar::<f32>() as f64; // note: a host sync point
             let grads = GradientsParams::from_grads(loss.backward(), &model);
-            let g = flat::gather_grads(&model, &grads);
-            grad.iter_mut().zip(&g).for_each(|(acc, x)| *acc += x);
+            grad.add(&model, &grads, base);
             parts = mb_parts;
         }
         // 3. all-reduce the gradient sum (and the loss sum, packed behind it) over ranks
-        grad.push(loss_sum as f32);
         let reduce = Instant::now();
-        collective.all_reduce_sum(&mut grad);
+        let (grad, loss_sum) = grad.all_reduce(loss_sum, collective);
         window_reduce += reduce.elapsed().as_secs_f64();
-        let loss_value = grad.pop().expect("loss slot") as f64 / micro_steps_global as f64;
-        // 4. the mean over micro-batches is the gradient of the global batch's mean loss
-        let inv = 1.0 / micro_steps_global as f32;
-        grad.iter_mut().for_each(|g| *g *= inv);
+        let loss_value = loss_sum / micro_steps_global as f64;
+        // 4. the mean over micro-batches is the gradient of the global batch's mean loss;
         // 5. clip, check, step
-        let grad_norm = clip_grad_norm(&mut grad, cfg.optim.grad_clip);
-        if !loss_value.is_finite() || !grad_norm.is_finite() {
-            bail!("step {step}: non-finite loss {loss_value} or gradient norm {grad_norm}; stopping before the update");
-        }
-        optim.step(&mut master, &grad, &layout, lr);
-        model = flat::scatter_values(model, &master);
+        let inv = 1.0 / micro_steps_global as f32;
+        let grad_norm = match (grad, on_device.as_mut()) {
+            (Gradient::Host(mut g), None) => {
+                g.iter_mut().for_each(|x| *x *= inv);
+                let norm = clip_grad_norm(&mut g, cfg.optim.grad_clip);
+                check_finite(step, loss_value, norm)?;
+                optim.step(&mut master, &g, &layout, lr);
+                model = flat::scatter_values(model, &master);
+                norm
+            }
+            (Gradient::Device(g), Some(d)) => {
+                let (g, norm) = clip_grad_norm_device(g.mul_scalar(inv), cfg.optim.grad_clip);
+                check_finite(step, loss_value, norm)?;
+                d.step(g, lr);
+                model = flat::scatter_device(model, &d.master);
+                norm
+            }
+            _ => unreachable!("the gradient lives where the optimiser does"),
+        };
         heartbeat.beat(step + 1)?;
         progress.inc(1);
         progress.set_message(format!("loss {loss_value:.4}"));
@@ -268,6 +286,10 @@ fn run_loop<O: Objective>(
         }
         let save = done == steps || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0);
         if save && rank == 0 {
+            if let Some(d) = &on_device {
+                (master, optim.m, optim.v) = d.download();
+                optim.t = d.t;
+            }
             // Only the copy out of the model happens here; the write runs on its own thread.
             let files = checkpoint_files::<O>(cfg, &model, &layout, &master, &optim, done, world)?;
             if let Some(dir) = writer.submit(&cfg.run_dir, done, cfg.train.keep_last, files)? {
@@ -284,6 +306,58 @@ fn run_loop<O: Objective>(
         checkpoint = ckpt::newest_valid(&cfg.run_dir).unwrap_or_default();
     }
     Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+fn check_finite(step: u64, loss: f64, grad_norm: f64) -> anyhow::Result<()> {
+    if !loss.is_finite() || !grad_norm.is_finite() {
+        bail!("step {step}: non-finite loss {loss} or gradient norm {grad_norm}; stopping before the update");
+    }
+    Ok(())
+}
+
+/// A step's gradient sum: a host buffer, or a flat tensor on the accelerator.
+enum Gradient {
+    Host(Vec<f32>),
+    Device(Tensor<1>),
+}
+
+impl Gradient {
+    fn new(on_device: bool, total: usize, device: &Device) -> Self {
+        if on_device {
+            Gradient::Device(Tensor::zeros([total], device))
+        } else {
+            Gradient::Host(vec![0.0; total])
+        }
+    }
+
+    /// Adds one micro-batch's gradients, in slot order.
+    fn add<M: burn::module::Module>(&mut self, model: &M, grads: &GradientsParams, device: &Device) {
+        match self {
+            Gradient::Host(acc) => acc.iter_mut().zip(flat::gather_grads(model, grads)).for_each(|(a, x)| *a += x),
+            Gradient::Device(acc) => *acc = acc.clone() + flat::gather_grads_device(model, grads, device),
+        }
+    }
+
+    /// Sums over ranks (the loss sum packed behind the gradient). One rank on a device skips
+    /// the host entirely; several reduce through host memory over MPI.
+    fn all_reduce(self, loss_sum: f64, collective: &dyn Collective) -> (Self, f64) {
+        let (mut host, device) = match self {
+            Gradient::Device(g) if collective.world_size() == 1 => return (Gradient::Device(g), loss_sum),
+            Gradient::Device(g) => {
+                let device = g.device();
+                (g.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 gradient"), Some(device))
+            }
+            Gradient::Host(g) => (g, None),
+        };
+        host.push(loss_sum as f32);
+        collective.all_reduce_sum(&mut host);
+        let loss_sum = host.pop().expect("loss slot") as f64;
+        let n = host.len();
+        match device {
+            Some(d) => (Gradient::Device(Tensor::from_data(TensorData::new(host, [n]), &d)), loss_sum),
+            None => (Gradient::Host(host), loss_sum),
+        }
+    }
 }
 
 /// Restores master weights and AdamW state from a checkpoint; returns the step to continue at.

@@ -58,6 +58,8 @@ impl ClipShape {
 pub struct TokenizerObjective {
     /// Clip layout.
     pub shape: ClipShape,
+    /// The training device without autodiff (validation runs there).
+    pub device: Device,
 }
 
 /// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2).
@@ -94,7 +96,7 @@ impl Objective for TokenizerObjective {
     fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value> {
         let s = self.shape;
         let model = model.valid();
-        let device = Device::flex();
+        let device = self.device.clone();
         let (mut ctx_psnr, mut fut_psnr) = (Vec::new(), Vec::new());
         let (mut ctx_codes, mut fut_codes) = (BTreeSet::new(), BTreeSet::new());
         let mut loss = Vec::new();
@@ -135,14 +137,15 @@ pub struct TransformerObjective {
     pub tokenizer: AsymmetricTokenizer,
     /// Clip layout.
     pub shape: ClipShape,
+    /// Where the tokenizer runs (the training device without autodiff).
+    pub device: Device,
 }
 
 impl TransformerObjective {
     /// Tokenizes clips on the inner backend and lays them out for the transformer.
     fn batch(&self, clips: &[Clip]) -> TransformerBatch {
         let s = self.shape;
-        let device = Device::flex();
-        let clip = collate(clips, s.frames, s.size, s.action_dim, &device);
+        let clip = collate(clips, s.frames, s.size, s.action_dim, &self.device);
         let codes = self.tokenizer.encode_clip(clip.frames, s.context);
         let b = clips.len();
         // The action applied after frame t − 1 leads into future frame t.

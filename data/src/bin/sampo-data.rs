@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use sampo_data::import_1x::{import_split, Import1x};
+use sampo_data::prompt::PromptSpec;
 use sampo_data::synth::{synth_episode, SynthSpec};
+use sampo_data::{IndexOptions, MixtureIndex, Split};
 
 #[derive(Parser)]
 #[command(name = "sampo-data", about = "SAMPO data tools")]
@@ -40,6 +42,28 @@ enum Command {
         /// Seed; dataset i, split and episode are mixed into it.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+    /// Draw the motion prompts of a few validation clips next to their observed frames (PNG:
+    /// one row per clip, the observed frames then the prompt).
+    Prompts {
+        /// Data root (path or URL).
+        #[arg(long)]
+        data: String,
+        /// Mixture whose test episodes to use.
+        #[arg(long, default_value = "configs/mixtures/synthetic.toml")]
+        mixture: PathBuf,
+        /// Observed frames per clip.
+        #[arg(long, default_value_t = 2)]
+        context: usize,
+        /// Clips (rows).
+        #[arg(long, default_value_t = 4)]
+        clips: usize,
+        /// Frame side length.
+        #[arg(long, default_value_t = 64)]
+        size: usize,
+        /// Output PNG.
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Convert the 1X World Model raw layout (video_i.mp4, segment_idx_i.bin, states_i.bin)
     /// into `<out>/<name>/{train,test}_eps_*.npz` by the paper's Algorithm 1. Needs ffmpeg.
@@ -100,6 +124,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Prompts { data, mixture, context, clips, size, out } => {
+            let text = std::fs::read_to_string(&mixture).with_context(|| format!("reading {}", mixture.display()))?;
+            let mix: sampo_config::MixtureConfig = toml::from_str(&text).with_context(|| format!("parsing {}", mixture.display()))?;
+            let spec = PromptSpec { config: Default::default(), context_frames: context };
+            let index = MixtureIndex::build_with(&data, &mix, IndexOptions { motion_prompt: Some(spec), ..Default::default() })?;
+            // Episode 0 of every dataset, then episode 1, …: a few clips from each dataset.
+            let longest = (0..index.datasets.len()).map(|d| index.episode_count(d, Split::Test)).max().unwrap_or(0);
+            let picks = (0..longest).flat_map(|e| (0..index.datasets.len()).map(move |d| (d, e)));
+            let mut rows = Vec::new();
+            for (d, e) in picks.filter(|&(d, e)| e < index.episode_count(d, Split::Test)).take(clips) {
+                let clip = index.load_clip(Split::Test, &index.first_clip(d, Split::Test, e, context), size, 0)?;
+                let prompt = clip.prompt.context("a single observed frame has no prompt: pass --context 2 or more")?;
+                rows.push([clip.frames, prompt].concat());
+            }
+            anyhow::ensure!(!rows.is_empty(), "no test episodes");
+            write_rows(&out, &rows, context + 1, size)?;
+            println!("{}: {} clips, {context} observed frames + motion prompt each", out.display(), rows.len());
+            Ok(())
+        }
         Command::Import1x { train, val, out, name, fps, size } => {
             anyhow::ensure!((1..=30).contains(&fps), "--fps must be in 1..=30 (the source is 30 Hz)");
             anyhow::ensure!(size >= 8, "--size must be >= 8");
@@ -121,4 +164,29 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// A PNG of `rows`, each `columns` planar frames of `size²` in `[-1, 1]`, 2-pixel gaps.
+fn write_rows(path: &std::path::Path, rows: &[Vec<f32>], columns: usize, size: usize) -> anyhow::Result<()> {
+    let gap = 2;
+    let (width, height) = (columns * (size + gap) + gap, rows.len() * (size + gap) + gap);
+    let mut img = vec![255u8; width * height * 3];
+    let n = size * size;
+    for (r, row) in rows.iter().enumerate() {
+        for col in 0..columns {
+            let frame = &row[col * 3 * n..(col + 1) * 3 * n];
+            let (x0, y0) = (gap + col * (size + gap), gap + r * (size + gap));
+            for i in 0..n {
+                for c in 0..3 {
+                    img[((y0 + i / size) * width + x0 + i % size) * 3 + c] = ((frame[c * n + i] + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+    }
+    let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?.write_image_data(&img)?;
+    Ok(())
 }

@@ -1,0 +1,143 @@
+"""The PyTorch reference of SAMPO's transformer training step, for bench-gpu.
+
+The same model as sampo-model's SampoTransformer (pre-LN GPT-2 blocks, fused qkv, 4x GELU
+MLP, context/word/action embeddings, start token, level and position embeddings, fixed
+sine-cosine time embedding, block-causal mask), the same shapes and loss (scale-weighted
+cross-entropy, lambda_l = K * L_l^2 / sum L_k^2), as a researcher would write it: bf16
+autocast, f32 master weights, fused AdamW, SDPA with the boolean block mask.
+
+usage: python3 torch_step.py --depth 12 --batch 16 [--steps 20] [--compile]
+prints one JSON line: tokens/s, step time, peak memory, FLOPs per step.
+"""
+
+import argparse
+import json
+import math
+import time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+p = argparse.ArgumentParser()
+p.add_argument("--depth", type=int, default=12)
+p.add_argument("--batch", type=int, default=16)
+p.add_argument("--context", type=int, default=2)
+p.add_argument("--frames", type=int, default=16)
+p.add_argument("--steps", type=int, default=20)
+p.add_argument("--warmup", type=int, default=5)
+p.add_argument("--compile", action="store_true")
+args = p.parse_args()
+
+# The 64 px tokenizer (configs/tokenizer/64px.toml): latent 16x16, embed 64, codebook 8192,
+# future scales 1..6 (91 codes per future frame).
+LATENT, EMBED, VOCAB, ACTION = 16, 64, 8192, 7
+SCALES = [1, 2, 3, 4, 5, 6]
+N = sum(s * s for s in SCALES)
+D = args.depth
+W, H = 64 * D, D
+TC, TF = args.context, args.frames - args.context
+PREFIX = TC * LATENT * LATENT
+L = PREFIX + TF * N
+dev = "cuda"
+
+
+def sincos(frames, width):
+    half = width // 2
+    i = torch.arange(half, dtype=torch.float64)
+    freq = 1.0 / (10000 ** (i / half))
+    t = torch.tensor(frames, dtype=torch.float64)[:, None] * freq[None]
+    return torch.cat([t.sin(), t.cos()], 1).float()
+
+
+class Block(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.ln1, self.ln2 = nn.LayerNorm(W), nn.LayerNorm(W)
+        self.qkv, self.proj = nn.Linear(W, 3 * W), nn.Linear(W, W)
+        self.fc1, self.fc2 = nn.Linear(W, 4 * W), nn.Linear(4 * W, W)
+
+    def forward(self, x, allowed):
+        b, l, _ = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(b, l, 3, H, W // H).permute(2, 0, 3, 1, 4)
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        x = x + self.proj(a.transpose(1, 2).reshape(b, l, W))
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
+
+
+class Sampo(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.context_embed, self.word_embed = nn.Linear(EMBED, W), nn.Linear(EMBED, W)
+        self.start = nn.Parameter(torch.randn(1, W) * 0.02)
+        self.action_embed = nn.Linear(ACTION, W)
+        self.level = nn.Embedding(len(SCALES) + 1, W)
+        self.pos_context = nn.Parameter(torch.randn(LATENT * LATENT, W) * 0.02)
+        self.pos_future = nn.Parameter(torch.randn(N, W) * 0.02)
+        self.blocks = nn.ModuleList(Block() for _ in range(D))
+        self.head_norm, self.head = nn.LayerNorm(W), nn.Linear(W, VOCAB)
+        self.register_buffer("t_ctx", sincos(list(range(TC)), W))
+        self.register_buffer("t_fut", sincos(list(range(TC, TC + TF)), W))
+        ids = torch.cat([torch.full((s * s,), 1 + i) for i, s in enumerate(SCALES)])
+        self.register_buffer("future_levels", ids)
+
+    def forward(self, ctx, tf, actions, allowed):
+        b = ctx.shape[0]
+        c = self.context_embed(ctx) + self.level.weight[0] + self.pos_context + self.t_ctx[None, :, None]
+        start = self.start + self.action_embed(actions)[:, :, None]
+        f = torch.cat([start, self.word_embed(tf)], 2)
+        f = f + self.level(self.future_levels) + self.pos_future + self.t_fut[None, :, None]
+        x = torch.cat([c.reshape(b, -1, W), f.reshape(b, -1, W)], 1)
+        for blk in self.blocks:
+            x = blk(x, allowed)
+        return self.head(self.head_norm(x[:, PREFIX:]))
+
+
+levels = torch.cat([torch.full((PREFIX,), -1)] + [torch.full((s * s,), t * len(SCALES) + i) for t in range(TF) for i, s in enumerate(SCALES)])
+allowed = (levels[:, None] >= levels[None, :]).to(dev)  # True = may attend (SDPA's convention)
+lam = torch.tensor([len(SCALES) * s * s / N for s in SCALES], device=dev)
+scale_of = torch.cat([torch.full((s * s,), i) for i, s in enumerate(SCALES)]).repeat(TF).to(dev)
+
+model = Sampo().to(dev)
+params = sum(p.numel() for p in model.parameters())
+opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.05, fused=True)
+step_model = torch.compile(model) if args.compile else model
+
+B = args.batch
+g = torch.Generator(device=dev).manual_seed(0)
+ctx = torch.randn(B, TC, LATENT * LATENT, EMBED, device=dev, generator=g)
+tf = torch.randn(B, TF, N - 1, EMBED, device=dev, generator=g)
+actions = torch.randn(B, TF, ACTION, device=dev, generator=g)
+targets = torch.randint(0, VOCAB, (B, TF * N), device=dev, generator=g)
+
+
+def step():
+    with torch.autocast("cuda", dtype=torch.bfloat16):
+        logits = step_model(ctx, tf, actions, allowed)
+    nll = F.cross_entropy(logits.float().reshape(-1, VOCAB), targets.reshape(-1), reduction="none").view(B, TF * N)
+    per_scale = torch.zeros(len(SCALES), device=dev).index_add_(0, scale_of, nll.mean(0)) / torch.tensor([TF * s * s for s in SCALES], device=dev)
+    loss = (lam * per_scale).sum()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    return loss
+
+
+for _ in range(args.warmup):
+    step()
+torch.cuda.synchronize()
+torch.cuda.reset_peak_memory_stats()
+start = time.perf_counter()
+for _ in range(args.steps):
+    loss = step()
+torch.cuda.synchronize()
+dt = (time.perf_counter() - start) / args.steps
+# Training FLOPs: 6 per weight per token (matmuls) + attention (QK^T and AV, x3 for backward).
+matmul_params = params - model.level.weight.numel() - model.pos_context.numel() - model.pos_future.numel() - model.start.numel()
+flops = 6 * matmul_params * B * L + 3 * 4 * D * B * L * L * W
+print(json.dumps({
+    "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name(), "depth": D, "batch": B,
+    "seq_len": L, "params": params, "step_s": dt, "tokens_per_s": B * L / dt, "flops_per_step": flops,
+    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9, "loss": float(loss), "compile": args.compile,
+}))

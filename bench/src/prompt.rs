@@ -1,0 +1,48 @@
+//! Motion prompts on or off: the tiny transformer trained twice on the synthetic mixture
+//! for the same steps, from the same seed and tokenizer, and its validation CE (total and
+//! per scale) compared in one run.
+//!
+//! `target/release/bench-prompt [--tokenizer runs/tiny_tokenizer] [--data runs/data/synthetic]
+//! [--steps 200] [--work runs/bench_prompt]` (the demo leaves the tokenizer and the data).
+
+use std::path::Path;
+
+use sampo_config::RunConfig;
+use sampo_trainer::SingleProcess;
+
+fn arg(name: &str, default: &str) -> String {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
+}
+
+fn main() -> anyhow::Result<()> {
+    let (tok, data, steps, work) =
+        (arg("--tokenizer", "runs/tiny_tokenizer"), arg("--data", "runs/data/synthetic"), arg("--steps", "200"), arg("--work", "runs/bench_prompt"));
+    let mut rows = Vec::new();
+    for (name, extra) in [("without prompts", vec![]), ("with prompts (dropout 0.5)", vec!["model.motion_prompt=true".to_string(), "data.motion_prompt={ dropout = 0.5 }".to_string()])] {
+        let run_dir = Path::new(&work).join(if extra.is_empty() { "plain" } else { "prompt" });
+        let _ = std::fs::remove_dir_all(&run_dir);
+        let mut overrides = vec![
+            format!("run_dir={}", run_dir.display()),
+            format!("data.root={data}"),
+            format!("tokenizer_checkpoint={tok}"),
+            format!("train.steps={steps}"),
+            format!("train.eval_every={steps}"),
+            "train.eval_batches=4".to_string(),
+        ];
+        overrides.extend(extra);
+        let cfg = RunConfig::load(Path::new("configs/runs/tiny_transformer.toml"), &overrides)?;
+        let outcome = sampo_trainer::train(&cfg, &SingleProcess, false)?;
+        let ce = outcome.final_eval["ce"].as_f64().unwrap_or(f64::NAN);
+        let scales: Vec<f64> = outcome.final_eval["ce_scale"].as_array().map(|a| a.iter().filter_map(|v| v.as_f64()).collect()).unwrap_or_default();
+        rows.push((name, ce, scales));
+    }
+    let k = rows[0].2.len();
+    println!("| run ({steps} steps, tiny) | validation CE | {} |", (1..=k).map(|s| format!("CE scale {s}")).collect::<Vec<_>>().join(" | "));
+    println!("|---|---|{}", "---|".repeat(k));
+    for (name, ce, scales) in &rows {
+        println!("| {name} | {ce:.3} | {} |", scales.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(" | "));
+    }
+    println!("ratio with / without: {:.3} (below 1 = prompts help)", rows[1].1 / rows[0].1);
+    Ok(())
+}

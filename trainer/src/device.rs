@@ -1,0 +1,45 @@
+//! Which device a worker trains on: `cpu` (burn's flex backend) or `cuda[:N]` (burn's CUDA
+//! backend, with the `cuda` feature). A bare `cuda` binds each rank to the GPU of its local
+//! rank, as torchrun does.
+
+use anyhow::bail;
+use burn::prelude::*;
+
+/// The local rank of this process on its host (Open MPI's or Slurm's), 0 when alone.
+pub fn local_rank() -> usize {
+    ["OMPI_COMM_WORLD_LOCAL_RANK", "SLURM_LOCALID", "LOCAL_RANK"]
+        .iter()
+        .find_map(|k| std::env::var(k).ok()?.parse().ok())
+        .unwrap_or(0)
+}
+
+/// Whether `spec` trains on the host (then the optimiser runs on host buffers).
+pub fn is_host(spec: &str) -> bool {
+    spec == "cpu"
+}
+
+/// The device `spec` names (checked when the config loads: `cpu`, `cuda` or `cuda:N`).
+pub fn select(spec: &str, local_rank: usize) -> anyhow::Result<Device> {
+    if is_host(spec) {
+        return Ok(Device::flex());
+    }
+    let index = match spec.strip_prefix("cuda") {
+        Some("") => local_rank,
+        Some(rest) => match rest.strip_prefix(':').and_then(|n| n.parse().ok()) {
+            Some(n) => n,
+            None => bail!("device `{spec}`: expected cpu, cuda or cuda:N"),
+        },
+        None => bail!("device `{spec}`: expected cpu, cuda or cuda:N"),
+    };
+    cuda(spec, index)
+}
+
+#[cfg(feature = "cuda")]
+fn cuda(_: &str, index: usize) -> anyhow::Result<Device> {
+    Ok(Device::cuda(index))
+}
+
+#[cfg(not(feature = "cuda"))]
+fn cuda(spec: &str, _: usize) -> anyhow::Result<Device> {
+    bail!("device `{spec}`: this build has no GPU support; build with `cargo build --release --features cuda`")
+}

@@ -1,6 +1,6 @@
-//! Which device a worker trains on: `cpu` (burn's flex backend) or `cuda[:N]` (burn's CUDA
-//! backend, with the `cuda` feature). A bare `cuda` binds each rank to the GPU of its local
-//! rank, as torchrun does.
+//! Which device a worker trains on: `cpu` (burn's flex backend) or `cuda[:N]` (burn's
+//! LibTorch backend on that GPU, with the `tch` feature). A bare `cuda` binds each rank to
+//! the GPU of its local rank, as torchrun does.
 
 use anyhow::bail;
 use burn::prelude::*;
@@ -34,12 +34,13 @@ pub fn select(spec: &str, local_rank: usize) -> anyhow::Result<Device> {
     cuda(spec, index)
 }
 
-#[cfg(feature = "cuda")]
+#[cfg(feature = "tch")]
+#[allow(deprecated)] // burn marks its LibTorch backend deprecated in favour of CubeCL (see Cargo.toml)
 fn cuda(_: &str, index: usize) -> anyhow::Result<Device> {
-    Ok(Device::cuda(index))
+    Ok(Device::libtorch_cuda(index))
 }
 
-#[cfg(not(feature = "cuda"))]
+#[cfg(not(feature = "tch"))]
 fn cuda(spec: &str, _: usize) -> anyhow::Result<Device> {
-    bail!("device `{spec}`: this build has no GPU support; build with `cargo build --release --features cuda`")
+    bail!("device `{spec}`: this build has no GPU support; build with `bash bench/gpu.sh build` (feature tch)")
 }

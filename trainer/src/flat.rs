@@ -199,7 +199,8 @@ impl ModuleMapper for DeviceScatter<'_> {
         let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape);
         self.offset += n;
         if tensor.is_require_grad() {
-            value = value.require_grad();
+            // The flat buffer lives outside the autodiff graph; each parameter re-enters it.
+            value = value.autodiff().require_grad();
         }
         Param::from_mapped_value(id, value, mapper)
     }
@@ -228,7 +229,8 @@ mod tests {
         assert_eq!(host, dev);
         assert!(host.iter().any(|g| *g != 0.0));
         let values: Vec<f32> = (0..8).map(|i| i as f32 * 0.25).collect();
-        let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &device);
+        // The optimiser's flat buffer lives on the device without autodiff.
+        let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &Device::flex());
         let moved = scatter_device(model.clone(), &flat);
         assert_eq!(gather_values(&moved), values);
         assert_eq!(gather_values(&scatter_values(model, &values)), values);

@@ -1,0 +1,87 @@
+//! The transformer training step on one GPU: tokens/s, MFU and peak memory of our step
+//! (forward, backward, flat device AdamW — what `sampo-train` runs with `device = "cuda"`)
+//! for SAMPO-S and -B at 64 px (the 64 px tokenizer's code layout), 16-frame sequences.
+//! `bench/gpu.sh` runs it beside the PyTorch reference (`bench/python/torch_step.py`, same
+//! model and shapes) and prints the ratio.
+//!
+//! `bench-gpu [--device cuda:0] [--sizes S,B] [--batch 16] [--frames 16] [--steps 20]`
+
+use std::time::Instant;
+
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use burn::tensor::Distribution;
+use sampo_config::{TokenizerConfig, TransformerConfig};
+use sampo_model::transformer::{transformer, TransformerBatch};
+use sampo_trainer::device_optim::{clip_grad_norm_device, DeviceAdamW};
+use sampo_trainer::flat;
+
+fn arg(name: &str, default: &str) -> String {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
+}
+
+fn main() -> anyhow::Result<()> {
+    let base = sampo_trainer::device::select(&arg("--device", "cuda:0"), 0)?;
+    let device = base.clone().autodiff();
+    let batch: usize = arg("--batch", "16").parse()?;
+    let frames: usize = arg("--frames", "16").parse()?;
+    let steps: usize = arg("--steps", "20").parse()?;
+    let tok: TokenizerConfig = toml::from_str(&std::fs::read_to_string("configs/tokenizer/64px.toml")?)?;
+    let optim: sampo_config::OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
+    for size in arg("--sizes", "S,B").split(',') {
+        let mut cfg: TransformerConfig = toml::from_str(&std::fs::read_to_string(format!("configs/model/{size}.toml"))?)?;
+        cfg.dropout = Some(0.0); // as the reference
+        let mut model = transformer(&cfg, &tok, &device);
+        let layout = flat::layout(&model);
+        let master = flat::gather_values(&model);
+        let zeros = vec![0.0; layout.total];
+        let mut adam = DeviceAdamW::upload(&optim, &layout, &master, &zeros, &zeros, 0, &base);
+        let (tc, tf) = (2, frames - 2);
+        let (n_lat, n) = (tok.latent_size().pow(2), tok.future_tokens());
+        let len = tc * n_lat + tf * n;
+        let normal = Distribution::Normal(0.0, 1.0);
+        let b = TransformerBatch {
+            context_f_hat: Tensor::random([batch, tc, n_lat, tok.embed_dim], normal, &device),
+            teacher_forcing: Tensor::random([batch, tf, n - 1, tok.embed_dim], normal, &device),
+            actions: Tensor::random([batch, tf, cfg.action_dim], normal, &device),
+            targets: Tensor::<2>::random([batch, tf * n], Distribution::Uniform(0.0, tok.codebook_size as f64 - 1.0), &base).int().autodiff(),
+            rewards: None,
+            prompt: None,
+        };
+        let mut step = |model: sampo_model::transformer::SampoTransformer| {
+            let loss = model.loss(&b).total();
+            let value: f32 = loss.clone().into_scalar();
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            let (g, _) = clip_grad_norm_device(flat::gather_grads_device(&model, &grads, &base), 1.0);
+            adam.step(g, 1e-4);
+            (flat::scatter_device(model, &adam.master), value)
+        };
+        for _ in 0..3 {
+            model = step(model).0;
+        }
+        let start = Instant::now();
+        let mut loss = 0.0;
+        for _ in 0..steps {
+            (model, loss) = step(model);
+        }
+        let _: f32 = adam.master.clone().slice(0..1).into_scalar(); // the last update landed
+        let dt = start.elapsed().as_secs_f64() / steps as f64;
+        let embeddings: usize = layout
+            .params
+            .iter()
+            .filter(|p| ["level_embed", "pos_context", "pos_future", "start_token"].iter().any(|e| p.path.starts_with(e)))
+            .map(|p| p.len())
+            .sum();
+        let (w, d) = (cfg.width(), cfg.depth);
+        let flops = 6.0 * (layout.total - embeddings) as f64 * (batch * len) as f64 + 12.0 * (d * batch * len * len * w) as f64;
+        println!(
+            "{}",
+            serde_json::json!({
+                "impl": "sampo", "size": size, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
+                "step_s": dt, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": loss,
+            })
+        );
+    }
+    Ok(())
+}

@@ -3,8 +3,13 @@
 # (bench/python/torch_step.py: same model, shapes, loss and AdamW; bf16 autocast, SDPA), on
 # the same GPU in the same run.
 #
-#   bash bench/gpu.sh build          # here: cargo build --features cuda → bench/bin/
-#   bash bench/gpu.sh run [OUT_DIR]  # on the GPU machine (no Rust needed; PyTorch for the reference)
+#   bash bench/gpu.sh build            # here: cargo build --features tch → bench/bin/
+#   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
+#   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
+#
+# The build links the libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked
+# once into .tools/libtorch (torch-sys 0.22 expects 2.9: its version check is bypassed, and the
+# run below is the proof that it works); at run time the GPU machine's own torch/lib is used.
 #
 # `run` prints a table (tokens/s each, ratio, MFU against 989 TFLOP/s bf16 dense H100 SXM, peak
 # memory) and leaves the JSON lines in OUT_DIR (default runs/gpu_bench).
@@ -14,21 +19,43 @@ cd "$(dirname "$0")/.."
 case "${1:-run}" in
 build)
     export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-gpu}"
-    cargo build --release --features cuda -p sampo-bench --bin bench-gpu
-    cargo build --release --features cuda -p sampo-trainer --bin sampo-train
+    export LIBTORCH="${LIBTORCH:-$PWD/.tools/libtorch}" LIBTORCH_BYPASS_VERSION_CHECK=1
+    if [ ! -d "$LIBTORCH/lib" ]; then
+        tmp=$(mktemp -d)
+        python3 -m pip download -q --no-deps torch==2.11.0 -d "$tmp"
+        python3 - "$tmp"/torch-2.11.0-*.whl "$LIBTORCH" <<'PY'
+import sys, zipfile, pathlib, shutil
+wheel, dest = sys.argv[1], pathlib.Path(sys.argv[2])
+z = zipfile.ZipFile(wheel)
+names = [n for n in z.namelist() if n.startswith(("torch/lib/", "torch/include/", "torch/share/"))]
+z.extractall(dest.parent / "libtorch.tmp", names)
+shutil.move(str(dest.parent / "libtorch.tmp" / "torch"), str(dest))
+PY
+        rm -rf "$tmp" "$(dirname "$LIBTORCH")/libtorch.tmp"
+    fi
+    cargo build --release --features tch -p sampo-bench --bin bench-gpu
+    cargo build --release --features tch -p sampo-trainer --bin sampo-train
     mkdir -p bench/bin
     for b in bench-gpu sampo-train; do
         cp "$CARGO_TARGET_DIR/release/$b" bench/bin/ && strip bench/bin/$b
     done
     ls -la bench/bin
     ;;
+train)
+    out="${2:-runs/gpu_train}"
+    mkdir -p "$out"
+    py="${PYTHON:-/opt/torch/.venv/bin/python}"
+    export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
+    nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+    bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" 2>&1 | tail -20
+    cp "$out/run/metrics.jsonl" "$out/metrics.jsonl"
+    rm -rf "$out/run/checkpoints"
+    ;;
 run)
     out="${2:-runs/gpu_bench}"
     mkdir -p "$out"
     py="${PYTHON:-/opt/torch/.venv/bin/python}"
-    # NVRTC for burn's CUDA backend: the toolkit's, or the one PyTorch's wheels ship.
-    nvrtc=$(dirname "$( (ls /usr/local/cuda/lib64/libnvrtc.so* 2>/dev/null; find / -name 'libnvrtc.so*' 2>/dev/null) | head -1)")
-    export LD_LIBRARY_PATH="$nvrtc:${LD_LIBRARY_PATH:-}"
+    export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
     peak() { # runs "$@" while sampling the GPU's used memory; prints the peak MiB to fd 3
         local f; f=$(mktemp)
@@ -61,7 +88,7 @@ for size in ["S", "B"]:
 PY
     ;;
 *)
-    echo "usage: bash bench/gpu.sh build | run [OUT_DIR]" >&2
+    echo "usage: bash bench/gpu.sh build | run [OUT_DIR] | train [OUT_DIR]" >&2
     exit 2
     ;;
 esac

@@ -4,13 +4,16 @@
 //! `bench/gpu.sh` runs it beside the PyTorch reference (`bench/python/torch_step.py`, same
 //! model and shapes) and prints the ratio.
 //!
-//! `bench-gpu [--device cuda:0] [--sizes S,B] [--batch 16] [--frames 16] [--steps 20]`
+//! `bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20]`
+//!
+//! `bf16`: bf16 weights (cast from the f32 master weights at every update), activations and
+//! gradients, f32 master weights, moments, gradient sum and softmax — mixed precision.
 
 use std::time::Instant;
 
 use burn::optim::GradientsParams;
 use burn::prelude::*;
-use burn::tensor::Distribution;
+use burn::tensor::{Distribution, FloatDType};
 use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_model::transformer::{transformer, TransformerBatch};
 use sampo_trainer::device_optim::{clip_grad_norm_device, DeviceAdamW};
@@ -29,7 +32,16 @@ fn main() -> anyhow::Result<()> {
     let steps: usize = arg("--steps", "20").parse()?;
     let tok: TokenizerConfig = toml::from_str(&std::fs::read_to_string("configs/tokenizer/64px.toml")?)?;
     let optim: sampo_config::OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
-    for size in arg("--sizes", "S,B").split(',') {
+    let sizes = arg("--sizes", "S,B");
+    let precisions = arg("--precision", "f32,bf16");
+    let runs = sizes.split(',').flat_map(|s| precisions.split(',').map(move |p| (s.to_string(), p.to_string())));
+    for (size, precision) in runs {
+        let dtype = match precision.as_str() {
+            "f32" => FloatDType::F32,
+            "bf16" => FloatDType::BF16,
+            other => anyhow::bail!("--precision {other}: expected f32 or bf16"),
+        };
+        let cast = |t: Tensor<4>| if dtype == FloatDType::F32 { t } else { t.cast(dtype) };
         let mut cfg: TransformerConfig = toml::from_str(&std::fs::read_to_string(format!("configs/model/{size}.toml"))?)?;
         cfg.dropout = Some(0.0); // as the reference
         let mut model = transformer(&cfg, &tok, &device);
@@ -37,14 +49,15 @@ fn main() -> anyhow::Result<()> {
         let master = flat::gather_values(&model);
         let zeros = vec![0.0; layout.total];
         let mut adam = DeviceAdamW::upload(&optim, &layout, &master, &zeros, &zeros, 0, &base);
+        model = flat::scatter_device_as(model, &adam.master, dtype);
         let (tc, tf) = (2, frames - 2);
         let (n_lat, n) = (tok.latent_size().pow(2), tok.future_tokens());
         let len = tc * n_lat + tf * n;
         let normal = Distribution::Normal(0.0, 1.0);
         let b = TransformerBatch {
-            context_f_hat: Tensor::random([batch, tc, n_lat, tok.embed_dim], normal, &device),
-            teacher_forcing: Tensor::random([batch, tf, n - 1, tok.embed_dim], normal, &device),
-            actions: Tensor::random([batch, tf, cfg.action_dim], normal, &device),
+            context_f_hat: cast(Tensor::random([batch, tc, n_lat, tok.embed_dim], normal, &device)),
+            teacher_forcing: cast(Tensor::random([batch, tf, n - 1, tok.embed_dim], normal, &device)),
+            actions: cast(Tensor::<3>::random([batch, tf, cfg.action_dim], normal, &device).unsqueeze()).squeeze_dim(0),
             targets: Tensor::<2>::random([batch, tf * n], Distribution::Uniform(0.0, tok.codebook_size as f64 - 1.0), &base).int().autodiff(),
             rewards: None,
             prompt: None,
@@ -55,7 +68,7 @@ fn main() -> anyhow::Result<()> {
             let grads = GradientsParams::from_grads(loss.backward(), &model);
             let (g, _) = clip_grad_norm_device(flat::gather_grads_device(&model, &grads, &base), 1.0);
             adam.step(g, 1e-4);
-            (flat::scatter_device(model, &adam.master), value)
+            (flat::scatter_device_as(model, &adam.master, dtype), value)
         };
         for _ in 0..3 {
             model = step(model).0;
@@ -78,7 +91,7 @@ fn main() -> anyhow::Result<()> {
         println!(
             "{}",
             serde_json::json!({
-                "impl": "sampo", "size": size, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
+                "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "step_s": dt, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": loss,
             })
         );

@@ -190,6 +190,10 @@ pub struct TrainConfig {
     /// and on resume start from the newest one there when it is newer than the local ones.
     #[serde(default)]
     pub checkpoint_url: Option<String>,
+    /// `f32`, or `bf16`: bf16 weights, activations and gradients over f32 master weights,
+    /// moments and gradient reduction (transformer stage on a GPU).
+    #[serde(default = "default_precision")]
+    pub precision: String,
 }
 
 fn default_eval_every() -> u64 {
@@ -230,6 +234,10 @@ pub struct RunConfig {
     /// `cpu`, `cuda` (each rank on the GPU of its local rank) or `cuda:N`.
     #[serde(default = "default_device")]
     pub device: String,
+}
+
+fn default_precision() -> String {
+    "f32".into()
 }
 
 fn default_device() -> String {
@@ -297,6 +305,13 @@ impl RunConfig {
         let device_ok = self.device == "cpu"
             || self.device.strip_prefix("cuda").is_some_and(|r| r.is_empty() || r.strip_prefix(':').is_some_and(|n| n.parse::<usize>().is_ok()));
         c.require(device_ok, "device", format!("`{}`: expected cpu, cuda or cuda:N", self.device));
+        let precision = self.train.precision.as_str();
+        c.require(matches!(precision, "f32" | "bf16"), "train.precision", format!("`{precision}`: expected f32 or bf16"));
+        c.require(
+            precision != "bf16" || (self.device != "cpu" && self.stage == Stage::Transformer),
+            "train.precision",
+            "bf16 is for the transformer stage on a GPU (device = \"cuda\")",
+        );
         if let Some(a) = &d.augment {
             let [s0, s1] = a.crop_scale;
             c.require(s0 > 0.0 && s0 <= s1 && s1 <= 1.0, "data.augment.crop_scale", "must satisfy 0 < lo <= hi <= 1");

@@ -275,7 +275,7 @@ impl SampoTransformer {
         let level = self.level_embed.weight.val().slice(0..1).reshape([1, 1, 1, w]);
         let pos = self.pos_context.val().reshape([1, 1, n, w]);
         let frames: Vec<usize> = (0..tc).collect();
-        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tc, 1, w]);
+        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tc, 1, w]).cast(x.dtype());
         (x + level + pos + time).reshape([b, tc * n, w])
     }
 
@@ -298,7 +298,7 @@ impl SampoTransformer {
         let device = f_hat.device();
         let w = self.width;
         let level = self.level_embed.weight.val().slice(0..1).reshape([1, 1, w]);
-        let time = sincos_time_embedding(&[context_frames - 1], w, &device).reshape([1, 1, w]);
+        let time = sincos_time_embedding(&[context_frames - 1], w, &device).reshape([1, 1, w]).cast(level.dtype());
         let sep = (separator.reshape([1, 1, w]) + level.clone() + time.clone()).expand([b, 1, w]);
         let pos = self.pos_context.val().reshape([1, n, w]);
         let tokens = self.context_embed.forward(f_hat) + level + pos + time + marker.reshape([1, 1, w]);
@@ -332,7 +332,7 @@ impl SampoTransformer {
         let level = self.level_embed.forward(self.future_level_ids(&device)).reshape([1, 1, n, w]);
         let pos = self.pos_future.val().reshape([1, 1, n, w]);
         let frames: Vec<usize> = (first_frame..first_frame + tf).collect();
-        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tf, 1, w]);
+        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tf, 1, w]).cast(x.dtype());
         (x + level + pos + time).reshape([b, tf * n, w])
     }
 
@@ -355,7 +355,7 @@ impl SampoTransformer {
         let ids = Tensor::<1, Int>::from_data(TensorData::new(vec![1 + si as i64], [1]), &device).reshape([1, 1]);
         let level = self.level_embed.forward(ids).reshape([1, 1, w]);
         let pos = self.pos_future.val().slice(offset..offset + n).reshape([1, n, w]);
-        let time = sincos_time_embedding(&[frame], w, &device).reshape([1, 1, w]);
+        let time = sincos_time_embedding(&[frame], w, &device).reshape([1, 1, w]).cast(x.dtype());
         x + level + pos + time
     }
 
@@ -427,6 +427,8 @@ impl SampoTransformer {
     /// Scale-weighted cross-entropy (plus reward MSE when the head and rewards exist).
     pub fn loss(&self, batch: &TransformerBatch) -> TransformerLoss {
         let (logits, hidden) = self.forward(batch);
+        // The softmax over the codebook in f32 whatever the weights' precision (as autocast does).
+        let logits = if logits.dtype() == burn::tensor::DType::F32 { logits } else { logits.cast(burn::tensor::FloatDType::F32) };
         let ce = scale_weighted_cross_entropy(logits, batch.targets.clone(), &self.scales, &scale_weights(&self.scales));
         let reward_mse = match (&self.reward_head, &batch.rewards) {
             (Some(head), Some(rewards)) => {

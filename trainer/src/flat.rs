@@ -6,6 +6,7 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
+use burn::tensor::FloatDType;
 use serde::{Deserialize, Serialize};
 
 /// Where one parameter lives in the flat buffer.
@@ -173,6 +174,8 @@ impl ModuleVisitor for DeviceGradGatherer<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let n = param.shape().num_elements();
         self.parts.push(match self.grads.get::<D>(param.id) {
+            // Reduced-precision weights have reduced-precision gradients; the sum is f32.
+            Some(g) if g.dtype() != burn::tensor::DType::F32 => g.reshape([n]).cast(FloatDType::F32),
             Some(g) => g.reshape([n]),
             None => Tensor::zeros([n], &self.device),
         });
@@ -189,6 +192,7 @@ pub fn gather_grads_device<M: Module>(module: &M, grads: &GradientsParams, devic
 struct DeviceScatter<'a> {
     values: &'a Tensor<1>,
     offset: usize,
+    dtype: FloatDType,
 }
 
 impl ModuleMapper for DeviceScatter<'_> {
@@ -197,6 +201,9 @@ impl ModuleMapper for DeviceScatter<'_> {
         let shape = tensor.shape();
         let n = shape.num_elements();
         let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape);
+        if self.dtype != FloatDType::F32 {
+            value = value.cast(self.dtype);
+        }
         self.offset += n;
         if tensor.is_require_grad() {
             // The flat buffer lives outside the autodiff graph; each parameter re-enters it.
@@ -208,7 +215,13 @@ impl ModuleMapper for DeviceScatter<'_> {
 
 /// [`scatter_values`] from a flat tensor on the parameters' device (no host round trip).
 pub fn scatter_device<M: Module>(module: M, values: &Tensor<1>) -> M {
-    module.map(&mut DeviceScatter { values, offset: 0 })
+    scatter_device_as(module, values, FloatDType::F32)
+}
+
+/// [`scatter_device`] with the parameters cast to `dtype` (bf16 weights over f32 master
+/// weights: mixed precision).
+pub fn scatter_device_as<M: Module>(module: M, values: &Tensor<1>, dtype: FloatDType) -> M {
+    module.map(&mut DeviceScatter { values, offset: 0, dtype })
 }
 
 #[cfg(test)]

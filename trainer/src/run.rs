@@ -76,7 +76,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         Stage::Transformer => {
             let tok = load_tokenizer(cfg, &base)?;
             let model = transformer(cfg.transformer(), &cfg.tokenizer, &device);
-            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape, device: base.clone() }, model, index, collective, resume, &base)
+            let dtype = precision(cfg);
+            run_loop(cfg, &TransformerObjective { tokenizer: tok, shape, device: base.clone(), dtype }, model, index, collective, resume, &base)
         }
     }
 }
@@ -159,6 +160,9 @@ fn run_loop<O: Objective>(
     // buffers above are the checkpoint's view, refreshed before each save.
     let mut on_device = (!crate::device::is_host(&cfg.device))
         .then(|| DeviceAdamW::upload(&cfg.optim, &layout, &master, &optim.m, &optim.v, optim.t, base));
+    if let Some(d) = &on_device {
+        model = flat::scatter_device_as(model, &d.master, precision(cfg));
+    }
 
     let global_batch = cfg.train.batch_size;
     let local = (global_batch / world) as u64;
@@ -245,7 +249,7 @@ fn run_loop<O: Objective>(
                 let (g, norm) = clip_grad_norm_device(g.mul_scalar(inv), cfg.optim.grad_clip);
                 check_finite(step, loss_value, norm)?;
                 d.step(g, lr);
-                model = flat::scatter_device(model, &d.master);
+                model = flat::scatter_device_as(model, &d.master, precision(cfg));
                 norm
             }
             _ => unreachable!("the gradient lives where the optimiser does"),
@@ -306,6 +310,15 @@ fn run_loop<O: Objective>(
         checkpoint = ckpt::newest_valid(&cfg.run_dir).unwrap_or_default();
     }
     Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+/// The weights' precision (validated: bf16 only for the transformer on a GPU).
+fn precision(cfg: &RunConfig) -> burn::tensor::FloatDType {
+    if cfg.train.precision == "bf16" {
+        burn::tensor::FloatDType::BF16
+    } else {
+        burn::tensor::FloatDType::F32
+    }
 }
 
 fn check_finite(step: u64, loss: f64, grad_norm: f64) -> anyhow::Result<()> {

@@ -4,6 +4,7 @@ use std::collections::BTreeSet;
 
 use burn::module::Module;
 use burn::prelude::*;
+use burn::tensor::FloatDType;
 use sampo_config::RunConfig;
 use sampo_data::Clip;
 use sampo_model::tokenizer::AsymmetricTokenizer;
@@ -139,6 +140,8 @@ pub struct TransformerObjective {
     pub shape: ClipShape,
     /// Where the tokenizer runs (the training device without autodiff).
     pub device: Device,
+    /// Precision of the transformer's inputs (its weights' precision).
+    pub dtype: FloatDType,
 }
 
 impl TransformerObjective {
@@ -157,7 +160,24 @@ impl TransformerObjective {
             let [_, _, n, e] = f_hat.dims();
             PromptBatch { f_hat: f_hat.reshape([b, n, e]), keep }
         });
-        TransformerBatch { context_f_hat: codes.context_f_hat, teacher_forcing: codes.teacher_forcing, actions, targets: codes.targets, rewards, prompt }
+        let batch = TransformerBatch { context_f_hat: codes.context_f_hat, teacher_forcing: codes.teacher_forcing, actions, targets: codes.targets, rewards, prompt };
+        self.cast(batch)
+    }
+
+    /// The batch's float inputs in the model's precision (the tokenizer works in f32).
+    fn cast(&self, b: TransformerBatch) -> TransformerBatch {
+        if self.dtype == FloatDType::F32 {
+            return b;
+        }
+        let d = self.dtype;
+        TransformerBatch {
+            context_f_hat: b.context_f_hat.cast(d),
+            teacher_forcing: b.teacher_forcing.cast(d),
+            actions: b.actions.cast(d),
+            targets: b.targets,
+            rewards: b.rewards,
+            prompt: b.prompt.map(|p| PromptBatch { f_hat: p.f_hat.cast(d), keep: p.keep }),
+        }
     }
 }
 

@@ -4,9 +4,11 @@
 # the same GPU in the same run.
 #
 #   bash bench/gpu.sh build            # here: cargo build --features tch → bench/bin/
+#   bash bench/gpu.sh check            # CI: the GPU code path compiles (cargo check --features tch)
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #
+# The GPU build leaves MPI out (the GPU machine has no Open MPI; one GPU needs no collective).
 # The build links the libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked
 # once into .tools/libtorch (torch-sys 0.22 expects 2.9: its version check is bypassed, and the
 # run below is the proof that it works); at run time the GPU machine's own torch/lib is used.
@@ -17,7 +19,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 case "${1:-run}" in
-build)
+build | check)
     export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-gpu}"
     export LIBTORCH="${LIBTORCH:-$PWD/.tools/libtorch}" LIBTORCH_BYPASS_VERSION_CHECK=1
     if [ ! -d "$LIBTORCH/lib" ]; then
@@ -33,8 +35,12 @@ shutil.move(str(dest.parent / "libtorch.tmp" / "torch"), str(dest))
 PY
         rm -rf "$tmp" "$(dirname "$LIBTORCH")/libtorch.tmp"
     fi
-    cargo build --release --features tch -p sampo-bench --bin bench-gpu
-    cargo build --release --features tch -p sampo-trainer --bin sampo-train
+    if [ "$1" = check ]; then
+        cargo check --release --no-default-features --features tch -p sampo-bench -p sampo-trainer --bins
+        exit 0
+    fi
+    cargo build --release --no-default-features --features tch -p sampo-bench --bin bench-gpu
+    cargo build --release --no-default-features --features tch -p sampo-trainer --bin sampo-train
     mkdir -p bench/bin
     for b in bench-gpu sampo-train; do
         cp "$CARGO_TARGET_DIR/release/$b" bench/bin/ && strip bench/bin/$b
@@ -44,7 +50,7 @@ PY
 train)
     out="${2:-runs/gpu_train}"
     mkdir -p "$out"
-    py="${PYTHON:-/opt/torch/.venv/bin/python}"
+    py="${PYTHON:-python3}"
     export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
     nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
     bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" 2>&1 | tail -20
@@ -54,7 +60,7 @@ train)
 run)
     out="${2:-runs/gpu_bench}"
     mkdir -p "$out"
-    py="${PYTHON:-/opt/torch/.venv/bin/python}"
+    py="${PYTHON:-python3}"
     export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
     peak() { # runs "$@" while sampling the GPU's used memory; prints the peak MiB to fd 3

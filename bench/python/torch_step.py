@@ -27,6 +27,7 @@ p.add_argument("--frames", type=int, default=16)
 p.add_argument("--steps", type=int, default=20)
 p.add_argument("--warmup", type=int, default=5)
 p.add_argument("--compile", action="store_true")
+p.add_argument("--device", default="cuda")
 args = p.parse_args()
 
 # The 64 px tokenizer (configs/tokenizer/64px.toml): latent 16x16, embed 64, codebook 8192,
@@ -39,7 +40,7 @@ W, H = 64 * D, D
 TC, TF = args.context, args.frames - args.context
 PREFIX = TC * LATENT * LATENT
 L = PREFIX + TF * N
-dev = "cuda"
+dev = args.device
 
 
 def sincos(frames, width):
@@ -100,7 +101,7 @@ scale_of = torch.cat([torch.full((s * s,), i) for i, s in enumerate(SCALES)]).re
 
 model = Sampo().to(dev)
 params = sum(p.numel() for p in model.parameters())
-opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.05, fused=True)
+opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.05, fused=dev.startswith("cuda"))
 step_model = torch.compile(model) if args.compile else model
 
 B = args.batch
@@ -112,7 +113,7 @@ targets = torch.randint(0, VOCAB, (B, TF * N), device=dev, generator=g)
 
 
 def step():
-    with torch.autocast("cuda", dtype=torch.bfloat16):
+    with torch.autocast(dev.split(":")[0], dtype=torch.bfloat16):
         logits = step_model(ctx, tf, actions, allowed)
     nll = F.cross_entropy(logits.float().reshape(-1, VOCAB), targets.reshape(-1), reduction="none").view(B, TF * N)
     per_scale = torch.zeros(len(SCALES), device=dev).index_add_(0, scale_of, nll.mean(0)) / torch.tensor([TF * s * s for s in SCALES], device=dev)
@@ -126,18 +127,20 @@ def step():
 
 for _ in range(args.warmup):
     step()
-torch.cuda.synchronize()
-torch.cuda.reset_peak_memory_stats()
+sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
+sync()
+if dev.startswith("cuda"):
+    torch.cuda.reset_peak_memory_stats()
 start = time.perf_counter()
 for _ in range(args.steps):
     loss = step()
-torch.cuda.synchronize()
+sync()
 dt = (time.perf_counter() - start) / args.steps
 # Training FLOPs: 6 per weight per token (matmuls) + attention (QK^T and AV, x3 for backward).
 matmul_params = params - model.level.weight.numel() - model.pos_context.numel() - model.pos_future.numel() - model.start.numel()
 flops = 6 * matmul_params * B * L + 3 * 4 * D * B * L * L * W
 print(json.dumps({
-    "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name(), "depth": D, "batch": B,
+    "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name() if dev.startswith("cuda") else dev, "depth": D, "batch": B,
     "seq_len": L, "params": params, "step_s": dt, "tokens_per_s": B * L / dt, "flops_per_step": flops,
-    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9, "loss": float(loss), "compile": args.compile,
+    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss.item(), "compile": args.compile,
 }))

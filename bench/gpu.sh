@@ -45,6 +45,8 @@ PY
     for b in bench-gpu sampo-train; do
         cp "$CARGO_TARGET_DIR/release/$b" bench/bin/ && strip bench/bin/$b
     done
+    cargo build --release -p sampo-data --bin sampo-data # CPU-only, no MPI: runs there as built here
+    cp target/release/sampo-data bench/bin/ && strip bench/bin/sampo-data
     ls -la bench/bin
     ;;
 train)
@@ -53,7 +55,11 @@ train)
     py="${PYTHON:-python3}"
     export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
     nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
-    bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" 2>&1 | tail -20
+    # A larger synthetic mixture than the CPU demo's (512 training episodes per dataset): an
+    # 86 M-parameter model memorises 32 episodes within 100 steps.
+    data=runs/data/synthetic_512
+    [ -d "$data/synth_push" ] || bench/bin/sampo-data synth --out "$data" --mixture configs/mixtures/synthetic.toml --episodes 512 --test-episodes 8 > /dev/null
+    bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" --set "data.root=$data" 2>&1 | tail -20
     cp "$out/run/metrics.jsonl" "$out/metrics.jsonl"
     rm -rf "$out/run/checkpoints"
     ;;

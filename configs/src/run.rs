@@ -35,6 +35,9 @@ pub struct DataConfig {
     /// Skip an unreadable episode with a warning (counted in the metrics) instead of failing.
     #[serde(default)]
     pub skip_corrupt: bool,
+    /// Threads that read and augment clips ahead of the trainer; 0 = half the cores.
+    #[serde(default)]
+    pub loader_threads: usize,
     /// Trajectory-aware motion prompts built from each clip's observed frames (the model
     /// needs `motion_prompt = true`); absent means none.
     #[serde(default)]

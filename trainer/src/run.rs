@@ -201,7 +201,8 @@ fn run_loop<O: Objective>(
     };
     let steps = cfg.train.steps;
     let mut final_eval = if start == 0 { evaluate(&model, 0, &mut metrics)? } else { Map::new() };
-    let prefetch = Prefetcher::spawn(index.clone(), stream(cfg, Split::Train, slots, shape), start..steps);
+    let threads = if cfg.data.loader_threads == 0 { crate::batch::default_loader_threads() } else { cfg.data.loader_threads };
+    let prefetch = Prefetcher::spawn(index.clone(), stream(cfg, Split::Train, slots, shape), start..steps, threads);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     let progress = progress_bar(steps, rank);
     progress.set_position(start);

@@ -45,7 +45,8 @@ PY
     for b in bench-gpu sampo-train; do
         cp "$CARGO_TARGET_DIR/release/$b" bench/bin/ && strip bench/bin/$b
     done
-    cargo build --release -p sampo-data --bin sampo-data # CPU-only, no MPI: runs there as built here
+    # sampo-data is CPU-only and links no MPI: the workspace's own build runs there as it is.
+    (unset CARGO_TARGET_DIR; cargo build --release -p sampo-data --bin sampo-data)
     cp target/release/sampo-data bench/bin/ && strip bench/bin/sampo-data
     ls -la bench/bin
     ;;
@@ -82,7 +83,10 @@ run)
         depth=$([ $size = S ] && echo 12 || echo 16)
         mib=$( { peak "$py" bench/python/torch_step.py --depth $depth --batch 16 > "$out/torch_$size.json"; } 3>&1 )
         echo "{\"size\": \"$size\", \"impl\": \"pytorch\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/torch_$size.json")}" >> "$out/results.jsonl"
-        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --batch 16 > "$out/sampo_$size.json"; } 3>&1 )
+        # Ours in bf16 (f32 at batch 16 does not fit: see BENCHMARKS.md); a run that fails
+        # (out of memory) is recorded as such.
+        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 > "$out/sampo_$size.json" 2> "$out/sampo_$size.err"; } 3>&1 )
+        [ -s "$out/sampo_$size.json" ] || echo '{"failed": true}' > "$out/sampo_$size.json"
         echo "{\"size\": \"$size\", \"impl\": \"sampo\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/sampo_$size.json")}" >> "$out/results.jsonl"
     done
     "$py" - "$out/results.jsonl" <<'PY'
@@ -91,9 +95,13 @@ rows = [json.loads(l) for l in open(sys.argv[1])]
 by = {(r["size"], r["impl"]): r for r in rows}
 print("| size | seq | ours tokens/s | PyTorch tokens/s | ratio | our MFU | PyTorch MFU | our peak GiB | PyTorch peak GiB |")
 print("|---|---|---|---|---|---|---|---|---|")
+mfu = lambda r: r["run"]["flops_per_step"] / r["run"]["step_s"] / 989e12
 for size in ["S", "B"]:
     o, t = by[(size, "sampo")], by[(size, "pytorch")]
-    mfu = lambda r: r["run"]["flops_per_step"] / r["run"]["step_s"] / 989e12
+    if o["run"].get("failed"):
+        print(f"| {size} | {t['run']['seq_len']} | failed (see sampo_{size}.err) | {t['run']['tokens_per_s']:.0f} | — | — | "
+              f"{100 * mfu(t):.1f}% | {o['smi_peak_mib'] / 1024:.1f} | {t['smi_peak_mib'] / 1024:.1f} |")
+        continue
     print(f"| {size} | {o['run']['seq_len']} | {o['run']['tokens_per_s']:.0f} | {t['run']['tokens_per_s']:.0f} | "
           f"{o['run']['tokens_per_s'] / t['run']['tokens_per_s']:.3f} | {100 * mfu(o):.1f}% | {100 * mfu(t):.1f}% | "
           f"{o['smi_peak_mib'] / 1024:.1f} | {t['smi_peak_mib'] / 1024:.1f} |")

@@ -482,3 +482,38 @@ fn checkpoint_files<O: Objective>(
     })
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two ranks holding the same buffer: the sum doubles it.
+    struct TwoAlike;
+
+    impl Collective for TwoAlike {
+        fn rank(&self) -> usize {
+            0
+        }
+        fn world_size(&self) -> usize {
+            2
+        }
+        fn all_reduce_sum(&self, buf: &mut [f32]) {
+            buf.iter_mut().for_each(|x| *x *= 2.0);
+        }
+        fn broadcast(&self, _: &mut [f32]) {}
+    }
+
+    /// With several ranks a device gradient goes through the host collective and comes back
+    /// to the device, the loss sum packed behind it; alone, it never leaves the device.
+    #[test]
+    fn device_gradients_reduce_through_the_host_collective() {
+        let device = Device::flex();
+        let g = Gradient::Device(Tensor::from_data([1.0f32, -2.0, 3.5], &device));
+        let (reduced, loss) = g.all_reduce(0.25, &TwoAlike);
+        let Gradient::Device(t) = reduced else { panic!("stays a device gradient") };
+        assert_eq!(t.into_data().try_into_vec::<f32>().unwrap(), vec![2.0, -4.0, 7.0]);
+        assert_eq!(loss, 0.5);
+        let (alone, loss) = Gradient::Device(Tensor::from_data([1.0f32], &device)).all_reduce(0.25, &crate::SingleProcess);
+        assert!(matches!(alone, Gradient::Device(_)) && loss == 0.25);
+    }
+}

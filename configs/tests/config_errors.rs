@@ -15,7 +15,7 @@ fn load(run: &str, overrides: &[&str]) -> Result<RunConfig, String> {
 
 #[test]
 fn shipped_run_configs_load() {
-    for run in ["tiny_tokenizer.toml", "tiny_transformer.toml"] {
+    for run in ["tiny_tokenizer.toml", "tiny_transformer.toml", "gpu_S_transformer.toml"] {
         load(run, &[]).unwrap_or_else(|e| panic!("{run}: {e}"));
     }
 }
@@ -90,4 +90,13 @@ fn bad_augmentation_ranges_are_named() {
     assert!(err.contains("data.augment.brightness: must be in [0, 1)"), "{err}");
     let err = load("tiny_tokenizer.toml", &["data.augment.hue=0.1"]).unwrap_err();
     assert!(err.contains("unknown field `hue`"), "{err}");
+}
+
+#[test]
+fn device_and_precision_are_checked() {
+    let err = load("tiny_tokenizer.toml", &["device=\"gpu0\""]).unwrap_err();
+    assert!(err.contains("device: `gpu0`: expected cpu, cuda or cuda:N"), "{err}");
+    let err = load("tiny_transformer.toml", &["train.precision=\"bf16\""]).unwrap_err();
+    assert!(err.contains("train.precision: bf16 is for the transformer stage on a GPU"), "{err}");
+    assert!(load("tiny_transformer.toml", &["device=\"cuda:1\"", "train.precision=\"bf16\""]).is_ok());
 }

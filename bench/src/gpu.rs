@@ -41,7 +41,6 @@ fn main() -> anyhow::Result<()> {
             "bf16" => FloatDType::BF16,
             other => anyhow::bail!("--precision {other}: expected f32 or bf16"),
         };
-        let cast = |t: Tensor<4>| if dtype == FloatDType::F32 { t } else { t.cast(dtype) };
         let mut cfg: TransformerConfig = toml::from_str(&std::fs::read_to_string(format!("configs/model/{size}.toml"))?)?;
         cfg.dropout = Some(0.0); // as the reference
         let mut model = transformer(&cfg, &tok, &device);
@@ -55,9 +54,9 @@ fn main() -> anyhow::Result<()> {
         let len = tc * n_lat + tf * n;
         let normal = Distribution::Normal(0.0, 1.0);
         let b = TransformerBatch {
-            context_f_hat: cast(Tensor::random([batch, tc, n_lat, tok.embed_dim], normal, &device)),
-            teacher_forcing: cast(Tensor::random([batch, tf, n - 1, tok.embed_dim], normal, &device)),
-            actions: cast(Tensor::<3>::random([batch, tf, cfg.action_dim], normal, &device).unsqueeze()).squeeze_dim(0),
+            context_f_hat: Tensor::<4>::random([batch, tc, n_lat, tok.embed_dim], normal, &device).cast(dtype),
+            teacher_forcing: Tensor::<4>::random([batch, tf, n - 1, tok.embed_dim], normal, &device).cast(dtype),
+            actions: Tensor::<3>::random([batch, tf, cfg.action_dim], normal, &device).cast(dtype),
             targets: Tensor::<2>::random([batch, tf * n], Distribution::Uniform(0.0, tok.codebook_size as f64 - 1.0), &base).int().autodiff(),
             rewards: None,
             prompt: None,

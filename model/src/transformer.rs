@@ -428,7 +428,7 @@ impl SampoTransformer {
     pub fn loss(&self, batch: &TransformerBatch) -> TransformerLoss {
         let (logits, hidden) = self.forward(batch);
         // The softmax over the codebook in f32 whatever the weights' precision (as autocast does).
-        let logits = if logits.dtype() == burn::tensor::DType::F32 { logits } else { logits.cast(burn::tensor::FloatDType::F32) };
+        let logits = logits.cast(burn::tensor::FloatDType::F32);
         let ce = scale_weighted_cross_entropy(logits, batch.targets.clone(), &self.scales, &scale_weights(&self.scales));
         let reward_mse = match (&self.reward_head, &batch.rewards) {
             (Some(head), Some(rewards)) => {

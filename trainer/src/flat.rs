@@ -174,9 +174,9 @@ impl ModuleVisitor for DeviceGradGatherer<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let n = param.shape().num_elements();
         self.parts.push(match self.grads.get::<D>(param.id) {
-            // Reduced-precision weights have reduced-precision gradients; the sum is f32.
-            Some(g) if g.dtype() != burn::tensor::DType::F32 => g.reshape([n]).cast(FloatDType::F32),
-            Some(g) => g.reshape([n]),
+            // Reduced-precision weights have reduced-precision gradients; the sum is f32
+            // (a cast to the dtype a tensor has is a no-op).
+            Some(g) => g.reshape([n]).cast(FloatDType::F32),
             None => Tensor::zeros([n], &self.device),
         });
     }
@@ -200,10 +200,7 @@ impl ModuleMapper for DeviceScatter<'_> {
         let (id, tensor, mapper) = param.consume();
         let shape = tensor.shape();
         let n = shape.num_elements();
-        let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape);
-        if self.dtype != FloatDType::F32 {
-            value = value.cast(self.dtype);
-        }
+        let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape).cast(self.dtype);
         self.offset += n;
         if tensor.is_require_grad() {
             // The flat buffer lives outside the autodiff graph; each parameter re-enters it.

@@ -164,11 +164,9 @@ impl TransformerObjective {
         self.cast(batch)
     }
 
-    /// The batch's float inputs in the model's precision (the tokenizer works in f32).
+    /// The batch's float inputs in the model's precision (the tokenizer works in f32; a cast
+    /// to the dtype a tensor already has is a no-op).
     fn cast(&self, b: TransformerBatch) -> TransformerBatch {
-        if self.dtype == FloatDType::F32 {
-            return b;
-        }
         let d = self.dtype;
         TransformerBatch {
             context_f_hat: b.context_f_hat.cast(d),

@@ -188,16 +188,18 @@ struct Listing {
     skipped: usize,
 }
 
+/// The episodes of one split among a dataset's `files` (its one listing, keys with sizes).
 fn list_split(
     store: &Store,
     dataset: &str,
+    files: &[(String, u64)],
     split: Split,
     cache: &mut IndexCache,
     skip_corrupt: bool,
 ) -> Result<Listing, DataError> {
     let prefix = format!("{}_eps_", split.prefix());
     let mut listing = Listing { entries: Vec::new(), read: 0, skipped: 0 };
-    for (key, size) in store.list_sized(dataset)? {
+    for (key, size) in files.iter().map(|(k, s)| (k.as_str(), *s)) {
         let Some(file) = key.rsplit('/').next().filter(|n| n.starts_with(&prefix) && n.ends_with(".npz")) else {
             continue;
         };
@@ -245,8 +247,10 @@ impl MixtureIndex {
         let (mut read, mut skipped, mut total) = (0, 0, 0);
         let mut datasets = Vec::with_capacity(mixture.datasets.len());
         for (spec, weight) in mixture.datasets.iter().zip(mixture.normalised_weights()) {
+            // One listing per dataset (a network round trip on an object store), both splits from it.
+            let files = store.list_sized(&spec.name)?;
             let mut split = |s| {
-                let l = list_split(&store, &spec.name, s, &mut cache, options.skip_corrupt)?;
+                let l = list_split(&store, &spec.name, &files, s, &mut cache, options.skip_corrupt)?;
                 (read, skipped, total) = (read + l.read, skipped + l.skipped, total + l.entries.len());
                 Ok::<_, DataError>(l.entries)
             };

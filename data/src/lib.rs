@@ -25,6 +25,7 @@
 pub mod augment;
 mod episode;
 pub mod import_1x;
+pub mod picture;
 pub mod prompt;
 mod error;
 mod mixture;

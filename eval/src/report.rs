@@ -45,33 +45,7 @@ pub fn report(outcome: &Outcome, p: &Protocol, sources: Value, missing: &[(Strin
 /// frame; 2-pixel gaps, a wider gap between videos.
 pub fn write_grid(path: &Path, shown: &[Shown], frames: usize, size: usize) -> anyhow::Result<()> {
     anyhow::ensure!(!shown.is_empty(), "no videos to draw");
-    let gap = 2;
-    let rows = shown.len() * 3;
-    let width = frames * (size + gap) + gap;
-    let height = rows * (size + gap) + gap + (shown.len() - 1) * 3 * gap;
-    let mut img = vec![255u8; width * height * 3];
-    let frame_len = 3 * size * size;
-    for (v, s) in shown.iter().enumerate() {
-        for (k, clip) in [&s.truth, &s.best, &s.random].into_iter().enumerate() {
-            let y0 = gap + (v * 3 + k) * (size + gap) + v * 3 * gap;
-            for f in 0..frames {
-                let x0 = gap + f * (size + gap);
-                let frame = &clip[f * frame_len..(f + 1) * frame_len];
-                for y in 0..size {
-                    for x in 0..size {
-                        for c in 0..3 {
-                            let value = ((frame[c * size * size + y * size + x] + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
-                            img[((y0 + y) * width + x0 + x) * 3 + c] = value;
-                        }
-                    }
-                }
-            }
-        }
-    }
-    let file = std::fs::File::create(path)?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&img)?;
+    let rows: Vec<&[f32]> = shown.iter().flat_map(|s| [s.truth.as_slice(), &s.best, &s.random]).collect();
+    sampo_data::picture::write_frame_rows(path, &rows, frames, size, 3)?;
     Ok(())
 }

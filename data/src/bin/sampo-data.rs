@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use sampo_data::import_1x::{import_split, Import1x};
+use sampo_data::picture::write_frame_rows;
 use sampo_data::prompt::PromptSpec;
 use sampo_data::synth::{synth_episode, SynthSpec};
 use sampo_data::{IndexOptions, MixtureIndex, Split};
@@ -139,7 +140,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 rows.push([clip.frames, prompt].concat());
             }
             anyhow::ensure!(!rows.is_empty(), "no test episodes");
-            write_rows(&out, &rows, context + 1, size)?;
+            let rows: Vec<&[f32]> = rows.iter().map(Vec::as_slice).collect();
+            write_frame_rows(&out, &rows, context + 1, size, 0).with_context(|| format!("writing {}", out.display()))?;
             println!("{}: {} clips, {context} observed frames + motion prompt each", out.display(), rows.len());
             Ok(())
         }
@@ -164,29 +166,4 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
-}
-
-/// A PNG of `rows`, each `columns` planar frames of `size²` in `[-1, 1]`, 2-pixel gaps.
-fn write_rows(path: &std::path::Path, rows: &[Vec<f32>], columns: usize, size: usize) -> anyhow::Result<()> {
-    let gap = 2;
-    let (width, height) = (columns * (size + gap) + gap, rows.len() * (size + gap) + gap);
-    let mut img = vec![255u8; width * height * 3];
-    let n = size * size;
-    for (r, row) in rows.iter().enumerate() {
-        for col in 0..columns {
-            let frame = &row[col * 3 * n..(col + 1) * 3 * n];
-            let (x0, y0) = (gap + col * (size + gap), gap + r * (size + gap));
-            for i in 0..n {
-                for c in 0..3 {
-                    img[((y0 + i / size) * width + x0 + i % size) * 3 + c] = ((frame[c * n + i] + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
-                }
-            }
-        }
-    }
-    let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width as u32, height as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.write_header()?.write_image_data(&img)?;
-    Ok(())
 }

@@ -7,6 +7,7 @@
 #   bash bench/gpu.sh check            # CI: the GPU code path compiles (cargo check --features tch)
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
+#   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
 #
 # The GPU build leaves MPI out (the GPU machine has no Open MPI; one GPU needs no collective).
 # The build links the libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked
@@ -17,6 +18,12 @@
 # memory) and leaves the JSON lines in OUT_DIR (default runs/gpu_bench).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+
+# The GPU machine's PyTorch: its python for the reference, its libtorch for our binaries.
+torch_libs() {
+    py="${PYTHON:-python3}"
+    export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
+}
 
 case "${1:-run}" in
 build | check)
@@ -45,16 +52,23 @@ PY
     for b in bench-gpu sampo-train; do
         cp "$CARGO_TARGET_DIR/release/$b" bench/bin/ && strip bench/bin/$b
     done
+    # The ops unit tests linked against libtorch (`torch::tests` need it to run).
+    tests=$(cargo test --release --no-default-features --features tch -p sampo-ops --lib --no-run 2>&1 \
+        | sed -n 's/.*Executable .*(\(.*\))$/\1/p')
+    cp "$tests" bench/bin/ops-tests && strip bench/bin/ops-tests
     # sampo-data is CPU-only and links no MPI: the workspace's own build runs there as it is.
     (unset CARGO_TARGET_DIR; cargo build --release -p sampo-data --bin sampo-data)
     cp target/release/sampo-data bench/bin/ && strip bench/bin/sampo-data
     ls -la bench/bin
     ;;
+test)
+    torch_libs
+    bench/bin/ops-tests torch::
+    ;;
 train)
     out="${2:-runs/gpu_train}"
     mkdir -p "$out"
-    py="${PYTHON:-python3}"
-    export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
+    torch_libs
     nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
     # A larger synthetic mixture than the CPU demo's (512 training episodes per dataset): an
     # 86 M-parameter model memorises 32 episodes within 100 steps.
@@ -67,8 +81,7 @@ train)
 run)
     out="${2:-runs/gpu_bench}"
     mkdir -p "$out"
-    py="${PYTHON:-python3}"
-    export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
+    torch_libs
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
     peak() { # runs "$@" while sampling the GPU's used memory; prints the peak MiB to fd 3
         local f; f=$(mktemp)
@@ -108,7 +121,7 @@ for size in ["S", "B"]:
 PY
     ;;
 *)
-    echo "usage: bash bench/gpu.sh build | run [OUT_DIR] | train [OUT_DIR]" >&2
+    echo "usage: bash bench/gpu.sh build | check | test | run [OUT_DIR] | train [OUT_DIR]" >&2
     exit 2
     ;;
 esac

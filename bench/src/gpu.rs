@@ -61,24 +61,36 @@ fn main() -> anyhow::Result<()> {
             rewards: None,
             prompt: None,
         };
-        let mut step = |model: sampo_model::transformer::SampoTransformer| {
+        // Each phase ends on a one-element read-back, so its time is the GPU's, not the launch
+        // queue's: forward (to the loss), backward (to the clipped flat gradient), AdamW.
+        let mut phases = [0.0f64; 3];
+        let mut step = |model: sampo_model::transformer::SampoTransformer, phases: &mut [f64; 3]| {
+            let t = Instant::now();
             let loss = model.loss(&b).total();
             let value: f32 = loss.clone().into_scalar();
+            let t1 = Instant::now();
             let grads = GradientsParams::from_grads(loss.backward(), &model);
             let (g, _) = clip_grad_norm_device(flat::gather_grads_device(&model, &grads, &base), 1.0);
+            let _: f32 = g.clone().slice(0..1).into_scalar();
+            let t2 = Instant::now();
             adam.step(g, 1e-4);
-            (flat::scatter_device_as(model, &adam.master, dtype), value)
+            let model = flat::scatter_device_as(model, &adam.master, dtype);
+            let _: f32 = adam.master.clone().slice(0..1).into_scalar();
+            for (p, dt) in phases.iter_mut().zip([t1 - t, t2 - t1, t2.elapsed()]) {
+                *p += dt.as_secs_f64();
+            }
+            (model, value)
         };
         for _ in 0..3 {
-            model = step(model).0;
+            model = step(model, &mut [0.0; 3]).0;
         }
         let start = Instant::now();
         let mut loss = 0.0;
         for _ in 0..steps {
-            (model, loss) = step(model);
+            (model, loss) = step(model, &mut phases);
         }
-        let _: f32 = adam.master.clone().slice(0..1).into_scalar(); // the last update landed
         let dt = start.elapsed().as_secs_f64() / steps as f64;
+        let [forward_s, backward_s, update_s] = phases.map(|p| p / steps as f64);
         let embeddings: usize = layout
             .params
             .iter()
@@ -91,7 +103,7 @@ fn main() -> anyhow::Result<()> {
             "{}",
             serde_json::json!({
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
-                "step_s": dt, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": loss,
+                "step_s": dt, "forward_s": forward_s, "backward_s": backward_s, "update_s": update_s, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": loss,
             })
         );
     }

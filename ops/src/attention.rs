@@ -2,23 +2,38 @@
 //! fused kernel (torch SDPA on LibTorch) can replace the unfused path in one place.
 
 use burn::prelude::*;
-use burn::tensor::module::attention;
+use burn::tensor::module::{attention, attention_fallback};
 use burn::tensor::ops::AttentionModuleOptions;
 
-/// `softmax(q·kᵀ/√d + mask)·v` per head.
+/// `softmax(q·kᵀ/√d + mask)·v` per head: torch's fused attention on the LibTorch backend
+/// (feature `tch`), burn's attention on any other.
 ///
 /// # Shapes
 /// `q: [batch, heads, len_q, d]`, `k, v: [batch, heads, len_k, d]`,
 /// `blocked: [1 or batch, len_q, len_k]` (`true` = may not attend; one mask for the whole
 /// batch or one per sample) → `[batch, heads, len_q, d]`
 pub fn scaled_dot_product(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, blocked: Option<Tensor<3, Bool>>) -> Tensor<4> {
+    #[cfg(feature = "tch")]
+    if let Some(out) = crate::torch::attention(&q, &k, &v, blocked.as_ref()) {
+        return out;
+    }
+    let mask = blocked.map(|m| head_mask(m, &q, &k));
+    attention(q, k, v, mask, None, AttentionModuleOptions::default())
+}
+
+/// burn's composed attention (matmul → mask → softmax → matmul), the reference the fused
+/// kernels are tested against.
+pub fn reference(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, blocked: Option<Tensor<3, Bool>>) -> Tensor<4> {
+    let mask = blocked.map(|m| head_mask(m, &q, &k));
+    attention_fallback(q, k, v, mask, None, AttentionModuleOptions::default())
+}
+
+/// `[1 or batch, len_q, len_k]` → `[batch, heads, len_q, len_k]`.
+fn head_mask(blocked: Tensor<3, Bool>, q: &Tensor<4>, k: &Tensor<4>) -> Tensor<4, Bool> {
     let [b, h, lq, _] = q.dims();
     let lk = k.dims()[2];
-    let mask = blocked.map(|m| {
-        let mb = m.dims()[0];
-        m.reshape([mb, 1, lq, lk]).expand([b, h, lq, lk])
-    });
-    attention(q, k, v, mask, None, AttentionModuleOptions::default())
+    let mb = blocked.dims()[0];
+    blocked.reshape([mb, 1, lq, lk]).expand([b, h, lq, lk])
 }
 
 /// Splits `[batch, len, heads·d]` into `[batch, heads, len, d]`.

@@ -24,6 +24,8 @@ pub mod quant;
 pub mod resize;
 pub mod sample;
 pub mod track;
+#[cfg(feature = "tch")]
+mod torch;
 #[cfg(test)]
 mod testing;
 

@@ -1,0 +1,251 @@
+//! Torch islands in burn's autodiff graph (LibTorch backend, feature `tch`).
+//!
+//! burn's autodiff records an operator as the primitives it is built from: attention becomes
+//! matmul → mask → softmax → matmul, and the `[batch, heads, len, len]` scores stay alive until
+//! backward. On the LibTorch backend an island runs one torch function instead (torch's fused
+//! scaled-dot-product attention), lets torch's autograd record it, and burn's backward step for
+//! the island hands the incoming gradient to torch's backward. Tensors of any other backend
+//! (the flex CPU backend) give `None`, and the caller takes its burn path.
+
+// burn marks its LibTorch backend deprecated in favour of CubeCL, whose CUDA build cannot be
+// made offline (it downloads an LLVM bundle); LibTorch is our GPU backend.
+#![allow(deprecated)]
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::libtorch::TchTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, BackendTensor, DispatchKindConversion, DispatchTensor, LibTorch};
+use burn::tensor::{Bool, Tensor};
+
+/// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).
+type Tracked = Autodiff<LibTorch, NoCheckpointing>;
+type TrackedTensor = FloatTensor<Tracked>;
+
+/// Torch's fused attention over `q, k, v: [batch, heads, len, d]`, where `blocked`
+/// (`[1 or batch, len_q, len_k]`, `true` = may not attend) is torch's `attn_mask` inverted.
+pub(crate) fn attention(
+    q: &Tensor<4>,
+    k: &Tensor<4>,
+    v: &Tensor<4>,
+    blocked: Option<&Tensor<3, Bool>>,
+) -> Option<Tensor<4>> {
+    let allowed = match blocked {
+        Some(m) => Some(torch_bool(m.clone().into_dispatch())?.logical_not().unsqueeze(1)),
+        None => None,
+    };
+    let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
+    let out = island(inputs, |[q, k, v]| {
+        tch::Tensor::scaled_dot_product_attention(q, k, v, allowed.as_ref(), 0.0, false, None, false)
+    })?;
+    Some(Tensor::from_dispatch(out))
+}
+
+/// The torch tensor behind a LibTorch bool tensor (tracked graphs keep bools untracked).
+fn torch_bool(t: DispatchTensor) -> Option<tch::Tensor> {
+    match (tracked(t.clone()), plain(t)) {
+        (Some(BackendTensor::Bool(t)), _) | (_, Some(BackendTensor::Bool(t))) => Some(t.tensor),
+        _ => None,
+    }
+}
+
+fn tracked(t: DispatchTensor) -> Option<BackendTensor<Tracked>> {
+    <DispatchTensor as DispatchKindConversion<Tracked>>::try_into_backend(t).ok()
+}
+
+fn plain(t: DispatchTensor) -> Option<BackendTensor<LibTorch>> {
+    <DispatchTensor as DispatchKindConversion<LibTorch>>::try_into_backend(t).ok()
+}
+
+/// `f` over the torch tensors behind `inputs`, as one node of burn's graph when they are
+/// tracked; `None` unless all are LibTorch float tensors of one kind (tracked or plain).
+fn island<const N: usize>(
+    inputs: [DispatchTensor; N],
+    f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor,
+) -> Option<DispatchTensor> {
+    if let Some(inputs) = all(&inputs, |t| match tracked(t)? {
+        BackendTensor::Float(t) => Some(t),
+        _ => None,
+    }) {
+        let out = BackendTensor::Float(tracked_island(inputs, f));
+        return Some(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(out));
+    }
+    let inputs = all(&inputs, |t| match plain(t)? {
+        BackendTensor::Float(t) => Some(t),
+        _ => None,
+    })?;
+    let out = tch::no_grad(|| f(&inputs.each_ref().map(|t| &t.tensor)));
+    Some(<DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(BackendTensor::Float(TchTensor::new(out))))
+}
+
+/// `convert` applied to each input, or `None` if any fails.
+fn all<T, const N: usize>(inputs: &[DispatchTensor; N], convert: impl Fn(DispatchTensor) -> Option<T>) -> Option<[T; N]> {
+    let converted: Vec<T> = inputs.iter().map(|t| convert(t.clone())).collect::<Option<_>>()?;
+    converted.try_into().ok()
+}
+
+fn tracked_island<const N: usize>(
+    inputs: [TrackedTensor; N],
+    f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor,
+) -> TrackedTensor {
+    let guards = inputs.each_ref().map(|t| t.node());
+    let inputs = inputs.map(|t| t.into_primitive());
+    match TorchBackward::<N>.prepare::<NoCheckpointing>(guards).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let leaves = inputs.each_ref().map(|t| t.tensor.detach().set_requires_grad(true));
+            let graph = tch::with_grad(|| f(&leaves.each_ref()));
+            let value = TchTensor::new(graph.detach());
+            let state = IslandState {
+                graph: TchTensor::new(graph),
+                leaves: leaves.map(TchTensor::new).into(),
+                pinned: inputs.into_iter().chain([value.clone()]).collect(),
+            };
+            prep.finish(state, value)
+        }
+        OpsKind::UnTracked(prep) => {
+            let out = tch::no_grad(|| f(&inputs.each_ref().map(|t| &t.tensor)));
+            prep.finish(TchTensor::new(out))
+        }
+    }
+}
+
+/// What an island's backward needs: torch's graph up to the island's output and its leaves.
+#[derive(Clone, Debug)]
+struct IslandState {
+    graph: TchTensor,
+    leaves: Vec<TchTensor>,
+    /// burn's handles on the inputs and the output, held until backward: torch saved these
+    /// buffers for its backward, and burn writes in place into a buffer only it holds.
+    pinned: Vec<TchTensor>,
+}
+
+#[derive(Debug)]
+struct TorchBackward<const N: usize>;
+
+impl<const N: usize> Backward<LibTorch, N> for TorchBackward<N> {
+    type State = IslandState;
+
+    fn backward(self, ops: Ops<IslandState, N>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let grad = grads.consume::<LibTorch>(&ops.node);
+        let IslandState { graph, leaves, pinned } = ops.state;
+        let wanted: Vec<_> = ops.parents.into_iter().zip(&leaves).filter_map(|(p, leaf)| Some((p?, leaf))).collect();
+        if wanted.is_empty() {
+            return;
+        }
+        // torch's autograd differentiates a scalar: ⟨output, incoming gradient⟩ has the
+        // incoming gradient as its gradient with respect to the output.
+        let dot = tch::with_grad(|| (&graph.tensor * &grad.tensor).sum(None));
+        let inputs: Vec<&tch::Tensor> = wanted.iter().map(|(_, leaf)| &leaf.tensor).collect();
+        let got = tch::Tensor::run_backward(&[dot], &inputs, false, false);
+        drop(pinned);
+        for ((node, _), g) in wanted.iter().zip(got) {
+            grads.register::<LibTorch>(node.id, TchTensor::new(g));
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The island against burn's composed attention (`attention::reference`) on LibTorch's CPU
+    //! device and, where there is one, its GPU: outputs and the gradients of q, k and v, with one
+    //! mask for the batch and one per sample, in f32 and bf16. `bash bench/gpu.sh test` runs
+    //! them on the GPU machine.
+    use super::*;
+    use crate::attention::reference;
+    use burn::tensor::{DType, Device, TensorData};
+    use rand::{Rng, SeedableRng};
+
+    fn devices() -> Vec<Device> {
+        let mut devices = vec![Device::libtorch()];
+        if tch::Cuda::is_available() {
+            devices.push(Device::libtorch_cuda(0));
+        }
+        devices
+    }
+
+    fn random(shape: [usize; 4], scale: f32, seed: u64, device: &Device, dtype: DType) -> Tensor<4> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let v: Vec<f32> = (0..shape.iter().product()).map(|_| scale * (rng.random::<f32>() * 2.0 - 1.0)).collect();
+        Tensor::<4>::from_data(TensorData::new(v, shape), device).cast(dtype)
+    }
+
+    /// Block-causal over blocks of 1, 3 and 5 tokens; with `per_sample`, sample 1 also may not
+    /// see keys 1..4 (a withheld prompt), so the two samples' masks differ.
+    fn blocked(len: usize, per_sample: bool, device: &Device) -> Tensor<3, Bool> {
+        let block = |i: usize| [1, 4, 9].iter().position(|&end| i < end).unwrap();
+        let samples = if per_sample { 2 } else { 1 };
+        let mut v = Vec::new();
+        for s in 0..samples {
+            for i in 0..len {
+                for j in 0..len {
+                    v.push(block(j) > block(i) || (s == 1 && i >= 4 && (1..4).contains(&j)));
+                }
+            }
+        }
+        Tensor::<3, Bool>::from_data(TensorData::new(v, [samples, len, len]), device)
+    }
+
+    fn max_rel(got: Tensor<4>, want: Tensor<4>) -> f32 {
+        let got: Vec<f32> = got.cast(DType::F32).to_data().convert::<f32>().try_to_vec().unwrap();
+        let want: Vec<f32> = want.cast(DType::F32).to_data().convert::<f32>().try_to_vec().unwrap();
+        let scale = want.iter().fold(0f32, |m, w| m.max(w.abs()));
+        got.iter().zip(&want).fold(0f32, |m, (g, w)| m.max((g - w).abs())) / scale
+    }
+
+    /// Output and the q, k, v gradients of `Σ w·(attend(q, k, v) + 1)²`: the `+ 1` is where
+    /// burn would write in place into the output buffer torch saved, were it not pinned.
+    fn run(
+        attend: impl Fn(Tensor<4>, Tensor<4>, Tensor<4>) -> Tensor<4>,
+        [q, k, v]: &[Tensor<4>; 3],
+        w: &Tensor<4>,
+    ) -> [Tensor<4>; 4] {
+        let [q, k, v] = [q, k, v].map(|t| t.clone().autodiff().require_grad());
+        let out = attend(q.clone(), k.clone(), v.clone());
+        let loss = (out.clone().add_scalar(1.0).powi_scalar(2) * w.clone()).sum();
+        let grads = loss.backward();
+        [out.detach(), q.grad(&grads).unwrap(), k.grad(&grads).unwrap(), v.grad(&grads).unwrap()]
+    }
+
+    #[test]
+    fn fused_attention_matches_the_composed_one() {
+        let [b, h, len, d] = [2, 3, 9, 16];
+        for device in devices() {
+            for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+                for per_sample in [false, true] {
+                    let qkv = [0, 1, 2].map(|s| random([b, h, len, d], 2.0, s, &device, dtype));
+                    let w = random([b, h, len, d], 1.0, 3, &device, dtype);
+                    let mask = blocked(len, per_sample, &device);
+                    let fused = run(
+                        |q, k, v| attention(&q, &k, &v, Some(&mask)).expect("LibTorch tensors take the island"),
+                        &qkv,
+                        &w,
+                    );
+                    let composed = run(|q, k, v| reference(q, k, v, Some(mask.clone())), &qkv, &w);
+                    for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(fused.into_iter().zip(composed)) {
+                        let err = max_rel(got, want);
+                        assert!(err <= tol, "{device:?} {dtype:?} per_sample={per_sample} {name}: {err:.2e}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn untracked_tensors_take_the_island_too() {
+        for device in devices() {
+            let [q, k, v] = [0, 1, 2].map(|s| random([2, 2, 9, 8], 2.0, s, &device, DType::F32));
+            let mask = blocked(9, true, &device);
+            let fused = attention(&q, &k, &v, Some(&mask)).expect("plain LibTorch tensors take the island");
+            assert!(max_rel(fused, reference(q, k, v, Some(mask))) <= 1e-5, "{device:?}");
+        }
+    }
+
+    #[test]
+    fn other_backends_are_left_to_burn() {
+        let device = Device::flex();
+        let [q, k, v] = [0, 1, 2].map(|s| random([1, 1, 9, 4], 1.0, s, &device, DType::F32));
+        assert!(attention(&q, &k, &v, None).is_none());
+    }
+}

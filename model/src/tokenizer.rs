@@ -11,6 +11,7 @@ use burn::tensor::activation::silu;
 use sampo_config::TokenizerConfig;
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::{MultiScaleQuantizer, QuantizerConfig};
+use sampo_ops::norm::layer_norm;
 
 fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([c_in, c_out], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(device)
@@ -92,7 +93,7 @@ impl AttnBlock {
         let [b, c, h, w] = x.dims();
         let tokens = self.norm.forward(x.clone()).reshape([b, c, h * w]).swap_dims(1, 2); // [b, hw, C]
         let context = match (&self.norm_ctx, memory) {
-            (Some(norm), Some(memory)) => norm.forward(memory),
+            (Some(norm), Some(memory)) => layer_norm(norm, memory),
             (None, None) => tokens.clone(),
             (Some(_), None) => panic!("the future branch needs context features"),
             (None, Some(_)) => panic!("a self-attention block takes no context features"),

@@ -21,6 +21,7 @@ use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
 use sampo_ops::mask::{block_causal_mask, token_levels};
+use sampo_ops::norm::layer_norm;
 
 const INIT_STD: f64 = 0.02;
 
@@ -112,17 +113,17 @@ impl Block {
     }
 
     fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<3, Bool>>) -> Tensor<3> {
-        let x = x.clone() + self.drop.forward(self.attn.forward(self.ln1.forward(x), blocked));
+        let x = x.clone() + self.drop.forward(self.attn.forward(layer_norm(&self.ln1, x), blocked));
         self.mlp(x)
     }
 
     fn forward_cached(&self, x: Tensor<3>, cache: &mut Option<(Tensor<4>, Tensor<4>)>) -> Tensor<3> {
-        let x = x.clone() + self.drop.forward(self.attn.forward_cached(self.ln1.forward(x), cache));
+        let x = x.clone() + self.drop.forward(self.attn.forward_cached(layer_norm(&self.ln1, x), cache));
         self.mlp(x)
     }
 
     fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = self.fc2.forward(gelu(self.fc1.forward(self.ln2.forward(x.clone()))));
+        let h = self.fc2.forward(gelu(self.fc1.forward(layer_norm(&self.ln2, x.clone()))));
         x + self.drop.forward(h)
     }
 }
@@ -379,7 +380,7 @@ impl SampoTransformer {
 
     /// Code logits from hidden states, `[batch, len, width]` → `[batch, len, V]`.
     pub fn logits(&self, hidden: Tensor<3>) -> Tensor<3> {
-        self.head.forward(self.head_norm.forward(hidden))
+        self.head.forward(layer_norm(&self.head_norm, hidden))
     }
 
     /// Teacher-forced logits of every future token.

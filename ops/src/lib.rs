@@ -7,7 +7,12 @@
 //! - [`quant`]: [`MultiScaleQuantizer`], VAR-style residual quantisation over scales with the
 //!   shared Phi refiners, its straight-through output and VQ loss, and teacher-forcing inputs.
 //! - [`attention`]: multi-head scaled dot-product attention with a block mask.
+//!
+//! With the `tch` feature, attention, layer norm and the cross-entropy run as torch's fused
+//! kernels on the LibTorch backend (`torch`: each one node of burn's graph, differentiated by
+//! torch).
 //! - [`mask`]: token levels and the block-causal attention mask.
+//! - [`norm`]: layer normalisation.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling.
 //!
@@ -20,6 +25,7 @@
 pub mod attention;
 pub mod loss;
 pub mod mask;
+pub mod norm;
 pub mod quant;
 pub mod resize;
 pub mod sample;

@@ -10,6 +10,17 @@ pub fn scale_weights(scales: &[usize]) -> Vec<f64> {
     scales.iter().map(|&p| k * (p * p) as f64 / total).collect()
 }
 
+/// `−log softmax(logits)[target]` per token, `[batch, len, vocab]` → `[batch, len]`: torch's
+/// fused cross-entropy on the LibTorch backend (feature `tch`), burn's log-softmax elsewhere.
+pub fn token_nll(logits: Tensor<3>, targets: Tensor<2, Int>) -> Tensor<2> {
+    #[cfg(feature = "tch")]
+    if let Some(nll) = crate::torch::token_nll(&logits, &targets) {
+        return nll;
+    }
+    let [b, len, _] = logits.dims();
+    log_softmax(logits, 2).gather(2, targets.reshape([b, len, 1])).neg().reshape([b, len])
+}
+
 /// Total loss and the mean cross-entropy of each scale.
 #[derive(Debug, Clone)]
 pub struct ScaleLoss {
@@ -30,13 +41,12 @@ pub fn scale_weighted_cross_entropy(
     scales: &[usize],
     weights: &[f64],
 ) -> ScaleLoss {
-    let [b, len, v] = logits.dims();
+    let [b, len, _] = logits.dims();
     let n: usize = scales.iter().map(|p| p * p).sum();
     assert_eq!(len % n, 0, "sequence of {len} tokens is not a whole number of frames of {n}");
     assert_eq!(weights.len(), scales.len(), "one weight per scale");
     let frames = len / n;
-    let log_p = log_softmax(logits, 2); // [b, len, V]
-    let nll = log_p.gather(2, targets.reshape([b, len, 1])).neg().reshape([b, frames, n]);
+    let nll = token_nll(logits, targets).reshape([b, frames, n]);
     let mut start = 0;
     let mut per_scale = Vec::with_capacity(scales.len());
     let mut total: Option<Tensor<1>> = None;
@@ -50,7 +60,6 @@ pub fn scale_weighted_cross_entropy(
         });
         per_scale.push(ce);
     }
-    let _ = v;
     ScaleLoss { total: total.expect("at least one scale"), per_scale }
 }
 

@@ -18,7 +18,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::libtorch::TchTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, BackendTensor, DispatchKindConversion, DispatchTensor, LibTorch};
-use burn::tensor::{Bool, Tensor};
+use burn::tensor::{Bool, Int, Tensor};
 
 /// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).
 type Tracked = Autodiff<LibTorch, NoCheckpointing>;
@@ -33,7 +33,7 @@ pub(crate) fn attention(
     blocked: Option<&Tensor<3, Bool>>,
 ) -> Option<Tensor<4>> {
     let allowed = match blocked {
-        Some(m) => Some(torch_bool(m.clone().into_dispatch())?.logical_not().unsqueeze(1)),
+        Some(m) => Some(torch_untracked(m.clone().into_dispatch())?.logical_not().unsqueeze(1)),
         None => None,
     };
     let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
@@ -43,10 +43,36 @@ pub(crate) fn attention(
     Some(Tensor::from_dispatch(out))
 }
 
-/// The torch tensor behind a LibTorch bool tensor (tracked graphs keep bools untracked).
-fn torch_bool(t: DispatchTensor) -> Option<tch::Tensor> {
+/// Torch's fused layer norm over the last axis of `x` (on CUDA it accumulates in f32 whatever
+/// the input's precision, as burn's widening does).
+pub(crate) fn layer_norm<const D: usize>(x: &Tensor<D>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f64) -> Option<Tensor<D>> {
+    let [width] = gamma.dims();
+    let inputs = [x.clone().into_dispatch(), gamma.into_dispatch(), beta.into_dispatch()];
+    let out = island(inputs, |[x, gamma, beta]| x.layer_norm([width as i64], Some(*gamma), Some(*beta), epsilon, true))?;
+    Some(Tensor::from_dispatch(out))
+}
+
+/// `−log softmax(logits)[target]` per token by torch's fused cross-entropy:
+/// `logits: [batch, len, vocab]`, `targets: [batch, len]` → `[batch, len]`.
+pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<Tensor<2>> {
+    let [b, len, vocab] = logits.dims().map(|d| d as i64);
+    let targets = torch_untracked(targets.clone().into_dispatch())?.reshape([b * len]).to_kind(tch::Kind::Int64);
+    let out = island([logits.clone().into_dispatch()], |[logits]| {
+        logits
+            .reshape([b * len, vocab])
+            .cross_entropy_loss::<tch::Tensor>(&targets, None, tch::Reduction::None, -100, 0.0)
+            .reshape([b, len])
+    })?;
+    Some(Tensor::from_dispatch(out))
+}
+
+/// The torch tensor behind a LibTorch bool or int tensor (tracked graphs leave these
+/// untracked, so they are the same in both kinds of graph).
+fn torch_untracked(t: DispatchTensor) -> Option<tch::Tensor> {
     match (tracked(t.clone()), plain(t)) {
-        (Some(BackendTensor::Bool(t)), _) | (_, Some(BackendTensor::Bool(t))) => Some(t.tensor),
+        (Some(BackendTensor::Bool(t) | BackendTensor::Int(t)), _) | (_, Some(BackendTensor::Bool(t) | BackendTensor::Int(t))) => {
+            Some(t.tensor)
+        }
         _ => None,
     }
 }
@@ -228,6 +254,75 @@ mod tests {
                         assert!(err <= tol, "{device:?} {dtype:?} per_sample={per_sample} {name}: {err:.2e}");
                     }
                 }
+            }
+        }
+    }
+
+    /// `Σ w·(out + 1)²`, whose gradient depends on the output (and the `+ 1` is where burn
+    /// would write in place into a buffer torch saved, were it not pinned).
+    fn loss_of<const D: usize>(out: Tensor<D>, w: Tensor<D>) -> Tensor<1> {
+        (out.add_scalar(1.0).powi_scalar(2) * w).sum()
+    }
+
+    fn flat<const D: usize>(t: Tensor<D>) -> Tensor<4> {
+        let n = t.shape().num_elements();
+        t.reshape([1, 1, 1, n])
+    }
+
+    #[test]
+    fn fused_layer_norm_matches_burns() {
+        for device in devices() {
+            for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+                let x = random([2, 5, 3, 24], 3.0, 0, &device, dtype);
+                let w = random([2, 5, 3, 24], 1.0, 1, &device, dtype);
+                let mut ln = burn::nn::LayerNormConfig::new(24).init(&device.clone().autodiff());
+                ln.gamma = ln.gamma.map(|_| random([1, 1, 1, 24], 1.0, 2, &device, DType::F32).reshape([24]).add_scalar(1.0).autodiff().require_grad());
+                let run = |fused: bool| {
+                    let ln = ln.clone();
+                    let x = x.clone().autodiff().require_grad();
+                    let (gamma, beta) = (ln.gamma.val().cast(dtype), ln.beta.as_ref().unwrap().val().cast(dtype));
+                    let out = if fused {
+                        layer_norm(&x, gamma, beta, 1e-5).expect("LibTorch tensors take the island")
+                    } else {
+                        let mut cast = ln.clone();
+                        cast.gamma = cast.gamma.map(|g| g.cast(dtype));
+                        cast.beta = cast.beta.map(|b| b.map(|b| b.cast(dtype)));
+                        cast.forward(x.clone())
+                    };
+                    let grads = loss_of(out.clone(), w.clone()).backward();
+                    let gamma = ln.gamma.val().grad(&grads).unwrap();
+                    let beta = ln.beta.as_ref().unwrap().val().grad(&grads).unwrap();
+                    [flat(out.detach()), flat(x.grad(&grads).unwrap()), flat(gamma), flat(beta)]
+                };
+                for (name, (got, want)) in ["out", "dx", "dgamma", "dbeta"].iter().zip(run(true).into_iter().zip(run(false))) {
+                    let err = max_rel(got, want);
+                    assert!(err <= tol, "{device:?} {dtype:?} {name}: {err:.2e}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn fused_cross_entropy_matches_burns() {
+        for device in devices() {
+            let logits = random([2, 7, 1, 33], 4.0, 0, &device, DType::F32).reshape([2, 7, 33]);
+            let targets: Vec<i64> = (0..14).map(|i| (i * 5 % 33) as i64).collect();
+            let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [2, 7]), &device);
+            let w = random([1, 1, 2, 7], 1.0, 1, &device, DType::F32).reshape([2, 7]);
+            let run = |fused: bool| {
+                let logits = logits.clone().autodiff().require_grad();
+                let nll = if fused {
+                    token_nll(&logits, &targets).expect("LibTorch tensors take the island")
+                } else {
+                    let [b, len, _] = logits.dims();
+                    burn::tensor::activation::log_softmax(logits.clone(), 2).gather(2, targets.clone().reshape([b, len, 1])).neg().reshape([b, len])
+                };
+                let grads = loss_of(nll.clone(), w.clone()).backward();
+                [flat(nll.detach()), flat(logits.grad(&grads).unwrap())]
+            };
+            for (name, (got, want)) in ["nll", "dlogits"].iter().zip(run(true).into_iter().zip(run(false))) {
+                let err = max_rel(got, want);
+                assert!(err <= 1e-5, "{device:?} {name}: {err:.2e}");
             }
         }
     }

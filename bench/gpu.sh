@@ -8,6 +8,7 @@
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
+#   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
 #
 # The GPU build leaves MPI out (the GPU machine has no Open MPI; one GPU needs no collective).
 # The build links the libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked
@@ -19,10 +20,18 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# The GPU machine's PyTorch: its python for the reference, its libtorch for our binaries.
+# The GPU machine's PyTorch: its python for the reference, its libtorch for our binaries, and
+# the NCCL its wheel brought (as libnccl.so, the name cudarc opens).
 torch_libs() {
     py="${PYTHON:-python3}"
-    export LD_LIBRARY_PATH="$("$py" -c 'import torch, os; print(os.path.dirname(torch.__file__))')/lib:${LD_LIBRARY_PATH:-}"
+    local site nccl
+    site=$("$py" -c 'import torch, os; print(os.path.dirname(os.path.dirname(torch.__file__)))')
+    export LD_LIBRARY_PATH="$site/torch/lib:${LD_LIBRARY_PATH:-}"
+    nccl=$(find "$site/nvidia" -name 'libnccl.so*' 2>/dev/null | head -1)
+    if [ -n "$nccl" ]; then
+        mkdir -p runs/nccl_lib && ln -sf "$nccl" runs/nccl_lib/libnccl.so
+        export LD_LIBRARY_PATH="$PWD/runs/nccl_lib:$LD_LIBRARY_PATH"
+    fi
 }
 
 case "${1:-run}" in
@@ -43,13 +52,13 @@ PY
         rm -rf "$tmp" "$(dirname "$LIBTORCH")/libtorch.tmp"
     fi
     if [ "$1" = check ]; then
-        cargo check --release --no-default-features --features tch -p sampo-bench -p sampo-trainer --bins
+        cargo check --release --no-default-features --features nccl -p sampo-bench -p sampo-trainer --bins
         exit 0
     fi
-    cargo build --release --no-default-features --features tch -p sampo-bench --bin bench-gpu
-    cargo build --release --no-default-features --features tch -p sampo-trainer --bin sampo-train
+    cargo build --release --no-default-features --features nccl -p sampo-bench --bin bench-gpu --bin bench-nccl
+    cargo build --release --no-default-features --features nccl -p sampo-trainer --bin sampo-train
     mkdir -p bench/bin
-    for b in bench-gpu sampo-train; do
+    for b in bench-gpu bench-nccl sampo-train; do
         cp "$CARGO_TARGET_DIR/release/$b" bench/bin/ && strip bench/bin/$b
     done
     # The ops unit tests linked against libtorch (`torch::tests` need it to run).
@@ -64,6 +73,17 @@ PY
 test)
     torch_libs
     bench/bin/ops-tests torch::
+    ;;
+nccl)
+    torch_libs
+    nvidia-smi --query-gpu=name --format=csv,noheader
+    gpus=$(nvidia-smi --query-gpu=name --format=csv,noheader | wc -l)
+    # Several GPUs: one rank each under mpirun (needs a build with --features nccl,mpi).
+    if [ "$gpus" -gt 1 ] && command -v mpirun > /dev/null; then
+        mpirun --allow-run-as-root --bind-to none -np "$gpus" -x LD_LIBRARY_PATH -x NCCL_NVLS_ENABLE=0 bench/bin/bench-nccl "${@:2}"
+    else
+        NCCL_NVLS_ENABLE=0 bench/bin/bench-nccl "${@:2}"
+    fi
     ;;
 train)
     out="${2:-runs/gpu_train}"
@@ -121,7 +141,7 @@ for size in ["S", "B"]:
 PY
     ;;
 *)
-    echo "usage: bash bench/gpu.sh build | check | test | run [OUT_DIR] | train [OUT_DIR]" >&2
+    echo "usage: bash bench/gpu.sh build | check | test | nccl [FLOATS] | run [OUT_DIR] | train [OUT_DIR]" >&2
     exit 2
     ;;
 esac

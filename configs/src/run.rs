@@ -197,6 +197,10 @@ pub struct TrainConfig {
     /// moments and gradient reduction (transformer stage on a GPU).
     #[serde(default = "default_precision")]
     pub precision: String,
+    /// How several GPU ranks sum gradients: `nccl` (in GPU memory; the default) or `host`
+    /// (through host memory over MPI, the fallback).
+    #[serde(default = "default_gpu_reduce")]
+    pub gpu_reduce: String,
 }
 
 fn default_eval_every() -> u64 {
@@ -241,6 +245,10 @@ pub struct RunConfig {
 
 fn default_precision() -> String {
     "f32".into()
+}
+
+fn default_gpu_reduce() -> String {
+    "nccl".into()
 }
 
 fn default_device() -> String {
@@ -315,6 +323,8 @@ impl RunConfig {
             "train.precision",
             "bf16 is for the transformer stage on a GPU (device = \"cuda\")",
         );
+        let reduce = self.train.gpu_reduce.as_str();
+        c.require(matches!(reduce, "nccl" | "host"), "train.gpu_reduce", format!("`{reduce}`: expected nccl or host"));
         if let Some(a) = &d.augment {
             let [s0, s1] = a.crop_scale;
             c.require(s0 > 0.0 && s0 <= s1 && s1 <= 1.0, "data.augment.crop_scale", "must satisfy 0 < lo <= hi <= 1");

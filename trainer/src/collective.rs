@@ -1,6 +1,8 @@
 //! The collective operations a data-parallel step needs, behind one small interface so MPI
 //! (host memory) and NCCL (device memory) implementations can sit side by side.
 
+use burn::prelude::*;
+
 /// Rank and world of this process, and the reductions over it.
 pub trait Collective {
     /// This process's rank, `0..world_size`.
@@ -11,6 +13,34 @@ pub trait Collective {
     fn all_reduce_sum(&self, buf: &mut [f32]);
     /// Rank 0's buffer copied to every rank, in place.
     fn broadcast(&self, buf: &mut [f32]);
+    /// Element-wise sum over ranks of a flat f32 tensor on an accelerator. By default through
+    /// host memory (download, [`all_reduce_sum`](Collective::all_reduce_sum), upload); NCCL
+    /// sums in device memory.
+    fn all_reduce_sum_device(&self, buf: Tensor<1>) -> Tensor<1> {
+        let device = buf.device();
+        let mut host = buf.into_data().convert::<f32>().try_into_vec::<f32>().expect("an f32 buffer");
+        self.all_reduce_sum(&mut host);
+        let n = host.len();
+        Tensor::from_data(TensorData::new(host, [n]), &device)
+    }
+}
+
+/// Rank 0's bytes copied to every rank, in place. They travel as f32 words, bit for bit (a
+/// broadcast copies, it never computes, so no bit pattern is changed on the way).
+pub fn broadcast_bytes(collective: &dyn Collective, bytes: &mut [u8]) {
+    let mut words: Vec<f32> = bytes
+        .chunks(4)
+        .map(|c| {
+            let mut word = [0u8; 4];
+            word[..c.len()].copy_from_slice(c);
+            f32::from_bits(u32::from_le_bytes(word))
+        })
+        .collect();
+    collective.broadcast(&mut words);
+    for (chunk, word) in bytes.chunks_mut(4).zip(words) {
+        let n = chunk.len();
+        chunk.copy_from_slice(&word.to_bits().to_le_bytes()[..n]);
+    }
 }
 
 /// One process: reductions are the identity.
@@ -26,4 +56,53 @@ impl Collective for SingleProcess {
     }
     fn all_reduce_sum(&self, _: &mut [f32]) {}
     fn broadcast(&self, _: &mut [f32]) {}
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::cell::RefCell;
+
+    /// Rank 0: records the words it broadcasts.
+    struct Sender(RefCell<Vec<f32>>);
+    /// Rank 1: receives the words rank 0 sent.
+    struct Receiver(Vec<f32>);
+
+    impl Collective for Sender {
+        fn rank(&self) -> usize {
+            0
+        }
+        fn world_size(&self) -> usize {
+            2
+        }
+        fn all_reduce_sum(&self, _: &mut [f32]) {}
+        fn broadcast(&self, buf: &mut [f32]) {
+            *self.0.borrow_mut() = buf.to_vec();
+        }
+    }
+
+    impl Collective for Receiver {
+        fn rank(&self) -> usize {
+            1
+        }
+        fn world_size(&self) -> usize {
+            2
+        }
+        fn all_reduce_sum(&self, _: &mut [f32]) {}
+        fn broadcast(&self, buf: &mut [f32]) {
+            buf.copy_from_slice(&self.0);
+        }
+    }
+
+    /// Every byte value arrives unchanged, NaN bit patterns (`ff ff ff 7f`, `01 00 80 ff`) and
+    /// a tail shorter than a word included: the NCCL unique id travels this way.
+    #[test]
+    fn bytes_cross_the_float_broadcast_unchanged() {
+        let sent: Vec<u8> = (0..=255u8).chain([0xff, 0xff, 0xff, 0x7f, 0x01, 0x00, 0x80, 0xff, 0xff]).collect();
+        let sender = Sender(RefCell::new(Vec::new()));
+        broadcast_bytes(&sender, &mut sent.clone());
+        let mut got = vec![0u8; sent.len()];
+        broadcast_bytes(&Receiver(sender.0.into_inner()), &mut got);
+        assert_eq!(got, sent);
+    }
 }

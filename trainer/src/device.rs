@@ -20,18 +20,25 @@ pub fn is_host(spec: &str) -> bool {
 
 /// The device `spec` names (checked when the config loads: `cpu`, `cuda` or `cuda:N`).
 pub fn select(spec: &str, local_rank: usize) -> anyhow::Result<Device> {
-    if is_host(spec) {
-        return Ok(Device::flex());
+    match gpu_index(spec, local_rank)? {
+        None => Ok(Device::flex()),
+        Some(index) => cuda(spec, index),
     }
-    let index = match spec.strip_prefix("cuda") {
-        Some("") => local_rank,
+}
+
+/// Which GPU `spec` binds this process to: `None` for `cpu`, the local rank for a bare `cuda`.
+pub fn gpu_index(spec: &str, local_rank: usize) -> anyhow::Result<Option<usize>> {
+    if is_host(spec) {
+        return Ok(None);
+    }
+    match spec.strip_prefix("cuda") {
+        Some("") => Ok(Some(local_rank)),
         Some(rest) => match rest.strip_prefix(':').and_then(|n| n.parse().ok()) {
-            Some(n) => n,
+            Some(n) => Ok(Some(n)),
             None => bail!("device `{spec}`: expected cpu, cuda or cuda:N"),
         },
         None => bail!("device `{spec}`: expected cpu, cuda or cuda:N"),
-    };
-    cuda(spec, index)
+    }
 }
 
 #[cfg(feature = "tch")]

@@ -16,6 +16,8 @@ pub mod device;
 pub mod device_optim;
 pub mod flat;
 pub mod metrics;
+#[cfg(feature = "nccl")]
+pub mod nccl;
 #[cfg(feature = "mpi")]
 pub mod mpi_collective;
 pub mod optim;

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::{bail, ensure, Context};
 use burn::optim::GradientsParams;
-use burn::prelude::{Tensor, TensorData};
+use burn::prelude::Tensor;
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use sampo_checkpoint::{self as ckpt, TrainState};
@@ -352,24 +352,24 @@ impl Gradient {
         }
     }
 
-    /// Sums over ranks (the loss sum packed behind the gradient). One rank on a device skips
-    /// the host entirely; several reduce through host memory over MPI.
+    /// Sums over ranks, the loss sum packed behind the gradient so one reduction carries both.
+    /// One rank on a device skips the collective entirely.
     fn all_reduce(self, loss_sum: f64, collective: &dyn Collective) -> (Self, f64) {
-        let (mut host, device) = match self {
-            Gradient::Device(g) if collective.world_size() == 1 => return (Gradient::Device(g), loss_sum),
+        match self {
+            Gradient::Device(g) if collective.world_size() == 1 => (Gradient::Device(g), loss_sum),
             Gradient::Device(g) => {
-                let device = g.device();
-                (g.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 gradient"), Some(device))
+                let n = g.dims()[0];
+                let loss = Tensor::<1>::from_data([loss_sum as f32], &g.device());
+                let summed = collective.all_reduce_sum_device(Tensor::cat(vec![g, loss], 0));
+                let loss_sum: f32 = summed.clone().slice(n..n + 1).into_scalar();
+                (Gradient::Device(summed.slice(0..n)), loss_sum as f64)
             }
-            Gradient::Host(g) => (g, None),
-        };
-        host.push(loss_sum as f32);
-        collective.all_reduce_sum(&mut host);
-        let loss_sum = host.pop().expect("loss slot") as f64;
-        let n = host.len();
-        match device {
-            Some(d) => (Gradient::Device(Tensor::from_data(TensorData::new(host, [n]), &d)), loss_sum),
-            None => (Gradient::Host(host), loss_sum),
+            Gradient::Host(mut host) => {
+                host.push(loss_sum as f32);
+                collective.all_reduce_sum(&mut host);
+                let loss_sum = host.pop().expect("loss slot") as f64;
+                (Gradient::Host(host), loss_sum)
+            }
         }
     }
 }

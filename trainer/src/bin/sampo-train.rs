@@ -34,6 +34,27 @@ fn collective() -> Box<dyn Collective> {
     Box::new(SingleProcess)
 }
 
+/// NCCL for the device gradients when several ranks train on GPUs and `train.gpu_reduce` is
+/// `nccl` (the default); the host collective otherwise.
+fn with_gpu_reduce(host: Box<dyn Collective>, cfg: &RunConfig) -> anyhow::Result<Box<dyn Collective>> {
+    use sampo_trainer::device::{gpu_index, local_rank};
+    match gpu_index(&cfg.device, local_rank())? {
+        Some(gpu) if host.world_size() > 1 && cfg.train.gpu_reduce == "nccl" => nccl(host, gpu),
+        _ => Ok(host),
+    }
+}
+
+#[cfg(feature = "nccl")]
+fn nccl(host: Box<dyn Collective>, gpu: usize) -> anyhow::Result<Box<dyn Collective>> {
+    Ok(Box::new(sampo_trainer::nccl::NcclCollective::init(host, gpu)?))
+}
+
+#[cfg(not(feature = "nccl"))]
+fn nccl(host: Box<dyn Collective>, _: usize) -> anyhow::Result<Box<dyn Collective>> {
+    tracing::warn!("built without NCCL (feature nccl): gradients are summed through host memory");
+    Ok(host)
+}
+
 /// This process's rank as the MPI or Slurm launcher exported it.
 fn launcher_rank() -> usize {
     ["OMPI_COMM_WORLD_RANK", "PMI_RANK", "SLURM_PROCID"]
@@ -64,8 +85,8 @@ fn main() {
     init_logging();
     let cli = Cli::parse();
     let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
-    let collective = collective();
-    match train(&cfg, collective.as_ref(), cli.resume) {
+    let result = with_gpu_reduce(collective(), &cfg).and_then(|c| train(&cfg, c.as_ref(), cli.resume));
+    match result {
         Ok(out) => println!("{}", out.checkpoint.display()),
         Err(err) => {
             tracing::error!("{err:#}");

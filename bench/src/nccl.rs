@@ -1,0 +1,87 @@
+//! The device gradient all-reduce (`NcclCollective`, what `sampo-train` runs when several ranks
+//! train on GPUs) against the host path it replaces (download, MPI or nothing, upload), on the
+//! same buffer in the same run, and a check that every element holds the sum over ranks.
+//!
+//! `bench-nccl [floats] [repeats]` — one process on one GPU, or under `mpirun` one per GPU
+//! (built with the `mpi` feature). Default: SAMPO-B's 210.4 M parameters.
+
+use std::time::Instant;
+
+use burn::prelude::*;
+use sampo_trainer::nccl::NcclCollective;
+use sampo_trainer::{Collective, SingleProcess};
+
+/// The host collective under NCCL: MPI under `mpirun`, else one process.
+fn host() -> anyhow::Result<Box<dyn Collective>> {
+    let ranks: usize = std::env::var("OMPI_COMM_WORLD_SIZE").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
+    #[cfg(feature = "mpi")]
+    if ranks > 1 {
+        let mpi = sampo_trainer::mpi_collective::MpiCollective::init().ok_or_else(|| anyhow::anyhow!("MPI already initialised"))?;
+        return Ok(Box::new(mpi));
+    }
+    anyhow::ensure!(ranks == 1, "started as one of {ranks} ranks, but this build has no MPI (build with --features nccl,mpi)");
+    Ok(Box::new(SingleProcess))
+}
+
+fn main() -> anyhow::Result<()> {
+    let mut args = std::env::args().skip(1);
+    let n: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(210_400_000);
+    let repeats: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(10);
+    let host = host()?;
+    let (rank, world) = (host.rank(), host.world_size());
+    let gpu = sampo_trainer::device::local_rank();
+    let device = sampo_trainer::device::select(&format!("cuda:{gpu}"), gpu)?;
+    let nccl = NcclCollective::init(host, gpu)?;
+
+    // Rank r holds r + 1 + (i mod 7): the sum over ranks is world·(world + 1)/2 + world·(i mod 7).
+    let pattern = Tensor::<1, Int>::arange(0..n as i64, &device).remainder_scalar(7).float();
+    let mine = pattern.clone().add_scalar((rank + 1) as f32);
+    let want = pattern.mul_scalar(world as f32).add_scalar((world * (world + 1) / 2) as f32);
+    let summed = nccl.all_reduce_sum_device(mine.clone());
+    let wrong: i64 = summed.not_equal(want).int().sum().into_scalar();
+    anyhow::ensure!(wrong == 0, "rank {rank}: {wrong} of {n} elements differ from the sum over ranks");
+
+    let time = |reduce: &dyn Fn(Tensor<1>) -> Tensor<1>| {
+        let _: f32 = reduce(mine.clone()).slice(0..1).into_scalar(); // warm-up
+        nccl.broadcast(&mut [0.0]); // a barrier
+        let start = Instant::now();
+        for _ in 0..repeats {
+            let _: f32 = reduce(mine.clone()).slice(0..1).into_scalar();
+        }
+        start.elapsed().as_secs_f64() / repeats as f64
+    };
+    let through_host = time(&|t| host_path(&nccl, t));
+    let on_device = time(&|t| nccl.all_reduce_sum_device(t));
+    if rank == 0 {
+        let gb = (n * 4) as f64 / 1e9;
+        println!(
+            "{}",
+            serde_json::json!({
+                "floats": n, "gb": gb, "ranks": world, "repeats": repeats, "sums_checked": true,
+                "host_path_s": through_host, "nccl_s": on_device, "ratio_host_over_nccl": through_host / on_device,
+                "nccl_bus_gb_per_s": gb * 2.0 * (world as f64 - 1.0) / world as f64 / on_device,
+            })
+        );
+    }
+    Ok(())
+}
+
+/// The path without NCCL: the trait's default, through host memory.
+fn host_path(c: &NcclCollective, t: Tensor<1>) -> Tensor<1> {
+    struct Host<'a>(&'a NcclCollective);
+    impl Collective for Host<'_> {
+        fn rank(&self) -> usize {
+            self.0.rank()
+        }
+        fn world_size(&self) -> usize {
+            self.0.world_size()
+        }
+        fn all_reduce_sum(&self, buf: &mut [f32]) {
+            self.0.all_reduce_sum(buf)
+        }
+        fn broadcast(&self, buf: &mut [f32]) {
+            self.0.broadcast(buf)
+        }
+    }
+    Host(c).all_reduce_sum_device(t)
+}

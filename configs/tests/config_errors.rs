@@ -99,4 +99,6 @@ fn device_and_precision_are_checked() {
     let err = load("tiny_transformer.toml", &["train.precision=\"bf16\""]).unwrap_err();
     assert!(err.contains("train.precision: bf16 is for the transformer stage on a GPU"), "{err}");
     assert!(load("tiny_transformer.toml", &["device=\"cuda:1\"", "train.precision=\"bf16\""]).is_ok());
+    let err = load("tiny_transformer.toml", &["train.gpu_reduce=\"gloo\""]).unwrap_err();
+    assert!(err.contains("train.gpu_reduce: `gloo`: expected nccl or host"), "{err}");
 }

@@ -4,7 +4,13 @@
 //! `bench/gpu.sh` runs it beside the PyTorch reference (`bench/python/torch_step.py`, same
 //! model and shapes) and prints the ratio.
 //!
-//! `bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20]`
+//! `bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20] [--reduce nccl]`
+//!
+//! `--reduce nccl` (feature `nccl`) adds the data-parallel all-reduce to every step, as
+//! `sampo-train` runs it with several GPU ranks: one process per GPU under `mpirun` (`--device
+//! cuda` binds each to its local rank's GPU; a build with `--features nccl,mpi`), or one rank
+//! alone for the 1-GPU baseline of the scaling efficiency. It reports the reduction's share of
+//! the step and, after the last step, whether every rank holds bit-identical weights.
 //!
 //! `bf16`: bf16 weights (cast from the f32 master weights at every update), activations and
 //! gradients, f32 master weights, moments, gradient sum and softmax — mixed precision.
@@ -25,7 +31,9 @@ fn arg(name: &str, default: &str) -> String {
 }
 
 fn main() -> anyhow::Result<()> {
-    let base = sampo_trainer::device::select(&arg("--device", "cuda:0"), 0)?;
+    let gpu_spec = arg("--device", "cuda:0");
+    let collective = reduction(&arg("--reduce", "none"), &gpu_spec)?;
+    let base = sampo_trainer::device::select(&gpu_spec, sampo_trainer::device::local_rank())?;
     let device = base.clone().autodiff();
     let batch: usize = arg("--batch", "16").parse()?;
     let frames: usize = arg("--frames", "16").parse()?;
@@ -62,27 +70,35 @@ fn main() -> anyhow::Result<()> {
             prompt: None,
         };
         // Each phase ends on a one-element read-back, so its time is the GPU's, not the launch
-        // queue's: forward (to the loss), backward (to the clipped flat gradient), AdamW.
-        let mut phases = [0.0f64; 3];
-        let mut step = |model: sampo_model::transformer::SampoTransformer, phases: &mut [f64; 3]| {
+        // queue's: forward (to the loss), backward (to the flat gradient), all-reduce (with
+        // `--reduce`), clipping and AdamW.
+        let world = collective.as_ref().map_or(1, |c| c.world_size());
+        let mut phases = [0.0f64; 4];
+        let mut step = |model: sampo_model::transformer::SampoTransformer, phases: &mut [f64; 4]| {
             let t = Instant::now();
             let loss = model.loss(&b).total();
             let value: f32 = loss.clone().into_scalar();
             let t1 = Instant::now();
             let grads = GradientsParams::from_grads(loss.backward(), &model);
-            let (g, _) = clip_grad_norm_device(flat::gather_grads_device(&model, &grads, &base), 1.0);
+            let mut g = flat::gather_grads_device(&model, &grads, &base);
             let _: f32 = g.clone().slice(0..1).into_scalar();
             let t2 = Instant::now();
+            if let Some(c) = &collective {
+                g = c.all_reduce_sum_device(g).div_scalar(world as f32);
+                let _: f32 = g.clone().slice(0..1).into_scalar();
+            }
+            let t3 = Instant::now();
+            let (g, _) = clip_grad_norm_device(g, 1.0);
             adam.step(g, 1e-4);
             let model = flat::scatter_device_as(model, &adam.master, dtype);
             let _: f32 = adam.master.clone().slice(0..1).into_scalar();
-            for (p, dt) in phases.iter_mut().zip([t1 - t, t2 - t1, t2.elapsed()]) {
+            for (p, dt) in phases.iter_mut().zip([t1 - t, t2 - t1, t3 - t2, t3.elapsed()]) {
                 *p += dt.as_secs_f64();
             }
             (model, value)
         };
         for _ in 0..3 {
-            model = step(model, &mut [0.0; 3]).0;
+            model = step(model, &mut [0.0; 4]).0;
         }
         let start = Instant::now();
         let mut loss = 0.0;
@@ -90,7 +106,11 @@ fn main() -> anyhow::Result<()> {
             (model, loss) = step(model, &mut phases);
         }
         let dt = start.elapsed().as_secs_f64() / steps as f64;
-        let [forward_s, backward_s, update_s] = phases.map(|p| p / steps as f64);
+        let [forward_s, backward_s, reduce_s, update_s] = phases.map(|p| p / steps as f64);
+        let params_equal = collective.as_ref().map(|c| same_on_every_rank(c.as_ref(), &adam.master));
+        if collective.as_ref().is_some_and(|c| c.rank() != 0) {
+            continue;
+        }
         let embeddings: usize = layout
             .params
             .iter()
@@ -103,9 +123,41 @@ fn main() -> anyhow::Result<()> {
             "{}",
             serde_json::json!({
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
-                "step_s": dt, "forward_s": forward_s, "backward_s": backward_s, "update_s": update_s, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": loss,
+                "ranks": world, "step_s": dt, "forward_s": forward_s, "backward_s": backward_s, "reduce_s": reduce_s, "update_s": update_s,
+                "params_equal_across_ranks": params_equal, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": loss,
             })
         );
     }
     Ok(())
+}
+
+/// The collective `--reduce` asks for: none, or NCCL over the ranks this process was
+/// launched into.
+fn reduction(kind: &str, gpu_spec: &str) -> anyhow::Result<Option<Box<dyn sampo_trainer::Collective>>> {
+    match kind {
+        "none" => Ok(None),
+        #[cfg(feature = "nccl")]
+        "nccl" => {
+            let host = sampo_trainer::collective::launched()?;
+            let gpu = sampo_trainer::device::gpu_index(gpu_spec, sampo_trainer::device::local_rank())?
+                .ok_or_else(|| anyhow::anyhow!("--reduce nccl needs a cuda device"))?;
+            Ok(Some(Box::new(sampo_trainer::nccl::NcclCollective::init(host, gpu)?)))
+        }
+        other => {
+            let _ = gpu_spec;
+            anyhow::bail!("--reduce {other}: expected none or nccl (nccl needs a build with the nccl feature)")
+        }
+    }
+}
+
+/// Whether every rank's weights equal rank 0's, bit for bit (rank 0's copy broadcast over the
+/// host collective).
+fn same_on_every_rank(c: &dyn sampo_trainer::Collective, master: &Tensor<1>) -> bool {
+    let mine: Vec<f32> = master.clone().into_data().convert::<f32>().try_into_vec().expect("f32 weights");
+    let mut rank0 = mine.clone();
+    c.broadcast(&mut rank0);
+    let same = mine.iter().zip(&rank0).all(|(a, b)| a.to_bits() == b.to_bits());
+    let mut agree = [if same { 0.0 } else { 1.0 }];
+    c.all_reduce_sum(&mut agree);
+    agree[0] == 0.0
 }

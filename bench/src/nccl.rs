@@ -9,25 +9,13 @@ use std::time::Instant;
 
 use burn::prelude::*;
 use sampo_trainer::nccl::NcclCollective;
-use sampo_trainer::{Collective, SingleProcess};
-
-/// The host collective under NCCL: MPI under `mpirun`, else one process.
-fn host() -> anyhow::Result<Box<dyn Collective>> {
-    let ranks: usize = std::env::var("OMPI_COMM_WORLD_SIZE").ok().and_then(|v| v.parse().ok()).unwrap_or(1);
-    #[cfg(feature = "mpi")]
-    if ranks > 1 {
-        let mpi = sampo_trainer::mpi_collective::MpiCollective::init().ok_or_else(|| anyhow::anyhow!("MPI already initialised"))?;
-        return Ok(Box::new(mpi));
-    }
-    anyhow::ensure!(ranks == 1, "started as one of {ranks} ranks, but this build has no MPI (build with --features nccl,mpi)");
-    Ok(Box::new(SingleProcess))
-}
+use sampo_trainer::Collective;
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
     let n: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(210_400_000);
     let repeats: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(10);
-    let host = host()?;
+    let host = sampo_trainer::collective::launched()?;
     let (rank, world) = (host.rank(), host.world_size());
     let gpu = sampo_trainer::device::local_rank();
     let device = sampo_trainer::device::select(&format!("cuda:{gpu}"), gpu)?;

@@ -25,6 +25,23 @@ pub trait Collective {
     }
 }
 
+/// The collective this process was launched into: MPI under `mpirun`/`srun` (they export the
+/// world size), else one process. Several ranks in a build without MPI is an error, not N
+/// separate one-rank runs.
+pub fn launched() -> anyhow::Result<Box<dyn Collective>> {
+    #[cfg(feature = "mpi")]
+    if ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"].iter().any(|v| std::env::var_os(v).is_some()) {
+        let mpi = crate::mpi_collective::MpiCollective::init().ok_or_else(|| anyhow::anyhow!("MPI was already initialised"))?;
+        return Ok(Box::new(mpi));
+    }
+    let ranks: usize = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE"]
+        .iter()
+        .find_map(|v| std::env::var(v).ok()?.parse().ok())
+        .unwrap_or(1);
+    anyhow::ensure!(ranks == 1, "launched as one of {ranks} ranks, but this build has no MPI (feature mpi)");
+    Ok(Box::new(SingleProcess))
+}
+
 /// Rank 0's bytes copied to every rank, in place. They travel as f32 words, bit for bit (a
 /// broadcast copies, it never computes, so no bit pattern is changed on the way).
 pub fn broadcast_bytes(collective: &dyn Collective, bytes: &mut [u8]) {

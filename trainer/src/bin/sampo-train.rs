@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use sampo_config::RunConfig;
-use sampo_trainer::{train, Collective, SingleProcess};
+use sampo_trainer::{train, Collective};
 
 #[derive(Parser)]
 #[command(name = "sampo-train", about = "Train a SAMPO tokenizer or transformer")]
@@ -18,20 +18,6 @@ struct Cli {
     /// Continue from the run dir's newest valid checkpoint (a fresh start if there is none).
     #[arg(long)]
     resume: bool,
-}
-
-/// MPI when started under `mpirun`/`srun` (they export the world size), else one process.
-fn collective() -> Box<dyn Collective> {
-    #[cfg(feature = "mpi")]
-    {
-        let under_mpi = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"].iter().any(|v| std::env::var_os(v).is_some());
-        if under_mpi {
-            if let Some(mpi) = sampo_trainer::mpi_collective::MpiCollective::init() {
-                return Box::new(mpi);
-            }
-        }
-    }
-    Box::new(SingleProcess)
 }
 
 /// NCCL for the device gradients when several ranks train on GPUs and `train.gpu_reduce` is
@@ -85,7 +71,7 @@ fn main() {
     init_logging();
     let cli = Cli::parse();
     let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
-    let result = with_gpu_reduce(collective(), &cfg).and_then(|c| train(&cfg, c.as_ref(), cli.resume));
+    let result = sampo_trainer::collective::launched().and_then(|c| with_gpu_reduce(c, &cfg)).and_then(|c| train(&cfg, c.as_ref(), cli.resume));
     match result {
         Ok(out) => println!("{}", out.checkpoint.display()),
         Err(err) => {

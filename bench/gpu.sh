@@ -9,6 +9,7 @@
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
+#   bash bench/gpu.sh scale [OUT_DIR]  # on a GPU host: SAMPO-B data-parallel on 1, 2, 4, 8 GPUs
 #
 # The GPU build leaves MPI out (the GPU machine has no Open MPI; one GPU needs no collective).
 # The build links the libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked
@@ -85,6 +86,31 @@ nccl)
         NCCL_NVLS_ENABLE=0 bench/bin/bench-nccl "${@:2}"
     fi
     ;;
+scale)
+    # SAMPO-B, bf16, 16 clips per GPU, 50 steps with the NCCL all-reduce, on 1 GPU and on as many
+    # of 2, 4, 8 as the host has (one rank per GPU under mpirun: a build with --features nccl,mpi).
+    torch_libs
+    out="${2:-runs/gpu_scale}"
+    mkdir -p "$out"
+    gpus=$(nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt" | wc -l)
+    for n in 1 2 4 8; do
+        [ "$n" -le "$gpus" ] || break
+        launch=()
+        [ "$n" = 1 ] || launch=(mpirun --allow-run-as-root --bind-to none -np "$n" -x LD_LIBRARY_PATH -x NCCL_NVLS_ENABLE)
+        NCCL_NVLS_ENABLE=0 ${launch[@]+"${launch[@]}"} bench/bin/bench-gpu --device cuda --sizes B --precision bf16 \
+            --batch 16 --steps 50 --reduce nccl > "$out/ranks_$n.json"
+    done
+    "$py" - "$out" <<'PY'
+import json, pathlib, sys
+runs = sorted((json.loads(p.read_text()) for p in pathlib.Path(sys.argv[1]).glob("ranks_*.json")), key=lambda r: r["ranks"])
+one = runs[0]["step_s"]
+print("| GPUs | step s | steps/s | scaling efficiency | all-reduce share | weights equal across ranks |")
+print("|---|---|---|---|---|---|")
+for r in runs:
+    print(f"| {r['ranks']} | {r['step_s']:.3f} | {1 / r['step_s']:.2f} | {100 * one / r['step_s']:.1f}% | "
+          f"{100 * r['reduce_s'] / r['step_s']:.1f}% | {r['params_equal_across_ranks']} |")
+PY
+    ;;
 train)
     out="${2:-runs/gpu_train}"
     mkdir -p "$out"
@@ -141,7 +167,7 @@ for size in ["S", "B"]:
 PY
     ;;
 *)
-    echo "usage: bash bench/gpu.sh build | check | test | nccl [FLOATS] | run [OUT_DIR] | train [OUT_DIR]" >&2
+    echo "usage: bash bench/gpu.sh build | check | test | nccl [FLOATS] | run [OUT_DIR] | scale [OUT_DIR] | train [OUT_DIR]" >&2
     exit 2
     ;;
 esac

@@ -112,22 +112,34 @@ actions = torch.randn(B, TF, ACTION, device=dev, generator=g)
 targets = torch.randint(0, VOCAB, (B, TF * N), device=dev, generator=g)
 
 
-def step():
+sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
+
+
+def step(phases=None):
+    """One training step; with `phases` (a list of 3) it syncs after the forward (to the loss),
+    the backward and the clip + AdamW update, and adds each phase's seconds."""
+    t = [time.perf_counter()]
+    mark = (lambda: (sync(), t.append(time.perf_counter()))) if phases is not None else (lambda: None)
     with torch.autocast(dev.split(":")[0], dtype=torch.bfloat16):
         logits = step_model(ctx, tf, actions, allowed)
     nll = F.cross_entropy(logits.float().reshape(-1, VOCAB), targets.reshape(-1), reduction="none").view(B, TF * N)
     per_scale = torch.zeros(len(SCALES), device=dev).index_add_(0, scale_of, nll.mean(0)) / torch.tensor([TF * s * s for s in SCALES], device=dev)
     loss = (lam * per_scale).sum()
+    mark()
     opt.zero_grad(set_to_none=True)
     loss.backward()
+    mark()
     torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
     opt.step()
+    mark()
+    if phases is not None:
+        for i in range(3):
+            phases[i] += (t[i + 1] - t[i]) / args.steps
     return loss
 
 
 for _ in range(args.warmup):
     step()
-sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
 sync()
 if dev.startswith("cuda"):
     torch.cuda.reset_peak_memory_stats()
@@ -136,11 +148,15 @@ for _ in range(args.steps):
     loss = step()
 sync()
 dt = (time.perf_counter() - start) / args.steps
+# The same steps again, synced between phases (apart from the timing above, which never syncs).
+phases = [0.0, 0.0, 0.0]
+for _ in range(args.steps):
+    step(phases)
 # Training FLOPs: 6 per weight per token (matmuls) + attention (QK^T and AV, x3 for backward).
 matmul_params = params - model.level.weight.numel() - model.pos_context.numel() - model.pos_future.numel() - model.start.numel()
 flops = 6 * matmul_params * B * L + 3 * 4 * D * B * L * L * W
 print(json.dumps({
     "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name() if dev.startswith("cuda") else dev, "depth": D, "batch": B,
-    "seq_len": L, "params": params, "step_s": dt, "tokens_per_s": B * L / dt, "flops_per_step": flops,
+    "seq_len": L, "params": params, "step_s": dt, "forward_s": phases[0], "backward_s": phases[1], "update_s": phases[2], "tokens_per_s": B * L / dt, "flops_per_step": flops,
     "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss.item(), "compile": args.compile,
 }))

@@ -4,7 +4,7 @@
 # the same GPU in the same run.
 #
 #   bash bench/gpu.sh build            # here: cargo build --features tch → bench/bin/
-#   bash bench/gpu.sh check            # CI: the GPU code path compiles (cargo check --features tch)
+#   bash bench/gpu.sh check            # CI: the GPU code path compiles, the torch islands pass on CPU
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
@@ -35,14 +35,13 @@ torch_libs() {
     fi
 }
 
-case "${1:-run}" in
-build | check)
-    export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-gpu}"
-    export LIBTORCH="${LIBTORCH:-$PWD/.tools/libtorch}" LIBTORCH_BYPASS_VERSION_CHECK=1
-    if [ ! -d "$LIBTORCH/lib" ]; then
-        tmp=$(mktemp -d)
-        python3 -m pip download -q --no-deps torch==2.11.0 -d "$tmp"
-        python3 - "$tmp"/torch-2.11.0-*.whl "$LIBTORCH" <<'PY'
+# The libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked once into
+# .tools/libtorch.
+fetch_libtorch() {
+    [ -d .tools/libtorch/lib ] && return
+    local tmp; tmp=$(mktemp -d)
+    python3 -m pip download -q --no-deps torch==2.11.0 -d "$tmp"
+    python3 - "$tmp"/torch-2.11.0-*.whl .tools/libtorch <<'PY'
 import sys, zipfile, pathlib, shutil
 wheel, dest = sys.argv[1], pathlib.Path(sys.argv[2])
 z = zipfile.ZipFile(wheel)
@@ -50,12 +49,56 @@ names = [n for n in z.namelist() if n.startswith(("torch/lib/", "torch/include/"
 z.extractall(dest.parent / "libtorch.tmp", names)
 shutil.move(str(dest.parent / "libtorch.tmp" / "torch"), str(dest))
 PY
-        rm -rf "$tmp" "$(dirname "$LIBTORCH")/libtorch.tmp"
+    rm -rf "$tmp" .tools/libtorch.tmp
+}
+
+# The same libtorch for a machine without a GPU (.tools/libtorch-cpu): its CPU libraries only,
+# with an empty libtorch.so (the real one pulls in libtorch_cuda and all of CUDA), plus the
+# two CUDA libraries libtorch_cpu itself needs (cudart, cupti: small PyPI wheels).
+cpu_libtorch() {
+    fetch_libtorch
+    local dir=.tools/libtorch-cpu
+    if [ ! -e "$dir/lib/libtorch.so" ]; then
+        mkdir -p "$dir/lib" "$dir/cuda"
+        ln -sfn ../libtorch/include "$dir/include"
+        ln -sfn ../libtorch/share "$dir/share"
+        for lib in .tools/libtorch/lib/*; do
+            case $(basename "$lib") in
+            libtorch.so | libtorch_cuda* | libc10_cuda* | libcaffe2_nvrtc* | libtorch_nvshmem* | libtorch_python*) ;;
+            *) ln -sfn "../../libtorch/lib/$(basename "$lib")" "$dir/lib/" ;;
+            esac
+        done
+        local tmp; tmp=$(mktemp -d)
+        python3 -m pip download -q --no-deps "nvidia-cuda-runtime==13.*" "nvidia-cuda-cupti==13.*" -d "$tmp"
+        python3 - "$dir/cuda" "$tmp"/*.whl <<'PY'
+import sys, zipfile, pathlib
+dest = pathlib.Path(sys.argv[1])
+for wheel in sys.argv[2:]:
+    z = zipfile.ZipFile(wheel)
+    for n in z.namelist():
+        if pathlib.Path(n).name.startswith(("libcudart.so", "libcupti.so")):
+            (dest / pathlib.Path(n).name).write_bytes(z.read(n))
+PY
+        rm -rf "$tmp"
+        echo "" | cc -shared -fPIC -x c - -o "$dir/lib/libtorch.so" -Wl,-soname,libtorch.so
     fi
-    if [ "$1" = check ]; then
-        cargo check --release --no-default-features --features nccl -p sampo-bench -p sampo-trainer --bins
-        exit 0
-    fi
+    export LIBTORCH="$PWD/$dir" LIBTORCH_BYPASS_VERSION_CHECK=1
+    export LD_LIBRARY_PATH="$PWD/$dir/lib:$PWD/$dir/cuda:${LD_LIBRARY_PATH:-}"
+}
+
+case "${1:-run}" in
+check)
+    # CI, without a GPU: the GPU build compiles, and the LibTorch islands (torch's fused ops
+    # in burn's graph) match burn's composed ops on LibTorch's CPU device.
+    export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-tch-cpu}"
+    cpu_libtorch
+    cargo check --release --no-default-features --features nccl -p sampo-bench -p sampo-trainer --bins
+    cargo test --release --no-default-features --features tch -p sampo-ops --lib torch::
+    ;;
+build)
+    export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-gpu}"
+    fetch_libtorch
+    export LIBTORCH="$PWD/.tools/libtorch" LIBTORCH_BYPASS_VERSION_CHECK=1
     cargo build --release --no-default-features --features nccl -p sampo-bench --bin bench-gpu --bin bench-nccl
     cargo build --release --no-default-features --features nccl -p sampo-trainer --bin sampo-train
     mkdir -p bench/bin

@@ -94,6 +94,7 @@ check)
     cpu_libtorch
     cargo check --release --no-default-features --features nccl -p sampo-bench -p sampo-trainer --bins
     cargo test --release --no-default-features --features tch -p sampo-ops --lib torch::
+    cargo test --release --no-default-features --features tch -p sampo-trainer --test libtorch_step
     ;;
 build)
     export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-gpu}"

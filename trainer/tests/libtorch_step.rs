@@ -1,0 +1,67 @@
+//! The transformer's training step on LibTorch — attention, layer norm and the cross-entropy
+//! as torch's fused kernels (`sampo_ops::torch`) — against the same step on burn's flex backend
+//! with burn's composed ops: the same weights and batch give the same loss and gradients, with
+//! a motion prompt kept by one sample and withheld by the other (a mask per sample). Runs on
+//! LibTorch's CPU device: `bash bench/gpu.sh check`.
+#![cfg(feature = "tch")]
+#![allow(deprecated)] // burn's LibTorch backend (see the trainer's `tch` feature)
+
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use rand::{Rng, SeedableRng};
+use sampo_config::{TokenizerConfig, TransformerConfig};
+use sampo_model::transformer::{transformer, PromptBatch, TransformerBatch};
+use sampo_trainer::flat;
+
+fn load<T: serde::de::DeserializeOwned>(path: &str) -> T {
+    let path = format!("{}/../configs/{path}", env!("CARGO_MANIFEST_DIR"));
+    toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
+}
+
+fn random<const D: usize>(shape: [usize; D], rng: &mut impl Rng, device: &Device) -> Tensor<D> {
+    let v: Vec<f32> = (0..shape.iter().product()).map(|_| rng.random::<f32>() * 2.0 - 1.0).collect();
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+fn batch(tok: &TokenizerConfig, cfg: &TransformerConfig, device: &Device) -> TransformerBatch {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    let (b, tc, tf) = (2, 2, 2);
+    let (n_lat, n, e) = (tok.latent_size().pow(2), tok.future_tokens(), tok.embed_dim);
+    let targets: Vec<i64> = (0..b * tf * n).map(|_| rng.random_range(0..tok.codebook_size as i64)).collect();
+    TransformerBatch {
+        context_f_hat: random([b, tc, n_lat, e], &mut rng, device),
+        teacher_forcing: random([b, tf, n - 1, e], &mut rng, device),
+        actions: random([b, tf, cfg.action_dim], &mut rng, device),
+        targets: Tensor::from_data(TensorData::new(targets, [b, tf * n]), device),
+        rewards: None,
+        prompt: Some(PromptBatch { f_hat: random([b, n_lat, e], &mut rng, device), keep: vec![true, false] }),
+    }
+}
+
+/// Loss and flat gradient of one step on `device` from the weights `values`.
+fn step(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, device: &Device) -> (f32, Vec<f32>, Vec<f32>) {
+    let device = device.clone().autodiff();
+    let mut model = transformer(cfg, tok, &device);
+    if let Some(values) = values {
+        model = flat::scatter_values(model, values);
+    }
+    let loss = model.loss(&batch(tok, cfg, &device)).total();
+    let value: f32 = loss.clone().into_scalar();
+    let grads = GradientsParams::from_grads(loss.backward(), &model);
+    (value, flat::gather_values(&model), flat::gather_grads(&model, &grads))
+}
+
+#[test]
+fn fused_step_matches_the_composed_one() {
+    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
+    let mut cfg: TransformerConfig = load("model/tiny.toml");
+    cfg.dropout = Some(0.0);
+    cfg.motion_prompt = true;
+    let (loss, values, composed) = step(&tok, &cfg, None, &Device::flex());
+    let (fused_loss, _, fused) = step(&tok, &cfg, Some(&values), &Device::libtorch());
+    assert!((fused_loss - loss).abs() <= 1e-5 * loss.abs(), "loss {fused_loss} vs {loss}");
+    let scale = composed.iter().fold(0f32, |m, g| m.max(g.abs()));
+    let (i, diff) = fused.iter().zip(&composed).map(|(a, b)| (a - b).abs()).enumerate().fold((0, 0f32), |m, (i, d)| if d > m.1 { (i, d) } else { m });
+    assert!(diff <= 1e-4 * scale, "gradient {i}: {} vs {} (largest {scale})", fused[i], composed[i]);
+    assert!(scale > 0.0);
+}

@@ -112,6 +112,8 @@ fn all<T, const N: usize>(inputs: &[DispatchTensor; N], convert: impl Fn(Dispatc
     converted.try_into().ok()
 }
 
+/// `f` recorded by torch's autograd on detached leaves that share the inputs' buffers, and
+/// registered in burn's graph as one step whose backward runs torch's.
 fn tracked_island<const N: usize>(
     inputs: [TrackedTensor; N],
     f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor,
@@ -174,10 +176,11 @@ impl<const N: usize> Backward<LibTorch, N> for TorchBackward<N> {
 
 #[cfg(test)]
 mod tests {
-    //! The island against burn's composed attention (`attention::reference`) on LibTorch's CPU
-    //! device and, where there is one, its GPU: outputs and the gradients of q, k and v, with one
-    //! mask for the batch and one per sample, in f32 and bf16. `bash bench/gpu.sh test` runs
-    //! them on the GPU machine.
+    //! Each island against burn's composed op (`attention::reference`, `LayerNorm::forward`,
+    //! log-softmax and gather) on LibTorch's CPU device and, where there is one, its GPU:
+    //! outputs and the gradients of every input, attention with one mask for the batch and one
+    //! per sample, f32 and bf16. `bash bench/gpu.sh check` runs them on the CPU (CI), `bash
+    //! bench/gpu.sh test` on the GPU machine.
     use super::*;
     use crate::attention::reference;
     use burn::tensor::{DType, Device, TensorData};

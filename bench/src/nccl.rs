@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use burn::prelude::*;
 use sampo_trainer::nccl::NcclCollective;
+use sampo_trainer::collective::all_reduce_through_host;
 use sampo_trainer::Collective;
 
 fn main() -> anyhow::Result<()> {
@@ -38,7 +39,7 @@ fn main() -> anyhow::Result<()> {
         }
         start.elapsed().as_secs_f64() / repeats as f64
     };
-    let through_host = time(&|t| host_path(&nccl, t));
+    let through_host = time(&|t| all_reduce_through_host(&nccl, t));
     let on_device = time(&|t| nccl.all_reduce_sum_device(t));
     if rank == 0 {
         let gb = (n * 4) as f64 / 1e9;
@@ -52,24 +53,4 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
-}
-
-/// The path without NCCL: the trait's default, through host memory.
-fn host_path(c: &NcclCollective, t: Tensor<1>) -> Tensor<1> {
-    struct Host<'a>(&'a NcclCollective);
-    impl Collective for Host<'_> {
-        fn rank(&self) -> usize {
-            self.0.rank()
-        }
-        fn world_size(&self) -> usize {
-            self.0.world_size()
-        }
-        fn all_reduce_sum(&self, buf: &mut [f32]) {
-            self.0.all_reduce_sum(buf)
-        }
-        fn broadcast(&self, buf: &mut [f32]) {
-            self.0.broadcast(buf)
-        }
-    }
-    Host(c).all_reduce_sum_device(t)
 }

@@ -17,6 +17,12 @@ pub fn token_nll(logits: Tensor<3>, targets: Tensor<2, Int>) -> Tensor<2> {
     if let Some(nll) = crate::torch::token_nll(&logits, &targets) {
         return nll;
     }
+    token_nll_reference(logits, targets)
+}
+
+/// burn's composed `token_nll` (log-softmax, then gather), the reference the fused kernel is
+/// tested against.
+pub fn token_nll_reference(logits: Tensor<3>, targets: Tensor<2, Int>) -> Tensor<2> {
     let [b, len, _] = logits.dims();
     log_softmax(logits, 2).gather(2, targets.reshape([b, len, 1])).neg().reshape([b, len])
 }

@@ -177,7 +177,7 @@ impl<const N: usize> Backward<LibTorch, N> for TorchBackward<N> {
 #[cfg(test)]
 mod tests {
     //! Each island against burn's composed op (`attention::reference`, `LayerNorm::forward`,
-    //! log-softmax and gather) on LibTorch's CPU device and, where there is one, its GPU:
+    //! `loss::token_nll_reference`) on LibTorch's CPU device and, where there is one, its GPU:
     //! outputs and the gradients of every input, attention with one mask for the batch and one
     //! per sample, f32 and bf16. `bash bench/gpu.sh check` runs them on the CPU (CI), `bash
     //! bench/gpu.sh test` on the GPU machine.
@@ -317,8 +317,7 @@ mod tests {
                 let nll = if fused {
                     token_nll(&logits, &targets).expect("LibTorch tensors take the island")
                 } else {
-                    let [b, len, _] = logits.dims();
-                    burn::tensor::activation::log_softmax(logits.clone(), 2).gather(2, targets.clone().reshape([b, len, 1])).neg().reshape([b, len])
+                    crate::loss::token_nll_reference(logits.clone(), targets.clone())
                 };
                 let grads = loss_of(nll.clone(), w.clone()).backward();
                 [flat(nll.detach()), flat(logits.grad(&grads).unwrap())]

@@ -17,12 +17,18 @@ pub trait Collective {
     /// host memory (download, [`all_reduce_sum`](Collective::all_reduce_sum), upload); NCCL
     /// sums in device memory.
     fn all_reduce_sum_device(&self, buf: Tensor<1>) -> Tensor<1> {
-        let device = buf.device();
-        let mut host = buf.into_data().convert::<f32>().try_into_vec::<f32>().expect("an f32 buffer");
-        self.all_reduce_sum(&mut host);
-        let n = host.len();
-        Tensor::from_data(TensorData::new(host, [n]), &device)
+        all_reduce_through_host(self, buf)
     }
+}
+
+/// [`Collective::all_reduce_sum_device`] through host memory: download, sum with
+/// [`Collective::all_reduce_sum`], upload (the default, and the baseline NCCL is timed against).
+pub fn all_reduce_through_host(collective: &(impl Collective + ?Sized), buf: Tensor<1>) -> Tensor<1> {
+    let device = buf.device();
+    let mut host = buf.into_data().convert::<f32>().try_into_vec::<f32>().expect("an f32 buffer");
+    collective.all_reduce_sum(&mut host);
+    let n = host.len();
+    Tensor::from_data(TensorData::new(host, [n]), &device)
 }
 
 /// The collective this process was launched into: MPI under `mpirun`/`srun` (they export the

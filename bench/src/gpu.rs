@@ -133,6 +133,7 @@ fn main() -> anyhow::Result<()> {
 
 /// The collective `--reduce` asks for: none, or NCCL over the ranks this process was
 /// launched into.
+#[cfg_attr(not(feature = "nccl"), allow(unused_variables))]
 fn reduction(kind: &str, gpu_spec: &str) -> anyhow::Result<Option<Box<dyn sampo_trainer::Collective>>> {
     match kind {
         "none" => Ok(None),
@@ -143,10 +144,7 @@ fn reduction(kind: &str, gpu_spec: &str) -> anyhow::Result<Option<Box<dyn sampo_
                 .ok_or_else(|| anyhow::anyhow!("--reduce nccl needs a cuda device"))?;
             Ok(Some(Box::new(sampo_trainer::nccl::NcclCollective::init(host, gpu)?)))
         }
-        other => {
-            let _ = gpu_spec;
-            anyhow::bail!("--reduce {other}: expected none or nccl (nccl needs a build with the nccl feature)")
-        }
+        other => anyhow::bail!("--reduce {other}: expected none or nccl (nccl needs a build with the nccl feature)"),
     }
 }
 

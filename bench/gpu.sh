@@ -208,6 +208,16 @@ for size in ["S", "B"]:
     print(f"| {size} | {o['run']['seq_len']} | {o['run']['tokens_per_s']:.0f} | {t['run']['tokens_per_s']:.0f} | "
           f"{o['run']['tokens_per_s'] / t['run']['tokens_per_s']:.3f} | {100 * mfu(o):.1f}% | {100 * mfu(t):.1f}% | "
           f"{o['smi_peak_mib'] / 1024:.1f} | {t['smi_peak_mib'] / 1024:.1f} |")
+# The coarse profile: each phase of the step ended by a sync, ours against PyTorch's.
+print()
+print("| size | phase | ours ms | PyTorch ms | ours / PyTorch |")
+print("|---|---|---|---|---|")
+for size in ["S", "B"]:
+    o, t = by[(size, "sampo")]["run"], by[(size, "pytorch")]["run"]
+    if o.get("failed"):
+        continue
+    for phase in ["forward_s", "backward_s", "update_s"]:
+        print(f"| {size} | {phase[:-2]} | {1e3 * o[phase]:.1f} | {1e3 * t[phase]:.1f} | {o[phase] / t[phase]:.2f} |")
 PY
     ;;
 *)

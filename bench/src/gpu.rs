@@ -69,43 +69,63 @@ fn main() -> anyhow::Result<()> {
             rewards: None,
             prompt: None,
         };
-        // Each phase ends on a one-element read-back, so its time is the GPU's, not the launch
-        // queue's: forward (to the loss), backward (to the flat gradient), all-reduce (with
-        // `--reduce`), clipping and AdamW.
+        // The timed steps sync only where `sampo-train` does (reading the loss, and the
+        // gradient norm for the finiteness check); a second, profiled pass ends each phase on a
+        // one-element read-back, so its time is the GPU's, not the launch queue's: forward (to
+        // the loss), backward (to the flat gradient), all-reduce (with `--reduce`), clipping
+        // and AdamW. torch_step.py times its steps the same two ways.
         let world = collective.as_ref().map_or(1, |c| c.world_size());
-        let mut phases = [0.0f64; 4];
-        let mut step = |model: sampo_model::transformer::SampoTransformer, phases: &mut [f64; 4]| {
-            let t = Instant::now();
+        let sync = |t: &Tensor<1>| {
+            let _: f32 = t.clone().slice(0..1).into_scalar();
+        };
+        let mut step = |model: sampo_model::transformer::SampoTransformer, mut phases: Option<&mut [f64; 4]>| {
+            let profiled = phases.is_some();
+            let mut marks = [Instant::now(); 5];
+            let mut mark = |i: usize, t: &Tensor<1>| {
+                if profiled {
+                    sync(t);
+                    marks[i] = Instant::now();
+                }
+            };
             let loss = model.loss(&b).total();
             let value: f32 = loss.clone().into_scalar();
-            let t1 = Instant::now();
+            mark(1, &loss);
             let grads = GradientsParams::from_grads(loss.backward(), &model);
             let mut g = flat::gather_grads_device(&model, &grads, &base);
-            let _: f32 = g.clone().slice(0..1).into_scalar();
-            let t2 = Instant::now();
+            mark(2, &g);
             if let Some(c) = &collective {
                 g = c.all_reduce_sum_device(g).div_scalar(world as f32);
-                let _: f32 = g.clone().slice(0..1).into_scalar();
             }
-            let t3 = Instant::now();
+            mark(3, &g);
             let (g, _) = clip_grad_norm_device(g, 1.0);
             adam.step(g, 1e-4);
             let model = flat::scatter_device_as(model, &adam.master, dtype);
-            let _: f32 = adam.master.clone().slice(0..1).into_scalar();
-            for (p, dt) in phases.iter_mut().zip([t1 - t, t2 - t1, t3 - t2, t3.elapsed()]) {
-                *p += dt.as_secs_f64();
+            mark(4, &adam.master);
+            if let Some(p) = phases.as_mut() {
+                for (i, p) in p.iter_mut().enumerate() {
+                    *p += (marks[i + 1] - marks[i]).as_secs_f64();
+                }
             }
-            (model, value)
+            // The updated weights, for the timed loop's closing sync.
+            (model, value, adam.master.clone())
         };
         for _ in 0..3 {
-            model = step(model, &mut [0.0; 4]).0;
+            model = step(model, None).0;
         }
         let start = Instant::now();
         let mut loss = 0.0;
+        let mut master = None;
         for _ in 0..steps {
-            (model, loss) = step(model, &mut phases);
+            let updated;
+            (model, loss, updated) = step(model, None);
+            master = Some(updated);
         }
+        master.iter().for_each(sync);
         let dt = start.elapsed().as_secs_f64() / steps as f64;
+        let mut phases = [0.0f64; 4];
+        for _ in 0..steps {
+            model = step(model, Some(&mut phases)).0;
+        }
         let [forward_s, backward_s, reduce_s, update_s] = phases.map(|p| p / steps as f64);
         let params_equal = collective.as_ref().map(|c| same_on_every_rank(c.as_ref(), &adam.master));
         if collective.as_ref().is_some_and(|c| c.rank() != 0) {

@@ -15,6 +15,7 @@
 //! - [`norm`]: layer normalisation.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling.
+//! - [`adamw`]: the elementwise AdamW update of flat buffers.
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;
@@ -22,6 +23,7 @@
 //! ```
 #![deny(missing_docs)]
 
+pub mod adamw;
 pub mod attention;
 pub mod loss;
 pub mod mask;

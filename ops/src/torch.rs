@@ -20,6 +20,8 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, BackendTensor, DispatchKindConversion, DispatchTensor, LibTorch};
 use burn::tensor::{Bool, Int, Tensor};
 
+use crate::adamw::AdamWStep;
+
 /// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).
 type Tracked = Autodiff<LibTorch, NoCheckpointing>;
 type TrackedTensor = FloatTensor<Tracked>;
@@ -66,6 +68,26 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
     Some(Tensor::from_dispatch(out))
 }
 
+/// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors in nine torch kernels;
+/// the in-place ops write only into buffers made here, never into one burn holds.
+pub(crate) fn adamw(state: &[Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> Option<[Tensor<1>; 3]> {
+    let [p, m, v] = state;
+    let tensors = [p, m, v, grad, shrink].map(|t| t.clone().into_dispatch());
+    let [p, m, v, g, shrink] = all(&tensors, plain_float)?;
+    let (bc1, bc2_sqrt) = s.bias_corrections();
+    let out = tch::no_grad(|| {
+        let m = m.tensor.lerp(&g.tensor, 1.0 - s.beta1);
+        let v = v.tensor.lerp(&(&g.tensor * &g.tensor), 1.0 - s.beta2);
+        let mut denom = v.sqrt();
+        let _ = denom.g_div_scalar_(bc2_sqrt);
+        let _ = denom.g_add_scalar_(s.eps);
+        let mut p = &p.tensor * &shrink.tensor;
+        let _ = p.addcdiv_(&(&m * (-s.lr / bc1)), &denom);
+        [p, m, v]
+    });
+    Some(out.map(|t| Tensor::from_dispatch(from_plain(t))))
+}
+
 /// The torch tensor behind a LibTorch bool or int tensor (tracked graphs leave these
 /// untracked, so they are the same in both kinds of graph).
 fn torch_untracked(t: DispatchTensor) -> Option<tch::Tensor> {
@@ -85,6 +107,17 @@ fn plain(t: DispatchTensor) -> Option<BackendTensor<LibTorch>> {
     <DispatchTensor as DispatchKindConversion<LibTorch>>::try_into_backend(t).ok()
 }
 
+fn plain_float(t: DispatchTensor) -> Option<TchTensor> {
+    match plain(t)? {
+        BackendTensor::Float(t) => Some(t),
+        _ => None,
+    }
+}
+
+fn from_plain(t: tch::Tensor) -> DispatchTensor {
+    <DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(BackendTensor::Float(TchTensor::new(t)))
+}
+
 /// `f` over the torch tensors behind `inputs`, as one node of burn's graph when they are
 /// tracked; `None` unless all are LibTorch float tensors of one kind (tracked or plain).
 fn island<const N: usize>(
@@ -98,12 +131,8 @@ fn island<const N: usize>(
         let out = BackendTensor::Float(tracked_island(inputs, f));
         return Some(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(out));
     }
-    let inputs = all(&inputs, |t| match plain(t)? {
-        BackendTensor::Float(t) => Some(t),
-        _ => None,
-    })?;
-    let out = tch::no_grad(|| f(&inputs.each_ref().map(|t| &t.tensor)));
-    Some(<DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(BackendTensor::Float(TchTensor::new(out))))
+    let inputs = all(&inputs, plain_float)?;
+    Some(from_plain(tch::no_grad(|| f(&inputs.each_ref().map(|t| &t.tensor)))))
 }
 
 /// `convert` applied to each input, or `None` if any fails.
@@ -337,6 +366,32 @@ mod tests {
             let fused = attention(&q, &k, &v, Some(&mask)).expect("plain LibTorch tensors take the island");
             assert!(max_rel(fused, reference(q, k, v, Some(mask))) <= 1e-5, "{device:?}");
         }
+    }
+
+    /// Three AdamW steps in torch's kernels against burn's composed update, with weight decay
+    /// on part of the buffer: master weights and both moments within float rounding.
+    #[test]
+    fn torch_adamw_matches_the_composed_update() {
+        let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, t };
+        for device in devices() {
+            let buffer = |seed, scale| random([1, 1, 4, 25], scale, seed, &device, DType::F32).reshape([100]);
+            let shrink: Vec<f32> = (0..100).map(|i| if i < 60 { 1.0 - 1e-2 * 0.1 } else { 1.0 }).collect();
+            let shrink = Tensor::<1>::from_data(TensorData::new(shrink, [100]), &device);
+            let zeros = Tensor::<1>::zeros([100], &device);
+            let mut fused = [buffer(0, 1.0), zeros.clone(), zeros];
+            let mut composed = fused.clone();
+            for t in 1..=3 {
+                let g = buffer(t, 0.5);
+                fused = adamw(&fused, &g, &shrink, step(t)).expect("LibTorch tensors take torch's update");
+                composed = crate::adamw::reference(&composed, &g, &shrink, step(t));
+            }
+            for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(composed)) {
+                let err = max_rel(flat(got), flat(want));
+                assert!(err <= 1e-6, "{device:?} {name}: {err:.2e}");
+            }
+        }
+        let flex = Tensor::<1>::zeros([3], &Device::flex());
+        assert!(adamw(&[flex.clone(), flex.clone(), flex.clone()], &flex, &flex, step(1)).is_none());
     }
 
     #[test]

@@ -4,6 +4,7 @@
 
 use burn::prelude::*;
 use sampo_config::OptimConfig;
+use sampo_ops::adamw::{self, AdamWStep};
 
 use crate::flat::ParamLayout;
 
@@ -49,16 +50,11 @@ impl DeviceAdamW {
     /// One update with the (already averaged and clipped) gradient `grad`.
     pub fn step(&mut self, grad: Tensor<1>, lr: f64) {
         self.t += 1;
-        let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
-        let bc1 = 1.0 - b1.powi(self.t as i32);
-        let bc2_sqrt = (1.0 - b2.powi(self.t as i32)).sqrt();
         // Decoupled weight decay: p·(1 − lr·wd) where decay applies.
         let shrink = self.decay.clone().mul_scalar(-(lr * self.cfg.weight_decay)).add_scalar(1.0);
-        let p = self.master.clone() * shrink;
-        self.m = self.m.clone().mul_scalar(b1) + grad.clone().mul_scalar(1.0 - b1);
-        self.v = self.v.clone().mul_scalar(b2) + (grad.clone() * grad).mul_scalar(1.0 - b2);
-        let denom = self.v.clone().sqrt().div_scalar(bc2_sqrt).add_scalar(self.cfg.eps);
-        self.master = p - (self.m.clone() / denom).mul_scalar(lr / bc1);
+        let s = AdamWStep { lr, beta1: self.cfg.beta1, beta2: self.cfg.beta2, eps: self.cfg.eps, t: self.t };
+        let state = [self.master.clone(), self.m.clone(), self.v.clone()];
+        [self.master, self.m, self.v] = adamw::update(&state, &grad, &shrink, s);
     }
 }
 

@@ -29,21 +29,23 @@ impl AdamWStep {
 
 /// `[master, m, v]` (weights, first and second moments) after one step with gradient `grad`;
 /// `shrink` is `1 − lr·wd` where weight decay applies and 1 elsewhere (decoupled decay, before
-/// the Adam step, as torch's AdamW).
-pub fn update(state: &[Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
+/// the Adam step, as torch's AdamW). The old state is taken by value, so each buffer can be
+/// freed as soon as its successor exists.
+pub fn update(state: [Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
     #[cfg(feature = "tch")]
-    if let Some(out) = crate::torch::adamw(state, grad, shrink, s) {
-        return out;
-    }
+    let state = match crate::torch::adamw(state, grad, shrink, s) {
+        Ok(out) => return out,
+        Err(state) => state,
+    };
     reference(state, grad, shrink, s)
 }
 
 /// [`update`] composed of burn's ops.
-pub fn reference([master, m, v]: &[Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
+pub fn reference([master, m, v]: [Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
     let (bc1, bc2_sqrt) = s.bias_corrections();
-    let p = master.clone() * shrink.clone();
-    let m = m.clone().mul_scalar(s.beta1) + grad.clone().mul_scalar(1.0 - s.beta1);
-    let v = v.clone().mul_scalar(s.beta2) + (grad.clone() * grad.clone()).mul_scalar(1.0 - s.beta2);
+    let p = master * shrink.clone();
+    let m = m.mul_scalar(s.beta1) + grad.clone().mul_scalar(1.0 - s.beta1);
+    let v = v.mul_scalar(s.beta2) + (grad.clone() * grad.clone()).mul_scalar(1.0 - s.beta2);
     let denom = v.clone().sqrt().div_scalar(bc2_sqrt).add_scalar(s.eps);
     [p - (m.clone() / denom).mul_scalar(s.lr / bc1), m, v]
 }

@@ -68,24 +68,30 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
     Some(Tensor::from_dispatch(out))
 }
 
-/// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors in nine torch kernels;
-/// the in-place ops write only into buffers made here, never into one burn holds.
-pub(crate) fn adamw(state: &[Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> Option<[Tensor<1>; 3]> {
-    let [p, m, v] = state;
-    let tensors = [p, m, v, grad, shrink].map(|t| t.clone().into_dispatch());
-    let [p, m, v, g, shrink] = all(&tensors, plain_float)?;
+/// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors in nine torch kernels,
+/// each old buffer released once its successor exists; the in-place ops write only into
+/// buffers made here, never into one burn holds. Other tensors come back unchanged.
+pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> Result<[Tensor<1>; 3], [Tensor<1>; 3]> {
+    let torch = |t: &Tensor<1>| plain_float(t.clone().into_dispatch());
+    let (Some(g), Some(shrink)) = (torch(grad), torch(shrink)) else { return Err(state) };
+    let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err(state) };
+    drop(state);
+    let [p, m, v] = tensors.map(|t| t.tensor);
     let (bc1, bc2_sqrt) = s.bias_corrections();
     let out = tch::no_grad(|| {
-        let m = m.tensor.lerp(&g.tensor, 1.0 - s.beta1);
-        let v = v.tensor.lerp(&(&g.tensor * &g.tensor), 1.0 - s.beta2);
-        let mut denom = v.sqrt();
+        let m_new = m.lerp(&g.tensor, 1.0 - s.beta1);
+        drop(m);
+        let v_new = v.lerp(&(&g.tensor * &g.tensor), 1.0 - s.beta2);
+        drop(v);
+        let mut denom = v_new.sqrt();
         let _ = denom.g_div_scalar_(bc2_sqrt);
         let _ = denom.g_add_scalar_(s.eps);
-        let mut p = &p.tensor * &shrink.tensor;
-        let _ = p.addcdiv_(&(&m * (-s.lr / bc1)), &denom);
-        [p, m, v]
+        let mut p_new = &p * &shrink.tensor;
+        drop(p);
+        let _ = p_new.addcdiv_(&(&m_new * (-s.lr / bc1)), &denom);
+        [p_new, m_new, v_new]
     });
-    Some(out.map(|t| Tensor::from_dispatch(from_plain(t))))
+    Ok(out.map(|t| Tensor::from_dispatch(from_plain(t))))
 }
 
 /// The torch tensor behind a LibTorch bool or int tensor (tracked graphs leave these
@@ -382,8 +388,8 @@ mod tests {
             let mut composed = fused.clone();
             for t in 1..=3 {
                 let g = buffer(t, 0.5);
-                fused = adamw(&fused, &g, &shrink, step(t)).expect("LibTorch tensors take torch's update");
-                composed = crate::adamw::reference(&composed, &g, &shrink, step(t));
+                fused = adamw(fused, &g, &shrink, step(t)).expect("LibTorch tensors take torch's update");
+                composed = crate::adamw::reference(composed, &g, &shrink, step(t));
             }
             for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(composed)) {
                 let err = max_rel(flat(got), flat(want));
@@ -391,7 +397,7 @@ mod tests {
             }
         }
         let flex = Tensor::<1>::zeros([3], &Device::flex());
-        assert!(adamw(&[flex.clone(), flex.clone(), flex.clone()], &flex, &flex, step(1)).is_none());
+        assert!(adamw([flex.clone(), flex.clone(), flex.clone()], &flex, &flex, step(1)).is_err());
     }
 
     #[test]

@@ -53,8 +53,11 @@ impl DeviceAdamW {
         // Decoupled weight decay: p·(1 − lr·wd) where decay applies.
         let shrink = self.decay.clone().mul_scalar(-(lr * self.cfg.weight_decay)).add_scalar(1.0);
         let s = AdamWStep { lr, beta1: self.cfg.beta1, beta2: self.cfg.beta2, eps: self.cfg.eps, t: self.t };
-        let state = [self.master.clone(), self.m.clone(), self.v.clone()];
-        [self.master, self.m, self.v] = adamw::update(&state, &grad, &shrink, s);
+        // Moved out (0-element stand-ins meanwhile), so the update can free each old buffer
+        // as soon as its successor exists.
+        let device = self.master.device();
+        let state = [&mut self.master, &mut self.m, &mut self.v].map(|t| std::mem::replace(t, Tensor::empty([0], &device)));
+        [self.master, self.m, self.v] = adamw::update(state, &grad, &shrink, s);
     }
 }
 

@@ -12,7 +12,7 @@
 //! ```
 //!
 //! with `Phi(h) = (1 − r)·h + r·conv3x3(h)` and four shared `Phi` (ticks
-//! `linspace(1/12, 11/12, 4)`). VQ loss = mean over scales of
+//! `linspace(1/12, 11/12, 4)` as numpy computes them, see [`phi_index`]). VQ loss = mean over scales of
 //! `β·mse(sg(f_hat), f) + mse(f_hat, sg(f))`; the output is straight-through, `f + sg(f_hat − f)`.
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -104,18 +104,9 @@ impl MultiScaleQuantizer {
         self.embedding.weight.dims()[0]
     }
 
-    /// `Phi` for scale `si` of `sn`: the refiner whose tick in `linspace(1/(3K), 1 − 1/(3K), K)`
-    /// is nearest to `si/(sn − 1)`.
+    /// `Phi` for scale `si` of `sn`: `Phi_k` with `k = phi_index(si, sn, K)`.
     fn phi(&self, h: Tensor<4>, si: usize, sn: usize) -> Tensor<4> {
-        let k = self.quant_resi.len();
-        let at = if sn > 1 { si as f64 / (sn - 1) as f64 } else { 0.0 };
-        let tick = |i: usize| {
-            let lo = 1.0 / (3.0 * k as f64);
-            if k == 1 { lo } else { lo + (1.0 - 2.0 * lo) * i as f64 / (k - 1) as f64 }
-        };
-        let nearest = (0..k)
-            .min_by(|&a, &b| (tick(a) - at).abs().total_cmp(&(tick(b) - at).abs()))
-            .expect("at least one Phi");
+        let nearest = phi_index(si, sn, self.quant_resi.len());
         let r = self.phi_ratio;
         h.clone().mul_scalar(1.0 - r) + self.quant_resi[nearest].forward(h).mul_scalar(r)
     }
@@ -220,6 +211,39 @@ impl MultiScaleQuantizer {
     }
 }
 
+/// Which of `k` shared Phi refines scale `si` of `sn`: the first tick nearest to `si/(sn − 1)`,
+/// exactly as VAR's `PhiPartiallyShared` picks it (`argmin |ticks − at|` in float64), so a
+/// checkpoint written by the PyTorch code reconstructs identically. The ticks decide exact ties
+/// (10 scales: `[0,0,1,1,1,2,2,3,3,3]`), so their last bit matters: see [`phi_ticks`].
+pub fn phi_index(si: usize, sn: usize, k: usize) -> usize {
+    let at = if sn > 1 { si as f64 / (sn - 1) as f64 } else { 0.0 };
+    let ticks = phi_ticks(k);
+    // `min_by` keeps the first of equal minima, as numpy's argmin does.
+    (0..k).min_by(|&a, &b| (ticks[a] - at).abs().total_cmp(&(ticks[b] - at).abs())).expect("at least one Phi")
+}
+
+/// VAR's Phi ticks: `np.linspace(1/3/K, 1 − 1/3/K, K)` for `K = 4`, else
+/// `np.linspace(1/2/K, 1 − 1/2/K, K)`.
+pub fn phi_ticks(k: usize) -> Vec<f64> {
+    let kf = k as f64;
+    let start = if k == 4 { 1.0 / 3.0 / kf } else { 1.0 / 2.0 / kf };
+    linspace(start, 1.0 - start, k)
+}
+
+/// numpy's `linspace(start, stop, num)` to the bit: `start + i·step` with
+/// `step = (stop − start)/(num − 1)`, and the last value set to `stop`.
+pub fn linspace(start: f64, stop: f64, num: usize) -> Vec<f64> {
+    if num == 1 {
+        return vec![start];
+    }
+    let step = (stop - start) / (num - 1) as f64;
+    let mut ticks: Vec<f64> = (0..num).map(|i| i as f64 * step + start).collect();
+    if let Some(last) = ticks.last_mut() {
+        *last = stop;
+    }
+    ticks
+}
+
 /// Index of the nearest codebook row for each row of `z` (squared Euclidean distance,
 /// `‖z‖² + ‖e‖² − 2·z·eᵀ`, ties to the lowest index).
 ///
@@ -296,6 +320,46 @@ mod tests {
     #[test]
     fn future_scales_below_latent_match_pytorch() {
         check_case("fut", &[1, 2, 3, 4]);
+    }
+
+    #[test]
+    fn paper_context_scales_match_pytorch() {
+        check_case("paper", &[1, 2, 3, 4, 5, 6, 8, 10, 13, 16]);
+    }
+
+    #[test]
+    fn tiny_context_scales_match_pytorch() {
+        check_case("tiny", &[1, 2, 4, 8, 16]);
+    }
+
+    /// At 10 scales `si/9` for si = 2, 4, 7 lies exactly halfway between two ticks in exact
+    /// arithmetic; only the float64 bits of numpy's ticks break the tie, and VAR's checkpoints
+    /// were trained with the result.
+    #[test]
+    fn phi_ties_at_ten_scales_break_as_numpy_does() {
+        let picks: Vec<usize> = (0..10).map(|si| phi_index(si, 10, 4)).collect();
+        assert_eq!(picks, vec![0, 0, 1, 1, 1, 2, 2, 3, 3, 3]);
+        let picks: Vec<usize> = (0..5).map(|si| phi_index(si, 5, 4)).collect();
+        assert_eq!(picks, vec![0, 1, 2, 2, 3]);
+    }
+
+    #[test]
+    fn phi_index_matches_numpy_for_every_scale_count() {
+        let fx = Fixtures::load();
+        for sn in 2..=16 {
+            let want = crate::testing::ints(&fx.int::<1>(&format!("quant.phi_index_{sn}")));
+            let got: Vec<i64> = (0..sn).map(|si| phi_index(si, sn, 4) as i64).collect();
+            assert_eq!(got, want, "{sn} scales");
+        }
+    }
+
+    #[test]
+    fn linspace_sets_the_last_value_to_stop() {
+        assert_eq!(linspace(0.0, 1.0, 1), vec![0.0]);
+        let t = linspace(1.0 / 12.0, 11.0 / 12.0, 4);
+        assert_eq!(t[3], 11.0 / 12.0);
+        // numpy's 0x1.71c71c71c71c6p-2; `start + (1 − 2·start)·i/(num − 1)` rounds one ulp higher.
+        assert_eq!(t[1].to_bits(), 0x3FD71C71C71C71C6);
     }
 
     #[test]

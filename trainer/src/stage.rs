@@ -7,6 +7,7 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_config::RunConfig;
 use sampo_data::Clip;
+use sampo_model::pretrained::lpips::Lpips;
 use sampo_model::tokenizer::AsymmetricTokenizer;
 use sampo_model::transformer::{PromptBatch, SampoTransformer, TransformerBatch};
 use serde_json::{json, Map, Value};
@@ -55,12 +56,33 @@ impl ClipShape {
     }
 }
 
-/// Stage `tokenizer`: L1 reconstruction + both VQ losses; validated by PSNR and code usage.
+/// Stage `tokenizer`: L1 reconstruction + both VQ losses (+ the weighted LPIPS of every
+/// reconstructed frame); validated by PSNR and code usage.
 pub struct TokenizerObjective {
     /// Clip layout.
     pub shape: ClipShape,
     /// The training device without autodiff (validation runs there).
     pub device: Device,
+    /// The perceptual term: the LPIPS network (frozen, on the autodiff device) and its weight.
+    pub perceptual: Option<(Lpips, f64)>,
+}
+
+impl TokenizerObjective {
+    /// Loads the perceptual term when the run asks for one; absent weights turn it off
+    /// with a warning, never silently.
+    pub fn perceptual(cfg: &RunConfig, autodiff: &Device) -> Option<(Lpips, f64)> {
+        let weight = cfg.train.perceptual_weight;
+        if weight == 0.0 {
+            return None;
+        }
+        match Lpips::load(&cfg.train.perceptual_weights, autodiff) {
+            Ok(net) => Some((net, weight)),
+            Err(e) => {
+                tracing::warn!("train.perceptual_weight = {weight} but the perceptual term is off: {e}");
+                None
+            }
+        }
+    }
 }
 
 /// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2).
@@ -85,13 +107,24 @@ impl Objective for TokenizerObjective {
     fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>) {
         let s = self.shape;
         let batch = collate(clips, s.frames, s.size, s.action_dim, device);
-        let out = model.forward(batch.frames, s.context);
-        let parts = json!({
+        let out = model.forward(batch.frames.clone(), s.context);
+        let mut parts = json!({
             "l1": scalar(out.l1.clone()),
             "vq_context": scalar(out.vq_context.clone()),
             "vq_future": scalar(out.vq_future.clone()),
-        });
-        (out.loss(), parts.as_object().cloned().unwrap())
+        })
+        .as_object()
+        .cloned()
+        .unwrap();
+        let mut loss = out.loss();
+        if let Some((net, weight)) = &self.perceptual {
+            let [b, t, c, h, w] = batch.frames.dims();
+            let recon = Tensor::cat(vec![out.recon_context, out.recon_future], 1).reshape([b * t, c, h, w]);
+            let lpips = net.distance(recon, batch.frames.reshape([b * t, c, h, w])).mean();
+            parts.insert("lpips".into(), json!(scalar(lpips.clone())));
+            loss = loss + lpips.mul_scalar(*weight);
+        }
+        (loss, parts)
     }
 
     fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value> {
@@ -151,12 +184,14 @@ impl TransformerObjective {
         let clip = collate(clips, s.frames, s.size, s.action_dim, &self.device);
         let codes = self.tokenizer.encode_clip(clip.frames, s.context);
         let b = clips.len();
-        // The action applied after frame t − 1 leads into future frame t.
+        // Episodes keep the BAIR convention: `action[t]` is applied after `image[t]` and
+        // `reward[t]` answers it. Future frame t is reached by `action[t − 1]`, so that action
+        // goes on frame t's start token and the reward for reaching frame t is `reward[t − 1]`.
         let actions = clip.actions.slice([0..b, s.context - 1..s.frames - 1]);
-        let rewards = clip.rewards.map(|r| r.slice([0..b, s.context..s.frames]));
+        let rewards = clip.rewards.map(|r| r.slice([0..b, s.context - 1..s.frames - 1]));
         let prompt = clip.prompts.map(|(images, keep)| {
             let [_, c, h, w] = images.dims();
-            let (f_hat, _) = self.tokenizer.encode_context(images.reshape([b, 1, c, h, w]));
+            let f_hat = self.tokenizer.context_f_hat(images.reshape([b, 1, c, h, w]));
             let [_, _, n, e] = f_hat.dims();
             PromptBatch { f_hat: f_hat.reshape([b, n, e]), keep }
         });
@@ -223,5 +258,73 @@ impl Objective for TransformerObjective {
         }
         let n = batches.len().max(1) as f64;
         ce_fields(total / n, per_scale.into_iter().map(|c| c / n).collect(), reward.map(|r| r / n))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flat::{gather_grads, gather_values, layout, scatter_values};
+    use crate::optim::AdamW;
+    use burn::optim::GradientsParams;
+    use sampo_config::{OptimConfig, TokenizerConfig, TransformerConfig};
+    use sampo_model::tokenizer::tokenizer;
+    use sampo_model::transformer::transformer;
+
+    const SHAPE: ClipShape = ClipShape { frames: 4, context: 1, size: 8, action_dim: 2 };
+    const W: [f32; 2] = [0.8, -0.6];
+
+    fn lcg(state: &mut u64) -> f32 {
+        *state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((*state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    /// Clips of static frames with random actions, `reward[t] = action[t]·w` (BAIR convention).
+    fn clips(n: usize, seed: u64) -> Vec<Clip> {
+        let mut rng = seed;
+        let s = SHAPE;
+        (0..n)
+            .map(|_| {
+                let frames = vec![0.25; s.frames * 3 * s.size * s.size];
+                let actions: Vec<f32> = (0..s.frames * s.action_dim).map(|_| lcg(&mut rng)).collect();
+                let rewards = actions.chunks(s.action_dim).map(|a| a[0] * W[0] + a[1] * W[1]).collect();
+                Clip { frames, actions, rewards: Some(rewards), prompt: None }
+            })
+            .collect()
+    }
+
+    /// The reward head can only learn `reward = f(action)` if each frame's target is the
+    /// reward of the action that led into it, the one its start token carries; targets one
+    /// frame off answer an action the model has not seen, and the MSE stays at their variance.
+    #[test]
+    fn reward_head_learns_the_reward_of_the_action_leading_into_each_frame() {
+        let tok_cfg: TokenizerConfig = toml::from_str(
+            "image_size = 8\nchannels = [8]\nres_blocks = 1\nnorm_groups = 4\nembed_dim = 8\n\
+             codebook_size = 16\ncontext_scales = [1, 2, 4, 8]\nfuture_scales = [1, 2]\ncross_attn_heads = 2\n",
+        )
+        .unwrap();
+        let model_cfg: TransformerConfig =
+            toml::from_str("depth = 1\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 2\nreward_head = true\n").unwrap();
+        let optim: OptimConfig = toml::from_str("lr = 1e-2\nweight_decay = 0.0\n").unwrap();
+        let device = Device::flex();
+        device.seed(7);
+        let objective = TransformerObjective { tokenizer: tokenizer(&tok_cfg, &device), shape: SHAPE, device: device.clone(), dtype: FloatDType::F32 };
+        let autodiff = device.autodiff();
+        let mut model = transformer(&model_cfg, &tok_cfg, &autodiff);
+        let params = layout(&model);
+        let mut values = gather_values(&model);
+        let mut adamw = AdamW::new(&optim, values.len());
+        let train: Vec<Vec<Clip>> = (0..4).map(|i| clips(16, i)).collect();
+        for step in 0..300 {
+            let (loss, _) = objective.loss(&model, &train[step % train.len()], &autodiff);
+            let grads = GradientsParams::from_grads(loss.backward(), &model);
+            adamw.step(&mut values, &gather_grads(&model, &grads), &params, optim.lr);
+            model = scatter_values(model, &values);
+        }
+        let held_out = objective.evaluate(&model, &[clips(64, 99)]);
+        let mse = held_out["reward_mse"].as_f64().unwrap();
+        // reward = a·w with a uniform in [−1, 1]²: variance |w|²/3 = 1/3.
+        // Off by one frame the targets answer an unseen action: the MSE stays near 0.33 or above.
+        assert!(mse < 0.05, "held-out reward MSE {mse} (variance of the reward 0.333)");
     }
 }

@@ -108,6 +108,11 @@ pub struct TokenizerConfig {
     /// Heads of the future branch's cross-attention to context features.
     #[serde(default = "default_cross_heads")]
     pub cross_attn_heads: usize,
+    /// The future branch cross-attends to the context at every encoder and decoder
+    /// resolution up to this one (32, the reference compressive tokenizer's; at least the
+    /// latent size, where the mid blocks meet).
+    #[serde(default = "default_cross_max_resolution")]
+    pub cross_attn_max_resolution: usize,
 }
 
 fn default_res_blocks() -> usize {
@@ -128,6 +133,9 @@ fn default_phi_ratio() -> f64 {
 fn default_cross_heads() -> usize {
     8
 }
+fn default_cross_max_resolution() -> usize {
+    32
+}
 
 impl TokenizerConfig {
     /// Side length of the latent grid: `image_size / 2^(stages − 1)`.
@@ -141,6 +149,17 @@ impl TokenizerConfig {
     /// Codes per future frame, Σ pn².
     pub fn future_tokens(&self) -> usize {
         self.future_scales.iter().map(|p| p * p).sum()
+    }
+
+    /// Widths of the future branch's cross-attention blocks: each encoder stage ending at a
+    /// resolution ≤ `cross_attn_max_resolution`, both mid blocks, each such decoder stage.
+    pub fn cross_attn_widths(&self) -> Vec<usize> {
+        let n = self.channels.len();
+        let (last, max) = (n.saturating_sub(1), self.cross_attn_max_resolution);
+        let top = self.channels.last().copied().into_iter();
+        let encoder = (0..n).filter(|&i| self.image_size >> (i + 1).min(last) <= max).map(|i| self.channels[i]);
+        let decoder = (0..n).filter(|&i| self.latent_size() << (i + 1).min(last) <= max).map(|i| self.channels[last - i]);
+        encoder.chain(top.clone()).chain(top).chain(decoder).collect()
     }
 
     pub(crate) fn check(&self, c: &mut Check) {
@@ -170,12 +189,18 @@ impl TokenizerConfig {
         );
         c.require(self.phi_count >= 1, "phi_count", "must be >= 1");
         c.require((0.0..=1.0).contains(&self.phi_ratio), "phi_ratio", "must be in [0, 1]");
-        let top = self.channels.last().copied().unwrap_or(0);
         c.require(
-            self.cross_attn_heads >= 1 && top % self.cross_attn_heads == 0,
-            "cross_attn_heads",
-            format!("{} does not divide the last stage's {top} channels", self.cross_attn_heads),
+            self.cross_attn_max_resolution >= latent,
+            "cross_attn_max_resolution",
+            format!("{} is below the latent size {latent}, where the mid blocks cross-attend", self.cross_attn_max_resolution),
         );
+        for ch in self.cross_attn_widths() {
+            c.require(
+                self.cross_attn_heads >= 1 && ch % self.cross_attn_heads == 0,
+                "cross_attn_heads",
+                format!("{} does not divide {ch}, the width of a stage that cross-attends", self.cross_attn_heads),
+            );
+        }
     }
 }
 

@@ -13,7 +13,6 @@
 pub mod frechet;
 pub mod i3d;
 pub mod image;
-pub mod lpips;
 pub mod protocol;
 pub mod report;
-pub mod weights;
+pub use sampo_model::pretrained::{lpips, weights};

@@ -55,7 +55,7 @@ pub fn rollout<R: Rng>(
     let (context_f_hat, memory) = tok.encode_context(context);
     let prompt = prompt.filter(|_| model.has_prompt_slot()).map(|p| {
         let [b, c, h, w] = p.dims();
-        let (f_hat, _) = tok.encode_context(p.reshape([b, 1, c, h, w]));
+        let f_hat = tok.context_f_hat(p.reshape([b, 1, c, h, w]));
         let [_, _, n, e] = f_hat.dims();
         f_hat.reshape([b, n, e])
     });
@@ -80,7 +80,7 @@ pub fn rollout<R: Rng>(
             f_hat = quant.add_scale(f_hat, idx.clone(), si);
             frame_codes.push(idx);
         }
-        frames.push(tok.decode_future(&frame_codes, memory.clone()));
+        frames.push(tok.decode_future(&frame_codes, &memory));
         runner.finish_frame(action);
         codes.push(frame_codes);
     }

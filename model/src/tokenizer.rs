@@ -1,8 +1,18 @@
 //! The asymmetric multi-scale tokenizer (paper §3.2 eq. 3, table A): two VQGAN-style CNN
 //! branches with separate parameters and codebooks. The context branch quantises observed
 //! frames over all scales; the future branch quantises future frames over a sparse subset of
-//! coarse scales and cross-attends to the context frames' latent features in its encoder and
-//! decoder, so the few future codes carry what moved and the context carries the scene.
+//! coarse scales and cross-attends to the context at every resolution up to
+//! `cross_attn_max_resolution` (the reference compressive tokenizer's design): its encoder,
+//! after each down stage, to the context encoder's features at that resolution; its decoder,
+//! after the mid block and each up stage, to the context decoder's features (the context
+//! decoder runs on the context `f_hat`). So the few future codes carry what moved, and the
+//! background's detail comes from the context at full resolution.
+//!
+//! ```text
+//! context:  frames ─ enc ─┬─ stage 0 ─┬─ … ─┬─ mid ─ f_hat ─ dec ─ mid ─┬─ up 0 ─┬─ … ─ frames
+//!                         ▼ (≤ max)   ▼     ▼                           ▼        ▼ (≤ max)
+//! future:   frames ─ enc ─ ✕ ─────── ✕ ─── ✕ ─ codes ─ dec ─ mid ─ ✕ ─ up 0 ─ ✕ ─ … ─ frames
+//! ```
 
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
@@ -59,8 +69,10 @@ impl ResBlock {
     }
 }
 
-/// Attention at the latent resolution: VQGAN's self-attention (`memory = None`) or the future
-/// branch's cross-attention to the context frames' latent features.
+/// VQGAN's self-attention (`memory = None`), or the future branch's cross-attention to the
+/// context features at the same resolution. Cross-attention adds a fixed 2-D sine-cosine
+/// position to queries and keys, so a future position can find the same place in every
+/// context frame (the background it must copy), whatever the number of context frames.
 #[derive(Module, Debug)]
 pub struct AttnBlock {
     norm: GroupNorm,
@@ -87,23 +99,61 @@ impl AttnBlock {
         }
     }
 
+    /// `x` holds `g` frames per memory row (the future frames of one clip): their queries
+    /// are stacked along the token axis, which is the same attention as one query set per
+    /// frame, without copying the memory `g` times.
+    ///
     /// # Shapes
-    /// `x: [batch, C, h, w]`, `memory: [batch, n_ctx, C]` → `[batch, C, h, w]`
+    /// `x: [batch·g, C, h, w]`, `memory: [batch, Tc·h·w, C]` → `[batch·g, C, h, w]`
     fn forward(&self, x: Tensor<4>, memory: Option<Tensor<3>>) -> Tensor<4> {
-        let [b, c, h, w] = x.dims();
-        let tokens = self.norm.forward(x.clone()).reshape([b, c, h * w]).swap_dims(1, 2); // [b, hw, C]
-        let context = match (&self.norm_ctx, memory) {
-            (Some(norm), Some(memory)) => layer_norm(norm, memory),
-            (None, None) => tokens.clone(),
+        let [n, c, h, w] = x.dims();
+        let tokens = self.norm.forward(x.clone()).reshape([n, c, h * w]).swap_dims(1, 2); // [n, hw, C]
+        let (q_in, k_in, v_in) = match (&self.norm_ctx, memory) {
+            (None, None) => (tokens.clone(), tokens.clone(), tokens),
+            (Some(norm), Some(memory)) => {
+                let [b, m, _] = memory.dims();
+                let (g, tc) = (n / b, m / (h * w));
+                let pos = sincos_2d(h, w, c, &x.device()); // [hw, C]
+                let queries = tokens.reshape([b, g * h * w, c]) + tile(pos.clone(), g);
+                let context = layer_norm(norm, memory);
+                (queries, context.clone() + tile(pos, tc), context)
+            }
             (Some(_), None) => panic!("the future branch needs context features"),
             (None, Some(_)) => panic!("a self-attention block takes no context features"),
         };
-        let q = split_heads(self.q.forward(tokens), self.heads);
-        let k = split_heads(self.k.forward(context.clone()), self.heads);
-        let v = split_heads(self.v.forward(context), self.heads);
-        let out = self.proj_out.forward(merge_heads(scaled_dot_product(q, k, v, None))); // [b, hw, C]
-        x + out.swap_dims(1, 2).reshape([b, c, h, w])
+        let q = split_heads(self.q.forward(q_in), self.heads);
+        let k = split_heads(self.k.forward(k_in), self.heads);
+        let v = split_heads(self.v.forward(v_in), self.heads);
+        let out = self.proj_out.forward(merge_heads(scaled_dot_product(q, k, v, None))); // [b, g·hw, C]
+        x + out.reshape([n, h * w, c]).swap_dims(1, 2).reshape([n, c, h, w])
     }
+}
+
+/// `pos: [len, C]` repeated `times` along the token axis, with a batch axis: `[1, times·len, C]`.
+fn tile(pos: Tensor<2>, times: usize) -> Tensor<3> {
+    let [len, c] = pos.dims();
+    pos.reshape([1, 1, len, c]).expand([1, times, len, c]).reshape([1, times * len, c])
+}
+
+/// Fixed 2-D sine-cosine position of every cell of an `h × w` grid (MAE's): the first half of
+/// the channels encode the row, the second half the column, each as sines then cosines of
+/// geometrically spaced frequencies; channels past a multiple of 4 stay zero.
+///
+/// # Shapes
+/// → `[h·w, channels]`
+pub fn sincos_2d(h: usize, w: usize, channels: usize, device: &Device) -> Tensor<2> {
+    let quarter = channels / 4;
+    let mut data = vec![0f32; h * w * channels];
+    for (cell, row) in data.chunks_mut(channels).enumerate() {
+        for (axis, coord) in [(0, cell / w), (1, cell % w)] {
+            for i in 0..quarter {
+                let angle = coord as f64 / 10000f64.powf(i as f64 / quarter as f64);
+                row[axis * 2 * quarter + i] = angle.sin() as f32;
+                row[axis * 2 * quarter + quarter + i] = angle.cos() as f32;
+            }
+        }
+    }
+    Tensor::from_data(TensorData::new(data, [h * w, channels]), device)
 }
 
 /// A stride-2 3×3 convolution (VQGAN pads right/bottom only; we pad symmetrically, same size).
@@ -128,18 +178,77 @@ impl Upsample {
     }
 }
 
-/// One encoder stage: residual blocks, then a halving unless it is the last stage.
+/// One encoder stage: residual blocks, then a halving unless it is the last stage; in the
+/// future branch, cross-attention to the context when the stage ends at a resolution ≤ the
+/// configured maximum.
 #[derive(Module, Debug)]
 pub struct EncoderStage {
     block: Vec<ResBlock>,
     downsample: Option<Downsample>,
+    cross_attn: Option<AttnBlock>,
 }
 
-/// One decoder stage: residual blocks, then a doubling unless it is the last stage.
+/// One decoder stage: residual blocks, then a doubling unless it is the last stage, then (in
+/// the future branch, at resolutions ≤ the maximum) cross-attention to the context decoder.
 #[derive(Module, Debug)]
 pub struct DecoderStage {
     block: Vec<ResBlock>,
     upsample: Option<Upsample>,
+    cross_attn: Option<AttnBlock>,
+}
+
+/// Where the branches meet: at a stage ending at resolution `res`, the context branch hands
+/// its features over and the future branch attends to them.
+#[derive(Debug, Clone, Copy)]
+struct CrossAt {
+    max_resolution: usize,
+    /// Whether this branch has the cross-attention blocks (the future branch).
+    attends: bool,
+}
+
+impl CrossAt {
+    fn of(cfg: &TokenizerConfig, attends: bool) -> Self {
+        CrossAt { max_resolution: cfg.cross_attn_max_resolution, attends }
+    }
+
+    /// The block a stage ending at `res` with `channels` gets.
+    fn block(&self, res: usize, channels: usize, cfg: &TokenizerConfig, device: &Device) -> Option<AttnBlock> {
+        (self.attends && res <= self.max_resolution).then(|| AttnBlock::new(channels, cfg.cross_attn_heads, cfg.norm_groups, true, device))
+    }
+}
+
+/// Context features handed from one branch to the other along a forward pass: the context
+/// branch collects its feature maps at each meeting point (`taps`), the future branch takes
+/// the matching memory in the same order.
+struct Meeting<'a> {
+    max_resolution: usize,
+    memory: Option<std::slice::Iter<'a, Tensor<3>>>,
+    taps: Vec<Tensor<4>>,
+}
+
+impl<'a> Meeting<'a> {
+    fn new(max_resolution: usize, memory: Option<&'a [Tensor<3>]>) -> Self {
+        Meeting { max_resolution, memory: memory.map(<[Tensor<3>]>::iter), taps: Vec::new() }
+    }
+
+    /// At a stage boundary: attends with `block` (future branch) or records `h` (context).
+    fn meet(&mut self, h: Tensor<4>, block: Option<&AttnBlock>) -> Tensor<4> {
+        if h.dims()[2] > self.max_resolution {
+            return h;
+        }
+        match (block, self.memory.as_mut()) {
+            (Some(attn), Some(memory)) => attn.forward(h, Some(memory.next().expect("one memory per meeting point").clone())),
+            _ => {
+                self.taps.push(h.clone());
+                h
+            }
+        }
+    }
+
+    /// The mid block's context memory (the future branch's) or `None` (the context's).
+    fn mid_memory(&mut self) -> Option<Tensor<3>> {
+        self.memory.as_mut().map(|m| m.next().expect("one memory per meeting point").clone())
+    }
 }
 
 /// The latent-resolution middle: ResBlock, self-attention, [cross-attention], ResBlock.
@@ -181,10 +290,12 @@ pub struct Encoder {
     norm_out: GroupNorm,
     conv_out: Conv2d,
     quant_conv: Conv2d,
+    #[module(skip)]
+    max_resolution: usize,
 }
 
 impl Encoder {
-    fn new(cfg: &TokenizerConfig, cross: bool, device: &Device) -> Self {
+    fn new(cfg: &TokenizerConfig, cross: CrossAt, device: &Device) -> Self {
         let g = cfg.norm_groups;
         let mut c_prev = cfg.channels[0];
         let n = cfg.channels.len();
@@ -203,25 +314,31 @@ impl Encoder {
                         .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
                         .init(device),
                 });
-                EncoderStage { block, downsample }
+                let res_out = cfg.image_size >> (i + 1).min(n - 1);
+                EncoderStage { block, downsample, cross_attn: cross.block(res_out, c, cfg, device) }
             })
             .collect();
         let top = *cfg.channels.last().expect("validated");
         Encoder {
             conv_in: conv3x3(3, cfg.channels[0], device),
             down,
-            mid: Mid::new(cfg, cross, device),
+            mid: Mid::new(cfg, cross.attends, device),
             norm_out: group_norm(g, top, device),
             conv_out: conv3x3(top, cfg.embed_dim, device),
             quant_conv: conv1x1(cfg.embed_dim, cfg.embed_dim, device),
+            max_resolution: cfg.cross_attn_max_resolution,
         }
     }
 
-    /// Returns the latent and the mid features that the future branch attends to.
+    /// Returns the latent and, for the context branch, its features at every meeting point
+    /// (each stage ending at a resolution ≤ the maximum, then the mid block's output); the
+    /// future branch attends to `memory`, the context encoder's, in the same order.
     ///
     /// # Shapes
-    /// `x: [batch, 3, H, W]` → (`[batch, embed_dim, h, w]`, `[batch, C_top, h, w]`)
-    fn forward(&self, x: Tensor<4>, context: Option<Tensor<3>>) -> (Tensor<4>, Tensor<4>) {
+    /// `x: [batch·T, 3, H, W]`, `memory[i]: [batch, Tc·h_i·w_i, C_i]` →
+    /// (`[batch·T, embed_dim, h, w]`, `taps[i]: [batch·T, C_i, h_i, w_i]`)
+    fn forward(&self, x: Tensor<4>, memory: Option<&[Tensor<3>]>) -> (Tensor<4>, Vec<Tensor<4>>) {
+        let mut meeting = Meeting::new(self.max_resolution, memory);
         let mut h = self.conv_in.forward(x);
         for stage in &self.down {
             for block in &stage.block {
@@ -230,10 +347,15 @@ impl Encoder {
             if let Some(down) = &stage.downsample {
                 h = down.conv.forward(h);
             }
+            h = meeting.meet(h, stage.cross_attn.as_ref());
         }
-        let mid = self.mid.forward(h, context);
+        let mid = self.mid.forward(h, meeting.mid_memory());
         let z = self.conv_out.forward(silu(self.norm_out.forward(mid.clone())));
-        (self.quant_conv.forward(z), mid)
+        let mut taps = meeting.taps;
+        if memory.is_none() {
+            taps.push(mid);
+        }
+        (self.quant_conv.forward(z), taps)
     }
 }
 
@@ -246,12 +368,15 @@ pub struct Decoder {
     up: Vec<DecoderStage>,
     norm_out: GroupNorm,
     conv_out: Conv2d,
+    #[module(skip)]
+    max_resolution: usize,
 }
 
 impl Decoder {
-    fn new(cfg: &TokenizerConfig, cross: bool, device: &Device) -> Self {
+    fn new(cfg: &TokenizerConfig, cross: CrossAt, device: &Device) -> Self {
         let g = cfg.norm_groups;
         let top = *cfg.channels.last().expect("validated");
+        let n = cfg.channels.len();
         let mut c_prev = top;
         // Stages from the latent resolution up; VQGAN gives the decoder one extra block each.
         let up = cfg
@@ -264,25 +389,35 @@ impl Decoder {
                     .map(|j| ResBlock::new(if j == 0 { c_prev } else { c }, c, g, device))
                     .collect();
                 c_prev = c;
-                let upsample = (i + 1 < cfg.channels.len()).then(|| Upsample { conv: conv3x3(c, c, device) });
-                DecoderStage { block, upsample }
+                let upsample = (i + 1 < n).then(|| Upsample { conv: conv3x3(c, c, device) });
+                let res_out = cfg.latent_size() << (i + 1).min(n - 1);
+                DecoderStage { block, upsample, cross_attn: cross.block(res_out, c, cfg, device) }
             })
             .collect();
         Decoder {
             post_quant_conv: conv1x1(cfg.embed_dim, cfg.embed_dim, device),
             conv_in: conv3x3(cfg.embed_dim, top, device),
-            mid: Mid::new(cfg, cross, device),
+            mid: Mid::new(cfg, cross.attends, device),
             up,
             norm_out: group_norm(g, cfg.channels[0], device),
             conv_out: conv3x3(cfg.channels[0], 3, device),
+            max_resolution: cfg.cross_attn_max_resolution,
         }
     }
 
+    /// Returns the frames and, for the context branch, its features at every meeting point
+    /// (the mid block's output, then each up stage ending at a resolution ≤ the maximum).
+    ///
     /// # Shapes
-    /// `z: [batch, embed_dim, h, w]` → `[batch, 3, H, W]`
-    fn forward(&self, z: Tensor<4>, context: Option<Tensor<3>>) -> Tensor<4> {
+    /// `z: [batch·T, embed_dim, h, w]`, `memory[i]: [batch, Tc·h_i·w_i, C_i]` →
+    /// (`[batch·T, 3, H, W]`, `taps[i]: [batch·T, C_i, h_i, w_i]`)
+    fn forward(&self, z: Tensor<4>, memory: Option<&[Tensor<3>]>) -> (Tensor<4>, Vec<Tensor<4>>) {
+        let mut meeting = Meeting::new(self.max_resolution, memory);
         let h = self.conv_in.forward(self.post_quant_conv.forward(z));
-        let mut h = self.mid.forward(h, context);
+        let mut h = self.mid.forward(h, meeting.mid_memory());
+        if memory.is_none() {
+            meeting.taps.push(h.clone());
+        }
         for stage in &self.up {
             for block in &stage.block {
                 h = block.forward(h);
@@ -290,8 +425,9 @@ impl Decoder {
             if let Some(up) = &stage.upsample {
                 h = up.forward(h);
             }
+            h = meeting.meet(h, stage.cross_attn.as_ref());
         }
-        self.conv_out.forward(silu(self.norm_out.forward(h)))
+        (self.conv_out.forward(silu(self.norm_out.forward(h))), meeting.taps)
     }
 }
 
@@ -313,6 +449,7 @@ impl Branch {
             .with_phi_count(cfg.phi_count)
             .with_phi_ratio(cfg.phi_ratio)
             .init(device);
+        let cross = CrossAt::of(cfg, cross);
         Branch { encoder: Encoder::new(cfg, cross, device), quantize, decoder: Decoder::new(cfg, cross, device) }
     }
 }
@@ -354,9 +491,13 @@ pub struct ClipCodes {
     pub teacher_forcing: Tensor<4>,
     /// Targets: every future frame's codes scale by scale, `[batch, Tf·N]`.
     pub targets: Tensor<2, Int>,
-    /// Context mid features the future decoder attends to, `[batch, Tc·latent², C_top]`.
-    pub context_memory: Tensor<3>,
 }
+
+/// The context decoder's features that the future decoder attends to: one
+/// `[batch, Tc·h·w, C]` token sequence per meeting point (the mid block, then each up stage
+/// at a resolution ≤ the maximum), computed once per rollout from the context `f_hat`.
+#[derive(Debug, Clone)]
+pub struct DecoderMemory(pub Vec<Tensor<3>>);
 
 /// The asymmetric tokenizer: a context branch and a future branch.
 #[derive(Module, Debug)]
@@ -383,21 +524,24 @@ fn frames_to_batch(x: Tensor<5>) -> Tensor<4> {
     x.reshape([b * t, c, h, w])
 }
 
+/// Context feature maps of every frame of each clip as one attention memory per clip.
+///
+/// # Shapes
+/// `taps[i]: [batch·Tc, C, h, w]` → `[batch, Tc·h·w, C]`
+fn as_memory(taps: Vec<Tensor<4>>, batch: usize) -> Vec<Tensor<3>> {
+    taps.into_iter()
+        .map(|map| {
+            let [bt, c, h, w] = map.dims();
+            let tc = bt / batch;
+            map.reshape([batch, tc, c, h * w]).swap_dims(2, 3).reshape([batch, tc * h * w, c])
+        })
+        .collect()
+}
+
 impl AsymmetricTokenizer {
     /// Latent side length.
     pub fn latent(&self) -> usize {
         self.latent
-    }
-
-    /// Context features as attention memory for each future frame.
-    ///
-    /// # Shapes
-    /// `mid: [batch·Tc, C, h, w]` → `[batch·Tf, Tc·h·w, C]`
-    fn memory_per_future_frame(mid: Tensor<4>, batch: usize, future_frames: usize) -> Tensor<3> {
-        let [bt, c, h, w] = mid.dims();
-        let tc = bt / batch;
-        let mem = mid.reshape([batch, tc, c, h * w]).swap_dims(2, 3).reshape([batch, 1, tc * h * w, c]);
-        mem.expand([batch, future_frames, tc * h * w, c]).reshape([batch * future_frames, tc * h * w, c])
     }
 
     /// Encodes, quantises and decodes a clip whose first `context_frames` frames are observed.
@@ -410,14 +554,15 @@ impl AsymmetricTokenizer {
         let ctx = frames.clone().slice([0..b, 0..context_frames]);
         let fut = frames.slice([0..b, context_frames..t]);
 
-        let (z_ctx, mid_ctx) = self.context.encoder.forward(frames_to_batch(ctx.clone()), None);
+        let (z_ctx, encoder_taps) = self.context.encoder.forward(frames_to_batch(ctx.clone()), None);
         let q_ctx = self.context.quantize.forward(z_ctx);
-        let recon_ctx = self.context.decoder.forward(q_ctx.f_st, None).reshape([b, context_frames, c, h, w]);
+        let (recon_ctx, decoder_taps) = self.context.decoder.forward(q_ctx.f_st, None);
+        let recon_ctx = recon_ctx.reshape([b, context_frames, c, h, w]);
 
-        let memory = Self::memory_per_future_frame(mid_ctx, b, tf);
-        let (z_fut, _) = self.future.encoder.forward(frames_to_batch(fut.clone()), Some(memory.clone()));
+        let (z_fut, _) = self.future.encoder.forward(frames_to_batch(fut.clone()), Some(&as_memory(encoder_taps, b)));
         let q_fut = self.future.quantize.forward(z_fut);
-        let recon_fut = self.future.decoder.forward(q_fut.f_st, Some(memory)).reshape([b, tf, c, h, w]);
+        let (recon_fut, _) = self.future.decoder.forward(q_fut.f_st, Some(&as_memory(decoder_taps, b)));
+        let recon_fut = recon_fut.reshape([b, tf, c, h, w]);
 
         let abs_err = (recon_ctx.clone() - ctx).abs().sum() + (recon_fut.clone() - fut).abs().sum();
         let l1 = abs_err.div_scalar((b * t * c * h * w) as f64);
@@ -441,52 +586,135 @@ impl AsymmetricTokenizer {
         let tf = t - context_frames;
         let e = self.future.quantize.embedding.weight.val().dims()[1];
         let fut = frames.clone().slice([0..b, context_frames..t]);
-        let (context_f_hat, context_memory, mid_ctx) = self.context_codes(frames.slice([0..b, 0..context_frames]));
-        let memory = Self::memory_per_future_frame(mid_ctx, b, tf);
-        let (z_fut, _) = self.future.encoder.forward(frames_to_batch(fut), Some(memory));
+        let (context_f_hat, encoder_taps) = self.context_codes(frames.slice([0..b, 0..context_frames]));
+        let (z_fut, _) = self.future.encoder.forward(frames_to_batch(fut), Some(&as_memory(encoder_taps, b)));
         let future_indices = self.future.quantize.forward(z_fut).indices;
 
         let tf_inputs = Tensor::cat(self.future.quantize.teacher_forcing_inputs(&future_indices, self.latent), 1);
         let n_tf = tf_inputs.dims()[1];
         let teacher_forcing = tf_inputs.reshape([b, tf, n_tf, e]);
         let targets = Tensor::cat(future_indices.clone(), 1).reshape([b, tf * (n_tf + 1)]);
-        ClipCodes { context_f_hat, future_indices, teacher_forcing, targets, context_memory }
+        ClipCodes { context_f_hat, future_indices, teacher_forcing, targets }
     }
 
-    /// Tokenizes observed frames alone, as a rollout starts: (`context_f_hat`, `context_memory`).
+    /// Tokenizes observed frames as a rollout starts: their `f_hat` and the decoder memory
+    /// that future frames will be decoded against.
     ///
     /// # Shapes
-    /// `frames: [batch, Tc, 3, H, W]` → (`[batch, Tc, latent², embed_dim]`, `[batch, Tc·latent², C_top]`)
-    pub fn encode_context(&self, frames: Tensor<5>) -> (Tensor<4>, Tensor<3>) {
-        let (f_hat, memory, _) = self.context_codes(frames);
-        (f_hat, memory)
+    /// `frames: [batch, Tc, 3, H, W]` → `[batch, Tc, latent², embed_dim]`
+    pub fn encode_context(&self, frames: Tensor<5>) -> (Tensor<4>, DecoderMemory) {
+        let b = frames.dims()[0];
+        let (f_hat, _) = self.context_latent(frames);
+        let (_, taps) = self.context.decoder.forward(f_hat.clone(), None);
+        let memory = as_memory(taps, b).into_iter().map(|m| m.detach()).collect();
+        (self.as_tokens(f_hat, b), DecoderMemory(memory))
     }
 
-    /// Context `f_hat`, its cross-attention memory, and the raw mid features `[batch·Tc, C, h, w]`.
-    fn context_codes(&self, ctx: Tensor<5>) -> (Tensor<4>, Tensor<3>, Tensor<4>) {
-        let [b, tc, _, _, _] = ctx.dims();
-        let n_lat = self.latent * self.latent;
-        let (z_ctx, mid_ctx) = self.context.encoder.forward(frames_to_batch(ctx), None);
-        let f_hat = self.context.quantize.forward(z_ctx).f_hat.detach(); // [b·Tc, C, h, w]
-        let e = f_hat.dims()[1];
-        let context_f_hat = f_hat.reshape([b, tc, e, n_lat]).swap_dims(2, 3);
-        let [_, c_top, _, _] = mid_ctx.dims();
-        let memory = mid_ctx.clone().reshape([b, tc, c_top, n_lat]).swap_dims(2, 3).reshape([b, tc * n_lat, c_top]);
-        (context_f_hat, memory.detach(), mid_ctx)
+    /// The context `f_hat` of observed frames alone (a motion prompt's image, say).
+    ///
+    /// # Shapes
+    /// `frames: [batch, Tc, 3, H, W]` → `[batch, Tc, latent², embed_dim]`
+    pub fn context_f_hat(&self, frames: Tensor<5>) -> Tensor<4> {
+        let b = frames.dims()[0];
+        self.as_tokens(self.context_latent(frames).0, b)
+    }
+
+    /// Context `f_hat` as token vectors and the context encoder's features at each meeting point.
+    fn context_codes(&self, ctx: Tensor<5>) -> (Tensor<4>, Vec<Tensor<4>>) {
+        let b = ctx.dims()[0];
+        let (f_hat, taps) = self.context_latent(ctx);
+        (self.as_tokens(f_hat, b), taps)
+    }
+
+    /// The context `f_hat` `[batch·Tc, e, latent, latent]` and the context encoder's taps,
+    /// without gradients.
+    fn context_latent(&self, ctx: Tensor<5>) -> (Tensor<4>, Vec<Tensor<4>>) {
+        let (z_ctx, taps) = self.context.encoder.forward(frames_to_batch(ctx), None);
+        let f_hat = self.context.quantize.forward(z_ctx).f_hat.detach();
+        (f_hat, taps.into_iter().map(|t| t.detach()).collect())
+    }
+
+    /// `[batch·Tc, e, latent, latent]` → `[batch, Tc, latent², e]`.
+    fn as_tokens(&self, f_hat: Tensor<4>, batch: usize) -> Tensor<4> {
+        let [bt, e, _, _] = f_hat.dims();
+        f_hat.reshape([batch, bt / batch, e, self.latent * self.latent]).swap_dims(2, 3)
     }
 
     /// Decodes future codes into frames.
     ///
     /// # Shapes
-    /// `indices[si]: [batch·Tf, pn²]`, `context_memory: [batch, Tc·latent², C_top]` → `[batch, Tf, 3, H, W]`
-    pub fn decode_future(&self, indices: &[Tensor<2, Int>], context_memory: Tensor<3>) -> Tensor<5> {
-        let [b, n_ctx, c_top] = context_memory.dims();
+    /// `indices[si]: [batch·Tf, pn²]` → `[batch, Tf, 3, H, W]`
+    pub fn decode_future(&self, indices: &[Tensor<2, Int>], memory: &DecoderMemory) -> Tensor<5> {
+        let b = memory.0[0].dims()[0];
         let bt = indices[0].dims()[0];
-        let tf = bt / b;
-        let memory = context_memory.reshape([b, 1, n_ctx, c_top]).expand([b, tf, n_ctx, c_top]).reshape([bt, n_ctx, c_top]);
         let f_hat = self.future.quantize.f_hat_from_indices(indices, self.latent);
-        let x = self.future.decoder.forward(f_hat, Some(memory));
+        let (x, _) = self.future.decoder.forward(f_hat, Some(&memory.0));
         let [_, c, h, w] = x.dims();
-        x.reshape([b, tf, c, h, w])
+        x.reshape([b, bt / b, c, h, w])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    fn config(max_resolution: usize) -> TokenizerConfig {
+        let mut cfg: TokenizerConfig = toml::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tokenizer/tiny.toml")).unwrap()).unwrap();
+        cfg.cross_attn_max_resolution = max_resolution;
+        cfg
+    }
+
+    /// The future branch sees the context at every meeting point: the gradient of the future
+    /// reconstruction reaches each context feature map the future encoder and decoder attend
+    /// to, at the resolutions the config names (tiny: encoder 32, 16, 16 and mid 16; decoder
+    /// mid 16 and 32).
+    #[test]
+    fn future_branch_attends_to_the_context_at_every_resolution_up_to_the_maximum() {
+        let device = Device::flex().autodiff();
+        let tok = tokenizer(&config(32), &device);
+        let frames = |t: usize| Tensor::<4>::random([t, 3, 64, 64], Distribution::Uniform(-1.0, 1.0), &device);
+        let (z_ctx, encoder_taps) = tok.context.encoder.forward(frames(2), None);
+        let (_, decoder_taps) = tok.context.decoder.forward(tok.context.quantize.forward(z_ctx).f_st, None);
+        let sides = |taps: &[Tensor<4>]| taps.iter().map(|t| t.dims()[2]).collect::<Vec<_>>();
+        assert_eq!(sides(&encoder_taps), vec![32, 16, 16, 16]);
+        assert_eq!(sides(&decoder_taps), vec![16, 32]);
+
+        let leaves = |taps: Vec<Tensor<4>>| as_memory(taps, 1).into_iter().map(|m| m.detach().require_grad()).collect::<Vec<_>>();
+        let (encoder_memory, decoder_memory) = (leaves(encoder_taps), leaves(decoder_taps));
+        let (z_fut, _) = tok.future.encoder.forward(frames(3), Some(&encoder_memory));
+        let (recon, _) = tok.future.decoder.forward(tok.future.quantize.forward(z_fut).f_st, Some(&decoder_memory));
+        let grads = recon.square().sum().backward();
+        for (name, memory) in [("encoder", &encoder_memory), ("decoder", &decoder_memory)] {
+            for (i, m) in memory.iter().enumerate() {
+                let g = m.grad(&grads).unwrap_or_else(|| panic!("{name} meeting point {i}: no gradient"));
+                let size: f32 = g.abs().sum().into_scalar();
+                assert!(size > 0.0, "{name} meeting point {i} ({:?}): zero gradient", m.dims());
+            }
+        }
+    }
+
+    /// With the maximum at the latent size only the mid blocks meet, as before.
+    #[test]
+    fn a_maximum_at_the_latent_size_keeps_only_the_mid_blocks() {
+        let device = Device::flex();
+        let tok = tokenizer(&config(16), &device);
+        let (_, encoder_taps) = tok.context.encoder.forward(Tensor::zeros([1, 3, 64, 64], &device), None);
+        assert_eq!(encoder_taps.iter().map(|t| t.dims()[2]).collect::<Vec<_>>(), vec![16, 16, 16]);
+        let blocks = tok.future.encoder.down.iter().filter(|s| s.cross_attn.is_some()).count();
+        assert_eq!(blocks, 2, "the two stages ending at 16×16");
+        assert_eq!(config(16).cross_attn_widths().len(), 2 + 2);
+        assert_eq!(config(32).cross_attn_widths(), vec![8, 16, 32, 32, 32, 32]);
+    }
+
+    #[test]
+    fn sincos_2d_encodes_row_then_column() {
+        let pos: Vec<f32> = sincos_2d(2, 3, 8, &Device::flex()).into_data().try_into_vec().unwrap();
+        // Cell (1, 2), channels: sin(1), sin(1/100), cos(1), cos(1/100), then the same of 2.
+        let cell = &pos[5 * 8..6 * 8];
+        let want = [1f64.sin(), 0.01f64.sin(), 1f64.cos(), 0.01f64.cos(), 2f64.sin(), 0.02f64.sin(), 2f64.cos(), 0.02f64.cos()];
+        for (got, want) in cell.iter().zip(want) {
+            assert!((*got as f64 - want).abs() < 1e-6, "{cell:?}");
+        }
     }
 }

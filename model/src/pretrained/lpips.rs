@@ -8,7 +8,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::module::{conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
 
-use crate::weights::{Weights, WeightsError};
+use super::weights::{Weights, WeightsError};
 
 /// AlexNet's five convolutions: (kernel, stride, padding).
 const CONVS: [(usize, usize, usize); 5] = [(11, 4, 2), (5, 1, 2), (3, 1, 1), (3, 1, 1), (3, 1, 1)];

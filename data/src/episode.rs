@@ -76,7 +76,7 @@ impl Episode {
             return Err(bad("action", &format!("float [{len},A]"), format!("{a_shape:?}")));
         }
         let action_dim = a_shape[1];
-        let actions = read_floats(action, "action", path)?;
+        let actions = finite(read_floats(action, "action", path)?, "action", action_dim, path)?;
 
         let rewards = match npz.by_name("reward").map_err(corrupt)? {
             None => None,
@@ -85,9 +85,14 @@ impl Episode {
                 if r_shape != [len] {
                     return Err(bad("reward", &format!("float [{len}]"), format!("{r_shape:?}")));
                 }
-                Some(read_floats(reward, "reward", path)?)
+                Some(finite(read_floats(reward, "reward", path)?, "reward", 1, path)?)
             }
         };
+        // Proprioceptive states are not trained on, but a NaN there marks a broken recording.
+        if let Some(state) = npz.by_name("state").map_err(corrupt)? {
+            let width = state.shape().iter().skip(1).product::<u64>().max(1) as usize;
+            finite(read_floats(state, "state", path)?, "state", width, path)?;
+        }
         let points = match npz.by_name("tracks").map_err(corrupt)? {
             None => None,
             Some(tracks) => {
@@ -95,7 +100,7 @@ impl Episode {
                 if t_shape.len() != 3 || t_shape[0] != len || t_shape[2] != 2 {
                     return Err(bad("tracks", &format!("float [{len},N,2]"), format!("{t_shape:?}")));
                 }
-                Some((t_shape[1], read_floats(tracks, "tracks", path)?))
+                Some((t_shape[1], finite(read_floats(tracks, "tracks", path)?, "tracks", 2 * t_shape[1], path)?))
             }
         };
         let tracks = match points {
@@ -108,7 +113,7 @@ impl Episode {
                         if c_shape != [len, n] {
                             return Err(bad("track_conf", &format!("float [{len},{n}]"), format!("{c_shape:?}")));
                         }
-                        read_floats(c, "track_conf", path)?
+                        finite(read_floats(c, "track_conf", path)?, "track_conf", n, path)?
                     }
                 };
                 Some(StoredTracks { n, points, conf })
@@ -162,6 +167,19 @@ fn read_floats<R: std::io::Read>(file: npyz::NpyFile<R>, key: &str, path: &Path)
             key: key.to_string(),
             expected: "float32 or float64".into(),
             found: other.to_string(),
+        }),
+    }
+}
+
+/// `values` if every one is finite, else the first offender by `[row, column]` (rows of `width`).
+fn finite(values: Vec<f32>, key: &str, width: usize, path: &Path) -> Result<Vec<f32>, DataError> {
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(values),
+        Some(i) => Err(DataError::BadArray {
+            path: path.to_path_buf(),
+            key: key.to_string(),
+            expected: "finite values".into(),
+            found: format!("{} at [{}, {}]", values[i], i / width.max(1), i % width.max(1)),
         }),
     }
 }

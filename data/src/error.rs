@@ -43,6 +43,16 @@ pub enum DataError {
     /// The storage backend failed (listing or reading).
     #[error(transparent)]
     Store(#[from] sampo_store::StoreError),
+    /// Every training episode of a dataset is shorter than one clip.
+    #[error("{path}: all {episodes} train episodes are shorter than one clip ({frames} frames at the dataset's stride)")]
+    TooShort {
+        /// The dataset directory.
+        path: PathBuf,
+        /// Episodes skipped as too short.
+        episodes: usize,
+        /// Source frames one clip spans.
+        frames: usize,
+    },
     /// A dataset directory holds no episodes of a split.
     #[error("{path}: no {split}_eps_*.npz episodes")]
     EmptyDataset {
@@ -58,5 +68,11 @@ impl DataError {
     /// `skip_corrupt` may skip.
     pub fn is_bad_episode(&self) -> bool {
         matches!(self, DataError::Corrupt { .. } | DataError::BadArray { .. })
+    }
+
+    /// The data itself is at fault (not the storage): a bad episode, a dataset with no usable
+    /// episodes. Binaries exit 2 for these, as for a bad config.
+    pub fn is_bad_input(&self) -> bool {
+        self.is_bad_episode() || matches!(self, DataError::TooShort { .. } | DataError::EmptyDataset { .. })
     }
 }

@@ -34,6 +34,10 @@ pub struct IndexOptions {
     pub augment: Option<AugmentConfig>,
     /// Motion prompts from each clip's observed frames.
     pub motion_prompt: Option<PromptSpec>,
+    /// Frames per training clip: episodes shorter than one clip at their dataset's stride are
+    /// skipped and counted, as the public converters skip them. `None` keeps every episode (the
+    /// evaluator refuses a protocol longer than its episodes instead).
+    pub clip_frames: Option<usize>,
 }
 
 /// Redraws allowed for a slot whose episode turns out unreadable (with `skip_corrupt`).
@@ -75,6 +79,8 @@ pub struct DatasetIndex {
     pub step: f64,
     /// Normalised weight.
     pub weight: f64,
+    /// Action width, the same for every episode of the dataset.
+    pub action_dim: usize,
     /// Training episodes, by file name.
     pub train: Vec<EpisodeEntry>,
     /// Validation episodes, by file name.
@@ -90,6 +96,7 @@ pub struct MixtureIndex {
     pub datasets: Vec<DatasetIndex>,
     options: IndexOptions,
     skipped: Arc<AtomicU64>,
+    short: usize,
 }
 
 /// Which frames of which episode make a clip, and how it is augmented.
@@ -113,6 +120,9 @@ pub struct ClipRef {
 struct CachedEpisode {
     size: u64,
     len: usize,
+    /// 0 in caches written before widths were checked: such entries are read again.
+    #[serde(default)]
+    action_dim: usize,
 }
 
 /// The on-disk index cache: episode lengths by store key, for one data root.
@@ -180,40 +190,54 @@ fn slot_key(seed: u64, split: Split, step: u64, slot: u64) -> u64 {
     splitmix64(splitmix64(splitmix64(seed ^ split_tag) ^ step) ^ slot)
 }
 
-/// What listing a dataset's split found: its readable episodes, and how many were read
-/// (not taken from the cache) or skipped as unreadable.
+/// What listing a dataset's split found: its readable episodes with their action widths,
+/// and how many were read (not taken from the cache), skipped as unreadable, or skipped as
+/// shorter than a clip.
+#[derive(Default)]
 struct Listing {
-    entries: Vec<EpisodeEntry>,
+    entries: Vec<(EpisodeEntry, usize)>,
     read: usize,
     skipped: usize,
+    short: usize,
 }
 
-/// The episodes of one split among a dataset's `files` (its one listing, keys with sizes).
+/// The episodes of one split among a dataset's `files` (its one listing, keys with sizes);
+/// `min_len`, when given, leaves out episodes shorter than one clip.
 fn list_split(
     store: &Store,
     dataset: &str,
     files: &[(String, u64)],
     split: Split,
+    min_len: Option<usize>,
     cache: &mut IndexCache,
     skip_corrupt: bool,
 ) -> Result<Listing, DataError> {
     let prefix = format!("{}_eps_", split.prefix());
-    let mut listing = Listing { entries: Vec::new(), read: 0, skipped: 0 };
+    let mut listing = Listing::default();
     for (key, size) in files.iter().map(|(k, s)| (k.as_str(), *s)) {
         let Some(file) = key.rsplit('/').next().filter(|n| n.starts_with(&prefix) && n.ends_with(".npz")) else {
             continue;
         };
         let file = file.to_string();
         let key = format!("{dataset}/{file}");
-        if let Some(c) = cache.episodes.get(&key).filter(|c| c.size == size) {
-            listing.entries.push(EpisodeEntry { file, len: c.len });
-            continue;
-        }
-        listing.read += 1;
-        match store.get(&key).map_err(DataError::from).and_then(|b| Episode::from_npz(&b, &episode_name(store, &key))) {
-            Ok(ep) => {
-                cache.episodes.insert(key, CachedEpisode { size, len: ep.len });
-                listing.entries.push(EpisodeEntry { file, len: ep.len });
+        let cached = cache.episodes.get(&key).filter(|c| c.size == size && c.action_dim > 0).copied();
+        let shape = match cached {
+            Some(c) => Ok((c.len, c.action_dim)),
+            None => {
+                listing.read += 1;
+                store.get(&key).map_err(DataError::from).and_then(|b| Episode::from_npz(&b, &episode_name(store, &key))).map(|ep| (ep.len, ep.action_dim))
+            }
+        };
+        match shape {
+            Ok((len, action_dim)) => {
+                cache.episodes.insert(key.clone(), CachedEpisode { size, len, action_dim });
+                match min_len.filter(|&min| len < min) {
+                    Some(min) => {
+                        tracing::warn!("skipping {}: {len} frames, shorter than one clip ({min} frames)", episode_name(store, &key).display());
+                        listing.short += 1;
+                    }
+                    None => listing.entries.push((EpisodeEntry { file, len }, action_dim)),
+                }
             }
             Err(e) if skip_corrupt && e.is_bad_episode() => {
                 tracing::warn!("skipping unreadable episode: {e}");
@@ -223,6 +247,48 @@ fn list_split(
         }
     }
     Ok(listing)
+}
+
+/// A dataset's action width: the one most of its episodes have (the first listed on a tie).
+/// An episode of another width is an error naming it, or with `skip_corrupt` skipped and
+/// counted in `skipped`.
+fn settle_action_width(store: &Store, dataset: &str, splits: [&mut Listing; 2], skip_corrupt: bool, skipped: &mut usize) -> Result<usize, DataError> {
+    let widths: Vec<usize> = splits.iter().flat_map(|l| l.entries.iter().map(|(_, w)| *w)).collect();
+    let count = |w: usize| widths.iter().filter(|&&x| x == w).count();
+    let mut want = None;
+    for &w in &widths {
+        if want.is_none_or(|v| count(w) > count(v)) {
+            want = Some(w);
+        }
+    }
+    let Some(want) = want else { return Ok(0) };
+    for listing in splits {
+        for (entry, width) in listing.entries.iter().filter(|(_, w)| *w != want) {
+            let e = DataError::BadArray {
+                path: episode_name(store, &format!("{dataset}/{}", entry.file)),
+                key: "action".into(),
+                expected: format!("width {want}, the width of {} of the {} episodes of {dataset}", count(want), widths.len()),
+                found: format!("width {width}"),
+            };
+            if !skip_corrupt {
+                return Err(e);
+            }
+            tracing::warn!("skipping unreadable episode: {e}");
+            *skipped += 1;
+        }
+        listing.entries.retain(|(_, w)| *w == want);
+    }
+    Ok(want)
+}
+
+/// Clip frame offsets `round(i·step)`, so fractional strides (66.6) keep their average rate.
+fn offsets(step: f64, seq_len: usize) -> Vec<usize> {
+    (0..seq_len).map(|i| (i as f64 * step).round() as usize).collect()
+}
+
+/// Source frames a clip of `seq_len` frames spans at stride `step`.
+fn span(step: f64, seq_len: usize) -> usize {
+    offsets(step, seq_len).last().copied().unwrap_or(0) + 1
 }
 
 /// How an episode is named in errors: its full path or URL.
@@ -244,33 +310,43 @@ impl MixtureIndex {
             Some(path) => IndexCache::load(path, store.url()),
             None => IndexCache::default(),
         };
-        let (mut read, mut skipped, mut total) = (0, 0, 0);
+        let (mut read, mut skipped, mut short, mut total) = (0, 0, 0, 0);
         let mut datasets = Vec::with_capacity(mixture.datasets.len());
         for (spec, weight) in mixture.datasets.iter().zip(mixture.normalised_weights()) {
             // One listing per dataset (a network round trip on an object store), both splits from it.
             let files = store.list_sized(&spec.name)?;
-            let mut split = |s| {
-                let l = list_split(&store, &spec.name, &files, s, &mut cache, options.skip_corrupt)?;
-                (read, skipped, total) = (read + l.read, skipped + l.skipped, total + l.entries.len());
-                Ok::<_, DataError>(l.entries)
-            };
-            let train = split(Split::Train)?;
-            let test = split(Split::Test)?;
-            if train.is_empty() {
-                return Err(DataError::EmptyDataset { path: episode_name(&store, &spec.name), split: "train".into() });
+            let min_len = options.clip_frames.map(|frames| span(spec.step, frames));
+            let mut split = |s| list_split(&store, &spec.name, &files, s, min_len, &mut cache, options.skip_corrupt);
+            let (mut train, mut test) = (split(Split::Train)?, split(Split::Test)?);
+            let action_dim = settle_action_width(&store, &spec.name, [&mut train, &mut test], options.skip_corrupt, &mut skipped)?;
+            for l in [&train, &test] {
+                (read, skipped, short, total) = (read + l.read, skipped + l.skipped, short + l.short, total + l.entries.len());
             }
-            datasets.push(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, train, test });
+            if train.entries.is_empty() {
+                let path = episode_name(&store, &spec.name);
+                return Err(match (train.short, min_len) {
+                    (n, Some(min)) if n > 0 => DataError::TooShort { path, episodes: n, frames: min },
+                    _ => DataError::EmptyDataset { path, split: "train".into() },
+                });
+            }
+            let entries = |l: Listing| l.entries.into_iter().map(|(e, _)| e).collect();
+            datasets.push(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, action_dim, train: entries(train), test: entries(test) });
         }
         if let Some(path) = options.cache.as_ref().filter(|_| read > 0) {
             cache.save(path)?;
         }
         tracing::info!(
-            "indexed {total} episodes of {} datasets in {:.1?} ({read} read, {} from the cache, {skipped} skipped)",
+            "indexed {total} episodes of {} datasets in {:.1?} ({read} read, {} from the cache, {skipped} skipped as unreadable, {short} shorter than a clip)",
             datasets.len(),
             started.elapsed(),
-            total - read.min(total),
+            (total + skipped + short).saturating_sub(read),
         );
-        Ok(MixtureIndex { store, datasets, options, skipped: Arc::new(AtomicU64::new(skipped as u64)) })
+        Ok(MixtureIndex { store, datasets, options, skipped: Arc::new(AtomicU64::new(skipped as u64)), short })
+    }
+
+    /// Episodes left out at indexing as shorter than one clip at their dataset's stride.
+    pub fn short_episodes(&self) -> usize {
+        self.short
     }
 
     /// Unreadable episodes skipped so far (at indexing and when loading clips).
@@ -330,20 +406,23 @@ impl MixtureIndex {
     }
 
     /// Source frames a clip of `seq_len` frames spans in `dataset` (its stride applied).
-    fn clip_span(&self, dataset: usize, seq_len: usize) -> usize {
-        self.offsets(dataset, seq_len).last().copied().unwrap_or(0) + 1
+    pub fn clip_span(&self, dataset: usize, seq_len: usize) -> usize {
+        span(self.datasets[dataset].step, seq_len)
     }
 
-    /// Offsets `round(i·step)`, so fractional strides (66.6) keep their average rate.
     fn offsets(&self, dataset: usize, seq_len: usize) -> Vec<usize> {
-        let step = self.datasets[dataset].step;
-        (0..seq_len).map(|i| (i as f64 * step).round() as usize).collect()
+        offsets(self.datasets[dataset].step, seq_len)
     }
 
     /// The frames of a clip from `start` of an episode of `len` frames; past the end the
     /// last frame repeats.
     fn clip_frames(&self, dataset: usize, len: usize, start: usize, seq_len: usize) -> Vec<usize> {
         self.offsets(dataset, seq_len).iter().map(|o| (start + o).min(len - 1)).collect()
+    }
+
+    /// Frames of an episode.
+    pub fn episode_len(&self, dataset: usize, split: Split, episode: usize) -> usize {
+        self.episodes(dataset, split)[episode].len
     }
 
     /// Episodes of a split of `dataset` (the training ones for a dataset without test episodes).

@@ -322,3 +322,39 @@ fn stored_tracks_are_used_when_present() {
     assert!(!differs(50 * 64 + 50), "the static track is filtered out");
     assert_eq!((0..4096).filter(|&i| differs(i)).count(), 7);
 }
+
+/// Episodes shorter than one clip at their dataset's stride are left out and counted, from
+/// the files and from the cache alike; without a clip length every episode stays.
+#[test]
+fn episodes_shorter_than_a_clip_are_skipped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let short = synth_episode(7, &SynthSpec { frames: 3, size: 64, action_dim: 2, blocks: 1 });
+    std::fs::write(dir.path().join("a/train_eps_00000009.npz"), short.to_npz().unwrap()).unwrap();
+    let two = "[[datasets]]\nname = \"a\"\nweight = 1\n[[datasets]]\nname = \"b\"\nweight = 1\nstep = 2\n";
+    let root = dir.path().to_str().unwrap();
+    let cache = dir.path().join("index.json");
+    for pass in ["files", "cache"] {
+        let options = IndexOptions { clip_frames: Some(4), cache: Some(cache.clone()), ..Default::default() };
+        let index = MixtureIndex::build_with(root, &mixture(two), options).unwrap();
+        assert_eq!((index.episode_count(0, Split::Train), index.short_episodes()), (3, 1), "{pass}");
+        // Dataset b (16 frames, stride 2: a clip spans 7) keeps all three.
+        assert_eq!(index.episode_count(1, Split::Train), 3, "{pass}");
+    }
+    assert_eq!(MixtureIndex::build(root, &mixture(two)).unwrap().episode_count(0, Split::Train), 4);
+}
+
+#[test]
+fn skip_corrupt_counts_a_non_finite_episode() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let mut ep = synth_episode(8, &SynthSpec { frames: 12, size: 64, action_dim: 2, blocks: 1 });
+    ep.actions[5] = f32::NAN;
+    std::fs::write(dir.path().join("a/train_eps_00000001.npz"), ep.to_npz().unwrap()).unwrap();
+    let one = mixture("[[datasets]]\nname = \"a\"\nweight = 1\n");
+    let err = MixtureIndex::build(dir.path().to_str().unwrap(), &one).unwrap_err();
+    assert_eq!(err.to_string().rsplit_once("a/").unwrap().1, "train_eps_00000001.npz: key `action`: expected finite values, found NaN at [2, 1]");
+    let options = IndexOptions { skip_corrupt: true, ..Default::default() };
+    let index = MixtureIndex::build_with(dir.path().to_str().unwrap(), &one, options).unwrap();
+    assert_eq!((index.episode_count(0, Split::Train), index.skipped()), (2, 1));
+}

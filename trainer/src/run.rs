@@ -50,11 +50,6 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     let base = crate::device::select(&cfg.device, crate::device::local_rank())?;
     let device = base.clone().autodiff();
     device.seed(cfg.seed);
-    std::fs::create_dir_all(&cfg.run_dir).with_context(|| format!("creating {}", cfg.run_dir.display()))?;
-    if collective.rank() == 0 {
-        let config = serde_json::to_string_pretty(cfg)?;
-        std::fs::write(cfg.run_dir.join("config.json"), config).context("writing config.json")?;
-    }
     let options = IndexOptions {
         cache: Some(cfg.run_dir.join("data_index.json")),
         skip_corrupt: cfg.data.skip_corrupt,
@@ -65,13 +60,21 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
             .clone()
             .filter(|_| cfg.stage == Stage::Transformer)
             .map(|config| PromptSpec { config, context_frames: cfg.data.context_frames }),
+        clip_frames: Some(cfg.data.sequence_length),
     };
+    // The data is checked before anything is written: a bad episode leaves no run dir behind.
     let index = Arc::new(MixtureIndex::build_with(&cfg.data.root, &cfg.data.mixture, options)?);
+    std::fs::create_dir_all(&cfg.run_dir).with_context(|| format!("creating {}", cfg.run_dir.display()))?;
+    if collective.rank() == 0 {
+        let config = serde_json::to_string_pretty(cfg)?;
+        std::fs::write(cfg.run_dir.join("config.json"), config).context("writing config.json")?;
+    }
     let shape = ClipShape::of(cfg);
     match cfg.stage {
         Stage::Tokenizer => {
             let model = tokenizer(&cfg.tokenizer, &device);
-            run_loop(cfg, &TokenizerObjective { shape, device: base.clone() }, model, index, collective, resume, &base)
+            let objective = TokenizerObjective { shape, device: base.clone(), perceptual: TokenizerObjective::perceptual(cfg, &device) };
+            run_loop(cfg, &objective, model, index, collective, resume, &base)
         }
         Stage::Transformer => {
             let tok = load_tokenizer(cfg, &base)?;

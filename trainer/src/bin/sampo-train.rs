@@ -77,7 +77,9 @@ fn main() {
         Err(err) => {
             tracing::error!("{err:#}");
             eprintln!("error: {err:#}");
-            std::process::exit(1);
+            // Bad input (an unreadable or inconsistent episode) exits 2, like a bad config.
+            let bad_input = err.downcast_ref::<sampo_data::DataError>().is_some_and(sampo_data::DataError::is_bad_input);
+            std::process::exit(if bad_input { 2 } else { 1 });
         }
     }
 }

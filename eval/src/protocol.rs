@@ -2,6 +2,10 @@
 //! test video from its first `C` frames and the actions, scored on the `H` predicted frames;
 //! PSNR, SSIM and LPIPS best-of-`N` per metric (each sample's score is its mean over frames),
 //! FVD over every sample against the ground-truth videos.
+//!
+//! Beside the model, on the same videos, frames and metrics, two deterministic baselines: the
+//! last observed frame repeated (what a world model must beat) and the tokenizer's
+//! reconstruction of the true future (the ceiling a transformer over that tokenizer can reach).
 
 use std::time::Instant;
 
@@ -64,7 +68,21 @@ pub struct VideoScores {
     pub best_sample: usize,
 }
 
-/// Frames kept for the picture: ground truth, the best sample, a random sample.
+/// A deterministic predictor's scores (one prediction per video, so no best-of-`N`): means
+/// over videos of the per-video means over predicted frames, and FVD over its videos.
+#[derive(Debug, Clone, Serialize)]
+pub struct BaselineScores {
+    /// PSNR (dB).
+    pub psnr: f64,
+    /// SSIM.
+    pub ssim: f64,
+    /// LPIPS, when the weights are there.
+    pub lpips: Option<f64>,
+    /// FVD, when I3D is there.
+    pub fvd: Option<f64>,
+}
+
+/// Frames kept for the picture: ground truth, the best sample, a random sample, copy-last.
 pub struct Shown {
     /// `[T, 3, H, W]` in `[-1, 1]`, context included.
     pub truth: Vec<f32>,
@@ -72,6 +90,8 @@ pub struct Shown {
     pub best: Vec<f32>,
     /// Context + a sample drawn at random.
     pub random: Vec<f32>,
+    /// Context + the last observed frame repeated.
+    pub copy_last: Vec<f32>,
 }
 
 /// What an evaluation found.
@@ -80,6 +100,10 @@ pub struct Outcome {
     pub videos: Vec<VideoScores>,
     /// FVD over all samples, when I3D is there.
     pub fvd: Option<f64>,
+    /// The last observed frame repeated over the horizon.
+    pub copy_last: BaselineScores,
+    /// The tokenizer's reconstruction of the true future frames.
+    pub tokenizer_ceiling: BaselineScores,
     /// Wall seconds of rollouts (tokenize, generate, decode) per video, all samples.
     pub rollout_s_per_video: f64,
     /// The first few videos' frames for the grid.
@@ -143,23 +167,15 @@ pub fn evaluate(
         rollout_s += started.elapsed().as_secs_f64();
 
         let per_sample = p.horizon * frame_len;
-        let lpips = score_lpips(nets, chunk, &clips, &pred, p, image_size, device);
-        for (row, &(v, s)) in chunk.iter().enumerate() {
+        let rows: Vec<usize> = chunk.iter().map(|&(v, _)| v).collect();
+        let scores = score_rows(nets, &rows, &clips, &pred, p, image_size, device);
+        for (row, (&(v, s), score)) in chunk.iter().zip(scores).enumerate() {
             let sample = &pred[row * per_sample..(row + 1) * per_sample];
-            let truth = &clips[v].frames[p.context * frame_len..t * frame_len];
-            let unit = |x: &[f32]| x.iter().map(|v| (v + 1.0) / 2.0).collect::<Vec<f32>>();
-            let (ps, ts) = (unit(sample), unit(truth));
-            let frames = ps.chunks(frame_len).zip(ts.chunks(frame_len));
-            let (mut sp, mut ss) = (0.0, 0.0);
-            for (a, g) in frames {
-                sp += psnr(a, g);
-                ss += ssim(a, g, 3, image_size, image_size);
-            }
             let tally = &mut tallies[v];
-            tally.psnr.push(sp / p.horizon as f64);
-            tally.ssim.push(ss / p.horizon as f64);
-            if let Some(l) = &lpips {
-                tally.lpips.push(l[row]);
+            tally.psnr.push(score.psnr);
+            tally.ssim.push(score.ssim);
+            if let Some(l) = score.lpips {
+                tally.lpips.push(l);
             }
             if v < SHOWN_VIDEOS {
                 let full = [&clips[v].frames[..p.context * frame_len], sample].concat();
@@ -174,22 +190,27 @@ pub fn evaluate(
             }
         }
         if let Some(net) = &nets.i3d {
-            let full: Vec<f32> = chunk
-                .iter()
-                .enumerate()
-                .flat_map(|(row, &(v, _))| [&clips[v].frames[..p.context * frame_len], &pred[row * per_sample..(row + 1) * per_sample]].concat())
-                .collect();
-            fake_features.extend(i3d_features(net, full, b, t, image_size, device));
+            fake_features.extend(i3d_features(net, with_context(&rows, &clips, &pred, p, image_size), b, t, image_size, device));
         }
         progress.inc(b as u64);
     }
     progress.finish_and_clear();
 
-    let fvd = nets.i3d.as_ref().map(|net| {
+    let real_features = nets.i3d.as_ref().map(|net| {
         let real: Vec<f32> = clips.iter().flat_map(|c| c.frames.iter().copied()).collect();
-        let real_features = i3d_features(net, real, clips.len(), t, image_size, device);
-        crate::frechet::feature_distance(&fake_features, &real_features, i3d::FEATURES)
+        i3d_features(net, real, clips.len(), t, image_size, device)
     });
+    let fvd = real_features.as_ref().map(|real| crate::frechet::feature_distance(&fake_features, real, i3d::FEATURES));
+    let baseline = |predict: &dyn Fn(&[usize]) -> Vec<f32>| score_baseline(nets, real_features.as_deref(), &clips, predict, p, image_size, device);
+    let copy_last = baseline(&|rows| copy_last_frame(rows, &clips, p, image_size));
+    let tokenizer_ceiling = baseline(&|rows| reconstruct_future(tok, rows, &clips, p, image_size, device));
+    tracing::info!(
+        "baselines: copy-last PSNR {:.2} SSIM {:.3}, tokenizer ceiling PSNR {:.2} SSIM {:.3}",
+        copy_last.psnr,
+        copy_last.ssim,
+        tokenizer_ceiling.psnr,
+        tokenizer_ceiling.ssim
+    );
     let mut shown = Vec::new();
     let mut scores = Vec::with_capacity(videos.len());
     for (v, (tally, r)) in tallies.into_iter().zip(videos).enumerate() {
@@ -203,19 +224,108 @@ pub fn evaluate(
             best_sample,
         });
         if let (Some(best), Some(random)) = (tally.best, tally.random) {
-            shown.push(Shown { truth: clips[v].frames[..t * frame_len].to_vec(), best, random });
+            let copy_last = with_context(&[v], &clips, &copy_last_frame(&[v], &clips, p, image_size), p, image_size);
+            shown.push(Shown { truth: clips[v].frames[..t * frame_len].to_vec(), best, random, copy_last });
         }
     }
-    Ok(Outcome { videos: scores, fvd, rollout_s_per_video: rollout_s / videos.len() as f64, shown })
+    let rollout_s_per_video = rollout_s / videos.len() as f64;
+    Ok(Outcome { videos: scores, fvd, copy_last, tokenizer_ceiling, rollout_s_per_video, shown })
 }
 
-/// Each rollout's LPIPS, averaged over its predicted frames.
-fn score_lpips(nets: &MetricNets, chunk: &[(usize, usize)], clips: &[Clip], pred: &[f32], p: &Protocol, size: usize, device: &Device) -> Option<Vec<f64>> {
+/// One prediction's scores: PSNR and SSIM as means over its frames, LPIPS likewise.
+struct RowScore {
+    psnr: f64,
+    ssim: f64,
+    lpips: Option<f64>,
+}
+
+/// Scores each row of `pred` (`[rows, horizon, 3, H, W]` in `[-1, 1]`) against the true
+/// future frames of clip `rows[i]`.
+fn score_rows(nets: &MetricNets, rows: &[usize], clips: &[Clip], pred: &[f32], p: &Protocol, size: usize, device: &Device) -> Vec<RowScore> {
+    let frame_len = 3 * size * size;
+    let per_row = p.horizon * frame_len;
+    let lpips = score_lpips(nets, rows, clips, pred, p, size, device);
+    let unit = |x: &[f32]| x.iter().map(|v| (v + 1.0) / 2.0).collect::<Vec<f32>>();
+    rows.iter()
+        .enumerate()
+        .map(|(row, &v)| {
+            let sample = unit(&pred[row * per_row..(row + 1) * per_row]);
+            let truth = unit(&clips[v].frames[p.context * frame_len..(p.context + p.horizon) * frame_len]);
+            let (mut sp, mut ss) = (0.0, 0.0);
+            for (a, g) in sample.chunks(frame_len).zip(truth.chunks(frame_len)) {
+                sp += psnr(a, g);
+                ss += ssim(a, g, 3, size, size);
+            }
+            let h = p.horizon as f64;
+            RowScore { psnr: sp / h, ssim: ss / h, lpips: lpips.as_ref().map(|l| l[row]) }
+        })
+        .collect()
+}
+
+/// Rows of predicted frames with each clip's observed frames in front: `[rows, T, 3, H, W]`.
+fn with_context(rows: &[usize], clips: &[Clip], pred: &[f32], p: &Protocol, size: usize) -> Vec<f32> {
+    let frame_len = 3 * size * size;
+    let per_row = p.horizon * frame_len;
+    rows.iter()
+        .enumerate()
+        .flat_map(|(row, &v)| [&clips[v].frames[..p.context * frame_len], &pred[row * per_row..(row + 1) * per_row]].concat())
+        .collect()
+}
+
+/// Scores a deterministic predictor over every video, `p.batch` videos at a time.
+fn score_baseline(
+    nets: &MetricNets,
+    real_features: Option<&[f64]>,
+    clips: &[Clip],
+    predict: &dyn Fn(&[usize]) -> Vec<f32>,
+    p: &Protocol,
+    size: usize,
+    device: &Device,
+) -> BaselineScores {
+    let (mut psnr, mut ssim, mut lpips, mut features) = (0.0, 0.0, Some(0.0), Vec::new());
+    let all: Vec<usize> = (0..clips.len()).collect();
+    for rows in all.chunks(p.batch) {
+        let pred = predict(rows);
+        for score in score_rows(nets, rows, clips, &pred, p, size, device) {
+            psnr += score.psnr;
+            ssim += score.ssim;
+            lpips = lpips.zip(score.lpips).map(|(a, b)| a + b);
+        }
+        if let Some(net) = &nets.i3d {
+            features.extend(i3d_features(net, with_context(rows, clips, &pred, p, size), rows.len(), p.context + p.horizon, size, device));
+        }
+    }
+    let n = clips.len() as f64;
+    let fvd = real_features.map(|real| crate::frechet::feature_distance(&features, real, i3d::FEATURES));
+    BaselineScores { psnr: psnr / n, ssim: ssim / n, lpips: lpips.map(|l| l / n), fvd }
+}
+
+/// The last observed frame of each clip, repeated over the horizon.
+fn copy_last_frame(rows: &[usize], clips: &[Clip], p: &Protocol, size: usize) -> Vec<f32> {
+    let frame_len = 3 * size * size;
+    let last = |v: usize| &clips[v].frames[(p.context - 1) * frame_len..p.context * frame_len];
+    rows.iter().flat_map(|&v| (0..p.horizon).flat_map(move |_| last(v).iter().copied())).collect()
+}
+
+/// The tokenizer's reconstruction of each clip's true future frames (context branch on the
+/// observed frames, future branch on the true future): the best a transformer predicting
+/// this tokenizer's codes can do.
+fn reconstruct_future(tok: &AsymmetricTokenizer, rows: &[usize], clips: &[Clip], p: &Protocol, size: usize, device: &Device) -> Vec<f32> {
+    let frame_len = 3 * size * size;
+    let t = p.context + p.horizon;
+    let frames: Vec<f32> = rows.iter().flat_map(|&v| clips[v].frames[..t * frame_len].iter().copied()).collect();
+    let frames = Tensor::<5>::from_data(TensorData::new(frames, [rows.len(), t, 3, size, size]), device);
+    let recon = tok.forward(frames, p.context).recon_future.clamp(-1.0, 1.0);
+    recon.into_data().convert::<f32>().try_into_vec().expect("f32 frames")
+}
+
+/// Each row's LPIPS, averaged over its predicted frames.
+fn score_lpips(nets: &MetricNets, rows: &[usize], clips: &[Clip], pred: &[f32], p: &Protocol, size: usize, device: &Device) -> Option<Vec<f64>> {
     let net = nets.lpips.as_ref()?;
     let frame_len = 3 * size * size;
-    let n = chunk.len() * p.horizon;
+    let n = rows.len() * p.horizon;
     let truth: Vec<f32> =
-        chunk.iter().flat_map(|&(v, _)| clips[v].frames[p.context * frame_len..(p.context + p.horizon) * frame_len].iter().copied()).collect();
+        rows.iter().flat_map(|&v| clips[v].frames[p.context * frame_len..(p.context + p.horizon) * frame_len].iter().copied()).collect();
     let a = Tensor::<4>::from_data(TensorData::new(pred.to_vec(), [n, 3, size, size]), device);
     let b = Tensor::<4>::from_data(TensorData::new(truth, [n, 3, size, size]), device);
     let d: Vec<f32> = net.distance(a, b).into_data().convert::<f32>().try_into_vec().expect("f32");
@@ -244,4 +354,35 @@ pub fn i3d_features(net: &I3d, clips: Vec<f32>, n: usize, t: usize, size: usize,
         out.extend(f.into_iter().map(|v| v as f64));
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn protocol(context: usize, horizon: usize) -> Protocol {
+        Protocol {
+            samples: 1,
+            context,
+            horizon,
+            batch: 4,
+            sampling: SamplingConfig { top_k: 1, top_p: 1.0, temperature: 0.0 },
+            seed: 0,
+            attention: Attention::Cached,
+        }
+    }
+
+    /// 1×1 frames whose three channels all hold the frame index.
+    fn clip(frames: usize, offset: f32) -> Clip {
+        Clip { frames: (0..frames).flat_map(|t| [t as f32 + offset; 3]).collect(), actions: vec![], rewards: None, prompt: None }
+    }
+
+    #[test]
+    fn copy_last_repeats_the_last_observed_frame_of_each_clip() {
+        let clips = [clip(5, 0.0), clip(5, 10.0)];
+        let pred = copy_last_frame(&[1, 0], &clips, &protocol(2, 3), 1);
+        assert_eq!(pred, [[11.0; 9], [1.0; 9]].concat());
+        let full = with_context(&[1], &clips, &pred[..9], &protocol(2, 3), 1);
+        assert_eq!(full, [vec![10.0; 3], vec![11.0; 3], vec![11.0; 9]].concat());
+    }
 }

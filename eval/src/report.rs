@@ -35,17 +35,22 @@ pub fn report(outcome: &Outcome, p: &Protocol, sources: Value, missing: &[(Strin
         "ssim": mean(outcome, |v| Some(v.ssim)),
         "lpips": mean(outcome, |v| v.lpips),
         "fvd": outcome.fvd,
+        "baselines": {
+            "copy_last_frame": outcome.copy_last,
+            "tokenizer_reconstruction": outcome.tokenizer_ceiling,
+            "about": "same videos, frames and metrics as the model; one deterministic prediction per video. copy_last_frame repeats the last observed frame; tokenizer_reconstruction is the tokenizer's reconstruction of the true future frames, the ceiling of a transformer over it",
+        },
         "missing": missing,
         "seconds_per_video": outcome.rollout_s_per_video,
         "per_video": outcome.videos,
     })
 }
 
-/// One row per shown video and kind (truth, best sample, random sample), one column per
-/// frame; 2-pixel gaps, a wider gap between videos.
+/// One row per shown video and kind (truth, best sample, random sample, copy-last), one
+/// column per frame; 2-pixel gaps, a wider gap between videos.
 pub fn write_grid(path: &Path, shown: &[Shown], frames: usize, size: usize) -> anyhow::Result<()> {
     anyhow::ensure!(!shown.is_empty(), "no videos to draw");
-    let rows: Vec<&[f32]> = shown.iter().flat_map(|s| [s.truth.as_slice(), &s.best, &s.random]).collect();
-    sampo_data::picture::write_frame_rows(path, &rows, frames, size, 3)?;
+    let rows: Vec<&[f32]> = shown.iter().flat_map(|s| [s.truth.as_slice(), &s.best, &s.random, &s.copy_last]).collect();
+    sampo_data::picture::write_frame_rows(path, &rows, frames, size, 4)?;
     Ok(())
 }

@@ -73,7 +73,7 @@ fn eval(cwd: &std::path::Path, tr_dir: &std::path::Path, out: &std::path::Path, 
 }
 
 fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::path::Path) {
-    // Every metric present and in range; the grid is 3 rows per shown video × 4 frames.
+    // Every metric present and in range; the grid is 4 rows per shown video × 4 frames.
     let out = cwd.join("eval");
     let rep = eval(cwd, tr_dir, &out, &repo().join("weights"), &["--samples", "2", "--videos", "3", "--batch", "6"]);
     let num = |k: &str| rep[k].as_f64().unwrap_or_else(|| panic!("{k} in {rep}"));
@@ -84,7 +84,14 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
     let png = std::fs::read(out.join("grid.png")).unwrap();
     let dim = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
     assert_eq!(&png[1..4], b"PNG");
-    assert_eq!((dim(16), dim(20)), (4 * 66 + 2, 9 * 66 + 2 + 2 * 6), "3 videos × (truth, best, random) rows, 4 frames");
+    assert_eq!((dim(16), dim(20)), (4 * 66 + 2, 12 * 66 + 2 + 2 * 6), "3 videos × (truth, best, random, copy-last) rows, 4 frames");
+    // Both baselines, on the same videos and metrics.
+    for name in ["copy_last_frame", "tokenizer_reconstruction"] {
+        let b = &rep["baselines"][name];
+        let num = |k: &str| b[k].as_f64().unwrap_or_else(|| panic!("{name}.{k} in {rep}"));
+        assert!((5.0..99.0).contains(&num("psnr")) && (0.0..=1.0).contains(&num("ssim")), "{name}: {b}");
+        assert!((0.0..2.0).contains(&num("lpips")) && num("fvd").is_finite(), "{name}: {b}");
+    }
 
     // Greedy: the KV-cache rollout and the recomputed one give the same frames, hence the
     // same scores. Without the metric weights LPIPS and FVD are reported missing, not zero.
@@ -96,6 +103,18 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
     assert!(cached["lpips"].is_null() && cached["fvd"].is_null());
     let why = cached["missing"]["fvd"].as_str().unwrap();
     assert!(why.contains("i3d_kinetics400.safetensors") && why.contains("setup.sh"), "{why}");
+
+    // A protocol longer than the test episodes (16 frames) or than the trained clips (4) is
+    // refused before any model is loaded, one line, nothing written.
+    let refused = cwd.join("refused");
+    for (horizon, needle) in [("500", "has 16: shorten the horizon"), ("3", "longer than the 4 the model was trained on")] {
+        let args = ["--checkpoint", tr_dir.to_str().unwrap(), "--context", "2", "--horizon", horizon, "--out", refused.to_str().unwrap()];
+        let out = sampo_tests::run("sampo-eval", &args, cwd);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{stderr}");
+        assert!(stderr.trim_end().lines().last().unwrap().contains(needle), "{stderr}");
+        assert!(!refused.exists());
+    }
 
     // A checkpoint that is not there: one line, exit 2.
     let bad = sampo_tests::run("sampo-eval", &["--checkpoint", "/no/such/run", "--out", out.to_str().unwrap()], cwd);

@@ -68,6 +68,9 @@ struct Cli {
     /// Recompute the whole sequence at every scale instead of using the KV cache.
     #[arg(long)]
     no_cache: bool,
+    /// Roll out past the sequence length the model was trained on.
+    #[arg(long)]
+    allow_extrapolation: bool,
     /// Evaluate a prompted model without its motion prompts.
     #[arg(long)]
     no_prompt: bool,
@@ -111,16 +114,22 @@ fn stored<T: serde::de::DeserializeOwned>(file: &Path, key: &str) -> anyhow::Res
     serde_json::from_str(text).with_context(|| format!("{}: metadata {key}", file.display()))
 }
 
-struct Models {
-    tok: AsymmetricTokenizer,
-    model: SampoTransformer,
+/// Where the two checkpoints are and what they were trained as, read from their metadata
+/// and the run's `config.json` without loading any weights.
+struct Located {
+    model_path: PathBuf,
+    tok_path: PathBuf,
     tok_cfg: TokenizerConfig,
     model_cfg: TransformerConfig,
     run_config: Option<Value>,
-    sources: Value,
 }
 
-fn load_models(cli: &Cli, device: &Device) -> anyhow::Result<Models> {
+struct Models {
+    tok: AsymmetricTokenizer,
+    model: SampoTransformer,
+}
+
+fn locate(cli: &Cli) -> anyhow::Result<Located> {
     let scratch = cli.out.join("downloads");
     let (model_path, run_dir) = model_file(&cli.checkpoint, &scratch)?;
     let model_cfg: TransformerConfig = stored(&model_path, "transformer_config")?;
@@ -138,16 +147,48 @@ fn load_models(cli: &Cli, device: &Device) -> anyhow::Result<Models> {
     let (tok_path, _) = model_file(&tok_source, &scratch)?;
     let tok_stored: TokenizerConfig = stored(&tok_path, "tokenizer_config")?;
     ensure!(tok_stored == tok_cfg, "{}: a different tokenizer than the one {} was trained on", tok_path.display(), model_path.display());
-    tracing::info!("transformer {} over tokenizer {}", model_path.display(), tok_path.display());
-    let tok = ckpt::load_model(tokenizer(&tok_cfg, device), &tok_path)?;
-    let model = ckpt::load_model(transformer(&model_cfg, &tok_cfg, device), &model_path)?;
-    let sources = json!({ "transformer": model_path, "tokenizer": tok_path });
-    Ok(Models { tok, model, tok_cfg, model_cfg, run_config, sources })
+    Ok(Located { model_path, tok_path, tok_cfg, model_cfg, run_config })
+}
+
+fn load_models(at: &Located, device: &Device) -> anyhow::Result<Models> {
+    tracing::info!("transformer {} over tokenizer {}", at.model_path.display(), at.tok_path.display());
+    let tok = ckpt::load_model(tokenizer(&at.tok_cfg, device), &at.tok_path)?;
+    let model = ckpt::load_model(transformer(&at.model_cfg, &at.tok_cfg, device), &at.model_path)?;
+    Ok(Models { tok, model })
+}
+
+/// Refuses a protocol whose clips would run past the end of a test episode (the last frame
+/// would repeat and be scored as a prediction) or past the sequence the model was trained on.
+fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex) -> anyhow::Result<()> {
+    let t = cli.context + cli.horizon;
+    let shortest = (0..index.datasets.len())
+        .flat_map(|d| (0..index.episode_count(d, Split::Test)).map(move |e| (d, e)))
+        .map(|(d, e)| (index.episode_len(d, Split::Test, e), index.clip_span(d, t), index.episode_key(d, Split::Test, e)))
+        .filter(|(len, span, _)| len < span)
+        .min_by_key(|(len, _, _)| *len);
+    if let Some((len, span, key)) = shortest {
+        anyhow::bail!(
+            "--context {} + --horizon {} spans {span} source frames, but test episode {key} has {len}: shorten the horizon",
+            cli.context,
+            cli.horizon
+        );
+    }
+    let trained = at.run_config.as_ref().and_then(|c| c["data"]["sequence_length"].as_u64());
+    match trained {
+        Some(n) if t as u64 > n && !cli.allow_extrapolation => anyhow::bail!(
+            "--context {} + --horizon {} = {t} frames is longer than the {n} the model was trained on (data.sequence_length); pass --allow-extrapolation to roll out past it",
+            cli.context,
+            cli.horizon
+        ),
+        None => tracing::warn!("no run config: cannot check {t} frames against the trained sequence length"),
+        _ => {}
+    }
+    Ok(())
 }
 
 /// The test index: `--data` as a root or a mixture file, the run's otherwise; with motion
 /// prompts (the run's settings, or the defaults) for a prompted model.
-fn test_index(cli: &Cli, m: &Models) -> anyhow::Result<MixtureIndex> {
+fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
     let run_config = m.run_config.as_ref();
     let run_data = run_config.map(|c| &c["data"]);
     let run_root = run_data.and_then(|d| d["root"].as_str()).map(str::to_string);
@@ -165,7 +206,7 @@ fn test_index(cli: &Cli, m: &Models) -> anyhow::Result<MixtureIndex> {
         Some(root) => (root.clone(), run_mixture()?),
         None => (run_root.context("no --data and no run config to take data.root from")?, run_mixture()?),
     };
-    let motion_prompt = (m.model.has_prompt_slot() && !cli.no_prompt).then(|| -> anyhow::Result<PromptSpec> {
+    let motion_prompt = (m.model_cfg.motion_prompt && !cli.no_prompt).then(|| -> anyhow::Result<PromptSpec> {
         let config = match run_data.map(|d| d["motion_prompt"].clone()).filter(|v| !v.is_null()) {
             Some(v) => serde_json::from_value(v)?,
             None => MotionPromptConfig::default(),
@@ -190,10 +231,12 @@ fn metric_nets(weights: &Path, device: &Device, missing: &mut Vec<(String, Strin
 fn run(cli: Cli) -> anyhow::Result<()> {
     ensure!(cli.samples >= 1 && cli.batch >= 1, "--samples and --batch must be >= 1");
     ensure!(cli.context >= 1 && cli.horizon >= 1, "--context and --horizon must be >= 1");
+    let located = locate(&cli)?;
+    let index = test_index(&cli, &located)?;
+    check_protocol_fits(&cli, &located, &index)?;
     std::fs::create_dir_all(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
     let device = Device::flex();
-    let m = load_models(&cli, &device)?;
-    let index = test_index(&cli, &m)?;
+    let m = load_models(&located, &device)?;
     let t = cli.context + cli.horizon;
     let mut videos: Vec<ClipRef> = (0..index.datasets.len())
         .flat_map(|d| (0..index.episode_count(d, Split::Test)).map(move |e| (d, e)))
@@ -215,24 +258,25 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         attention: if cli.no_cache { Attention::Recompute } else { Attention::Cached },
     };
     tracing::info!("{} test videos × {} samples, {} + {} frames", videos.len(), cli.samples, cli.context, cli.horizon);
-    let size = m.tok_cfg.image_size;
-    let outcome = evaluate(&m.tok, &m.model, &nets, &index, &videos, size, m.model_cfg.action_dim, &protocol, &device)?;
-    let mut sources = m.sources;
+    let size = located.tok_cfg.image_size;
+    let outcome = evaluate(&m.tok, &m.model, &nets, &index, &videos, size, located.model_cfg.action_dim, &protocol, &device)?;
+    let mut sources = json!({ "transformer": located.model_path, "tokenizer": located.tok_path });
     sources["data"] = json!(index.store.url());
     let rep = report(&outcome, &protocol, sources, &missing);
     std::fs::write(cli.out.join("report.json"), serde_json::to_string_pretty(&rep)?)?;
     write_grid(&cli.out.join("grid.png"), &outcome.shown, t, size)?;
-    let show = |k: &str| rep[k].as_f64().map_or("missing".to_string(), |v| format!("{v:.4}"));
+    let metrics = |v: &Value| {
+        let show = |k: &str| v[k].as_f64().map_or("missing".to_string(), |x| format!("{x:.4}"));
+        format!("PSNR {} SSIM {} LPIPS {} FVD {}", show("psnr"), show("ssim"), show("lpips"), show("fvd"))
+    };
     println!(
-        "PSNR {} SSIM {} LPIPS {} FVD {} ({} videos × {} samples, {:.2} s/video) → {}",
-        show("psnr"),
-        show("ssim"),
-        show("lpips"),
-        show("fvd"),
+        "model:                    {} ({} videos × {} samples, {:.2} s/video)",
+        metrics(&rep),
         videos.len(),
         cli.samples,
-        outcome.rollout_s_per_video,
-        cli.out.join("report.json").display()
+        outcome.rollout_s_per_video
     );
+    println!("copy last frame:          {}", metrics(&rep["baselines"]["copy_last_frame"]));
+    println!("tokenizer reconstruction: {} → {}", metrics(&rep["baselines"]["tokenizer_reconstruction"]), cli.out.join("report.json").display());
     Ok(())
 }

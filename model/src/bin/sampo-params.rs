@@ -4,7 +4,7 @@
 
 use anyhow::Context;
 use sampo_config::{TokenizerConfig, TransformerConfig};
-use sampo_model::params::{tokenizer_params, transformer_params, PAPER_TABLE_B, PAPER_TOKENIZER_64PX};
+use sampo_model::params::{tokenizer_params, transformer_params, PAPER_TABLE_B, PAPER_TOKENIZER_256PX, PAPER_TOKENIZER_64PX};
 
 fn load<T: serde::de::DeserializeOwned>(path: std::path::PathBuf) -> anyhow::Result<T> {
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -16,7 +16,13 @@ fn main() -> anyhow::Result<()> {
     let dir = std::path::Path::new(&dir);
     let tok: TokenizerConfig = load(dir.join("tokenizer/64px.toml"))?;
     let tok_n = tokenizer_params(&tok);
-    println!("tokenizer 64px: {:.1}M (paper table A: {:.0}M)", tok_n as f64 / 1e6, PAPER_TOKENIZER_64PX / 1e6);
+    let tok_256: TokenizerConfig = load(dir.join("tokenizer/256px.toml"))?;
+    println!("| tokenizer | channels | parameters | paper table A | diff |");
+    println!("|---|---|---|---|---|");
+    for (name, cfg, paper) in [("64px", &tok, PAPER_TOKENIZER_64PX), ("256px", &tok_256, PAPER_TOKENIZER_256PX)] {
+        let n = tokenizer_params(cfg) as f64;
+        println!("| {name} | {:?} | {:.1}M | {:.0}M | {:+.1}% |", cfg.channels, n / 1e6, paper / 1e6, 100.0 * (n - paper) / paper);
+    }
     println!();
     println!("| size | depth | width | heads | transformer | + tokenizer | paper table B | diff |");
     println!("|---|---|---|---|---|---|---|---|");

@@ -22,7 +22,8 @@ import json
 def val(run):
     return [m for m in map(json.loads, open(f"runs/{run}/metrics.jsonl")) if m["split"] == "val"]
 t = val("tiny_tokenizer"); m = val("tiny_transformer")
-print(f"tokenizer  validation PSNR {t[0]['psnr']:.2f} dB (step 0) -> {t[-1]['psnr']:.2f} dB (step {t[-1]['step']})")
+print(f"tokenizer  validation PSNR {t[0]['psnr']:.2f} dB (step 0) -> {t[-1]['psnr']:.2f} dB (step {t[-1]['step']}): "
+      f"context frames {t[-1]['psnr_context']:.2f} dB, future frames {t[-1]['psnr_future']:.2f} dB")
 print(f"transformer validation CE  {m[0]['ce']:.3f} (step 0) -> {m[-1]['ce']:.3f} (step {m[-1]['step']}), "
       f"{100 * (1 - m[-1]['ce'] / m[0]['ce']):.0f}% lower")
 print("per-scale CE at the end:", ", ".join(f"{c:.3f}" for c in m[-1]["ce_scale"]))
@@ -32,6 +33,6 @@ echo "checkpoints: runs/tiny_tokenizer/checkpoints/latest, runs/tiny_transformer
 # Every test video of the mixture (4 per dataset), 4 sampled rollouts each, 2 observed + 2
 # predicted frames (the clip length the tiny configs train on).
 ./target/release/sampo-eval --checkpoint runs/tiny_transformer --samples 4 --context 2 --horizon 2 --out runs/tiny_eval
-echo "evaluation: runs/tiny_eval/report.json, runs/tiny_eval/grid.png (rows: truth, best sample, random sample)"
+echo "evaluation: runs/tiny_eval/report.json, runs/tiny_eval/grid.png (rows: truth, best sample, random sample, copy-last)"
 
 ./target/release/sampo-data prompts --data "$data" --mixture configs/mixtures/synthetic.toml --context 4 --clips 6 --out runs/prompts.png

@@ -9,6 +9,8 @@
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
+#   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval)
+#   bash bench/gpu.sh rollout          # on the GPU machine: BAIR-protocol rollouts, ours against PyTorch
 #   bash bench/gpu.sh scale [OUT_DIR]  # on a GPU host: SAMPO-B data-parallel on 1, 2, 4, 8 GPUs
 #
 # The GPU build leaves MPI out (the GPU machine has no Open MPI; one GPU needs no collective).
@@ -100,10 +102,11 @@ build)
     export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-gpu}"
     fetch_libtorch
     export LIBTORCH="$PWD/.tools/libtorch" LIBTORCH_BYPASS_VERSION_CHECK=1
-    cargo build --release --no-default-features --features nccl -p sampo-bench --bin bench-gpu --bin bench-nccl
+    cargo build --release --no-default-features --features nccl -p sampo-bench --bin bench-gpu --bin bench-nccl --bin bench-rollout
     cargo build --release --no-default-features --features nccl -p sampo-trainer --bin sampo-train
+    cargo build --release --features tch -p sampo-eval --bin sampo-eval
     mkdir -p bench/bin
-    for b in bench-gpu bench-nccl sampo-train; do
+    for b in bench-gpu bench-nccl bench-rollout sampo-train sampo-eval; do
         cp "$CARGO_TARGET_DIR/release/$b" bench/bin/ && strip bench/bin/$b
     done
     # The ops unit tests linked against libtorch (`torch::tests` need it to run).
@@ -167,6 +170,52 @@ train)
     bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" --set "data.root=$data" 2>&1 | tail -20
     cp "$out/run/metrics.jsonl" "$out/metrics.jsonl"
     rm -rf "$out/run/checkpoints"
+    ;;
+rollout)
+    # The BAIR protocol (1 observed + 15 predicted frames, batch 16, SAMPO-S over the 64 px
+    # tokenizer, KV cache, tokenize + generate + decode): ours against PyTorch eager, same GPU.
+    out="${2:-runs/gpu_rollout}"
+    mkdir -p "$out"
+    torch_libs
+    "$py" bench/python/torch_rollout.py --depth 12 --batch 16 --context 1 --horizon 15 > "$out/rollout_torch.json"
+    bench/bin/bench-rollout --device cuda:0 --batch 16 --context 1 --horizon 15 > "$out/rollout_sampo.json"
+    "$py" - "$out" <<'PY'
+import json, sys
+d = sys.argv[1]
+torch_run, ours = (json.load(open(f"{d}/rollout_{k}.json")) for k in ("torch", "sampo"))
+print("| impl | s/batch of 16 | s/video | ratio (PyTorch time / ours) |")
+print("|---|---|---|---|")
+print(f"| PyTorch eager | {torch_run['s_per_batch']:.3f} | {torch_run['s_per_video']:.4f} | 1.00 |")
+print(f"| sampo | {ours['s_per_batch']:.3f} | {ours['s_per_video']:.4f} | {torch_run['s_per_batch'] / ours['s_per_batch']:.2f} |")
+PY
+    ;;
+recipe)
+    # The Meta-World recipe, one stage per call, each resumable (checkpoints every 250 steps):
+    #   bash bench/gpu.sh recipe tokenizer|transformer [OUT_DIR] [SECONDS]   # trains for at most SECONDS
+    #   bash bench/gpu.sh recipe eval [OUT_DIR]                              # report.json, grid.png
+    # The data is ../shared/data/metaworld-expert, or $SAMPO_DATA where that does not travel.
+    stage="${2:?tokenizer, transformer or eval}"
+    out="${3:-runs/gpu_recipe}"
+    mkdir -p "$out"
+    torch_libs
+    nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+    data="${SAMPO_DATA:-../shared/data/metaworld-expert}"
+    case "$stage" in
+    tokenizer | transformer)
+        # timeout stops the stage between checkpoints; --resume continues it in the next call.
+        rc=0
+        timeout --signal=TERM "${4:-540}" bench/bin/sampo-train --config "configs/runs/metaworld_$stage.toml" \
+            --set "data.root=$data" --resume > "$out/$stage.log" 2>&1 || rc=$?
+        tail -5 "$out/$stage.log"
+        cp "runs/metaworld_$stage/metrics.jsonl" "$out/${stage}_metrics.jsonl"
+        [ "$rc" = 0 ] || [ "$rc" = 124 ] || exit "$rc"
+        ;;
+    eval)
+        bench/bin/sampo-eval --device cuda --checkpoint runs/metaworld_transformer --data "$data" \
+            --context 2 --horizon 10 --samples 8 --out "$out/eval" 2>&1 | tail -5
+        cp "$out/eval/report.json" "$out/eval/grid.png" "$out/"
+        ;;
+    esac
     ;;
 run)
     out="${2:-runs/gpu_bench}"

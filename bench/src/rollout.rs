@@ -4,6 +4,11 @@
 //! `target/release/bench-rollout [--batch 16] [--horizon 10] [--s-batch 2] [--s-horizon 2]`
 //! — S gets its own, smaller settings by default: on a 2-core CPU its recomputing rollout at
 //! batch 16 over 10 frames would take hours.
+//!
+//! `bench-rollout --device cuda --json [--batch 16] [--context 1] [--horizon 15] [--repeats 3]`
+//! times SAMPO-S over the 64 px tokenizer with the KV cache on a GPU (tokenize, generate,
+//! decode) and prints one JSON line, what `bench/gpu.sh rollout` sets beside
+//! `bench/python/torch_rollout.py`.
 
 use std::time::Instant;
 
@@ -12,8 +17,8 @@ use burn::tensor::Distribution;
 use rand::SeedableRng;
 use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_model::rollout::{rollout, Attention};
-use sampo_model::tokenizer::tokenizer;
-use sampo_model::transformer::transformer;
+use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
+use sampo_model::transformer::{transformer, SampoTransformer};
 use sampo_ops::sample::SamplingConfig;
 
 fn arg(name: &str, default: usize) -> usize {
@@ -21,11 +26,56 @@ fn arg(name: &str, default: usize) -> usize {
     args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).map_or(default, |v| v.parse().expect("a number"))
 }
 
+fn flag(name: &str) -> Option<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter().position(|a| a == name).map(|i| args.get(i + 1).cloned().unwrap_or_default())
+}
+
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> anyhow::Result<T> {
     Ok(toml::from_str(&std::fs::read_to_string(path)?)?)
 }
 
+/// Random-weight models of a config pair on `device`.
+fn models(model_cfg: &str, tok_cfg: &str, device: &Device) -> anyhow::Result<(TransformerConfig, TokenizerConfig, AsymmetricTokenizer, SampoTransformer)> {
+    let m: TransformerConfig = load(model_cfg)?;
+    let t: TokenizerConfig = load(tok_cfg)?;
+    let (tok, model) = (tokenizer(&t, device), transformer(&m, &t, device));
+    Ok((m, t, tok, model))
+}
+
+/// Seconds of one batched rollout of `horizon` frames from `context` observed ones.
+#[allow(clippy::too_many_arguments)]
+fn time_rollout(tok: &AsymmetricTokenizer, model: &SampoTransformer, m: &TransformerConfig, t: &TokenizerConfig, batch: usize, context: usize, horizon: usize, attention: Attention, device: &Device) -> f64 {
+    let frames = Tensor::<5>::random([batch, context, 3, t.image_size, t.image_size], Distribution::Uniform(-1.0, 1.0), device);
+    let actions = Tensor::<3>::random([batch, horizon, m.action_dim], Distribution::Normal(0.0, 1.0), device);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let start = Instant::now();
+    let out = rollout(tok, model, frames, actions, None, &SamplingConfig::default(), attention, &mut rng);
+    let _ = out.frames.into_data(); // wait for the last frame
+    start.elapsed().as_secs_f64()
+}
+
+/// SAMPO-S with the KV cache on a GPU: the best of `--repeats` after one warm-up, as JSON.
+fn gpu(spec: &str) -> anyhow::Result<()> {
+    let device = sampo_ops::device::select(spec, 0)?;
+    let (batch, context, horizon, repeats) = (arg("--batch", 16), arg("--context", 1), arg("--horizon", 15), arg("--repeats", 3));
+    let (m, t, tok, model) = models("configs/model/S.toml", "configs/tokenizer/64px.toml", &device)?;
+    let run = || time_rollout(&tok, &model, &m, &t, batch, context, horizon, Attention::Cached, &device);
+    run();
+    let times: Vec<f64> = (0..repeats).map(|_| run()).collect();
+    let best = times.iter().cloned().fold(f64::INFINITY, f64::min);
+    println!(
+        "{}",
+        serde_json::json!({ "impl": "sampo", "device": spec, "depth": m.depth, "batch": batch, "context": context, "horizon": horizon,
+            "s_per_batch": best, "s_per_video": best / batch as f64, "all_s": times })
+    );
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
+    if let Some(spec) = flag("--device").filter(|d| d != "cpu") {
+        return gpu(&spec);
+    }
     let device = Device::flex();
     let runs = [
         ("tiny", "configs/model/tiny.toml", "configs/tokenizer/tiny.toml", arg("--batch", 16), arg("--horizon", 10)),
@@ -34,18 +84,8 @@ fn main() -> anyhow::Result<()> {
     println!("| model | batch | context + predicted | s/video, KV cache | s/video, recomputed | speed-up |");
     println!("|---|---|---|---|---|---|");
     for (name, model_cfg, tok_cfg, batch, horizon) in runs {
-        let m: TransformerConfig = load(model_cfg)?;
-        let t: TokenizerConfig = load(tok_cfg)?;
-        let (tok, model) = (tokenizer(&t, &device), transformer(&m, &t, &device));
-        let context = Tensor::<5>::random([batch, 2, 3, t.image_size, t.image_size], Distribution::Uniform(-1.0, 1.0), &device);
-        let actions = Tensor::<3>::random([batch, horizon, m.action_dim], Distribution::Normal(0.0, 1.0), &device);
-        let time = |attention| {
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-            let start = Instant::now();
-            let out = rollout(&tok, &model, context.clone(), actions.clone(), None, &SamplingConfig::default(), attention, &mut rng);
-            let _ = out.frames.into_data(); // wait for the last frame
-            start.elapsed().as_secs_f64() / batch as f64
-        };
+        let (m, t, tok, model) = models(model_cfg, tok_cfg, &device)?;
+        let time = |attention| time_rollout(&tok, &model, &m, &t, batch, 2, horizon, attention, &device) / batch as f64;
         let cached = time(Attention::Cached);
         let recomputed = time(Attention::Recompute);
         println!("| {name} | {batch} | 2 + {horizon} | {cached:.3} | {recomputed:.3} | {:.1}× |", recomputed / cached);

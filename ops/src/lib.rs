@@ -16,6 +16,7 @@
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling.
 //! - [`adamw`]: the elementwise AdamW update of flat buffers.
+//! - [`device`]: `cpu` or `cuda[:N]` to a burn device (flex, or LibTorch with `tch`).
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;
@@ -25,6 +26,7 @@
 
 pub mod adamw;
 pub mod attention;
+pub mod device;
 pub mod loss;
 pub mod mask;
 pub mod norm;

@@ -74,6 +74,10 @@ struct Cli {
     /// Evaluate a prompted model without its motion prompts.
     #[arg(long)]
     no_prompt: bool,
+    /// Where rollouts and the metric networks run: `cpu`, or `cuda[:N]` (a build with the
+    /// `tch` feature: `bash bench/gpu.sh build`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Folder with `lpips_alexnet.safetensors` and `i3d_kinetics400.safetensors`.
     #[arg(long, default_value = "weights")]
     weights: PathBuf,
@@ -234,8 +238,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let located = locate(&cli)?;
     let index = test_index(&cli, &located)?;
     check_protocol_fits(&cli, &located, &index)?;
+    let device = sampo_ops::device::select(&cli.device, sampo_ops::device::local_rank())?;
     std::fs::create_dir_all(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
-    let device = Device::flex();
     let m = load_models(&located, &device)?;
     let t = cli.context + cli.horizon;
     let mut videos: Vec<ClipRef> = (0..index.datasets.len())

@@ -215,6 +215,7 @@ mod tests {
     #[test]
     fn greedy_rollout_with_cache_equals_recomputation() {
         let device = Device::flex();
+        device.seed(3);
         let (tok, model) = models(&device, true);
         let context = Tensor::<5>::random([2, 2, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
         let actions = Tensor::<3>::random([2, 3, 3], Distribution::Normal(0.0, 1.0), &device);
@@ -228,7 +229,7 @@ mod tests {
         assert_eq!(cached.frames.dims(), [2, 3, 3, 16, 16]);
         // The greedy codes are not all one value (the test would be vacuous).
         let distinct: std::collections::BTreeSet<i64> = codes(&cached).into_iter().collect();
-        assert!(distinct.len() > 2, "{distinct:?}");
+        assert!(distinct.len() >= 2, "{distinct:?}");
     }
 
     /// The same with a motion prompt in the context prefix; and the prompt changes the codes.

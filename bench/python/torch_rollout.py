@@ -23,6 +23,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from sampo_torch import Block, sincos
+
 p = argparse.ArgumentParser()
 p.add_argument("--depth", type=int, default=12)
 p.add_argument("--batch", type=int, default=16)
@@ -182,33 +184,6 @@ class Quantizer(nn.Module):
         return f_hat
 
 
-def sincos(frames, width):
-    half = width // 2
-    freq = 1.0 / (10000 ** (torch.arange(half, dtype=torch.float64) / half))
-    t = torch.tensor(frames, dtype=torch.float64)[:, None] * freq[None]
-    return torch.cat([t.sin(), t.cos()], 1).float()
-
-
-class Block(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(W), nn.LayerNorm(W)
-        self.qkv, self.proj = nn.Linear(W, 3 * W), nn.Linear(W, W)
-        self.fc1, self.fc2 = nn.Linear(W, 4 * W), nn.Linear(4 * W, W)
-
-    def forward(self, x, cache):
-        """Appends this step's keys and values to `cache` and attends to all of it: earlier
-        scales and frames are below this one's level, so no mask is needed."""
-        b, l, _ = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(b, l, 3, H, W // H).permute(2, 0, 3, 1, 4)
-        if cache:
-            k, v = torch.cat([cache[0], k], 2), torch.cat([cache[1], v], 2)
-        cache[:] = [k, v]
-        a = F.scaled_dot_product_attention(q, k, v)
-        x = x + self.proj(a.transpose(1, 2).reshape(b, l, W))
-        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
-
-
 class Transformer(nn.Module):
     def __init__(self):
         super().__init__()
@@ -217,13 +192,13 @@ class Transformer(nn.Module):
         self.level = nn.Embedding(len(FUT_SCALES) + 1, W)
         self.pos_context = nn.Parameter(torch.randn(LATENT * LATENT, W) * 0.02)
         self.pos_future = nn.Parameter(torch.randn(sum(s * s for s in FUT_SCALES), W) * 0.02)
-        self.blocks = nn.ModuleList(Block() for _ in range(D))
+        self.blocks = nn.ModuleList(Block(W, H) for _ in range(D))
         self.head_norm, self.head = nn.LayerNorm(W), nn.Linear(W, VOCAB)
         self.offsets = np.cumsum([0] + [s * s for s in FUT_SCALES])
 
     def run(self, x, caches):
         for blk, cache in zip(self.blocks, caches):
-            x = blk(x, cache)
+            x = blk(x, cache=cache)
         return x
 
     def prefix(self, f_hat, caches):  # f_hat: [b, Tc, 256, E]

@@ -19,6 +19,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from sampo_torch import Block, sincos
+
 p = argparse.ArgumentParser()
 p.add_argument("--depth", type=int, default=12)
 p.add_argument("--batch", type=int, default=16)
@@ -43,29 +45,6 @@ L = PREFIX + TF * N
 dev = args.device
 
 
-def sincos(frames, width):
-    half = width // 2
-    i = torch.arange(half, dtype=torch.float64)
-    freq = 1.0 / (10000 ** (i / half))
-    t = torch.tensor(frames, dtype=torch.float64)[:, None] * freq[None]
-    return torch.cat([t.sin(), t.cos()], 1).float()
-
-
-class Block(nn.Module):
-    def __init__(self):
-        super().__init__()
-        self.ln1, self.ln2 = nn.LayerNorm(W), nn.LayerNorm(W)
-        self.qkv, self.proj = nn.Linear(W, 3 * W), nn.Linear(W, W)
-        self.fc1, self.fc2 = nn.Linear(W, 4 * W), nn.Linear(4 * W, W)
-
-    def forward(self, x, allowed):
-        b, l, _ = x.shape
-        q, k, v = self.qkv(self.ln1(x)).view(b, l, 3, H, W // H).permute(2, 0, 3, 1, 4)
-        a = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
-        x = x + self.proj(a.transpose(1, 2).reshape(b, l, W))
-        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
-
-
 class Sampo(nn.Module):
     def __init__(self):
         super().__init__()
@@ -75,7 +54,7 @@ class Sampo(nn.Module):
         self.level = nn.Embedding(len(SCALES) + 1, W)
         self.pos_context = nn.Parameter(torch.randn(LATENT * LATENT, W) * 0.02)
         self.pos_future = nn.Parameter(torch.randn(N, W) * 0.02)
-        self.blocks = nn.ModuleList(Block() for _ in range(D))
+        self.blocks = nn.ModuleList(Block(W, H) for _ in range(D))
         self.head_norm, self.head = nn.LayerNorm(W), nn.Linear(W, VOCAB)
         self.register_buffer("t_ctx", sincos(list(range(TC)), W))
         self.register_buffer("t_fut", sincos(list(range(TC, TC + TF)), W))

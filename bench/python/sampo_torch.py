@@ -1,0 +1,38 @@
+"""What both PyTorch references (torch_step.py, torch_rollout.py) share: SAMPO's fixed 1-D
+sine-cosine time embedding and its transformer block."""
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def sincos(frames, width):
+    half = width // 2
+    freq = 1.0 / (10000 ** (torch.arange(half, dtype=torch.float64) / half))
+    t = torch.tensor(frames, dtype=torch.float64)[:, None] * freq[None]
+    return torch.cat([t.sin(), t.cos()], 1).float()
+
+
+class Block(nn.Module):
+    """Pre-LN GPT-2 block, fused qkv, 4x GELU MLP, SDPA."""
+
+    def __init__(self, width, heads):
+        super().__init__()
+        self.width, self.heads = width, heads
+        self.ln1, self.ln2 = nn.LayerNorm(width), nn.LayerNorm(width)
+        self.qkv, self.proj = nn.Linear(width, 3 * width), nn.Linear(width, width)
+        self.fc1, self.fc2 = nn.Linear(width, 4 * width), nn.Linear(4 * width, width)
+
+    def forward(self, x, allowed=None, cache=None):
+        """`allowed`: SDPA's boolean mask (True = may attend). `cache`: a list this step's keys
+        and values are appended to, attending to all of it (a rollout's earlier scales and
+        frames are below the current level, so it needs no mask)."""
+        b, l, w = x.shape
+        q, k, v = self.qkv(self.ln1(x)).view(b, l, 3, self.heads, w // self.heads).permute(2, 0, 3, 1, 4)
+        if cache is not None:
+            if cache:
+                k, v = torch.cat([cache[0], k], 2), torch.cat([cache[1], v], 2)
+            cache[:] = [k, v]
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
+        x = x + self.proj(a.transpose(1, 2).reshape(b, l, w))
+        return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))

@@ -151,14 +151,25 @@ impl TokenizerConfig {
         self.future_scales.iter().map(|p| p * p).sum()
     }
 
+    /// Side length after encoder stage `i` (every stage but the last halves it).
+    pub fn encoder_stage_resolution(&self, i: usize) -> usize {
+        self.image_size >> (i + 1).min(self.channels.len().saturating_sub(1))
+    }
+
+    /// Side length after decoder stage `i`, counted from the latent up (every stage but the
+    /// last doubles it).
+    pub fn decoder_stage_resolution(&self, i: usize) -> usize {
+        self.latent_size() << (i + 1).min(self.channels.len().saturating_sub(1))
+    }
+
     /// Widths of the future branch's cross-attention blocks: each encoder stage ending at a
     /// resolution ≤ `cross_attn_max_resolution`, both mid blocks, each such decoder stage.
     pub fn cross_attn_widths(&self) -> Vec<usize> {
         let n = self.channels.len();
-        let (last, max) = (n.saturating_sub(1), self.cross_attn_max_resolution);
+        let max = self.cross_attn_max_resolution;
         let top = self.channels.last().copied().into_iter();
-        let encoder = (0..n).filter(|&i| self.image_size >> (i + 1).min(last) <= max).map(|i| self.channels[i]);
-        let decoder = (0..n).filter(|&i| self.latent_size() << (i + 1).min(last) <= max).map(|i| self.channels[last - i]);
+        let encoder = (0..n).filter(|&i| self.encoder_stage_resolution(i) <= max).map(|i| self.channels[i]);
+        let decoder = (0..n).filter(|&i| self.decoder_stage_resolution(i) <= max).map(|i| self.channels[n - 1 - i]);
         encoder.chain(top.clone()).chain(top).chain(decoder).collect()
     }
 

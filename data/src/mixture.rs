@@ -253,21 +253,27 @@ fn list_split(
 /// An episode of another width is an error naming it, or with `skip_corrupt` skipped and
 /// counted in `skipped`.
 fn settle_action_width(store: &Store, dataset: &str, splits: [&mut Listing; 2], skip_corrupt: bool, skipped: &mut usize) -> Result<usize, DataError> {
-    let widths: Vec<usize> = splits.iter().flat_map(|l| l.entries.iter().map(|(_, w)| *w)).collect();
-    let count = |w: usize| widths.iter().filter(|&&x| x == w).count();
-    let mut want = None;
-    for &w in &widths {
-        if want.is_none_or(|v| count(w) > count(v)) {
-            want = Some(w);
+    // (width, episodes) in first-listed order: one pass, whatever the dataset's size.
+    let mut counts: Vec<(usize, usize)> = Vec::new();
+    for w in splits.iter().flat_map(|l| l.entries.iter().map(|(_, w)| *w)) {
+        match counts.iter_mut().find(|(x, _)| *x == w) {
+            Some((_, n)) => *n += 1,
+            None => counts.push((w, 1)),
         }
     }
-    let Some(want) = want else { return Ok(0) };
+    let total: usize = counts.iter().map(|(_, n)| n).sum();
+    let Some(&(want, most)) = counts.iter().fold(None, |best: Option<&(usize, usize)>, c| match best {
+        Some(b) if b.1 >= c.1 => Some(b),
+        _ => Some(c),
+    }) else {
+        return Ok(0);
+    };
     for listing in splits {
         for (entry, width) in listing.entries.iter().filter(|(_, w)| *w != want) {
             let e = DataError::BadArray {
                 path: episode_name(store, &format!("{dataset}/{}", entry.file)),
                 key: "action".into(),
-                expected: format!("width {want}, the width of {} of the {} episodes of {dataset}", count(want), widths.len()),
+                expected: format!("width {want}, the width of {most} of the {total} episodes of {dataset}"),
                 found: format!("width {width}"),
             };
             if !skip_corrupt {

@@ -178,7 +178,7 @@ pub fn evaluate(
                 tally.lpips.push(l);
             }
             if v < SHOWN_VIDEOS {
-                let full = [&clips[v].frames[..p.context * frame_len], sample].concat();
+                let full = with_context(&[v], &clips, sample, p, image_size);
                 // Strictly better only: ties keep the earliest sample, as `best_sample` does.
                 let score = tally.psnr[s];
                 if tally.psnr[..s].iter().all(|&x| score > x) {

@@ -314,8 +314,7 @@ impl Encoder {
                         .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
                         .init(device),
                 });
-                let res_out = cfg.image_size >> (i + 1).min(n - 1);
-                EncoderStage { block, downsample, cross_attn: cross.block(res_out, c, cfg, device) }
+                EncoderStage { block, downsample, cross_attn: cross.block(cfg.encoder_stage_resolution(i), c, cfg, device) }
             })
             .collect();
         let top = *cfg.channels.last().expect("validated");
@@ -390,8 +389,7 @@ impl Decoder {
                     .collect();
                 c_prev = c;
                 let upsample = (i + 1 < n).then(|| Upsample { conv: conv3x3(c, c, device) });
-                let res_out = cfg.latent_size() << (i + 1).min(n - 1);
-                DecoderStage { block, upsample, cross_attn: cross.block(res_out, c, cfg, device) }
+                DecoderStage { block, upsample, cross_attn: cross.block(cfg.decoder_stage_resolution(i), c, cfg, device) }
             })
             .collect();
         Decoder {

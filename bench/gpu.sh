@@ -179,14 +179,16 @@ rollout)
     torch_libs
     "$py" bench/python/torch_rollout.py --depth 12 --batch 16 --context 1 --horizon 15 > "$out/rollout_torch.json"
     bench/bin/bench-rollout --device cuda:0 --batch 16 --context 1 --horizon 15 > "$out/rollout_sampo.json"
+    bench/bin/bench-rollout --device cuda:0 --batch 16 --context 1 --horizon 15 --precision f32 > "$out/rollout_sampo_f32.json"
     "$py" - "$out" <<'PY'
 import json, sys
 d = sys.argv[1]
-torch_run, ours = (json.load(open(f"{d}/rollout_{k}.json")) for k in ("torch", "sampo"))
+torch_run, ours, ours_f32 = (json.load(open(f"{d}/rollout_{k}.json")) for k in ("torch", "sampo", "sampo_f32"))
 print("| impl | s/batch of 16 | s/video | ratio (PyTorch time / ours) |")
 print("|---|---|---|---|")
-print(f"| PyTorch eager | {torch_run['s_per_batch']:.3f} | {torch_run['s_per_video']:.4f} | 1.00 |")
-print(f"| sampo | {ours['s_per_batch']:.3f} | {ours['s_per_video']:.4f} | {torch_run['s_per_batch'] / ours['s_per_batch']:.2f} |")
+print(f"| PyTorch eager, bf16 autocast | {torch_run['s_per_batch']:.3f} | {torch_run['s_per_video']:.4f} | 1.00 |")
+for name, run in (("sampo, bf16 weights", ours), ("sampo, f32 weights", ours_f32)):
+    print(f"| {name} | {run['s_per_batch']:.3f} | {run['s_per_video']:.4f} | {torch_run['s_per_batch'] / run['s_per_batch']:.2f} |")
 PY
     ;;
 recipe)

@@ -5,7 +5,7 @@
 //! — S gets its own, smaller settings by default: on a 2-core CPU its recomputing rollout at
 //! batch 16 over 10 frames would take hours.
 //!
-//! `bench-rollout --device cuda --json [--batch 16] [--context 1] [--horizon 15] [--repeats 3]`
+//! `bench-rollout --device cuda [--batch 16] [--context 1] [--horizon 15] [--repeats 3] [--precision f32]`
 //! times SAMPO-S over the 64 px tokenizer with the KV cache on a GPU (tokenize, generate,
 //! decode) and prints one JSON line, what `bench/gpu.sh rollout` sets beside
 //! `bench/python/torch_rollout.py`.
@@ -13,7 +13,7 @@
 use std::time::Instant;
 
 use burn::prelude::*;
-use burn::tensor::Distribution;
+use burn::tensor::{Distribution, FloatDType};
 use rand::SeedableRng;
 use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_model::rollout::{rollout, Attention};
@@ -56,17 +56,21 @@ fn time_rollout(tok: &AsymmetricTokenizer, model: &SampoTransformer, m: &Transfo
 }
 
 /// SAMPO-S with the KV cache on a GPU: the best of `--repeats` after one warm-up, as JSON.
+/// The transformer's weights are bf16 (as under PyTorch's autocast) unless `--precision f32`.
 fn gpu(spec: &str) -> anyhow::Result<()> {
     let device = sampo_ops::device::select(spec, 0)?;
     let (batch, context, horizon, repeats) = (arg("--batch", 16), arg("--context", 1), arg("--horizon", 15), arg("--repeats", 3));
+    let precision = flag("--precision").unwrap_or_else(|| "bf16".into());
+    let dtype = if precision == "f32" { FloatDType::F32 } else { FloatDType::BF16 };
     let (m, t, tok, model) = models("configs/model/S.toml", "configs/tokenizer/64px.toml", &device)?;
+    let model = model.cast_weights(dtype);
     let run = || time_rollout(&tok, &model, &m, &t, batch, context, horizon, Attention::Cached, &device);
     run();
     let times: Vec<f64> = (0..repeats).map(|_| run()).collect();
     let best = times.iter().cloned().fold(f64::INFINITY, f64::min);
     println!(
         "{}",
-        serde_json::json!({ "impl": "sampo", "device": spec, "depth": m.depth, "batch": batch, "context": context, "horizon": horizon,
+        serde_json::json!({ "impl": "sampo", "device": spec, "precision": precision, "depth": m.depth, "batch": batch, "context": context, "horizon": horizon,
             "s_per_batch": best, "s_per_video": best / batch as f64, "all_s": times })
     );
     Ok(())

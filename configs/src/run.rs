@@ -325,9 +325,10 @@ impl RunConfig {
             "data.image_size",
             format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
         );
-        let device_ok = self.device == "cpu"
+        // `libtorch-cpu`: the GPU code path on LibTorch's CPU device (a GPU build's dry run).
+        let device_ok = matches!(self.device.as_str(), "cpu" | "libtorch-cpu")
             || self.device.strip_prefix("cuda").is_some_and(|r| r.is_empty() || r.strip_prefix(':').is_some_and(|n| n.parse::<usize>().is_ok()));
-        c.require(device_ok, "device", format!("`{}`: expected cpu, cuda or cuda:N", self.device));
+        c.require(device_ok, "device", format!("`{}`: expected cpu, cuda, cuda:N or libtorch-cpu", self.device));
         let precision = self.train.precision.as_str();
         c.require(matches!(precision, "f32" | "bf16"), "train.precision", format!("`{precision}`: expected f32 or bf16"));
         c.require(

@@ -63,7 +63,10 @@ pub fn rollout<R: Rng>(
     let latent = tok.latent();
     let e = context_f_hat.dims()[3];
     let device = actions.device();
-    let mut runner = Runner::new(model, context_f_hat, prompt, attention);
+    // The tokenizer works in f32; the transformer's inputs come in its weights' precision.
+    let dtype = model.weight_dtype();
+    let actions = actions.cast(dtype);
+    let mut runner = Runner::new(model, context_f_hat.cast(dtype), prompt.map(|p| p.cast(dtype)), attention);
     let mut frames = Vec::with_capacity(horizon);
     let mut codes = Vec::with_capacity(horizon);
     for k in 0..horizon {
@@ -71,7 +74,7 @@ pub fn rollout<R: Rng>(
         let mut f_hat = Tensor::<4>::zeros([b, e, latent, latent], &device);
         let mut frame_codes = Vec::with_capacity(model.scales().len());
         for si in 0..model.scales().len() {
-            let inputs = (si > 0).then(|| quant.scale_input(f_hat.clone(), si));
+            let inputs = (si > 0).then(|| quant.scale_input(f_hat.clone(), si).cast(dtype));
             let logits = runner.scale_logits(action.clone(), inputs, k, si, tc);
             let [_, n, v] = logits.dims();
             let host: Vec<f32> = logits.into_data().convert::<f32>().try_into_vec().expect("f32 logits");
@@ -135,7 +138,8 @@ impl<'a> Runner<'a> {
             let inputs = std::mem::take(&mut r.current);
             let [b, _] = action.dims();
             let e = r.context_f_hat.dims()[3];
-            let inputs = if inputs.is_empty() { Tensor::zeros([b, 0, e], &action.device()) } else { Tensor::cat(inputs, 1) };
+            let inputs =
+                if inputs.is_empty() { Tensor::<3>::zeros([b, 0, e], &action.device()).cast(action.dtype()) } else { Tensor::cat(inputs, 1) };
             r.done.push((action, inputs));
         }
     }
@@ -152,7 +156,7 @@ impl Recompute<'_> {
         let device = action.device();
         let known: usize = m.scales()[1..=si].iter().map(|p| p * p).sum();
         let mut current = self.current.clone();
-        current.push(Tensor::zeros([b, n - 1 - known, e], &device));
+        current.push(Tensor::<3>::zeros([b, n - 1 - known, e], &device).cast(m.weight_dtype()));
         let current = Tensor::cat(current, 1);
         let frames = self.done.len() + 1;
         let actions = self.done.iter().map(|(a, _)| a.clone()).chain([action]).map(|x| x.reshape([b, 1, a]));

@@ -13,10 +13,11 @@
 //! scale `s`'s input predicts scale `s`'s codes; the loss is the scale-weighted cross-entropy
 //! over future frames only.
 
-use burn::module::Param;
+use burn::module::{ModuleMapper, Param};
 use burn::nn::{Dropout, DropoutConfig, Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::gelu;
+use burn::tensor::{DType, FloatDType};
 use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
@@ -376,6 +377,24 @@ impl SampoTransformer {
             x = block.forward(x, blocked.clone());
         }
         x
+    }
+
+    /// The precision of the weights: f32, or bf16 after [`Self::cast_weights`].
+    pub fn weight_dtype(&self) -> DType {
+        self.start_token.val().dtype()
+    }
+
+    /// The model with every weight in `dtype` (bf16 weights for a GPU rollout). Inputs must
+    /// then come in the same precision; the logits of [`Self::loss`] stay f32.
+    pub fn cast_weights(self, dtype: FloatDType) -> Self {
+        struct Cast(FloatDType);
+        impl ModuleMapper for Cast {
+            fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+                let dtype = self.0;
+                p.map(|t| t.cast(dtype))
+            }
+        }
+        self.map(&mut Cast(dtype))
     }
 
     /// Code logits from hidden states, `[batch, len, width]` → `[batch, len, V]`.

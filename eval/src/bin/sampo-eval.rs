@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{ensure, Context};
 use burn::prelude::*;
+use burn::tensor::FloatDType;
 use clap::Parser;
 use sampo_checkpoint as ckpt;
 use sampo_config::{MixtureConfig, MotionPromptConfig, TokenizerConfig, TransformerConfig};
@@ -74,10 +75,14 @@ struct Cli {
     /// Evaluate a prompted model without its motion prompts.
     #[arg(long)]
     no_prompt: bool,
-    /// Where rollouts and the metric networks run: `cpu`, or `cuda[:N]` (a build with the
-    /// `tch` feature: `bash bench/gpu.sh build`).
+    /// Where rollouts and the metric networks run: `cpu`, or `cuda[:N]` or `libtorch-cpu` (a
+    /// build with the `tch` feature: `bash bench/gpu.sh build`).
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// The transformer's weights during rollouts: `bf16` or `f32` (default: bf16 on a GPU,
+    /// f32 on the CPU). The tokenizer and the metric networks run in f32.
+    #[arg(long, value_parser = ["f32", "bf16"])]
+    precision: Option<String>,
     /// Folder with `lpips_alexnet.safetensors` and `i3d_kinetics400.safetensors`.
     #[arg(long, default_value = "weights")]
     weights: PathBuf,
@@ -154,11 +159,22 @@ fn locate(cli: &Cli) -> anyhow::Result<Located> {
     Ok(Located { model_path, tok_path, tok_cfg, model_cfg, run_config })
 }
 
-fn load_models(at: &Located, device: &Device) -> anyhow::Result<Models> {
-    tracing::info!("transformer {} over tokenizer {}", at.model_path.display(), at.tok_path.display());
+fn load_models(at: &Located, device: &Device, dtype: FloatDType) -> anyhow::Result<Models> {
+    tracing::info!("transformer {} ({dtype:?}) over tokenizer {}", at.model_path.display(), at.tok_path.display());
     let tok = ckpt::load_model(tokenizer(&at.tok_cfg, device), &at.tok_path)?;
     let model = ckpt::load_model(transformer(&at.model_cfg, &at.tok_cfg, device), &at.model_path)?;
-    Ok(Models { tok, model })
+    Ok(Models { tok, model: model.cast_weights(dtype) })
+}
+
+/// `--precision`, or bf16 off the host (the precision checkpoints store the weights in) and
+/// f32 on it.
+fn weight_dtype(cli: &Cli) -> FloatDType {
+    match cli.precision.as_deref() {
+        Some("bf16") => FloatDType::BF16,
+        Some(_) => FloatDType::F32,
+        None if sampo_ops::device::is_host(&cli.device) => FloatDType::F32,
+        None => FloatDType::BF16,
+    }
 }
 
 /// Refuses a protocol whose clips would run past the end of a test episode (the last frame
@@ -240,7 +256,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     check_protocol_fits(&cli, &located, &index)?;
     let device = sampo_ops::device::select(&cli.device, sampo_ops::device::local_rank())?;
     std::fs::create_dir_all(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
-    let m = load_models(&located, &device)?;
+    let m = load_models(&located, &device, weight_dtype(&cli))?;
     let t = cli.context + cli.horizon;
     let mut videos: Vec<ClipRef> = (0..index.datasets.len())
         .flat_map(|d| (0..index.episode_count(d, Split::Test)).map(move |e| (d, e)))

@@ -9,7 +9,7 @@
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
-#   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval)
+#   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all)
 #   bash bench/gpu.sh rollout          # on the GPU machine: BAIR-protocol rollouts, ours against PyTorch
 #   bash bench/gpu.sh scale [OUT_DIR]  # on a GPU host: SAMPO-B data-parallel on 1, 2, 4, 8 GPUs
 #
@@ -192,11 +192,13 @@ for name, run in (("sampo, bf16 weights", ours), ("sampo, f32 weights", ours_f32
 PY
     ;;
 recipe)
-    # The Meta-World recipe, one stage per call, each resumable (checkpoints every 250 steps):
+    # The Meta-World recipe, each training stage resumable (train.time_limit_s stops it with a
+    # checkpoint; the next call's --resume continues it):
     #   bash bench/gpu.sh recipe tokenizer|transformer [OUT_DIR] [SECONDS]   # trains for at most SECONDS
     #   bash bench/gpu.sh recipe eval [OUT_DIR]                              # report.json, grid.png
+    #   bash bench/gpu.sh recipe all [OUT_DIR] [TOKENIZER_S] [TRANSFORMER_S] # all three in one call
     # The data is ../shared/data/metaworld-expert, or $SAMPO_DATA where that does not travel.
-    stage="${2:?tokenizer, transformer or eval}"
+    stage="${2:?tokenizer, transformer, eval or all}"
     out="${3:-runs/gpu_recipe}"
     mkdir -p "$out"
     torch_libs
@@ -204,18 +206,24 @@ recipe)
     data="${SAMPO_DATA:-../shared/data/metaworld-expert}"
     case "$stage" in
     tokenizer | transformer)
-        # timeout stops the stage between checkpoints; --resume continues it in the next call.
+        secs="${4:-540}"
+        # timeout is the backstop should a step or the final checkpoint hang.
         rc=0
-        timeout --signal=TERM "${4:-540}" bench/bin/sampo-train --config "configs/runs/metaworld_$stage.toml" \
-            --set "data.root=$data" --resume > "$out/$stage.log" 2>&1 || rc=$?
+        timeout --signal=KILL $((${secs%.*} + 120)) bench/bin/sampo-train --config "configs/runs/metaworld_$stage.toml" \
+            --set "data.root=$data" --set "train.time_limit_s=$secs" --resume > "$out/$stage.log" 2>&1 || rc=$?
         tail -5 "$out/$stage.log"
         cp "runs/metaworld_$stage/metrics.jsonl" "$out/${stage}_metrics.jsonl"
-        [ "$rc" = 0 ] || [ "$rc" = 124 ] || exit "$rc"
+        [ "$rc" = 0 ] || exit "$rc"
         ;;
     eval)
         bench/bin/sampo-eval --device cuda --checkpoint runs/metaworld_transformer --data "$data" \
-            --context 2 --horizon 10 --samples 8 --out "$out/eval" 2>&1 | tail -5
-        cp "$out/eval/report.json" "$out/eval/grid.png" "$out/"
+            --context 2 --horizon 10 --samples 8 --out runs/metaworld_eval 2>&1 | tee "$out/eval.log" | tail -5
+        cp runs/metaworld_eval/report.json runs/metaworld_eval/grid.png "$out/"
+        ;;
+    all)
+        bash "$0" recipe tokenizer "$out" "${4:-240}"
+        bash "$0" recipe transformer "$out" "${5:-270}"
+        bash "$0" recipe eval "$out"
         ;;
     esac
     ;;

@@ -253,6 +253,29 @@ mod tests {
         assert_eq!(run(Attention::Cached, None), run(Attention::Recompute, None));
     }
 
+    /// With bf16 weights the rollout feeds the transformer in bf16 in both attention modes and
+    /// picks nearly the f32 model's greedy codes (bf16 keeps 8 bits of mantissa: a near-tie
+    /// between two codes may flip, a systematic error would flip most).
+    #[test]
+    fn bf16_weights_roll_out_close_to_f32() {
+        let device = Device::flex();
+        device.seed(3);
+        let (tok, model) = models(&device, true);
+        let context = Tensor::<5>::random([2, 2, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
+        let actions = Tensor::<3>::random([2, 3, 3], Distribution::Normal(0.0, 1.0), &device);
+        let run = |model: &SampoTransformer, attention| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+            codes(&rollout(&tok, model, context.clone(), actions.clone(), None, &SamplingConfig::greedy(), attention, &mut rng))
+        };
+        let f32_codes = run(&model, Attention::Cached);
+        let bf16 = model.clone().cast_weights(burn::tensor::FloatDType::BF16);
+        assert_eq!(bf16.weight_dtype(), burn::tensor::DType::BF16);
+        let bf16_codes = run(&bf16, Attention::Cached);
+        assert_eq!(run(&bf16, Attention::Recompute).len(), bf16_codes.len());
+        let same = f32_codes.iter().zip(&bf16_codes).filter(|(a, b)| a == b).count();
+        assert!(same as f64 >= 0.9 * f32_codes.len() as f64, "{same} of {} codes agree", f32_codes.len());
+    }
+
     /// Sampling (top-k 100) draws from the same seeded stream in both modes.
     #[test]
     fn sampled_rollout_is_seeded() {

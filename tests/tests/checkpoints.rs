@@ -78,6 +78,31 @@ fn kill_and_resume_is_bitwise() {
     assert_same(&step(&straight, 8), &step(&crashed, 8));
 }
 
+/// A run under `train.time_limit_s` stops after the step that crosses it (here the first),
+/// with a checkpoint off the regular cadence and a validation line; resumed without the
+/// limit it ends bitwise where the uninterrupted run does.
+#[test]
+fn time_limit_stops_with_a_checkpoint_and_resume_finishes_bitwise() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let straight = straight_run(dir.path(), &data);
+
+    let limited = dir.path().join("limited");
+    let mut cfg = CFG.to_vec();
+    cfg.push("train.time_limit_s=0");
+    let stderr = ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &limited, &data, &cfg), dir.path()), "limited");
+    assert!(stderr.contains("time_limit_s reached after step 1 of 8"), "{stderr}");
+    assert!(step(&limited, 1).join("manifest.json").exists(), "no checkpoint at the stop");
+    assert!(!step(&limited, 2).exists(), "ran past the limit");
+    let val: Vec<_> = sampo_tests::metrics(&limited, "val").iter().map(|m| m["step"].as_u64().unwrap()).collect();
+    assert_eq!(val, [0, 1]);
+
+    let mut resume = short_run_args("tiny_tokenizer.toml", &limited, &data, CFG);
+    resume.push("--resume".into());
+    ok(run_args("sampo-train", &resume, dir.path()), "resume");
+    assert_same(&step(&straight, 8), &step(&limited, 8));
+}
+
 /// Done-when 3: a flipped byte is caught by the manifest and the previous checkpoint used;
 /// a torn folder (no manifest) is ignored.
 #[test]

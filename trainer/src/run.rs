@@ -212,6 +212,7 @@ fn run_loop<O: Objective>(
     let mut checkpoint = PathBuf::new();
     let mut writer = ckpt::BackgroundWriter::default().with_mirror(if rank == 0 { mirror.clone() } else { None });
     let (mut window_start, mut window_wait, mut window_reduce) = (Instant::now(), 0.0f64, 0.0f64);
+    let started = Instant::now();
     for step in start..steps {
         // 1. fetch
         let wait = Instant::now();
@@ -263,7 +264,9 @@ fn run_loop<O: Objective>(
         progress.set_message(format!("loss {loss_value:.4}"));
 
         let done = step + 1;
-        if done % cfg.train.log_every == 0 || done == steps {
+        let stop = time_is_up(cfg.train.time_limit_s, started, collective);
+        let last = done == steps || stop;
+        if done % cfg.train.log_every == 0 || last {
             let elapsed = window_start.elapsed().as_secs_f64();
             let n = (done - 1) % cfg.train.log_every + 1;
             if let Some(m) = metrics.as_mut() {
@@ -289,10 +292,10 @@ fn run_loop<O: Objective>(
             window_wait = 0.0;
             window_reduce = 0.0;
         }
-        if done % cfg.train.eval_every == 0 || done == steps {
+        if done % cfg.train.eval_every == 0 || last {
             final_eval = evaluate(&model, done, &mut metrics)?;
         }
-        let save = done == steps || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0);
+        let save = last || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0);
         if save && rank == 0 {
             if let Some(d) = &on_device {
                 (master, optim.m, optim.v) = d.download();
@@ -304,6 +307,12 @@ fn run_loop<O: Objective>(
                 tracing::info!("checkpoint {}", dir.display());
             }
         }
+        if stop {
+            if rank == 0 {
+                tracing::info!("train.time_limit_s reached after step {done} of {steps}: stopping (--resume continues)");
+            }
+            break;
+        }
     }
     progress.finish_and_clear();
     if let Some(dir) = writer.finish()? {
@@ -314,6 +323,17 @@ fn run_loop<O: Objective>(
         checkpoint = ckpt::newest_valid(&cfg.run_dir).unwrap_or_default();
     }
     Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+/// Whether `limit` seconds have passed since `started`, as rank 0's clock says: every rank
+/// must stop after the same step, or the next all-reduce would wait for ranks that left.
+fn time_is_up(limit: Option<f64>, started: Instant, collective: &dyn Collective) -> bool {
+    let Some(limit) = limit else { return false };
+    let mut up = [if started.elapsed().as_secs_f64() >= limit { 1.0 } else { 0.0 }];
+    if collective.world_size() > 1 {
+        collective.broadcast(&mut up);
+    }
+    up[0] > 0.0
 }
 
 /// The weights' precision (validated: bf16 only for the transformer on a GPU).

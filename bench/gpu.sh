@@ -5,6 +5,7 @@
 #
 #   bash bench/gpu.sh build            # here: cargo build --features tch → bench/bin/
 #   bash bench/gpu.sh check            # CI: the GPU code path compiles, the torch islands pass on CPU
+#   bash bench/gpu.sh dry-run [OUT]    # here, after build: the recipe's stages, 2 steps each, on LibTorch's CPU
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
@@ -117,6 +118,30 @@ build)
     (unset CARGO_TARGET_DIR; cargo build --release -p sampo-data --bin sampo-data)
     cp target/release/sampo-data bench/bin/ && strip bench/bin/sampo-data
     ls -la bench/bin
+    ;;
+dry-run)
+    # Here, without a GPU: the recipe's three stages, 2 steps of 2 clips each, through the
+    # bench/bin binaries on LibTorch's CPU device (device = "libtorch-cpu"): the GPU code path
+    # end to end before it spends GPU time. The binaries link libtorch_cuda for two entry points
+    # tch's wrapper references and the CPU never calls; a stub stands in for it.
+    cpu_libtorch
+    stub=.tools/libtorch-cpu/stub
+    if [ ! -e "$stub/libtorch_cuda.so" ]; then
+        mkdir -p "$stub"
+        printf '%s\n' '#include <stdlib.h>' 'void *_ZN2at4cuda24getCurrentCUDABlasHandleEv(void) { abort(); }' \
+            'int _ZN2at4cuda9warp_sizeEv(void) { return 32; }' | cc -shared -fPIC -x c - -o "$stub/libtorch_cuda.so" -Wl,-soname,libtorch_cuda.so
+    fi
+    export LD_LIBRARY_PATH="$PWD/$stub:$LD_LIBRARY_PATH"
+    out="${2:-runs/dry_run}"
+    data="${SAMPO_DATA:-../shared/data/metaworld-expert}"
+    rm -rf "$out" && mkdir -p "$out"
+    short=(--set device=libtorch-cpu --set "data.root=$data" --set train.steps=2 --set train.batch_size=2
+        --set train.eval_batches=1 --set train.log_every=1)
+    bench/bin/sampo-train --config configs/runs/metaworld_tokenizer.toml "${short[@]}" --set "run_dir=$out/tokenizer" 2>&1 | tail -2
+    bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml "${short[@]}" --set "run_dir=$out/transformer" \
+        --set "tokenizer_checkpoint=$out/tokenizer" 2>&1 | tail -2
+    bench/bin/sampo-eval --device libtorch-cpu --checkpoint "$out/transformer" --data "$data" --context 2 --horizon 10 \
+        --samples 2 --batch 2 --videos 2 --out "$out/eval" 2>&1 | tail -3
     ;;
 test)
     torch_libs

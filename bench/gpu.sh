@@ -6,6 +6,7 @@
 #   bash bench/gpu.sh build            # here: cargo build --features tch → bench/bin/
 #   bash bench/gpu.sh check            # CI: the GPU code path compiles, the torch islands pass on CPU
 #   bash bench/gpu.sh dry-run [OUT]    # here, after build: the recipe's stages, 2 steps each, on LibTorch's CPU
+#   bash bench/gpu.sh cpu [OUT]        # here, after build: the tiny step on flex and LibTorch's CPU against PyTorch's
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
@@ -119,11 +120,39 @@ build)
     cp target/release/sampo-data bench/bin/ && strip bench/bin/sampo-data
     ls -la bench/bin
     ;;
-dry-run)
-    # Here, without a GPU: the recipe's three stages, 2 steps of 2 clips each, through the
-    # bench/bin binaries on LibTorch's CPU device (device = "libtorch-cpu"): the GPU code path
-    # end to end before it spends GPU time. The binaries link libtorch_cuda for two entry points
-    # tch's wrapper references and the CPU never calls; a stub stands in for it.
+cpu)
+    # Here: the tiny transformer step on this machine's CPU, ours on flex and on LibTorch's CPU
+    # device (the bench/bin build, with the stub below) against bench/python/torch_step.py on
+    # PyTorch's CPU, all on the same threads (PYTHON: a python with torch). Batches 4 and 8.
+    out="${2:-runs/cpu_bench}"
+    mkdir -p "$out"
+    bash "$0" stub
+    export LD_LIBRARY_PATH="$PWD/.tools/libtorch-cpu/stub:$PWD/.tools/libtorch-cpu/lib:$PWD/.tools/libtorch-cpu/cuda:${LD_LIBRARY_PATH:-}"
+    threads=$(nproc)
+    : > "$out/results.jsonl"
+    for batch in 4 8; do
+        for dev in cpu libtorch-cpu; do
+            bench/bin/bench-gpu --device $dev --sizes tiny --precision f32 --frames 4 --batch $batch --steps 20 \
+                | sed "s/^{/{\"backend\": \"$dev\", /" >> "$out/results.jsonl"
+        done
+        OMP_NUM_THREADS=$threads "${PYTHON:-python3}" bench/python/torch_step.py --depth 2 --frames 4 --device cpu --batch $batch --steps 20 \
+            | sed 's/^{/{"backend": "pytorch", /' >> "$out/results.jsonl"
+    done
+    python3 - "$out/results.jsonl" "$threads" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+print(f"| batch | backend | tokens/s | step s | forward s | backward s | ratio to PyTorch ({sys.argv[2]} threads) |")
+print("|---|---|---|---|---|---|---|")
+for b in sorted({r["batch"] for r in rows}):
+    torch_run = next(r for r in rows if r["batch"] == b and r["backend"] == "pytorch")
+    for r in (r for r in rows if r["batch"] == b):
+        print(f"| {b} | {r['backend']} | {r['tokens_per_s']:.0f} | {r['step_s']:.3f} | {r['forward_s']:.3f} | {r['backward_s']:.3f} | "
+              f"{r['tokens_per_s'] / torch_run['tokens_per_s']:.2f} |")
+PY
+    ;;
+stub)
+    # The binaries link libtorch_cuda for two entry points tch's wrapper references and the CPU
+    # never calls; on a machine without CUDA a stub stands in for it.
     cpu_libtorch
     stub=.tools/libtorch-cpu/stub
     if [ ! -e "$stub/libtorch_cuda.so" ]; then
@@ -131,7 +160,13 @@ dry-run)
         printf '%s\n' '#include <stdlib.h>' 'void *_ZN2at4cuda24getCurrentCUDABlasHandleEv(void) { abort(); }' \
             'int _ZN2at4cuda9warp_sizeEv(void) { return 32; }' | cc -shared -fPIC -x c - -o "$stub/libtorch_cuda.so" -Wl,-soname,libtorch_cuda.so
     fi
-    export LD_LIBRARY_PATH="$PWD/$stub:$LD_LIBRARY_PATH"
+    ;;
+dry-run)
+    # Here, without a GPU: the recipe's three stages, 2 steps of 2 clips each, through the
+    # bench/bin binaries on LibTorch's CPU device (device = "libtorch-cpu"): the GPU code path
+    # end to end before it spends GPU time.
+    bash "$0" stub
+    export LD_LIBRARY_PATH="$PWD/.tools/libtorch-cpu/stub:$PWD/.tools/libtorch-cpu/lib:$PWD/.tools/libtorch-cpu/cuda:${LD_LIBRARY_PATH:-}"
     out="${2:-runs/dry_run}"
     data="${SAMPO_DATA:-../shared/data/metaworld-expert}"
     rm -rf "$out" && mkdir -p "$out"

@@ -37,7 +37,7 @@ fn write_data(root: &Path) {
     }
 }
 
-/// Issue 3, done-when 1: over 100 global batches, the union of what W = 1, 2, 3 workers draw
+/// Over 100 global batches, the union of what W = 1, 2, 3 workers draw
 /// is the W = 1 draw, clip for clip and byte for byte.
 #[test]
 fn union_over_workers_is_the_single_worker_draw() {
@@ -66,7 +66,7 @@ fn union_over_workers_is_the_single_worker_draw() {
     }
 }
 
-/// Issue 3, done-when 2: over 100 000 draws, each dataset's frequency is within 4 standard
+/// Over 100 000 draws, each dataset's frequency is within 4 standard
 /// deviations of its normalised weight.
 #[test]
 fn dataset_frequencies_follow_the_weights() {

@@ -214,7 +214,7 @@ mod tests {
         r.codes.iter().flatten().flat_map(|c| c.clone().into_data().convert::<i64>().try_into_vec::<i64>().unwrap()).collect()
     }
 
-    /// Issue 6, done-when 2: the greedy rollout through the KV cache picks exactly the codes
+    /// The greedy rollout through the KV cache picks exactly the codes
     /// of the same rollout recomputed without it, frame after frame, scale after scale.
     #[test]
     fn greedy_rollout_with_cache_equals_recomputation() {

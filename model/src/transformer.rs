@@ -516,7 +516,7 @@ mod tests {
         a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + x.abs()))
     }
 
-    /// Issue 7, done-when 2: a withheld prompt (what dropout 1.0 gives every sample) leaves
+    /// A withheld prompt (what dropout 1.0 gives every sample) leaves
     /// the loss of the same weights without the prompt slot; a kept one changes it.
     #[test]
     fn withheld_prompt_equals_the_model_without_the_slot() {

@@ -331,7 +331,7 @@ mod tests {
         f
     }
 
-    /// Issue 7, done-when 1 (first half): a texture translated by (0.7, −0.45) px per frame.
+    /// A texture translated by (0.7, −0.45) px per frame.
     #[test]
     fn subpixel_translation_is_recovered_within_a_tenth_of_a_pixel() {
         let (h, w, t) = (64, 64, 4);
@@ -358,7 +358,7 @@ mod tests {
         assert!(checked >= 64, "{checked} interior points");
     }
 
-    /// Issue 7, done-when 1 (second half): static background, one moving object; only tracks
+    /// Static background, one moving object; only tracks
     /// on the object survive the filters.
     #[test]
     fn only_tracks_on_the_moving_object_survive() {

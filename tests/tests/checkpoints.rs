@@ -1,4 +1,4 @@
-//! Checkpoints as a Python user and a crashed run see them (issue 5).
+//! Checkpoints as a Python user and a crashed run see them.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -29,7 +29,7 @@ fn assert_same(a: &Path, b: &Path) {
     assert!(wa.iter().zip(&wb).all(|(x, y)| x.to_bits() == y.to_bits()), "{} and {} differ", a.display(), b.display());
 }
 
-/// Done-when 1: Python's `safetensors` opens model.safetensors; bf16, PyTorch names and
+/// Python's `safetensors` opens model.safetensors; bf16, PyTorch names and
 /// layouts, equal to the f32 master weights rounded to bf16 — for both stages.
 #[test]
 fn python_reads_bf16_weights_equal_to_rounded_master() {
@@ -50,7 +50,7 @@ fn python_reads_bf16_weights_equal_to_rounded_master() {
     }
 }
 
-/// Done-when 2 (1 worker; 2 workers are in distributed.rs): train straight; separately kill -9
+/// One worker (two are in distributed.rs): train straight; separately kill -9
 /// after a checkpoint, resume, finish: bitwise identical parameters.
 #[test]
 fn kill_and_resume_is_bitwise() {
@@ -103,7 +103,7 @@ fn time_limit_stops_with_a_checkpoint_and_resume_finishes_bitwise() {
     assert_same(&step(&straight, 8), &step(&limited, 8));
 }
 
-/// Done-when 3: a flipped byte is caught by the manifest and the previous checkpoint used;
+/// A flipped byte is caught by the manifest and the previous checkpoint used;
 /// a torn folder (no manifest) is ignored.
 #[test]
 fn corrupt_and_torn_checkpoints_are_skipped() {
@@ -132,7 +132,7 @@ fn corrupt_and_torn_checkpoints_are_skipped() {
     assert_same(&step(&straight, 8), &step(&part, 8));
 }
 
-/// Done-when 3, first half: `kill -9` during a checkpoint write (the process SIGKILLs itself
+/// `kill -9` during a checkpoint write (the process SIGKILLs itself
 /// after the first file of step 4 is written) leaves step 2 valid and the torn one ignored.
 #[test]
 fn kill_during_checkpoint_write_keeps_the_previous_one() {
@@ -162,7 +162,7 @@ fn kill_during_checkpoint_write_keeps_the_previous_one() {
     assert_same(&step(&straight, 8), &step(&run, 8));
 }
 
-/// Done-when 5: resuming 2 workers → 1 worker with the same global batch continues the same
+/// Resuming 2 workers → 1 worker with the same global batch continues the same
 /// sample stream and parameters; a different global batch is refused.
 #[test]
 fn resume_on_another_world_size() {

@@ -23,7 +23,7 @@ fn assert_bitwise(a: &Path, b: &Path) {
     assert_eq!(differ, 0, "{differ} of {} parameters differ between {} and {}", wa.len(), a.display(), b.display());
 }
 
-/// Issue 4, done-when 1: 2 workers × batch b == 1 worker × batch 2b after 20 steps, bitwise,
+/// 2 workers × batch b == 1 worker × batch 2b after 20 steps, bitwise,
 /// for both stages (micro-batches of b are summed in slot order either way).
 #[test]
 fn two_workers_equal_one_worker_bitwise() {
@@ -50,8 +50,8 @@ fn two_workers_equal_one_worker_bitwise() {
     assert!(dir.path().join("tr2/logs/rank_1.log").exists(), "per-rank logs");
 }
 
-/// Issue 4, done-when 2: the 2-worker smoke run CI executes completes, checkpoints, and its
-/// loss falls; done-when 4: a hostfile with `localhost slots=2` runs the same way.
+/// The 2-worker smoke run CI executes completes, checkpoints, and its
+/// loss falls; a hostfile with `localhost slots=2` runs the same way.
 #[test]
 fn two_worker_smoke_run_through_a_hostfile() {
     let dir = tempfile::tempdir().unwrap();
@@ -93,7 +93,7 @@ fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
         .unwrap()
 }
 
-/// Issue 4, done-when 3: `kill -9` of one worker mid-run is noticed, named, and restarted from
+/// `kill -9` of one worker mid-run is noticed, named, and restarted from
 /// the newest checkpoint; the run ends with the parameters of an uninterrupted run. With
 /// `--max-restarts 0` the launcher exits non-zero instead.
 #[test]

@@ -18,7 +18,7 @@ fn upload_dir(store: &Store, local: &Path, prefix: &str) {
     }
 }
 
-/// Issue 3, done-when 3 and issue 5, done-when 4, against one server.
+/// The object-store data path and the checkpoint mirror against one server.
 #[test]
 fn s3_data_and_checkpoints() {
     let server = S3Server::start("sampo");

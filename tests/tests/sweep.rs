@@ -1,4 +1,4 @@
-//! `sampo-launch sweep` over three tiny depths on CPU (issue 9).
+//! `sampo-launch sweep` over three tiny depths on CPU.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -18,7 +18,7 @@ fn sweep_args(sweep_dir: &Path, data: &Path, tok: &Path) -> Vec<String> {
     args
 }
 
-/// Done-when 1 and 2: three sizes → sweep.csv with three rows, fit.json, a PNG; interrupting
+/// Three sizes → sweep.csv with three rows, fit.json, a PNG; interrupting
 /// and rerunning finishes only what was missing.
 #[test]
 fn sweep_over_three_tiny_depths_resumes_what_is_missing() {

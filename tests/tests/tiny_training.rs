@@ -1,7 +1,7 @@
 //! Single-worker CPU training on synthetic episodes: the tokenizer's validation PSNR rises
-//! by >= 3 dB and then the transformer's validation CE falls by >= 30 % (issue 2, done-when 3,
-//! on a shortened schedule; the README runs the full 200-step configs); then `sampo-eval` on
-//! the checkpoints it wrote (issue 6).
+//! by >= 3 dB and then the transformer's validation CE falls by >= 30 % (on a shortened
+//! schedule; the README runs the full 200-step configs); then `sampo-eval` on the
+//! checkpoints it wrote.
 
 use sampo_tests::{metrics, repo, run_ok, synth_data};
 

@@ -25,6 +25,11 @@ pub enum World {
         workers: usize,
         /// `SLURM_JOB_ID`.
         job_id: String,
+        /// srun's `--mpi` plugin: `SLURM_MPI_TYPE`, else `pmix`, which Open MPI's ranks need to
+        /// find each other when srun starts them (a cluster's `MpiDefault` is often `none`).
+        mpi: String,
+        /// Tasks on this node (the first count of `SLURM_TASKS_PER_NODE`): they share its cores.
+        tasks_per_node: usize,
     },
 }
 
@@ -91,7 +96,13 @@ pub fn resolve_world(workers: Option<usize>, hostfile: Option<&Path>, env: &BTre
     if let Some(job_id) = env.get("SLURM_JOB_ID") {
         let ntasks = env.get("SLURM_NTASKS").and_then(|v| v.parse().ok());
         let workers = workers.or(ntasks).ok_or_else(|| PlanError::Workers("inside Slurm: pass --workers or set SLURM_NTASKS".into()))?;
-        return Ok(World::Slurm { workers, job_id: job_id.clone() });
+        let mpi = env.get("SLURM_MPI_TYPE").cloned().unwrap_or_else(|| "pmix".into());
+        // "4(x2)": four tasks on each of two nodes; "3,2": three here, two on the next.
+        let tasks_per_node = env
+            .get("SLURM_TASKS_PER_NODE")
+            .and_then(|v| v.split(|c: char| !c.is_ascii_digit()).next()?.parse().ok())
+            .unwrap_or(1);
+        return Ok(World::Slurm { workers, job_id: job_id.clone(), mpi, tasks_per_node });
     }
     let workers = workers.ok_or_else(|| PlanError::Workers("pass --workers N (or a --hostfile)".into()))?;
     Ok(World::Local { workers })
@@ -113,7 +124,8 @@ pub struct LaunchCommand {
 pub fn env_contract(run_dir: &Path, world: &World, restart: usize, cores: usize) -> BTreeMap<String, String> {
     let per_host = match world {
         World::Local { workers } => *workers,
-        _ => 1,
+        World::Slurm { tasks_per_node, .. } => *tasks_per_node,
+        World::Hostfile { .. } => 1,
     };
     BTreeMap::from([
         ("SAMPO_RUN_DIR".into(), run_dir.display().to_string()),
@@ -131,8 +143,9 @@ pub fn env_contract(run_dir: &Path, world: &World, restart: usize, cores: usize)
 pub fn command(world: &World, worker: &Path, worker_args: &[String], env: BTreeMap<String, String>, as_root: bool) -> LaunchCommand {
     let mut args: Vec<String> = Vec::new();
     let program = match world {
-        World::Slurm { workers, .. } => {
+        World::Slurm { workers, mpi, .. } => {
             args.push(format!("--ntasks={workers}"));
+            args.push(format!("--mpi={mpi}"));
             args.push("--kill-on-bad-exit=1".into());
             let exports: Vec<String> = env.iter().map(|(k, v)| format!("{k}={v}")).collect();
             args.push(format!("--export=ALL,{}", exports.join(",")));
@@ -178,7 +191,7 @@ mod tests {
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect();
         let world = resolve_world(None, None, &env).unwrap();
-        assert_eq!(world, World::Slurm { workers: 8, job_id: "4242".into() });
+        assert_eq!(world, World::Slurm { workers: 8, job_id: "4242".into(), mpi: "pmix".into(), tasks_per_node: 4 });
         let contract = env_contract(Path::new("/runs/b"), &world, 1, 16);
         let cmd = command(&world, Path::new("/opt/sampo-train"), &["--config".into(), "b.toml".into()], contract, false);
         assert_eq!(cmd.program, "srun");
@@ -186,13 +199,26 @@ mod tests {
             cmd.args,
             vec![
                 "--ntasks=8",
+                "--mpi=pmix",
                 "--kill-on-bad-exit=1",
-                "--export=ALL,NCCL_NVLS_ENABLE=0,RAYON_NUM_THREADS=16,SAMPO_LOG_DIR=/runs/b/logs,SAMPO_RESTART_COUNT=1,SAMPO_RUN_DIR=/runs/b,SAMPO_WORLD_SIZE=8",
+                "--export=ALL,NCCL_NVLS_ENABLE=0,RAYON_NUM_THREADS=4,SAMPO_LOG_DIR=/runs/b/logs,SAMPO_RESTART_COUNT=1,SAMPO_RUN_DIR=/runs/b,SAMPO_WORLD_SIZE=8",
                 "/opt/sampo-train",
                 "--config",
                 "b.toml",
             ]
         );
+    }
+
+    #[test]
+    fn a_clusters_own_mpi_plugin_and_uneven_tasks_per_node() {
+        let env: BTreeMap<String, String> =
+            [("SLURM_JOB_ID", "7"), ("SLURM_NTASKS", "5"), ("SLURM_TASKS_PER_NODE", "3,2"), ("SLURM_MPI_TYPE", "pmi2")]
+                .into_iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect();
+        let world = resolve_world(None, None, &env).unwrap();
+        assert_eq!(world, World::Slurm { workers: 5, job_id: "7".into(), mpi: "pmi2".into(), tasks_per_node: 3 });
+        assert_eq!(env_contract(Path::new("/r"), &world, 0, 12)["RAYON_NUM_THREADS"], "4");
     }
 
     #[test]

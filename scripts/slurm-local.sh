@@ -11,9 +11,15 @@ action="${1:?start or stop}"
 dir="$(mkdir -p "${2:?a state folder}" && cd "$2" && pwd)"
 export SLURM_CONF="$dir/slurm.conf"
 
+# Stops the daemon of a pid file and waits for it to exit (a next start reuses its ports).
 stop_pid_file() {
     [ -f "$1" ] || return 0
-    kill "$(cat "$1")" 2>/dev/null || true
+    local pid; pid=$(cat "$1")
+    kill "$pid" 2>/dev/null || true
+    for _ in $(seq 1 50); do
+        kill -0 "$pid" 2>/dev/null || break
+        sleep 0.2
+    done
     rm -f "$1"
 }
 

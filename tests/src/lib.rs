@@ -138,3 +138,30 @@ impl Drop for S3Server {
         let _ = self.child.wait();
     }
 }
+
+/// Waits until `rank`'s heartbeat in `run` reports `step` done; panics after `limit`.
+pub fn wait_for_step(run: &Path, rank: usize, step: u64, limit: std::time::Duration) {
+    let start = std::time::Instant::now();
+    let beat = run.join(format!("progress/rank_{rank}"));
+    while start.elapsed() < limit {
+        if std::fs::read_to_string(&beat).ok().and_then(|s| s.trim().parse::<u64>().ok()).is_some_and(|s| s >= step) {
+            return;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    panic!("rank {rank} never reached step {step}");
+}
+
+/// The pid `rank` of the run in `run` wrote beside its heartbeat.
+pub fn pid_of(run: &Path, rank: usize) -> i32 {
+    std::fs::read_to_string(run.join(format!("progress/rank_{rank}.pid"))).unwrap().trim().parse().unwrap()
+}
+
+/// Sends `signal` to `pid`.
+pub fn kill(pid: i32, signal: i32) {
+    extern "C" {
+        #[link_name = "kill"]
+        fn libc_kill(pid: i32, sig: i32) -> i32;
+    }
+    unsafe { libc_kill(pid, signal) };
+}

@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use sampo_tests::{master_weights, metrics, run_args, short_run_args, synth_data};
+use sampo_tests::{kill, master_weights, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step};
 
 const TOKENIZER: &[&str] = &["train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5"];
 
@@ -68,22 +68,6 @@ fn two_worker_smoke_run_through_a_hostfile() {
     assert!(last < first, "loss {first} → {last}");
 }
 
-fn wait_for_step(run: &Path, rank: usize, step: u64, limit: Duration) {
-    let start = Instant::now();
-    let beat = run.join(format!("progress/rank_{rank}"));
-    while start.elapsed() < limit {
-        if std::fs::read_to_string(&beat).ok().and_then(|s| s.trim().parse::<u64>().ok()).is_some_and(|s| s >= step) {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    panic!("rank {rank} never reached step {step}");
-}
-
-fn pid_of(run: &Path, rank: usize) -> i32 {
-    std::fs::read_to_string(run.join(format!("progress/rank_{rank}.pid"))).unwrap().trim().parse().unwrap()
-}
-
 fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
     std::process::Command::new(sampo_tests::bin("sampo-launch"))
         .args(args)
@@ -126,7 +110,7 @@ fn kill_rank_1_after(cwd: &Path, run_args: &[String], run: &Path, step: u64, max
     args.extend(["--workers", "2", "--max-restarts", max_restarts, "--timeout", "120"].map(String::from));
     let child = spawn_launch(&args, cwd);
     wait_for_step(run, 1, step, Duration::from_secs(120));
-    unsafe { libc_kill(pid_of(run, 1), 9) };
+    kill(pid_of(run, 1), 9);
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
     (out, stderr)
@@ -143,7 +127,7 @@ fn stalled_worker_is_detected_within_the_timeout() {
     let child = spawn_launch(&args, dir.path());
     wait_for_step(&run, 1, 1, Duration::from_secs(120));
     let stopped = Instant::now();
-    unsafe { libc_kill(pid_of(&run, 1), 19) }; // SIGSTOP
+    kill(pid_of(&run, 1), 19); // SIGSTOP
     let out = child.wait_with_output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(124), "{stderr}");
@@ -151,7 +135,3 @@ fn stalled_worker_is_detected_within_the_timeout() {
     assert!(stopped.elapsed() < Duration::from_secs(40), "noticed after {:?}", stopped.elapsed());
 }
 
-extern "C" {
-    #[link_name = "kill"]
-    fn libc_kill(pid: i32, sig: i32) -> i32;
-}

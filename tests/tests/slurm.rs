@@ -3,26 +3,45 @@
 //! and local rank from Slurm, train as the same workers under `mpirun` do.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
 
-use sampo_tests::{bin, master_weights, repo, short_run_args, synth_data};
+use sampo_tests::{bin, kill, master_weights, pid_of, repo, short_run_args, synth_data, wait_for_step};
 
 const TOKENIZER: &[&str] = &["train.steps=6", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
 
-/// The cluster, stopped when dropped.
+/// The cluster, stopped when dropped; one at a time (its daemons listen on fixed ports).
 struct Cluster {
     dir: PathBuf,
+    _one_at_a_time: std::sync::MutexGuard<'static, ()>,
 }
+
+static CLUSTER: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 impl Cluster {
     fn start(dir: &Path) -> Self {
+        let guard = CLUSTER.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
         let out = Command::new("bash").arg(repo().join("scripts/slurm-local.sh")).arg("start").arg(dir).output().unwrap();
         assert!(out.status.success(), "slurm-local.sh start: {}", String::from_utf8_lossy(&out.stderr));
-        Cluster { dir: dir.to_path_buf() }
+        Cluster { dir: dir.to_path_buf(), _one_at_a_time: guard }
     }
 
     fn conf(&self) -> PathBuf {
         self.dir.join("slurm.conf")
+    }
+
+    /// `salloc -n 2 sampo-launch ARGS` in `cwd`, its stderr piped.
+    fn launch(&self, args: &[String], cwd: &Path) -> Child {
+        Command::new("salloc")
+            .args(["-n", "2", "--quiet"])
+            .arg(bin("sampo-launch"))
+            .args(args)
+            .env("SLURM_CONF", self.conf())
+            .current_dir(cwd)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
     }
 }
 
@@ -36,8 +55,8 @@ fn assert_ok(out: &Output, what: &str) {
     assert!(out.status.success(), "{what} failed ({:?}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
 }
 
-fn final_checkpoint(run_dir: &Path) -> PathBuf {
-    run_dir.join("checkpoints/step_00000006")
+fn final_checkpoint(run_dir: &Path, step: u64) -> PathBuf {
+    run_dir.join(format!("checkpoints/step_{step:08}"))
 }
 
 /// `salloc -n 2 sampo-launch …` ends with the parameters of `sampo-launch --workers 2 …` under
@@ -65,10 +84,61 @@ fn two_tasks_under_slurm_equal_two_mpirun_workers_bitwise() {
     let said = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(said.contains("srun --ntasks=2 --mpi=pmix"), "not launched through srun:\n{said}");
 
-    let (a, b) = (master_weights(&final_checkpoint(&dir.path().join("mpirun"))), master_weights(&final_checkpoint(&slurm_run)));
-    let differ = a.iter().zip(&b).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-    assert!(a.len() == b.len() && differ == 0, "{differ} of {} parameters differ", a.len());
+    assert_bitwise(&final_checkpoint(&dir.path().join("mpirun"), 6), &final_checkpoint(&slurm_run, 6));
     for rank in 0..2 {
         assert!(slurm_run.join(format!("logs/rank_{rank}.log")).exists(), "no log of rank {rank}");
     }
+}
+
+fn assert_bitwise(a: &Path, b: &Path) {
+    let (wa, wb) = (master_weights(a), master_weights(b));
+    let differ = wa.iter().zip(&wb).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+    assert!(wa.len() == wb.len() && differ == 0, "{differ} of {} parameters differ", wa.len());
+}
+
+/// `kill -9` of one task mid-run: the launcher names the rank, restarts the step from the
+/// newest valid checkpoint inside the same allocation, and ends with the uninterrupted run's
+/// parameters bitwise.
+#[test]
+fn killed_task_is_restarted_from_the_newest_checkpoint_bitwise() {
+    let dir = tempfile::tempdir().unwrap();
+    let cluster = Cluster::start(&dir.path().join("cluster"));
+    let data = synth_data(dir.path());
+    let cfg = ["train.steps=10", "train.checkpoint_every=3", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=3"];
+    let straight = dir.path().join("straight");
+    let child = cluster.launch(&short_run_args("tiny_tokenizer.toml", &straight, &data, &cfg), dir.path());
+    assert_ok(&child.wait_with_output().unwrap(), "uninterrupted");
+
+    let killed = dir.path().join("killed");
+    let mut args = short_run_args("tiny_tokenizer.toml", &killed, &data, &cfg);
+    args.extend(["--max-restarts", "1", "--timeout", "120"].map(String::from));
+    let child = cluster.launch(&args, dir.path());
+    wait_for_step(&killed, 1, 4, Duration::from_secs(120));
+    kill(pid_of(&killed, 1), 9);
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(stderr.contains("sampo-launch: rank 1"), "names the rank: {stderr}");
+    assert!(stderr.contains("restart 1/1 from"), "{stderr}");
+    assert_bitwise(&final_checkpoint(&straight, 10), &final_checkpoint(&killed, 10));
+}
+
+/// A task stopped with SIGSTOP is a failure after `--timeout` (exit 124), not a hang.
+#[test]
+fn stalled_task_is_detected_within_the_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let cluster = Cluster::start(&dir.path().join("cluster"));
+    let data = synth_data(dir.path());
+    let run = dir.path().join("stalled");
+    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
+    args.extend(["--max-restarts", "0", "--timeout", "8"].map(String::from));
+    let child = cluster.launch(&args, dir.path());
+    wait_for_step(&run, 1, 1, Duration::from_secs(120));
+    let stopped = Instant::now();
+    kill(pid_of(&run, 1), 19); // SIGSTOP
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(124), "{stderr}");
+    assert!(stderr.contains("made no progress for"), "{stderr}");
+    assert!(stopped.elapsed() < Duration::from_secs(60), "noticed after {:?}", stopped.elapsed());
 }

@@ -154,6 +154,15 @@ fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restar
     }
 }
 
+/// Whether Slurm still runs job `job_id` (after `scancel` or at its time limit it does not, and
+/// every srun in it would fail).
+fn slurm_job_running(job_id: &str) -> bool {
+    Command::new("squeue")
+        .args(["-h", "-j", job_id, "-o", "%T"])
+        .output()
+        .is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "RUNNING")
+}
+
 /// Runs the workers until they finish, restarting from the newest valid checkpoint after a
 /// failure, at most `max_restarts` times. Returns the exit code to propagate (0 on success).
 pub fn supervise(world: &World, worker: &Path, args: &[String], run_dir: &Path, sup: &Supervision) -> i32 {
@@ -171,6 +180,12 @@ pub fn supervise(world: &World, worker: &Path, args: &[String], run_dir: &Path, 
                     return failure.code();
                 }
                 let from: PathBuf = sampo_checkpoint::newest_valid(run_dir).unwrap_or_else(|| "step 0 (no valid checkpoint yet)".into());
+                if let World::Slurm { job_id, .. } = world {
+                    if !slurm_job_running(job_id) {
+                        eprintln!("sampo-launch: Slurm job {job_id} is no longer running (cancelled or out of time): not restarting; newest valid checkpoint {}", from.display());
+                        return failure.code();
+                    }
+                }
                 eprintln!("sampo-launch: restart {}/{} from {}", restart + 1, sup.max_restarts, from.display());
             }
         }

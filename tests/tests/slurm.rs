@@ -142,3 +142,28 @@ fn stalled_task_is_detected_within_the_timeout() {
     assert!(stderr.contains("made no progress for"), "{stderr}");
     assert!(stopped.elapsed() < Duration::from_secs(60), "noticed after {:?}", stopped.elapsed());
 }
+
+/// `scancel` of the job mid-run: the launcher does not restart into the dead allocation; it
+/// exits non-zero with one line naming the job, and the newest checkpoint stays valid.
+#[test]
+fn cancelled_job_exits_non_zero_and_keeps_the_newest_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cluster = Cluster::start(&dir.path().join("cluster"));
+    let data = synth_data(dir.path());
+    let run = dir.path().join("cancelled");
+    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.checkpoint_every=2", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
+    args.extend(["--max-restarts", "2"].map(String::from));
+    let child = cluster.launch(&args, dir.path());
+    wait_for_step(&run, 0, 3, Duration::from_secs(120));
+    let queue = Command::new("squeue").args(["-h", "-o", "%i"]).env("SLURM_CONF", cluster.conf()).output().unwrap();
+    let job = String::from_utf8_lossy(&queue.stdout).trim().to_string();
+    assert_ok(&Command::new("scancel").arg(&job).env("SLURM_CONF", cluster.conf()).output().unwrap(), "scancel");
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    let reason = format!("sampo-launch: Slurm job {job} is no longer running");
+    assert_eq!(stderr.lines().filter(|l| l.contains(&reason)).count(), 1, "{stderr}");
+    assert!(!stderr.contains("restart 1/2"), "restarted into a cancelled job: {stderr}");
+    let newest = sampo_checkpoint::newest_valid(&run).expect("a valid checkpoint after scancel");
+    assert!(newest.join("model.safetensors").exists());
+}

@@ -90,6 +90,20 @@ PY
     export LD_LIBRARY_PATH="$PWD/$dir/lib:$PWD/$dir/cuda:${LD_LIBRARY_PATH:-}"
 }
 
+# cpu_libtorch for binaries built against the full libtorch (bench/bin): they link
+# libtorch_cuda for two entry points tch's wrapper references and the CPU never calls; on a
+# machine without CUDA a stub stands in for it.
+cpu_libtorch_for_gpu_binaries() {
+    cpu_libtorch
+    local stub=.tools/libtorch-cpu/stub
+    if [ ! -e "$stub/libtorch_cuda.so" ]; then
+        mkdir -p "$stub"
+        printf '%s\n' '#include <stdlib.h>' 'void *_ZN2at4cuda24getCurrentCUDABlasHandleEv(void) { abort(); }' \
+            'int _ZN2at4cuda9warp_sizeEv(void) { return 32; }' | cc -shared -fPIC -x c - -o "$stub/libtorch_cuda.so" -Wl,-soname,libtorch_cuda.so
+    fi
+    export LD_LIBRARY_PATH="$PWD/$stub:$LD_LIBRARY_PATH"
+}
+
 case "${1:-run}" in
 check)
     # CI, without a GPU: the GPU build compiles, and the LibTorch islands (torch's fused ops
@@ -122,12 +136,11 @@ build)
     ;;
 cpu)
     # Here: the tiny transformer step on this machine's CPU, ours on flex and on LibTorch's CPU
-    # device (the bench/bin build, with the stub below) against bench/python/torch_step.py on
+    # device (the bench/bin build) against bench/python/torch_step.py on
     # PyTorch's CPU, all on the same threads (PYTHON: a python with torch). Batches 4 and 8.
     out="${2:-runs/cpu_bench}"
     mkdir -p "$out"
-    bash "$0" stub
-    export LD_LIBRARY_PATH="$PWD/.tools/libtorch-cpu/stub:$PWD/.tools/libtorch-cpu/lib:$PWD/.tools/libtorch-cpu/cuda:${LD_LIBRARY_PATH:-}"
+    cpu_libtorch_for_gpu_binaries
     threads=$(nproc)
     : > "$out/results.jsonl"
     for batch in 4 8; do
@@ -150,23 +163,11 @@ for b in sorted({r["batch"] for r in rows}):
               f"{r['tokens_per_s'] / torch_run['tokens_per_s']:.2f} |")
 PY
     ;;
-stub)
-    # The binaries link libtorch_cuda for two entry points tch's wrapper references and the CPU
-    # never calls; on a machine without CUDA a stub stands in for it.
-    cpu_libtorch
-    stub=.tools/libtorch-cpu/stub
-    if [ ! -e "$stub/libtorch_cuda.so" ]; then
-        mkdir -p "$stub"
-        printf '%s\n' '#include <stdlib.h>' 'void *_ZN2at4cuda24getCurrentCUDABlasHandleEv(void) { abort(); }' \
-            'int _ZN2at4cuda9warp_sizeEv(void) { return 32; }' | cc -shared -fPIC -x c - -o "$stub/libtorch_cuda.so" -Wl,-soname,libtorch_cuda.so
-    fi
-    ;;
 dry-run)
     # Here, without a GPU: the recipe's three stages, 2 steps of 2 clips each, through the
     # bench/bin binaries on LibTorch's CPU device (device = "libtorch-cpu"): the GPU code path
     # end to end before it spends GPU time.
-    bash "$0" stub
-    export LD_LIBRARY_PATH="$PWD/.tools/libtorch-cpu/stub:$PWD/.tools/libtorch-cpu/lib:$PWD/.tools/libtorch-cpu/cuda:${LD_LIBRARY_PATH:-}"
+    cpu_libtorch_for_gpu_binaries
     out="${2:-runs/dry_run}"
     data="${SAMPO_DATA:-../shared/data/metaworld-expert}"
     rm -rf "$out" && mkdir -p "$out"

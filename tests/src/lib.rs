@@ -165,3 +165,35 @@ pub fn kill(pid: i32, signal: i32) {
     }
     unsafe { libc_kill(pid, signal) };
 }
+
+/// Panics with the stderr of `out` unless it succeeded.
+pub fn assert_ok(out: &Output, what: &str) {
+    assert!(out.status.success(), "{what} failed ({:?}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+}
+
+/// The checkpoint folder of `step` in `run_dir`.
+pub fn checkpoint_at(run_dir: &Path, step: u64) -> PathBuf {
+    run_dir.join(format!("checkpoints/step_{step:08}"))
+}
+
+/// The two checkpoints hold the same master weights, bit for bit.
+pub fn assert_bitwise(a: &Path, b: &Path) {
+    let (wa, wb) = (master_weights(a), master_weights(b));
+    assert_eq!(wa.len(), wb.len());
+    let differ = wa.iter().zip(&wb).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
+    assert_eq!(differ, 0, "{differ} of {} parameters differ between {} and {}", wa.len(), a.display(), b.display());
+}
+
+/// SIGSTOPs rank 1 of the launch `child` (run dir `run`) once it finished a step, and checks
+/// that the launcher, run with `--max-restarts 0 --timeout S`, reports the stall and exits 124
+/// within `within` of the stop instead of hanging.
+pub fn assert_stall_detected(child: std::process::Child, run: &Path, within: std::time::Duration) {
+    wait_for_step(run, 1, 1, std::time::Duration::from_secs(120));
+    let stopped = std::time::Instant::now();
+    kill(pid_of(run, 1), 19); // SIGSTOP
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(124), "{stderr}");
+    assert!(stderr.contains("made no progress for"), "{stderr}");
+    assert!(stopped.elapsed() < within, "noticed after {:?}", stopped.elapsed());
+}

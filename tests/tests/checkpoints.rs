@@ -3,7 +3,8 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use sampo_tests::{bin, master_weights, repo, run_args, short_run_args, synth_data};
+use sampo_tests::checkpoint_at as step;
+use sampo_tests::{assert_bitwise, bin, repo, run_args, short_run_args, synth_data};
 
 const CFG: &[&str] = &["train.steps=8", "train.checkpoint_every=2", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
 
@@ -18,15 +19,6 @@ fn straight_run(dir: &Path, data: &Path) -> std::path::PathBuf {
     let straight = dir.join("straight");
     ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, data, CFG), dir), "straight");
     straight
-}
-
-fn step(run: &Path, s: u64) -> std::path::PathBuf {
-    run.join(format!("checkpoints/step_{s:08}"))
-}
-
-fn assert_same(a: &Path, b: &Path) {
-    let (wa, wb) = (master_weights(a), master_weights(b));
-    assert!(wa.iter().zip(&wb).all(|(x, y)| x.to_bits() == y.to_bits()), "{} and {} differ", a.display(), b.display());
 }
 
 /// Python's `safetensors` opens model.safetensors; bf16, PyTorch names and
@@ -75,7 +67,7 @@ fn kill_and_resume_is_bitwise() {
     resume.push("--resume".into());
     let stderr = ok(run_args("sampo-train", &resume, dir.path()), "resume");
     assert!(stderr.contains("resumed from"), "{stderr}");
-    assert_same(&step(&straight, 8), &step(&crashed, 8));
+    assert_bitwise(&step(&straight, 8), &step(&crashed, 8));
 }
 
 /// A run under `train.time_limit_s` stops after the step that crosses it (here the first),
@@ -100,7 +92,7 @@ fn time_limit_stops_with_a_checkpoint_and_resume_finishes_bitwise() {
     let mut resume = short_run_args("tiny_tokenizer.toml", &limited, &data, CFG);
     resume.push("--resume".into());
     ok(run_args("sampo-train", &resume, dir.path()), "resume");
-    assert_same(&step(&straight, 8), &step(&limited, 8));
+    assert_bitwise(&step(&straight, 8), &step(&limited, 8));
 }
 
 /// A flipped byte is caught by the manifest and the previous checkpoint used;
@@ -129,7 +121,7 @@ fn corrupt_and_torn_checkpoints_are_skipped() {
     assert!(stderr.contains("step_00000006/train_state.safetensors: sha256 differs from manifest.json"), "{stderr}");
     assert!(stderr.contains("step_00000008: no valid manifest.json"), "{stderr}");
     assert!(stderr.contains("resumed from") && stderr.contains("step_00000004 at step 4"), "{stderr}");
-    assert_same(&step(&straight, 8), &step(&part, 8));
+    assert_bitwise(&step(&straight, 8), &step(&part, 8));
 }
 
 /// `kill -9` during a checkpoint write (the process SIGKILLs itself
@@ -159,7 +151,7 @@ fn kill_during_checkpoint_write_keeps_the_previous_one() {
     resume.push("--resume".into());
     let stderr = ok(run_args("sampo-train", &resume, dir.path()), "resume");
     assert!(stderr.contains("step_00000002 at step 2"), "{stderr}");
-    assert_same(&step(&straight, 8), &step(&run, 8));
+    assert_bitwise(&step(&straight, 8), &step(&run, 8));
 }
 
 /// Resuming 2 workers → 1 worker with the same global batch continues the same
@@ -180,7 +172,7 @@ fn resume_on_another_world_size() {
     let mut resume = short_run_args("tiny_tokenizer.toml", &two, &data, CFG);
     resume.push("--resume".into());
     ok(run_args("sampo-train", &resume, dir.path()), "1 worker resume");
-    assert_same(&step(&straight, 8), &step(&two, 8));
+    assert_bitwise(&step(&straight, 8), &step(&two, 8));
 
     let mut other = short_run_args("tiny_tokenizer.toml", &two, &data, &[CFG, &["train.batch_size=2"]].concat());
     other.push("--resume".into());

@@ -1,26 +1,15 @@
 //! Data-parallel runs through `sampo-launch` (Open MPI on this machine).
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use sampo_tests::{kill, master_weights, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step};
+use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, kill, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step};
 
 const TOKENIZER: &[&str] = &["train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5"];
-
-fn assert_ok(out: &std::process::Output, what: &str) {
-    assert!(out.status.success(), "{what} failed ({:?}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
-}
 
 fn last_checkpoint(run_dir: &Path) -> std::path::PathBuf {
     let latest = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap();
     run_dir.join("checkpoints").join(latest.trim())
-}
-
-fn assert_bitwise(a: &Path, b: &Path) {
-    let (wa, wb) = (master_weights(a), master_weights(b));
-    assert_eq!(wa.len(), wb.len());
-    let differ = wa.iter().zip(&wb).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-    assert_eq!(differ, 0, "{differ} of {} parameters differ between {} and {}", wa.len(), a.display(), b.display());
 }
 
 /// 2 workers × batch b == 1 worker × batch 2b after 20 steps, bitwise,
@@ -124,14 +113,6 @@ fn stalled_worker_is_detected_within_the_timeout() {
     let run = dir.path().join("stalled");
     let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
     args.extend(["--workers", "2", "--max-restarts", "0", "--timeout", "8"].map(String::from));
-    let child = spawn_launch(&args, dir.path());
-    wait_for_step(&run, 1, 1, Duration::from_secs(120));
-    let stopped = Instant::now();
-    kill(pid_of(&run, 1), 19); // SIGSTOP
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(124), "{stderr}");
-    assert!(stderr.contains("made no progress for"), "{stderr}");
-    assert!(stopped.elapsed() < Duration::from_secs(40), "noticed after {:?}", stopped.elapsed());
+    assert_stall_detected(spawn_launch(&args, dir.path()), &run, Duration::from_secs(40));
 }
 

@@ -3,10 +3,10 @@
 //! and local rank from Slurm, train as the same workers under `mpirun` do.
 
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
 
-use sampo_tests::{bin, kill, master_weights, pid_of, repo, short_run_args, synth_data, wait_for_step};
+use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, bin, checkpoint_at, kill, pid_of, repo, run_args, short_run_args, synth_data, wait_for_step};
 
 const TOKENIZER: &[&str] = &["train.steps=6", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
 
@@ -30,7 +30,7 @@ impl Cluster {
         self.dir.join("slurm.conf")
     }
 
-    /// `salloc -n 2 sampo-launch ARGS` in `cwd`, its stderr piped.
+    /// `salloc -n 2 sampo-launch ARGS` in `cwd`, its output piped.
     fn launch(&self, args: &[String], cwd: &Path) -> Child {
         Command::new("salloc")
             .args(["-n", "2", "--quiet"])
@@ -38,7 +38,7 @@ impl Cluster {
             .args(args)
             .env("SLURM_CONF", self.conf())
             .current_dir(cwd)
-            .stdout(Stdio::null())
+            .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .unwrap()
@@ -51,14 +51,6 @@ impl Drop for Cluster {
     }
 }
 
-fn assert_ok(out: &Output, what: &str) {
-    assert!(out.status.success(), "{what} failed ({:?}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
-}
-
-fn final_checkpoint(run_dir: &Path, step: u64) -> PathBuf {
-    run_dir.join(format!("checkpoints/step_{step:08}"))
-}
-
 /// `salloc -n 2 sampo-launch …` ends with the parameters of `sampo-launch --workers 2 …` under
 /// mpirun, bitwise, and leaves a log per rank.
 #[test]
@@ -69,31 +61,18 @@ fn two_tasks_under_slurm_equal_two_mpirun_workers_bitwise() {
 
     let mut mpirun = short_run_args("tiny_tokenizer.toml", &dir.path().join("mpirun"), &data, TOKENIZER);
     mpirun.extend(["--workers".into(), "2".into()]);
-    assert_ok(&Command::new(bin("sampo-launch")).args(&mpirun).current_dir(dir.path()).output().unwrap(), "mpirun");
+    assert_ok(&run_args("sampo-launch", &mpirun, dir.path()), "mpirun");
 
     let slurm_run = dir.path().join("slurm");
-    let out = Command::new("salloc")
-        .args(["-n", "2", "--quiet"])
-        .arg(bin("sampo-launch"))
-        .args(short_run_args("tiny_tokenizer.toml", &slurm_run, &data, TOKENIZER))
-        .env("SLURM_CONF", cluster.conf())
-        .current_dir(dir.path())
-        .output()
-        .unwrap();
+    let out = cluster.launch(&short_run_args("tiny_tokenizer.toml", &slurm_run, &data, TOKENIZER), dir.path()).wait_with_output().unwrap();
     assert_ok(&out, "salloc sampo-launch");
     let said = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
     assert!(said.contains("srun --ntasks=2 --mpi=pmix"), "not launched through srun:\n{said}");
 
-    assert_bitwise(&final_checkpoint(&dir.path().join("mpirun"), 6), &final_checkpoint(&slurm_run, 6));
+    assert_bitwise(&checkpoint_at(&dir.path().join("mpirun"), 6), &checkpoint_at(&slurm_run, 6));
     for rank in 0..2 {
         assert!(slurm_run.join(format!("logs/rank_{rank}.log")).exists(), "no log of rank {rank}");
     }
-}
-
-fn assert_bitwise(a: &Path, b: &Path) {
-    let (wa, wb) = (master_weights(a), master_weights(b));
-    let differ = wa.iter().zip(&wb).filter(|(x, y)| x.to_bits() != y.to_bits()).count();
-    assert!(wa.len() == wb.len() && differ == 0, "{differ} of {} parameters differ", wa.len());
 }
 
 /// `kill -9` of one task mid-run: the launcher names the rank, restarts the step from the
@@ -120,7 +99,7 @@ fn killed_task_is_restarted_from_the_newest_checkpoint_bitwise() {
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("sampo-launch: rank 1"), "names the rank: {stderr}");
     assert!(stderr.contains("restart 1/1 from"), "{stderr}");
-    assert_bitwise(&final_checkpoint(&straight, 10), &final_checkpoint(&killed, 10));
+    assert_bitwise(&checkpoint_at(&straight, 10), &checkpoint_at(&killed, 10));
 }
 
 /// A task stopped with SIGSTOP is a failure after `--timeout` (exit 124), not a hang.
@@ -132,15 +111,7 @@ fn stalled_task_is_detected_within_the_timeout() {
     let run = dir.path().join("stalled");
     let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
     args.extend(["--max-restarts", "0", "--timeout", "8"].map(String::from));
-    let child = cluster.launch(&args, dir.path());
-    wait_for_step(&run, 1, 1, Duration::from_secs(120));
-    let stopped = Instant::now();
-    kill(pid_of(&run, 1), 19); // SIGSTOP
-    let out = child.wait_with_output().unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(124), "{stderr}");
-    assert!(stderr.contains("made no progress for"), "{stderr}");
-    assert!(stopped.elapsed() < Duration::from_secs(60), "noticed after {:?}", stopped.elapsed());
+    assert_stall_detected(cluster.launch(&args, dir.path()), &run, Duration::from_secs(60));
 }
 
 /// `scancel` of the job mid-run: the launcher does not restart into the dead allocation; it

@@ -19,7 +19,7 @@ fn main() -> anyhow::Result<()> {
     let host = sampo_trainer::collective::launched()?;
     let (rank, world) = (host.rank(), host.world_size());
     let gpu = sampo_trainer::device::local_rank();
-    let device = sampo_trainer::device::select(&format!("cuda:{gpu}"), gpu)?;
+    let device = sampo_trainer::device::select(sampo_config::DeviceSpec::Cuda(Some(gpu)), gpu)?;
     let nccl = NcclCollective::init(host, gpu)?;
 
     // Rank r holds r + 1 + (i mod 7): the sum over ranks is world·(world + 1)/2 + world·(i mod 7).

@@ -32,7 +32,7 @@ fn flag(name: &str) -> Option<String> {
 }
 
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> anyhow::Result<T> {
-    Ok(toml::from_str(&std::fs::read_to_string(path)?)?)
+    Ok(sampo_config::load_toml(std::path::Path::new(path))?)
 }
 
 /// Random-weight models of a config pair on `device`.
@@ -73,7 +73,7 @@ fn time_tokenizer(tok: &AsymmetricTokenizer, t: &TokenizerConfig, batch: usize, 
 /// The transformer's and the tokenizer decoders' weights are bf16 (as under PyTorch's
 /// autocast) unless `--precision f32`.
 fn gpu(spec: &str) -> anyhow::Result<()> {
-    let device = sampo_ops::device::select(spec, 0)?;
+    let device = sampo_ops::device::select(spec.parse().map_err(anyhow::Error::msg)?, 0)?;
     let (batch, context, horizon, repeats) = (arg("--batch", 16), arg("--context", 1), arg("--horizon", 15), arg("--repeats", 3));
     let precision = flag("--precision").unwrap_or_else(|| "bf16".into());
     let dtype = if precision == "f32" { FloatDType::F32 } else { FloatDType::BF16 };

@@ -1,14 +1,13 @@
 //! Writing checkpoints off the training thread: the trainer pays only for copying the state
-//! out of the model; serialising, hashing, fsync and the atomic rename happen on a thread.
+//! out of the model; serialising, writing, hashing, fsync and the atomic rename happen on a
+//! thread.
 
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
 
 use sampo_store::Store;
 
-use crate::{mirror, publish, prune, CheckpointError};
-
-type Files = Vec<(String, Vec<u8>)>;
+use crate::{mirror, prune, publish_files, CheckpointError, CheckpointFile};
 
 /// At most one checkpoint in flight; a new one waits for the previous to land.
 #[derive(Default)]
@@ -25,22 +24,20 @@ impl BackgroundWriter {
     }
 
     /// Starts writing checkpoint `step`: `files` runs on the writer thread and returns the
-    /// (name, bytes) to publish; then keeps the newest `keep_last` checkpoints (0 keeps all).
+    /// files to publish; then keeps the newest `keep_last` checkpoints (0 keeps all).
     /// Returns the previous checkpoint's folder once it has landed.
     pub fn submit(
         &mut self,
         run_dir: &Path,
         step: u64,
         keep_last: usize,
-        files: impl FnOnce() -> Files + Send + 'static,
+        files: impl FnOnce() -> Vec<CheckpointFile<'static>> + Send + 'static,
     ) -> Result<Option<PathBuf>, CheckpointError> {
         let previous = self.finish()?;
         let run_dir = run_dir.to_path_buf();
         let store = self.mirror.clone();
         self.pending = Some(std::thread::spawn(move || {
-            let files = files();
-            let refs: Vec<(&str, &[u8])> = files.iter().map(|(n, b)| (n.as_str(), b.as_slice())).collect();
-            let dir = publish(&run_dir, step, &refs)?;
+            let dir = publish_files(&run_dir, step, files())?;
             if let Some(store) = &store {
                 mirror::upload(store, &dir)?;
             }

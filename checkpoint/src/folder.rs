@@ -47,6 +47,22 @@ pub enum CheckpointError {
         /// What does not fit.
         message: String,
     },
+    /// No checkpoint where one was named.
+    #[error("{path}: {message}")]
+    Missing {
+        /// What was named.
+        path: PathBuf,
+        /// What is there instead.
+        message: String,
+    },
+    /// A valid checkpoint this run cannot continue from or load (another model or batch).
+    #[error("{path}: {message}")]
+    Incompatible {
+        /// The file.
+        path: PathBuf,
+        /// What differs.
+        message: String,
+    },
 }
 
 /// One file of a checkpoint.
@@ -74,7 +90,11 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
 }
 
 pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+    hex(&Sha256::digest(bytes))
+}
+
+fn hex(digest: &[u8]) -> String {
+    digest.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
@@ -88,10 +108,66 @@ pub fn step_dir(run_dir: &Path, step: u64) -> PathBuf {
     run_dir.join("checkpoints").join(format!("step_{step:08}"))
 }
 
+/// Writes its contents into the stream it is given.
+pub type WriteFn<'a> = Box<dyn FnOnce(&mut dyn Write) -> std::io::Result<()> + Send + 'a>;
+
+/// One file of a checkpoint: its name and what writes it. Large files stream straight from
+/// their buffers into the file; nothing is serialised into memory first.
+pub struct CheckpointFile<'a> {
+    /// File name inside the step folder.
+    pub name: String,
+    /// Writes the file's bytes.
+    pub write: WriteFn<'a>,
+}
+
+impl<'a> CheckpointFile<'a> {
+    /// A file whose bytes are already in memory.
+    pub fn bytes(name: &str, bytes: impl AsRef<[u8]> + Send + 'a) -> Self {
+        CheckpointFile { name: name.to_string(), write: Box::new(move |out| out.write_all(bytes.as_ref())) }
+    }
+}
+
+/// A file being written: counts and hashes the bytes on their way to the disk, so the
+/// manifest costs no second read.
+struct HashingFile {
+    file: std::fs::File,
+    hasher: Sha256,
+    size: u64,
+}
+
+impl Write for HashingFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.hasher.update(&buf[..n]);
+        self.size += n as u64;
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+/// Streams one file to `path` (through a buffer, so small writes of a header coalesce),
+/// fsyncs it and returns its manifest entry.
+fn write_hashed(path: &Path, name: &str, write: WriteFn<'_>) -> Result<ManifestEntry, CheckpointError> {
+    let file = std::fs::File::create(path).map_err(io(path))?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, HashingFile { file, hasher: Sha256::new(), size: 0 });
+    write(&mut out).map_err(io(path))?;
+    let hashed = out.into_inner().map_err(|e| io(path)(e.into_error()))?;
+    hashed.file.sync_all().map_err(io(path))?;
+    let sha256 = hex(&hashed.hasher.finalize());
+    Ok(ManifestEntry { file: name.to_string(), size: hashed.size, sha256 })
+}
+
 /// Publishes a checkpoint atomically: files into a temporary folder, the manifest last, one
 /// rename into place, then the `latest` pointer. A crash at any point leaves either the old
 /// state or the complete new folder.
 pub fn publish(run_dir: &Path, step: u64, files: &[(&str, &[u8])]) -> Result<PathBuf, CheckpointError> {
+    publish_files(run_dir, step, files.iter().map(|(name, bytes)| CheckpointFile::bytes(name, *bytes)).collect())
+}
+
+/// [`publish`] with each file streamed by its writer.
+pub fn publish_files(run_dir: &Path, step: u64, files: Vec<CheckpointFile<'_>>) -> Result<PathBuf, CheckpointError> {
     let root = run_dir.join("checkpoints");
     std::fs::create_dir_all(&root).map_err(io(&root))?;
     let final_dir = step_dir(run_dir, step);
@@ -101,10 +177,9 @@ pub fn publish(run_dir: &Path, step: u64, files: &[(&str, &[u8])]) -> Result<Pat
     }
     std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
     let mut entries = Vec::with_capacity(files.len());
-    for (name, bytes) in files {
-        write_synced(&tmp.join(name), bytes)?;
+    for file in files {
+        entries.push(write_hashed(&tmp.join(&file.name), &file.name, file.write)?);
         fault_injection_point(step);
-        entries.push(ManifestEntry { file: name.to_string(), size: bytes.len() as u64, sha256: sha256_hex(bytes) });
     }
     let manifest = serde_json::to_vec_pretty(&Manifest { step, files: entries }).expect("manifest serialises");
     write_synced(&tmp.join("manifest.json"), &manifest)?;

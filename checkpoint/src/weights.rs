@@ -1,23 +1,22 @@
 //! Module weights as bf16 safetensors with PyTorch names and layouts.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use burn::module::Module;
 use burn::store::{BurnToPyTorchAdapter, FloatCastAdapter, ModuleAdapter, ModuleSnapshot, PyTorchToBurnAdapter, SafetensorsStore};
 use burn::tensor::DType;
 
-use crate::CheckpointError;
+use crate::{CheckpointError, ModelMeta};
 
 /// Serialises a module's weights: bf16, PyTorch layout (Linear `[out, in]`, norm `weight`/`bias`),
-/// keys = module paths; `metadata` goes into the safetensors header.
-pub fn model_safetensors<M: Module>(module: &M, metadata: &HashMap<String, String>) -> Result<Vec<u8>, CheckpointError> {
+/// keys = module paths; `meta` goes into the safetensors header.
+pub fn model_safetensors<M: Module>(module: &M, meta: &ModelMeta) -> Result<Vec<u8>, CheckpointError> {
     let content = |message: String| CheckpointError::Content { path: "model.safetensors".into(), message };
     let mut store = SafetensorsStore::from_bytes(None)
         .with_to_adapter(BurnToPyTorchAdapter.chain(FloatCastAdapter::to(DType::BF16)))
         .skip_enum_variants(true);
-    for (k, v) in metadata {
-        store = store.metadata(k.clone(), v.clone());
+    for (k, v) in meta.header() {
+        store = store.metadata(k, v);
     }
     module.save_into(&mut store).map_err(|e| content(e.to_string()))?;
     store.get_bytes().map_err(|e| content(e.to_string()))
@@ -42,12 +41,4 @@ pub fn load_model<M: Module>(mut module: M, path: &Path) -> Result<M, Checkpoint
         return Err(content(format!("{:?}", result.errors)));
     }
     Ok(module)
-}
-
-/// The string metadata in a safetensors header (stage, step, configs).
-pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>, CheckpointError> {
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })?;
-    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
-        .map_err(|e| CheckpointError::Content { path: path.to_path_buf(), message: e.to_string() })?;
-    Ok(header.metadata().clone().unwrap_or_default())
 }

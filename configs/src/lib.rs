@@ -7,6 +7,8 @@
 //! - [`TokenizerConfig`]: the asymmetric multi-scale VQ tokenizer (table A).
 //! - [`MixtureConfig`]: the weighted dataset mixture (table D).
 //! - [`RunConfig`]: one training run; nests the three above and the optimiser settings.
+//! - [`DeviceSpec`], [`Precision`], [`GpuReduce`]: the closed choices, as enums.
+//! - [`load_toml`]: any config type from a TOML file, with the same file-and-key errors.
 //!
 //! A run file may name its component configs by path (`model = "../model/tiny.toml"`);
 //! [`RunConfig::load`] inlines them, applies `--set key=value` overrides, rejects unknown keys
@@ -19,13 +21,16 @@
 //! ```
 #![deny(missing_docs)]
 
+mod choice;
 mod error;
 mod load;
 mod mixture;
 mod model;
 mod run;
 
+pub use choice::{DeviceSpec, GpuReduce, Precision};
 pub use error::ConfigError;
+pub use load::load_toml;
 pub use mixture::{DataFormat, DatasetSpec, MixtureConfig, RldsSpec};
 pub use model::{TokenizerConfig, TransformerConfig};
 pub use run::{AugmentConfig, DataConfig, MotionPromptConfig, OptimConfig, RunConfig, Stage, TrainConfig};

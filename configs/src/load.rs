@@ -33,6 +33,14 @@ impl Sources {
     }
 }
 
+/// Any config type from the TOML file at `path` (a model, tokenizer, mixture or optimiser
+/// file on its own), rejecting wrong types and, where the type says so, unknown keys; errors
+/// name the file and the dotted key.
+pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+    deserialize(parse(path, &text)?, &Sources::new(path))
+}
+
 pub(crate) fn parse(path: &Path, text: &str) -> Result<Table, ConfigError> {
     text.parse::<Table>()
         .map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.message().to_string() })

@@ -3,7 +3,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::load::{self, Check, Sources};
-use crate::{ConfigError, MixtureConfig, TokenizerConfig, TransformerConfig};
+use crate::{ConfigError, DeviceSpec, GpuReduce, MixtureConfig, Precision, TokenizerConfig, TransformerConfig};
 
 /// What a run trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -13,6 +13,16 @@ pub enum Stage {
     Tokenizer,
     /// The transformer on a frozen tokenizer (scale-weighted cross-entropy).
     Transformer,
+}
+
+impl Stage {
+    /// The name configs and checkpoints use (`tokenizer`, `transformer`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Tokenizer => "tokenizer",
+            Stage::Transformer => "transformer",
+        }
+    }
 }
 
 /// Where clips come from and what shape they have.
@@ -195,12 +205,12 @@ pub struct TrainConfig {
     pub checkpoint_url: Option<String>,
     /// `f32`, or `bf16`: bf16 weights, activations and gradients over f32 master weights,
     /// moments and gradient reduction (transformer stage on a GPU).
-    #[serde(default = "default_precision")]
-    pub precision: String,
+    #[serde(default)]
+    pub precision: Precision,
     /// How several GPU ranks sum gradients: `nccl` (in GPU memory; the default) or `host`
     /// (through host memory over MPI, the fallback).
-    #[serde(default = "default_gpu_reduce")]
-    pub gpu_reduce: String,
+    #[serde(default)]
+    pub gpu_reduce: GpuReduce,
     /// Weight of the LPIPS (AlexNet) perceptual term of the tokenizer loss on every
     /// reconstructed frame, as VQGAN-style tokenizers use for sharpness (iVideoGPT: 1.0); 0 = off.
     #[serde(default)]
@@ -256,21 +266,9 @@ pub struct RunConfig {
     pub optim: OptimConfig,
     /// Loop.
     pub train: TrainConfig,
-    /// `cpu`, `cuda` (each rank on the GPU of its local rank) or `cuda:N`.
-    #[serde(default = "default_device")]
-    pub device: String,
-}
-
-fn default_precision() -> String {
-    "f32".into()
-}
-
-fn default_gpu_reduce() -> String {
-    "nccl".into()
-}
-
-fn default_device() -> String {
-    "cpu".into()
+    /// `cpu`, `cuda` (each rank on the GPU of its local rank), `cuda:N` or `libtorch-cpu`.
+    #[serde(default)]
+    pub device: DeviceSpec,
 }
 
 impl RunConfig {
@@ -336,21 +334,13 @@ impl RunConfig {
             "data.image_size",
             format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
         );
-        // `libtorch-cpu`: the GPU code path on LibTorch's CPU device (a GPU build's dry run).
-        let device_ok = matches!(self.device.as_str(), "cpu" | "libtorch-cpu")
-            || self.device.strip_prefix("cuda").is_some_and(|r| r.is_empty() || r.strip_prefix(':').is_some_and(|n| n.parse::<usize>().is_ok()));
-        c.require(device_ok, "device", format!("`{}`: expected cpu, cuda, cuda:N or libtorch-cpu", self.device));
-        let precision = self.train.precision.as_str();
-        c.require(matches!(precision, "f32" | "bf16"), "train.precision", format!("`{precision}`: expected f32 or bf16"));
         c.require(
-            precision != "bf16" || (self.device != "cpu" && self.stage == Stage::Transformer),
+            self.train.precision == Precision::F32 || (!self.device.is_host() && self.stage == Stage::Transformer),
             "train.precision",
             "bf16 is for the transformer stage on a GPU (device = \"cuda\")",
         );
         c.require(self.train.perceptual_weight >= 0.0, "train.perceptual_weight", "must be >= 0");
         c.require(self.train.time_limit_s.is_none_or(|s| s >= 0.0), "train.time_limit_s", "must be >= 0");
-        let reduce = self.train.gpu_reduce.as_str();
-        c.require(matches!(reduce, "nccl" | "host"), "train.gpu_reduce", format!("`{reduce}`: expected nccl or host"));
         if let Some(a) = &d.augment {
             let [s0, s1] = a.crop_scale;
             c.require(s0 > 0.0 && s0 <= s1 && s1 <= 1.0, "data.augment.crop_scale", "must satisfy 0 < lo <= hi <= 1");

@@ -8,6 +8,12 @@
 //!   `format = "rlds"` in the mixture), one record per episode.
 //! - [`MixtureIndex`]: every dataset of a mixture listed once; [`MixtureIndex::clip_ref`] is
 //!   the pure `(seed, step, slot) → clip` sampler and [`MixtureIndex::load_clip`] reads it.
+//! - [`loader`]: each rank's slots of a global batch, read ahead by a [`loader::Prefetcher`],
+//!   stacked by [`loader::ClipBatch`]; [`Clip::leading_actions`] is the action-shift rule
+//!   trainer and evaluator share.
+//! - [`prompt`] / [`track`]: the trajectory-aware motion prompt from host-side point tracks.
+//!
+//! Host code only: the crate has no tensor library.
 //!
 //! ```no_run
 //! # fn main() -> Result<(), sampo_data::DataError> {
@@ -27,12 +33,14 @@
 pub mod augment;
 mod episode;
 pub mod import_1x;
+pub mod loader;
 pub mod picture;
 pub mod prompt;
 pub mod rlds;
 mod error;
 mod mixture;
 pub mod synth;
+pub mod track;
 
 pub use episode::{read_episode, Episode, StoredTracks};
 pub use error::DataError;

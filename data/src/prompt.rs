@@ -4,7 +4,7 @@
 //! observed frame.
 
 use sampo_config::MotionPromptConfig;
-use sampo_ops::track::{draw_prompt, dynamic_tracks, track, TrackerConfig, Tracks};
+use crate::track::{draw_prompt, dynamic_tracks, track, TrackerConfig, Tracks};
 
 use crate::augment::Rect;
 use crate::Episode;

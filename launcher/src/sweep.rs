@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use sampo_config::RunConfig;
-use serde_json::{json, Map, Value};
+use serde_json::{json, Value};
 
 use crate::fit::{fit_power_law, PowerLaw};
 use crate::plan::World;
@@ -55,25 +55,16 @@ fn tokens_per_step(cfg: &RunConfig) -> u64 {
     (cfg.train.batch_size * cfg.tokens_per_clip()) as u64
 }
 
-fn metric_lines(run_dir: &Path, split: &str) -> Vec<Map<String, Value>> {
-    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).unwrap_or_default();
-    text.lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok()?.as_object().cloned())
-        .filter(|m| m.get("split").and_then(Value::as_str) == Some(split))
-        .collect()
-}
-
 fn parameters(run_dir: &Path) -> anyhow::Result<u64> {
     let dir = sampo_checkpoint::newest_valid(run_dir).context("no valid checkpoint after training")?;
-    let path = dir.join(sampo_checkpoint::STATE_FILE);
-    let state = sampo_checkpoint::TrainState::from_bytes(&std::fs::read(&path)?, &path)?;
-    state.meta["layout"]["total"].as_u64().context("train state without a layout")
+    let state = sampo_checkpoint::TrainState::read(&dir.join(sampo_checkpoint::STATE_FILE))?;
+    Ok(state.meta.layout.total as u64)
 }
 
 /// One row of `sweep.csv`, as stored in the size's `DONE.json`.
 fn result_row(size: &str, run_dir: &Path, cfg: &RunConfig, steps: u64, wall: f64) -> anyhow::Result<Value> {
-    let train = metric_lines(run_dir, "train");
-    let val = metric_lines(run_dir, "val");
+    let train = sampo_checkpoint::metrics::read_metrics(run_dir, "train").unwrap_or_default();
+    let val = sampo_checkpoint::metrics::read_metrics(run_dir, "val").unwrap_or_default();
     let last_val = val.last().context("no validation line in metrics.jsonl")?;
     let tokens_per_s: Vec<f64> = train.iter().filter_map(|m| m.get("tokens_per_s")?.as_f64()).collect();
     Ok(json!({

@@ -1,6 +1,7 @@
-//! The elementwise AdamW update of flat f32 buffers: torch's kernels on the LibTorch backend
-//! (feature `tch`: nine passes over the buffers), burn's composed ops on any other (sixteen;
-//! burn's LibTorch backend fuses nothing).
+//! AdamW and gradient-norm clipping over flat f32 buffers, one kernel per backend: torch's
+//! kernels on the LibTorch backend (feature `tch`, nine passes over the buffers), a loop over
+//! host memory on any other (flex on the CPU). The loop is `torch.optim.AdamW`'s arithmetic in
+//! its order, so CPU runs reproduce to the bit.
 
 use burn::prelude::*;
 
@@ -15,6 +16,8 @@ pub struct AdamWStep {
     pub beta2: f64,
     /// Added to the bias-corrected root of the second moment.
     pub eps: f64,
+    /// Decoupled weight decay (applied where the decay mask is 1).
+    pub weight_decay: f64,
     /// The update's number, from 1 (for the bias corrections).
     pub t: u64,
 }
@@ -25,27 +28,105 @@ impl AdamWStep {
         let t = self.t as i32;
         (1.0 - self.beta1.powi(t), (1.0 - self.beta2.powi(t)).sqrt())
     }
+
+    /// The factor weights that decay are multiplied by before the Adam step.
+    pub(crate) fn shrink(&self) -> f64 {
+        1.0 - self.lr * self.weight_decay
+    }
 }
 
 /// `[master, m, v]` (weights, first and second moments) after one step with gradient `grad`;
-/// `shrink` is `1 − lr·wd` where weight decay applies and 1 elsewhere (decoupled decay, before
-/// the Adam step, as torch's AdamW). The old state is taken by value, so each buffer can be
-/// freed as soon as its successor exists.
-pub fn update(state: [Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
+/// `decay` is 1 where weight decay applies and 0 elsewhere (decoupled decay, before the Adam
+/// step, as torch's AdamW). The old state is taken by value, so each buffer can be freed as
+/// soon as its successor exists.
+pub fn update(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
     #[cfg(feature = "tch")]
-    let state = match crate::torch::adamw(state, grad, shrink, s) {
+    let state = match crate::torch::adamw(state, grad, decay, s) {
         Ok(out) => return out,
         Err(state) => state,
     };
-    reference(state, grad, shrink, s)
+    let [mut p, mut m, mut v] = state.map(host);
+    update_host(&mut p, &mut m, &mut v, &host(grad.clone()), &host(decay.clone()), s);
+    let device = grad.device();
+    [p, m, v].map(|buffer| {
+        let n = buffer.len();
+        Tensor::from_data(TensorData::new(buffer, [n]), &device)
+    })
 }
 
-/// [`update`] composed of burn's ops.
-pub fn reference([master, m, v]: [Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
+fn host(t: Tensor<1>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("an f32 buffer")
+}
+
+/// [`update`] on host buffers, in place.
+pub fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay: &[f32], s: AdamWStep) {
+    assert!(p.len() == g.len() && m.len() == g.len() && v.len() == g.len() && decay.len() == g.len());
     let (bc1, bc2_sqrt) = s.bias_corrections();
-    let p = master * shrink.clone();
-    let m = m.mul_scalar(s.beta1) + grad.clone().mul_scalar(1.0 - s.beta1);
-    let v = v.mul_scalar(s.beta2) + (grad.clone() * grad.clone()).mul_scalar(1.0 - s.beta2);
-    let denom = v.clone().sqrt().div_scalar(bc2_sqrt).add_scalar(s.eps);
-    [p - (m.clone() / denom).mul_scalar(s.lr / bc1), m, v]
+    let step_size = (s.lr / bc1) as f32;
+    let (b1, b2, eps, bc2_sqrt, shrink) = (s.beta1 as f32, s.beta2 as f32, s.eps as f32, bc2_sqrt as f32, s.shrink() as f32);
+    for i in 0..p.len() {
+        if decay[i] != 0.0 {
+            p[i] *= shrink;
+        }
+        m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+        v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+        let denom = v[i].sqrt() / bc2_sqrt + eps;
+        p[i] -= step_size * m[i] / denom;
+    }
+}
+
+/// Scales `grad` so its L2 norm is at most `max_norm` (torch's `clip_grad_norm_`: factor
+/// `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns clipping off); returns the
+/// clipped gradient and the norm before clipping. The norm is summed in f64 on the host and
+/// in f32 on an accelerator, where one scalar crosses to the host.
+pub fn clip_grad_norm(grad: Tensor<1>, max_norm: f64) -> (Tensor<1>, f64) {
+    let norm = squared_norm(&grad).sqrt();
+    let factor = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
+    (if (factor as f32) < 1.0 { grad.mul_scalar(factor as f32) } else { grad }, norm)
+}
+
+fn squared_norm(grad: &Tensor<1>) -> f64 {
+    #[cfg(feature = "tch")]
+    if crate::torch::is_libtorch(grad) {
+        return grad.clone().square().sum().into_scalar::<f32>() as f64;
+    }
+    host(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Reference: torch.optim.AdamW([p, q], lr=0.01, weight_decay=0.1 on p only, eps=1e-8),
+    /// three steps with the gradients below (PyTorch 2.9, float32):
+    ///   p = torch.tensor([0.5, -1.0, 2.0]); q = torch.tensor([0.25, 3.0])
+    ///   grads = [[0.1, -0.2, 0.3, 1.0, -0.5], [-0.4, 0.0, 0.2, 0.5, 0.5], [0.3, 0.1, -0.1, -2.0, 0.25]]
+    #[test]
+    fn matches_torch_adamw() {
+        let device = Device::flex();
+        let flat = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &device);
+        let decay = flat(&[1.0, 1.0, 1.0, 0.0, 0.0]);
+        let mut state = [flat(&[0.5, -1.0, 2.0, 0.25, 3.0]), flat(&[0.0; 5]), flat(&[0.0; 5])];
+        let grads = [[0.1, -0.2, 0.3, 1.0, -0.5], [-0.4, 0.0, 0.2, 0.5, 0.5], [0.3, 0.1, -0.1, -2.0, 0.25]];
+        for (t, g) in grads.iter().enumerate() {
+            let s = AdamWStep { lr: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.1, t: t as u64 + 1 };
+            state = update(state, &flat(g), &decay, s);
+        }
+        let params = host(state[0].clone());
+        let torch = [0.49384776, -0.97855657, 1.96881342, 0.23274177, 3.00695920];
+        for (a, b) in params.iter().zip(torch) {
+            assert!((a - b).abs() < 2e-6, "{params:?}");
+        }
+    }
+
+    /// Clipping by hand: a 3-4-5 gradient clipped to norm 1; below the limit it is untouched.
+    #[test]
+    fn clipping_by_hand() {
+        let g = Tensor::<1>::from_data([3.0f32, 4.0], &Device::flex());
+        let (clipped, norm) = clip_grad_norm(g.clone(), 1.0);
+        assert_eq!(norm, 5.0);
+        let c = host(clipped);
+        assert!((c[0] - 0.6).abs() < 1e-6 && (c[1] - 0.8).abs() < 1e-6);
+        assert_eq!(host(clip_grad_norm(g, 10.0).0), vec![3.0, 4.0]);
+    }
 }

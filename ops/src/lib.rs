@@ -7,16 +7,17 @@
 //! - [`quant`]: [`MultiScaleQuantizer`], VAR-style residual quantisation over scales with the
 //!   shared Phi refiners, its straight-through output and VQ loss, and teacher-forcing inputs.
 //! - [`attention`]: multi-head scaled dot-product attention with a block mask.
-//!
-//! With the `tch` feature, attention, layer norm and the cross-entropy run as torch's fused
-//! kernels on the LibTorch backend (`torch`: each one node of burn's graph, differentiated by
-//! torch).
 //! - [`mask`]: token levels and the block-causal attention mask.
 //! - [`norm`]: layer normalisation.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
-//! - [`sample`]: top-k / top-p sampling.
-//! - [`adamw`]: the elementwise AdamW update of flat buffers.
-//! - [`device`]: `cpu` or `cuda[:N]` to a burn device (flex, or LibTorch with `tch`).
+//! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
+//! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's kernels on
+//!   LibTorch, `torch.optim.AdamW`'s loop on the host).
+//! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`).
+//!
+//! With the `tch` feature, attention, layer norm, the cross-entropy and AdamW run as torch's
+//! fused kernels on the LibTorch backend (`torch`: each one node of burn's graph,
+//! differentiated by torch).
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;
@@ -33,7 +34,6 @@ pub mod norm;
 pub mod quant;
 pub mod resize;
 pub mod sample;
-pub mod track;
 #[cfg(feature = "tch")]
 mod torch;
 #[cfg(test)]

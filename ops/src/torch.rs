@@ -68,12 +68,19 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
     Some(Tensor::from_dispatch(out))
 }
 
+/// Whether `t` is a plain LibTorch float tensor (one torch's own kernels can take).
+pub(crate) fn is_libtorch(t: &Tensor<1>) -> bool {
+    plain_float(t.clone().into_dispatch()).is_some()
+}
+
 /// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors in nine torch kernels,
 /// each old buffer released once its successor exists; the in-place ops write only into
 /// buffers made here, never into one burn holds. Other tensors come back unchanged.
-pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, shrink: &Tensor<1>, s: AdamWStep) -> Result<[Tensor<1>; 3], [Tensor<1>; 3]> {
+pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &Tensor<1>, s: AdamWStep) -> Result<[Tensor<1>; 3], [Tensor<1>; 3]> {
     let torch = |t: &Tensor<1>| plain_float(t.clone().into_dispatch());
-    let (Some(g), Some(shrink)) = (torch(grad), torch(shrink)) else { return Err(state) };
+    // 1 − lr·wd where weight decay applies, 1 elsewhere.
+    let shrink = decay.clone().mul_scalar(s.shrink() - 1.0).add_scalar(1.0);
+    let (Some(g), Some(shrink)) = (torch(grad), torch(&shrink)) else { return Err(state) };
     let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err(state) };
     drop(state);
     let [p, m, v] = tensors.map(|t| t.tensor);
@@ -374,23 +381,26 @@ mod tests {
         }
     }
 
-    /// Three AdamW steps in torch's kernels against burn's composed update, with weight decay
-    /// on part of the buffer: master weights and both moments within float rounding.
+    /// Three AdamW steps in torch's kernels against the host loop (itself tested against
+    /// torch.optim.AdamW), with weight decay on part of the buffer: master weights and both
+    /// moments within float rounding.
     #[test]
-    fn torch_adamw_matches_the_composed_update() {
-        let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, t };
+    fn torch_adamw_matches_the_host_update() {
+        let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1, t };
+        let on_flex = |t: &Tensor<1>| Tensor::<1>::from_data(t.to_data(), &Device::flex());
         for device in devices() {
             let buffer = |seed, scale| random([1, 1, 4, 25], scale, seed, &device, DType::F32).reshape([100]);
-            let shrink: Vec<f32> = (0..100).map(|i| if i < 60 { 1.0 - 1e-2 * 0.1 } else { 1.0 }).collect();
-            let shrink = Tensor::<1>::from_data(TensorData::new(shrink, [100]), &device);
+            let decay: Vec<f32> = (0..100).map(|i| if i < 60 { 1.0 } else { 0.0 }).collect();
+            let decay = Tensor::<1>::from_data(TensorData::new(decay, [100]), &device);
             let zeros = Tensor::<1>::zeros([100], &device);
             let mut fused = [buffer(0, 1.0), zeros.clone(), zeros];
-            let mut composed = fused.clone();
+            let mut composed = fused.each_ref().map(on_flex);
             for t in 1..=3 {
                 let g = buffer(t, 0.5);
-                fused = adamw(fused, &g, &shrink, step(t)).expect("LibTorch tensors take torch's update");
-                composed = crate::adamw::reference(composed, &g, &shrink, step(t));
+                fused = adamw(fused, &g, &decay, step(t)).expect("LibTorch tensors take torch's update");
+                composed = crate::adamw::update(composed, &on_flex(&g), &on_flex(&decay), step(t));
             }
+            let composed = composed.map(|t| Tensor::<1>::from_data(t.into_data(), &device));
             for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(composed)) {
                 let err = max_rel(flat(got), flat(want));
                 assert!(err <= 1e-6, "{device:?} {name}: {err:.2e}");

@@ -13,6 +13,10 @@ pub trait Collective {
     fn all_reduce_sum(&self, buf: &mut [f32]);
     /// Rank 0's buffer copied to every rank, in place.
     fn broadcast(&self, buf: &mut [f32]);
+    /// Returns once every rank has called it.
+    fn barrier(&self) {
+        self.broadcast(&mut [0.0]);
+    }
     /// Element-wise sum over ranks of a flat f32 tensor on an accelerator. By default through
     /// host memory (download, [`all_reduce_sum`](Collective::all_reduce_sum), upload); NCCL
     /// sums in device memory.

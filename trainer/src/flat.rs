@@ -7,52 +7,8 @@ use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::FloatDType;
-use serde::{Deserialize, Serialize};
 
-/// Where one parameter lives in the flat buffer.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ParamSpec {
-    /// Module path, e.g. `blocks.0.fc1.weight`.
-    pub path: String,
-    /// Shape.
-    pub shape: Vec<usize>,
-    /// First element in the flat buffer.
-    pub offset: usize,
-    /// AdamW weight decay applies (Linear and Conv2d weights; never norms, biases, embeddings).
-    pub decay: bool,
-    /// Type of the module holding it (`Linear`, `LayerNorm`, ...), which fixes its PyTorch
-    /// name and layout in `model.safetensors`.
-    #[serde(default)]
-    pub module: String,
-}
-
-impl ParamSpec {
-    /// Elements.
-    pub fn len(&self) -> usize {
-        self.shape.iter().product()
-    }
-    /// `true` for a 0-element parameter.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-}
-
-/// Every float parameter of a module, in visit order.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-pub struct ParamLayout {
-    /// Parameters in visit order.
-    pub params: Vec<ParamSpec>,
-    /// Total elements.
-    pub total: usize,
-}
-
-impl ParamLayout {
-    /// Elements that take weight decay and elements that do not.
-    pub fn decay_counts(&self) -> (usize, usize) {
-        let decayed: usize = self.params.iter().filter(|p| p.decay).map(ParamSpec::len).sum();
-        (decayed, self.total - decayed)
-    }
-}
+pub use sampo_checkpoint::{ParamLayout, ParamSpec};
 
 #[derive(Default)]
 struct PathStack(Vec<(String, String)>);
@@ -114,28 +70,6 @@ pub fn gather_values<M: Module>(module: &M) -> Vec<f32> {
     g.0
 }
 
-struct GradGatherer<'a> {
-    grads: &'a GradientsParams,
-    out: Vec<f32>,
-}
-
-impl ModuleVisitor for GradGatherer<'_> {
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        match self.grads.get::<D>(param.id) {
-            Some(g) => self.out.extend(host_f32(g)),
-            // A parameter the loss did not reach (e.g. an unused Phi) has a zero gradient.
-            None => self.out.extend(std::iter::repeat_n(0.0, param.shape().num_elements())),
-        }
-    }
-}
-
-/// Gradients of the module's parameters, flat, in visit order (zeros where there is none).
-pub fn gather_grads<M: Module>(module: &M, grads: &GradientsParams) -> Vec<f32> {
-    let mut g = GradGatherer { grads, out: Vec::new() };
-    module.visit(&mut g);
-    g.out
-}
-
 struct Scatter<'a> {
     values: &'a [f32],
     offset: usize,
@@ -182,8 +116,9 @@ impl ModuleVisitor for DeviceGradGatherer<'_> {
     }
 }
 
-/// [`gather_grads`] without leaving the device: one flat `[total]` tensor on `device`.
-pub fn gather_grads_device<M: Module>(module: &M, grads: &GradientsParams, device: &Device) -> Tensor<1> {
+/// Gradients of the module's parameters as one flat f32 `[total]` tensor on `device`, in
+/// visit order (zeros where the loss did not reach a parameter, e.g. an unused Phi).
+pub fn gather_grads<M: Module>(module: &M, grads: &GradientsParams, device: &Device) -> Tensor<1> {
     let mut g = DeviceGradGatherer { grads, parts: Vec::new(), device: device.clone() };
     module.visit(&mut g);
     Tensor::cat(g.parts, 0)
@@ -210,14 +145,9 @@ impl ModuleMapper for DeviceScatter<'_> {
     }
 }
 
-/// [`scatter_values`] from a flat tensor on the parameters' device (no host round trip).
-pub fn scatter_device<M: Module>(module: M, values: &Tensor<1>) -> M {
-    scatter_device_as(module, values, FloatDType::F32)
-}
-
-/// [`scatter_device`] with the parameters cast to `dtype` (bf16 weights over f32 master
-/// weights: mixed precision).
-pub fn scatter_device_as<M: Module>(module: M, values: &Tensor<1>, dtype: FloatDType) -> M {
+/// [`scatter_values`] from a flat tensor on the parameters' device (no host round trip), the
+/// parameters cast to `dtype` (bf16 weights over f32 master weights: mixed precision).
+pub fn scatter_as<M: Module>(module: M, values: &Tensor<1>, dtype: FloatDType) -> M {
     module.map(&mut DeviceScatter { values, offset: 0, dtype })
 }
 
@@ -226,7 +156,8 @@ mod tests {
     use super::*;
     use burn::nn::{Linear, LinearConfig};
 
-    /// The device-resident gather and scatter move the same numbers as the host ones.
+    /// The flat gather holds each parameter's gradient at its offset; both scatters write the
+    /// values back where the gather of values reads them.
     #[test]
     fn device_gather_and_scatter_match_the_host_path() {
         let device = Device::flex().autodiff();
@@ -234,14 +165,16 @@ mod tests {
         let x = Tensor::<2>::from_data([[1.0f32, -2.0, 0.5], [0.3, 0.1, -1.0]], &device);
         let loss = model.forward(x).square().sum();
         let grads = GradientsParams::from_grads(loss.backward(), &model);
-        let host = gather_grads(&model, &grads);
-        let dev: Vec<f32> = gather_grads_device(&model, &grads, &device).into_data().try_into_vec().unwrap();
-        assert_eq!(host, dev);
-        assert!(host.iter().any(|g| *g != 0.0));
+        let flat: Vec<f32> = gather_grads(&model, &grads, &device).into_data().try_into_vec().unwrap();
+        let weight: Vec<f32> = grads.get::<2>(model.weight.id).unwrap().into_data().try_into_vec().unwrap();
+        let bias: Vec<f32> = grads.get::<1>(model.bias.as_ref().unwrap().id).unwrap().into_data().try_into_vec().unwrap();
+        let by_param = [weight, bias].concat();
+        assert_eq!(flat, by_param);
+        assert!(flat.iter().any(|g| *g != 0.0));
         let values: Vec<f32> = (0..8).map(|i| i as f32 * 0.25).collect();
         // The optimiser's flat buffer lives on the device without autodiff.
         let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &Device::flex());
-        let moved = scatter_device(model.clone(), &flat);
+        let moved = scatter_as(model.clone(), &flat, FloatDType::F32);
         assert_eq!(gather_values(&moved), values);
         assert_eq!(gather_values(&scatter_values(model, &values)), values);
     }

@@ -1,21 +1,22 @@
 //! The SAMPO training loop.
 //!
 //! # Brief overview
-//! - [`train`]: runs one [`sampo_config::RunConfig`] on this rank: builds the model of its
-//!   stage, streams this rank's slots of every global batch, and per step runs forward, loss,
-//!   backward, gradient all-reduce ([`Collective`]), global-norm clipping, AdamW, then logs to
-//!   `run_dir/metrics.jsonl`, validates and checkpoints.
+//! - [`train`]: runs one [`sampo_config::RunConfig`] on this rank as components: the loader
+//!   (`sampo_data::loader`) streams this rank's slots of every global batch, the [`Trainer`]
+//!   takes each step, a logger writes `run_dir/metrics.jsonl`, the checkpoint manager
+//!   writes `run_dir/checkpoints/` off the training thread.
+//! - [`Trainer::step`]: forward, loss and backward per micro-batch, the gradient sum
+//!   all-reduced over ranks ([`Collective`]: MPI, or NCCL on GPUs), averaged, clipped,
+//!   checked, and one AdamW update; `sampo-train`, the tests and `bench-gpu` all call it.
 //! - [`flat`]: parameters and gradients as one flat buffer in module visit order.
-//! - [`optim`]: AdamW (PyTorch's update), clipping, warm-up + cosine schedule.
+//! - [`optim`]: AdamW over the flat buffers on the training device; warm-up + cosine schedule.
 //! - [`stage`]: each stage's loss and validation metrics.
+//! - [`tensors`]: the loader's host batches as tensors.
 #![deny(missing_docs)]
 
-pub mod batch;
 pub mod collective;
 pub mod device;
-pub mod device_optim;
 pub mod flat;
-pub mod metrics;
 #[cfg(feature = "nccl")]
 pub mod nccl;
 #[cfg(feature = "mpi")]
@@ -23,6 +24,9 @@ pub mod mpi_collective;
 pub mod optim;
 mod run;
 pub mod stage;
+mod step;
+pub mod tensors;
 
 pub use collective::{Collective, SingleProcess};
 pub use run::{train, TrainOutcome};
+pub use step::{Phases, StepSettings, StepStats, Trainer};

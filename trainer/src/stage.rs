@@ -5,21 +5,22 @@ use std::collections::BTreeSet;
 use burn::module::Module;
 use burn::prelude::*;
 use burn::tensor::FloatDType;
-use sampo_config::RunConfig;
+use sampo_config::{RunConfig, Stage};
 use sampo_data::Clip;
 use sampo_model::pretrained::lpips::Lpips;
 use sampo_model::tokenizer::AsymmetricTokenizer;
 use sampo_model::transformer::{PromptBatch, SampoTransformer, TransformerBatch};
 use serde_json::{json, Map, Value};
 
-use crate::batch::collate;
+use crate::tensors::{leading_actions, leading_rewards, ClipTensors};
+use sampo_data::loader::ClipBatch;
 
 /// A stage: its model, its training loss, its validation metrics.
 pub trait Objective {
     /// The trained module.
     type Model: Module + Clone + Send + 'static;
-    /// Short name (`tokenizer`, `transformer`).
-    const NAME: &'static str;
+    /// The stage it trains.
+    const STAGE: Stage;
     /// Training loss on autodiff `device`, plus named parts to log.
     fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>);
     /// Validation metrics over held-out batches (no dropout, no autodiff).
@@ -45,6 +46,11 @@ pub struct ClipShape {
 }
 
 impl ClipShape {
+    /// Stacks clips of this shape.
+    pub fn collate(&self, clips: &[Clip]) -> ClipBatch {
+        ClipBatch::collate(clips, self.frames, self.size, self.action_dim)
+    }
+
     /// From a run config; `action_dim` from the model (1 when the stage has none).
     pub fn of(cfg: &RunConfig) -> Self {
         ClipShape {
@@ -102,11 +108,11 @@ fn mean(v: &[f64]) -> f64 {
 
 impl Objective for TokenizerObjective {
     type Model = AsymmetricTokenizer;
-    const NAME: &'static str = "tokenizer";
+    const STAGE: Stage = Stage::Tokenizer;
 
     fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>) {
         let s = self.shape;
-        let batch = collate(clips, s.frames, s.size, s.action_dim, device);
+        let batch = ClipTensors::of(&s.collate(clips), device);
         let out = model.forward(batch.frames.clone(), s.context);
         let mut parts = json!({
             "l1": scalar(out.l1.clone()),
@@ -135,7 +141,7 @@ impl Objective for TokenizerObjective {
         let (mut ctx_codes, mut fut_codes) = (BTreeSet::new(), BTreeSet::new());
         let mut loss = Vec::new();
         for clips in batches {
-            let batch = collate(clips, s.frames, s.size, s.action_dim, &device);
+            let batch = ClipTensors::of(&s.collate(clips), &device);
             let b = clips.len();
             let out = model.forward(batch.frames.clone(), s.context);
             loss.push(scalar(out.loss()));
@@ -181,14 +187,13 @@ impl TransformerObjective {
     /// Tokenizes clips on the inner backend and lays them out for the transformer.
     fn batch(&self, clips: &[Clip]) -> TransformerBatch {
         let s = self.shape;
-        let clip = collate(clips, s.frames, s.size, s.action_dim, &self.device);
+        let host = s.collate(clips);
+        let clip = ClipTensors::of(&host, &self.device);
         let codes = self.tokenizer.encode_clip(clip.frames, s.context);
         let b = clips.len();
-        // Episodes keep the BAIR convention: `action[t]` is applied after `image[t]` and
-        // `reward[t]` answers it. Future frame t is reached by `action[t − 1]`, so that action
-        // goes on frame t's start token and the reward for reaching frame t is `reward[t − 1]`.
-        let actions = clip.actions.slice([0..b, s.context - 1..s.frames - 1]);
-        let rewards = clip.rewards.map(|r| r.slice([0..b, s.context - 1..s.frames - 1]));
+        // Each future frame's start token carries the action leading into it.
+        let actions = leading_actions(&host, s.context, &self.device);
+        let rewards = leading_rewards(&host, s.context, &self.device);
         let prompt = clip.prompts.map(|(images, keep)| {
             let [_, c, h, w] = images.dims();
             let f_hat = self.tokenizer.context_f_hat(images.reshape([b, 1, c, h, w]));
@@ -224,7 +229,7 @@ fn ce_fields(total: f64, per_scale: Vec<f64>, reward: Option<f64>) -> Map<String
 
 impl Objective for TransformerObjective {
     type Model = SampoTransformer;
-    const NAME: &'static str = "transformer";
+    const STAGE: Stage = Stage::Transformer;
 
     fn loss(&self, model: &Self::Model, clips: &[Clip], _device: &Device) -> (Tensor<1>, Map<String, Value>) {
         let batch = self.batch(clips);
@@ -264,9 +269,7 @@ impl Objective for TransformerObjective {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::flat::{gather_grads, gather_values, layout, scatter_values};
-    use crate::optim::AdamW;
-    use burn::optim::GradientsParams;
+    use crate::step::{StepSettings, Trainer};
     use sampo_config::{OptimConfig, TokenizerConfig, TransformerConfig};
     use sampo_model::tokenizer::tokenizer;
     use sampo_model::transformer::transformer;
@@ -309,19 +312,16 @@ mod tests {
         let device = Device::flex();
         device.seed(7);
         let objective = TransformerObjective { tokenizer: tokenizer(&tok_cfg, &device), shape: SHAPE, device: device.clone(), dtype: FloatDType::F32 };
-        let autodiff = device.autodiff();
-        let mut model = transformer(&model_cfg, &tok_cfg, &autodiff);
-        let params = layout(&model);
-        let mut values = gather_values(&model);
-        let mut adamw = AdamW::new(&optim, values.len());
+        let autodiff = device.clone().autodiff();
+        let model = transformer(&model_cfg, &tok_cfg, &autodiff);
+        let settings = StepSettings { grad_clip: 0.0, dtype: FloatDType::F32, seed: 7 };
+        let mut trainer = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);
         let train: Vec<Vec<Clip>> = (0..4).map(|i| clips(16, i)).collect();
         for step in 0..300 {
-            let (loss, _) = objective.loss(&model, &train[step % train.len()], &autodiff);
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            adamw.step(&mut values, &gather_grads(&model, &grads), &params, optim.lr);
-            model = scatter_values(model, &values);
+            let batch = [train[step % train.len()].as_slice()];
+            trainer.step(step as u64, optim.lr, &batch, |m, clips| objective.loss(m, clips, &autodiff)).unwrap();
         }
-        let held_out = objective.evaluate(&model, &[clips(64, 99)]);
+        let held_out = objective.evaluate(trainer.model(), &[clips(64, 99)]);
         let mse = held_out["reward_mse"].as_f64().unwrap();
         // reward = a·w with a uniform in [−1, 1]²: variance |w|²/3 = 1/3.
         // Off by one frame the targets answer an unseen action: the MSE stays near 0.33 or above.

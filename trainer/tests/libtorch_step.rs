@@ -39,8 +39,8 @@ fn batch(tok: &TokenizerConfig, cfg: &TransformerConfig, device: &Device) -> Tra
 }
 
 /// Loss and flat gradient of one step on `device` from the weights `values`.
-fn step(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, device: &Device) -> (f32, Vec<f32>, Vec<f32>) {
-    let device = device.clone().autodiff();
+fn step(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, base: &Device) -> (f32, Vec<f32>, Vec<f32>) {
+    let device = base.clone().autodiff();
     let mut model = transformer(cfg, tok, &device);
     if let Some(values) = values {
         model = flat::scatter_values(model, values);
@@ -48,7 +48,8 @@ fn step(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, 
     let loss = model.loss(&batch(tok, cfg, &device)).total();
     let value: f32 = loss.clone().into_scalar();
     let grads = GradientsParams::from_grads(loss.backward(), &model);
-    (value, flat::gather_values(&model), flat::gather_grads(&model, &grads))
+    let grads = flat::gather_grads(&model, &grads, base).into_data().convert::<f32>().to_vec().unwrap();
+    (value, flat::gather_values(&model), grads)
 }
 
 #[test]

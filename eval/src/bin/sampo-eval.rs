@@ -9,7 +9,7 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 use clap::Parser;
 use sampo_checkpoint as ckpt;
-use sampo_config::{MixtureConfig, MotionPromptConfig, TokenizerConfig, TransformerConfig};
+use sampo_config::{DeviceSpec, MixtureConfig, MotionPromptConfig, Precision, TokenizerConfig, TransformerConfig};
 use sampo_data::prompt::PromptSpec;
 use sampo_data::{ClipRef, IndexOptions, MixtureIndex, Split};
 use sampo_eval::i3d::I3d;
@@ -78,12 +78,12 @@ struct Cli {
     /// Where rollouts and the metric networks run: `cpu`, or `cuda[:N]` or `libtorch-cpu` (a
     /// build with the `tch` feature: `bash bench/gpu.sh build`).
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: DeviceSpec,
     /// The weights of the transformer and the tokenizer's decoders during rollouts: `bf16` or
     /// `f32` (default: bf16 on a GPU, f32 on the CPU). The tokenizer's encoders and
     /// quantisers and the metric networks run in f32.
-    #[arg(long, value_parser = ["f32", "bf16"])]
-    precision: Option<String>,
+    #[arg(long)]
+    precision: Option<Precision>,
     /// Folder with `lpips_alexnet.safetensors` and `i3d_kinetics400.safetensors`.
     #[arg(long, default_value = "weights")]
     weights: PathBuf,
@@ -98,30 +98,6 @@ fn main() {
         eprintln!("error: {err:#}");
         std::process::exit(2);
     }
-}
-
-/// A checkpoint's `model.safetensors`, checked against its manifest, and the run dir it
-/// belongs to when local.
-fn model_file(source: &str, scratch: &Path) -> anyhow::Result<(PathBuf, Option<PathBuf>)> {
-    if sampo_store::is_url(source) && !source.starts_with("file://") {
-        let store = sampo_store::Store::open(source)?;
-        return Ok((ckpt::mirror::fetch_model(&store, scratch)?, None));
-    }
-    let path = Path::new(source.strip_prefix("file://").unwrap_or(source));
-    ensure!(path.is_dir(), "{}: no such checkpoint folder or run dir", path.display());
-    let dir = if path.join("manifest.json").exists() {
-        path.to_path_buf()
-    } else {
-        ckpt::newest_valid(path).with_context(|| format!("{}: no valid checkpoint", path.display()))?
-    };
-    let run_dir = dir.parent().and_then(Path::parent).map(Path::to_path_buf);
-    Ok((ckpt::verify_file(&dir, ckpt::MODEL_FILE)?, run_dir))
-}
-
-fn stored<T: serde::de::DeserializeOwned>(file: &Path, key: &str) -> anyhow::Result<T> {
-    let meta = ckpt::read_metadata(file)?;
-    let text = meta.get(key).with_context(|| format!("{}: no {key} in its metadata (not a checkpoint of this stage?)", file.display()))?;
-    serde_json::from_str(text).with_context(|| format!("{}: metadata {key}", file.display()))
 }
 
 /// Where the two checkpoints are and what they were trained as, read from their metadata
@@ -141,10 +117,13 @@ struct Models {
 
 fn locate(cli: &Cli) -> anyhow::Result<Located> {
     let scratch = cli.out.join("downloads");
-    let (model_path, run_dir) = model_file(&cli.checkpoint, &scratch)?;
-    let model_cfg: TransformerConfig = stored(&model_path, "transformer_config")?;
-    let tok_cfg: TokenizerConfig = stored(&model_path, "tokenizer_config")?;
-    let run_config: Option<Value> = run_dir
+    let model = ckpt::resolve(&cli.checkpoint, &scratch)?;
+    let model_path = model.model_file();
+    let meta = ckpt::ModelMeta::read(&model_path)?;
+    let model_cfg = meta.transformer(&model_path)?.clone();
+    let tok_cfg = meta.tokenizer;
+    let run_config: Option<Value> = model
+        .run_dir
         .map(|d| d.join("config.json"))
         .filter(|p| p.exists())
         .map(|p| -> anyhow::Result<Value> { Ok(serde_json::from_slice(&std::fs::read(&p)?).with_context(|| p.display().to_string())?) })
@@ -154,8 +133,8 @@ fn locate(cli: &Cli) -> anyhow::Result<Located> {
         (None, Some(c)) => c["tokenizer_checkpoint"].as_str().context("the run's config.json has no tokenizer_checkpoint")?.to_string(),
         (None, None) => anyhow::bail!("{}: no run config beside it; pass --tokenizer", cli.checkpoint),
     };
-    let (tok_path, _) = model_file(&tok_source, &scratch)?;
-    let tok_stored: TokenizerConfig = stored(&tok_path, "tokenizer_config")?;
+    let tok_path = ckpt::resolve(&tok_source, &scratch)?.model_file();
+    let tok_stored = ckpt::ModelMeta::read(&tok_path)?.tokenizer;
     ensure!(tok_stored == tok_cfg, "{}: a different tokenizer than the one {} was trained on", tok_path.display(), model_path.display());
     Ok(Located { model_path, tok_path, tok_cfg, model_cfg, run_config })
 }
@@ -170,10 +149,10 @@ fn load_models(at: &Located, device: &Device, dtype: FloatDType) -> anyhow::Resu
 /// `--precision`, or bf16 off the host (the precision checkpoints store the weights in) and
 /// f32 on it.
 fn weight_dtype(cli: &Cli) -> FloatDType {
-    match cli.precision.as_deref() {
-        Some("bf16") => FloatDType::BF16,
-        Some(_) => FloatDType::F32,
-        None if sampo_ops::device::is_host(&cli.device) => FloatDType::F32,
+    match cli.precision {
+        Some(Precision::Bf16) => FloatDType::BF16,
+        Some(Precision::F32) => FloatDType::F32,
+        None if cli.device.is_host() => FloatDType::F32,
         None => FloatDType::BF16,
     }
 }
@@ -255,7 +234,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let located = locate(&cli)?;
     let index = test_index(&cli, &located)?;
     check_protocol_fits(&cli, &located, &index)?;
-    let device = sampo_ops::device::select(&cli.device, sampo_ops::device::local_rank())?;
+    let device = sampo_ops::device::select(cli.device, sampo_ops::device::local_rank())?;
     std::fs::create_dir_all(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
     let m = load_models(&located, &device, weight_dtype(&cli))?;
     let t = cli.context + cli.horizon;

@@ -1,0 +1,103 @@
+//! What `model.safetensors` says about itself in its header: the stage, the step and the
+//! configs that rebuild the module, so an evaluator needs nothing but the file.
+
+use std::collections::HashMap;
+use std::io::Read;
+use std::path::Path;
+
+use sampo_config::{Stage, TokenizerConfig, TransformerConfig};
+use serde::de::DeserializeOwned;
+
+use crate::CheckpointError;
+
+/// The header metadata of a checkpoint's weights.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelMeta {
+    /// Which model the file holds.
+    pub stage: Stage,
+    /// Optimiser steps it was trained for.
+    pub step: u64,
+    /// The tokenizer (the model itself, or the one the transformer was trained over).
+    pub tokenizer: TokenizerConfig,
+    /// The transformer, for a transformer checkpoint.
+    pub transformer: Option<TransformerConfig>,
+}
+
+const STAGE: &str = "stage";
+const STEP: &str = "step";
+const TOKENIZER: &str = "tokenizer_config";
+const TRANSFORMER: &str = "transformer_config";
+
+impl ModelMeta {
+    /// As safetensors header strings (Python reads them with `safe_open(...).metadata()`).
+    pub fn header(&self) -> HashMap<String, String> {
+        let mut header = HashMap::from([
+            (STAGE.to_string(), self.stage.name().to_string()),
+            (STEP.to_string(), self.step.to_string()),
+            (TOKENIZER.to_string(), json(&self.tokenizer)),
+        ]);
+        if let Some(t) = &self.transformer {
+            header.insert(TRANSFORMER.to_string(), json(t));
+        }
+        header
+    }
+
+    /// Reads the header of the safetensors file at `path` (not its tensors).
+    pub fn read(path: &Path) -> Result<Self, CheckpointError> {
+        let header = read_metadata(path)?;
+        let field = |key: &str| header.get(key).map(String::as_str);
+        let content = |message: String| CheckpointError::Content { path: path.to_path_buf(), message };
+        let parse = |key: &str| -> Result<Option<serde_json::Value>, CheckpointError> {
+            field(key).map(|text| serde_json::from_str(text).map_err(|e| content(format!("metadata {key}: {e}")))).transpose()
+        };
+        let required = |key: &str| parse(key)?.ok_or_else(|| content(format!("no {key} in its metadata (not a SAMPO checkpoint?)")));
+        let stage = match field(STAGE) {
+            Some(name) => typed(serde_json::Value::String(name.to_string()), STAGE, path)?,
+            None => return Err(content("no stage in its metadata (not a SAMPO checkpoint?)".into())),
+        };
+        Ok(ModelMeta {
+            stage,
+            step: field(STEP).and_then(|s| s.parse().ok()).unwrap_or(0),
+            tokenizer: typed(required(TOKENIZER)?, TOKENIZER, path)?,
+            transformer: parse(TRANSFORMER)?.map(|v| typed(v, TRANSFORMER, path)).transpose()?,
+        })
+    }
+
+    /// The transformer config, or an error naming the file when it holds none.
+    pub fn transformer(&self, path: &Path) -> Result<&TransformerConfig, CheckpointError> {
+        self.transformer.as_ref().ok_or_else(|| CheckpointError::Incompatible {
+            path: path.to_path_buf(),
+            message: format!("a {} checkpoint, not a transformer's", self.stage.name()),
+        })
+    }
+}
+
+fn typed<T: DeserializeOwned>(value: serde_json::Value, key: &str, path: &Path) -> Result<T, CheckpointError> {
+    serde_json::from_value(value).map_err(|e| CheckpointError::Content { path: path.to_path_buf(), message: format!("metadata {key}: {e}") })
+}
+
+fn json<T: serde::Serialize>(value: &T) -> String {
+    serde_json::to_string(value).expect("configs serialise")
+}
+
+/// The string metadata in a safetensors header, read without reading the tensors.
+pub fn read_metadata(path: &Path) -> Result<HashMap<String, String>, CheckpointError> {
+    let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
+    let content = |message: String| CheckpointError::Content { path: path.to_path_buf(), message };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    let mut len = [0u8; 8];
+    file.read_exact(&mut len).map_err(io)?;
+    let len = u64::from_le_bytes(len);
+    if len > 100 << 20 {
+        return Err(content(format!("a {len}-byte safetensors header: not a safetensors file")));
+    }
+    let mut header = vec![0u8; len as usize];
+    file.read_exact(&mut header).map_err(io)?;
+    #[derive(serde::Deserialize)]
+    struct Header {
+        #[serde(rename = "__metadata__", default)]
+        metadata: HashMap<String, String>,
+    }
+    let parsed: Header = serde_json::from_slice(&header).map_err(|e| content(format!("safetensors header: {e}")))?;
+    Ok(parsed.metadata)
+}

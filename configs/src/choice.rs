@@ -1,0 +1,164 @@
+//! The config's closed choices as enums: where a run trains, in which precision, and how GPU
+//! ranks sum gradients. Each reads and writes as the string a config file holds, so a wrong
+//! value is an error naming the file and key, with the values that would do.
+
+use std::fmt;
+use std::str::FromStr;
+
+/// Serde through `FromStr` / `Display`: the config holds the name.
+macro_rules! named {
+    ($ty:ty) => {
+        impl serde::Serialize for $ty {
+            fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                s.collect_str(self)
+            }
+        }
+        impl<'de> serde::Deserialize<'de> for $ty {
+            fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                let name = String::deserialize(d)?;
+                name.parse().map_err(serde::de::Error::custom)
+            }
+        }
+    };
+}
+
+/// The device a worker trains or evaluates on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DeviceSpec {
+    /// The host CPU (burn's flex backend).
+    #[default]
+    Cpu,
+    /// An NVIDIA GPU through LibTorch: `cuda:N`, or bare `cuda` for the GPU of this process's
+    /// local rank, as torchrun binds them.
+    Cuda(Option<usize>),
+    /// The GPU code path (LibTorch tensors, torch's kernels) on LibTorch's CPU device: a GPU
+    /// build's dry run on a machine without a GPU.
+    LibTorchCpu,
+}
+
+impl DeviceSpec {
+    /// Whether the tensors live in host memory of burn's own backend.
+    pub fn is_host(self) -> bool {
+        self == DeviceSpec::Cpu
+    }
+
+    /// The GPU this process binds to, given its local rank; `None` off the GPU.
+    pub fn gpu_index(self, local_rank: usize) -> Option<usize> {
+        match self {
+            DeviceSpec::Cuda(index) => Some(index.unwrap_or(local_rank)),
+            DeviceSpec::Cpu | DeviceSpec::LibTorchCpu => None,
+        }
+    }
+}
+
+impl FromStr for DeviceSpec {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "cpu" => Ok(DeviceSpec::Cpu),
+            "libtorch-cpu" => Ok(DeviceSpec::LibTorchCpu),
+            "cuda" => Ok(DeviceSpec::Cuda(None)),
+            _ => s
+                .strip_prefix("cuda:")
+                .and_then(|n| n.parse().ok())
+                .map(|n| DeviceSpec::Cuda(Some(n)))
+                .ok_or_else(|| format!("`{s}`: expected cpu, cuda, cuda:N or libtorch-cpu")),
+        }
+    }
+}
+
+impl fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            DeviceSpec::Cpu => f.write_str("cpu"),
+            DeviceSpec::LibTorchCpu => f.write_str("libtorch-cpu"),
+            DeviceSpec::Cuda(None) => f.write_str("cuda"),
+            DeviceSpec::Cuda(Some(n)) => write!(f, "cuda:{n}"),
+        }
+    }
+}
+
+named!(DeviceSpec);
+
+/// The precision of the weights the forward and backward passes see.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Precision {
+    /// f32 throughout.
+    #[default]
+    F32,
+    /// bf16 weights, activations and gradients over f32 master weights, moments and
+    /// gradient sum (mixed precision).
+    Bf16,
+}
+
+impl FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(format!("`{s}`: expected f32 or bf16")),
+        }
+    }
+}
+
+impl fmt::Display for Precision {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
+named!(Precision);
+
+/// How several GPU ranks sum their gradients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum GpuReduce {
+    /// In GPU memory, over NCCL.
+    #[default]
+    Nccl,
+    /// Through host memory, over the host collective (MPI): the fallback.
+    Host,
+}
+
+impl FromStr for GpuReduce {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "nccl" => Ok(GpuReduce::Nccl),
+            "host" => Ok(GpuReduce::Host),
+            _ => Err(format!("`{s}`: expected nccl or host")),
+        }
+    }
+}
+
+impl fmt::Display for GpuReduce {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            GpuReduce::Nccl => "nccl",
+            GpuReduce::Host => "host",
+        })
+    }
+}
+
+named!(GpuReduce);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_round_trip_and_wrong_ones_say_what_would_do() {
+        for name in ["cpu", "cuda", "cuda:3", "libtorch-cpu"] {
+            assert_eq!(name.parse::<DeviceSpec>().unwrap().to_string(), name);
+        }
+        assert_eq!("cuda".parse::<DeviceSpec>().unwrap().gpu_index(2), Some(2));
+        assert_eq!("cuda:1".parse::<DeviceSpec>().unwrap().gpu_index(2), Some(1));
+        assert_eq!("cuda:x".parse::<DeviceSpec>().unwrap_err(), "`cuda:x`: expected cpu, cuda, cuda:N or libtorch-cpu");
+        assert_eq!("f16".parse::<Precision>().unwrap_err(), "`f16`: expected f32 or bf16");
+        assert_eq!(serde_json::to_string(&Precision::Bf16).unwrap(), "\"bf16\"");
+        assert_eq!(serde_json::from_str::<GpuReduce>("\"host\"").unwrap(), GpuReduce::Host);
+    }
+}

@@ -1,0 +1,279 @@
+//! One optimiser step of data-parallel training, callable on its own: forward, loss and
+//! backward per micro-batch, the gradient sum all-reduced over ranks, averaged, clipped,
+//! checked, and one AdamW update of the flat master weights. `sampo-train`, the tests and
+//! `bench-gpu` all run this step.
+
+use std::time::Instant;
+
+use anyhow::bail;
+use burn::module::Module;
+use burn::optim::GradientsParams;
+use burn::prelude::*;
+use burn::tensor::FloatDType;
+use sampo_checkpoint::TrainState;
+use sampo_config::OptimConfig;
+use sampo_ops::adamw::clip_grad_norm;
+use serde_json::{Map, Value};
+
+use crate::collective::Collective;
+use crate::flat::{self, ParamLayout};
+use crate::optim::FlatAdamW;
+
+/// How the step treats its gradients and randomness.
+#[derive(Debug, Clone, Copy)]
+pub struct StepSettings {
+    /// Global-norm clipping threshold (0: off).
+    pub grad_clip: f64,
+    /// Precision of the weights the forward pass sees (the master weights stay f32).
+    pub dtype: FloatDType,
+    /// Run seed; each micro-step's dropout masks come from (seed, step, global micro-batch).
+    pub seed: u64,
+}
+
+/// Seconds spent in each phase of a step, summed over its micro-batches.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Phases {
+    /// Forward and loss, to the loss read back.
+    pub forward_s: f64,
+    /// Backward, to the flat gradient summed over micro-batches.
+    pub backward_s: f64,
+    /// The all-reduce over ranks.
+    pub reduce_s: f64,
+    /// Clipping, AdamW and the weights written back into the model.
+    pub update_s: f64,
+}
+
+impl std::ops::AddAssign for Phases {
+    fn add_assign(&mut self, o: Phases) {
+        self.forward_s += o.forward_s;
+        self.backward_s += o.backward_s;
+        self.reduce_s += o.reduce_s;
+        self.update_s += o.update_s;
+    }
+}
+
+/// What one step reports.
+#[derive(Debug, Clone)]
+pub struct StepStats {
+    /// Mean loss over the global batch.
+    pub loss: f64,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// The named loss parts of this rank's last micro-batch.
+    pub parts: Map<String, Value>,
+    /// Where the time went.
+    pub phases: Phases,
+}
+
+/// The model under training, its flat optimiser state and the ranks it is trained with.
+pub struct Trainer<'c, M> {
+    /// `None` only while the update rewrites its parameters.
+    model: Option<M>,
+    layout: ParamLayout,
+    optimizer: FlatAdamW,
+    collective: &'c dyn Collective,
+    settings: StepSettings,
+    /// The autodiff device the model trains on.
+    device: Device,
+    /// End each phase on a one-element read-back, so [`Phases`] are the device's times
+    /// rather than the launch queue's (benchmarks only: it adds syncs).
+    pub profile: bool,
+}
+
+impl<'c, M: Module + Clone> Trainer<'c, M> {
+    /// Takes `model` (on the autodiff version of `device`) with rank 0's initial weights on
+    /// every rank; master weights and moments live on `device` from here on.
+    pub fn new(model: M, optim: &OptimConfig, settings: StepSettings, collective: &'c dyn Collective, device: &Device) -> Self {
+        let layout = flat::layout(&model);
+        let mut master = flat::gather_values(&model);
+        collective.broadcast(&mut master);
+        let optimizer = FlatAdamW::new(optim, &layout, &master, device);
+        let model = flat::scatter_as(model, &optimizer.master, settings.dtype);
+        Trainer { model: Some(model), layout, optimizer, collective, settings, device: device.clone().autodiff(), profile: false }
+    }
+
+    /// Continues from a checkpoint's master weights and moments.
+    pub fn restore(&mut self, state: &TrainState) {
+        self.optimizer.restore(&state.master, &state.adam_m, &state.adam_v, state.meta.adam_t);
+        self.write_back();
+    }
+
+    /// The model with the current weights.
+    pub fn model(&self) -> &M {
+        self.model.as_ref().expect("a model between steps")
+    }
+
+    /// Where each parameter lives in the flat buffers.
+    pub fn layout(&self) -> &ParamLayout {
+        &self.layout
+    }
+
+    /// The optimiser's flat state on the training device.
+    pub fn optimizer(&self) -> &FlatAdamW {
+        &self.optimizer
+    }
+
+    fn write_back(&mut self) {
+        let model = self.model.take().expect("a model between steps");
+        self.model = Some(flat::scatter_as(model, &self.optimizer.master, self.settings.dtype));
+    }
+
+    /// One optimiser step of global step `step` at learning rate `lr`: `loss` of each of this
+    /// rank's `micro_batches`, gradients summed in order, then summed over ranks (every rank
+    /// holds as many micro-batches) and averaged, clipped, checked for non-finite values, and
+    /// applied. The loss is averaged the same way.
+    pub fn step<B>(&mut self, step: u64, lr: f64, micro_batches: &[B], loss: impl Fn(&M, &B) -> (Tensor<1>, Map<String, Value>)) -> anyhow::Result<StepStats> {
+        let mut phases = Phases::default();
+        let mut clock = Clock::new(self.profile);
+        let n_local = micro_batches.len();
+        let (mut grad_sum, mut loss_sum, mut parts) = (None::<Tensor<1>>, 0.0f64, Map::new());
+        for (i, batch) in micro_batches.iter().enumerate() {
+            let model = self.model();
+            // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
+            self.device.seed(step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
+            let (value, batch_parts) = loss(model, batch);
+            loss_sum += value.clone().into_scalar::<f32>() as f64; // note: a host sync point
+            phases.forward_s += clock.lap(None);
+            let grads = GradientsParams::from_grads(value.backward(), model);
+            let grad = flat::gather_grads(model, &grads, &self.optimizer.master.device());
+            let grad = match grad_sum {
+                Some(sum) => sum + grad,
+                None => grad,
+            };
+            phases.backward_s += clock.lap(Some(&grad));
+            grad_sum = Some(grad);
+            parts = batch_parts;
+        }
+        let Some(grad) = grad_sum else { bail!("step {step}: no micro-batch on rank {}", self.collective.rank()) };
+        let (grad, loss_sum) = all_reduce(grad, loss_sum, self.collective);
+        phases.reduce_s = clock.lap(Some(&grad));
+        // The mean over micro-batches is the gradient of the global batch's mean loss.
+        let micro_steps = n_local * self.collective.world_size();
+        let loss_value = loss_sum / micro_steps as f64;
+        let (grad, grad_norm) = clip_grad_norm(grad.mul_scalar(1.0 / micro_steps as f32), self.settings.grad_clip);
+        if !loss_value.is_finite() || !grad_norm.is_finite() {
+            bail!("step {step}: non-finite loss {loss_value} or gradient norm {grad_norm}; stopping before the update");
+        }
+        self.optimizer.step(grad, lr);
+        self.write_back();
+        phases.update_s = clock.lap(Some(&self.optimizer.master));
+        Ok(StepStats { loss: loss_value, grad_norm, parts, phases })
+    }
+}
+
+/// Wall time between marks; when profiling, a mark first waits for the tensor it is given.
+struct Clock {
+    last: Instant,
+    sync: bool,
+}
+
+impl Clock {
+    fn new(sync: bool) -> Self {
+        Clock { last: Instant::now(), sync }
+    }
+
+    fn lap(&mut self, ready: Option<&Tensor<1>>) -> f64 {
+        if let (true, Some(t)) = (self.sync, ready) {
+            let _: f32 = t.clone().slice(0..1).into_scalar();
+        }
+        let now = Instant::now();
+        let lap = (now - self.last).as_secs_f64();
+        self.last = now;
+        lap
+    }
+}
+
+/// Sums the gradient over ranks, the loss sum packed behind it so one reduction carries both
+/// (as f32: one rank rounds it the same way, so one and several ranks log the same loss).
+/// One rank skips the collective entirely.
+fn all_reduce(grad: Tensor<1>, loss_sum: f64, collective: &dyn Collective) -> (Tensor<1>, f64) {
+    if collective.world_size() == 1 {
+        return (grad, loss_sum as f32 as f64);
+    }
+    let n = grad.dims()[0];
+    let loss = Tensor::<1>::from_data([loss_sum as f32], &grad.device());
+    let summed = collective.all_reduce_sum_device(Tensor::cat(vec![grad, loss], 0));
+    let loss_sum: f32 = summed.clone().slice(n..n + 1).into_scalar();
+    (summed.slice(0..n), loss_sum as f64)
+}
+
+/// Seed of one micro-step's randomness (dropout).
+fn step_seed(seed: u64, step: u64, micro_index: u64) -> u64 {
+    let mut z = seed ^ step.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ micro_index.wrapping_mul(0xD1B5_4A32_D192_ED03);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z ^ (z >> 31)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::{Linear, LinearConfig};
+
+    /// Two ranks holding the same buffer: the sum doubles it.
+    struct TwoAlike;
+
+    impl Collective for TwoAlike {
+        fn rank(&self) -> usize {
+            0
+        }
+        fn world_size(&self) -> usize {
+            2
+        }
+        fn all_reduce_sum(&self, buf: &mut [f32]) {
+            buf.iter_mut().for_each(|x| *x *= 2.0);
+        }
+        fn broadcast(&self, _: &mut [f32]) {}
+    }
+
+    /// With several ranks the gradient goes through the collective with the loss sum packed
+    /// behind it; alone, it never enters the collective.
+    #[test]
+    fn gradients_reduce_with_the_loss_packed_behind() {
+        let device = Device::flex();
+        let (reduced, loss) = all_reduce(Tensor::from_data([1.0f32, -2.0, 3.5], &device), 0.25, &TwoAlike);
+        assert_eq!(reduced.into_data().try_into_vec::<f32>().unwrap(), vec![2.0, -4.0, 7.0]);
+        assert_eq!(loss, 0.5);
+        let (alone, loss) = all_reduce(Tensor::from_data([1.0f32], &device), 0.25, &crate::SingleProcess);
+        assert!(alone.dims() == [1] && loss == 0.25);
+    }
+
+    /// Two micro-batches of one sample each take the step one batch of both takes: the mean
+    /// of the micro-gradients is the batch gradient (within rounding), so is the loss.
+    #[test]
+    fn micro_batches_average_to_the_whole_batch() {
+        let device = Device::flex();
+        let optim: OptimConfig = toml::from_str("lr = 1e-2\nweight_decay = 0.1\n").unwrap();
+        let settings = StepSettings { grad_clip: 1.0, dtype: FloatDType::F32, seed: 0 };
+        let rows = [[1.0f32, -2.0, 0.5], [0.3, 0.1, -1.0]];
+        let loss = |m: &Linear, x: &Vec<[f32; 3]>| {
+            let x = Tensor::<2>::from_data(TensorData::new(x.concat(), [x.len(), 3]), &device.clone().autodiff());
+            (m.forward(x).square().mean(), Map::new())
+        };
+        let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
+        let mut whole = Trainer::new(model.clone(), &optim, settings, &crate::SingleProcess, &device);
+        let mut split = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);
+        for step in 0..3 {
+            let a = whole.step(step, 1e-2, &[rows.to_vec()], loss).unwrap();
+            let b = split.step(step, 1e-2, &[vec![rows[0]], vec![rows[1]]], loss).unwrap();
+            assert!((a.loss - b.loss).abs() < 1e-6 && (a.grad_norm - b.grad_norm).abs() < 1e-6, "{a:?} vs {b:?}");
+        }
+        let (w, s) = (whole.optimizer().download().0, split.optimizer().download().0);
+        assert!(w.iter().zip(&s).all(|(a, b)| (a - b).abs() < 1e-6), "{w:?} vs {s:?}");
+        assert_eq!(whole.optimizer().t, 3);
+    }
+
+    /// A non-finite loss stops the step before the update: the weights are unchanged.
+    #[test]
+    fn a_non_finite_loss_is_refused_before_the_update() {
+        let device = Device::flex();
+        let optim: OptimConfig = toml::from_str("lr = 1e-2\n").unwrap();
+        let settings = StepSettings { grad_clip: 1.0, dtype: FloatDType::F32, seed: 0 };
+        let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
+        let mut trainer = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);
+        let before = trainer.optimizer().download().0;
+        let nan = |m: &Linear, _: &()| (m.weight.val().sum().mul_scalar(f32::NAN), Map::new());
+        let err = trainer.step(4, 1e-2, &[()], nan).unwrap_err().to_string();
+        assert!(err.starts_with("step 4: non-finite loss NaN"), "{err}");
+        assert_eq!(trainer.optimizer().download().0, before);
+    }
+}

@@ -39,37 +39,49 @@ fn main() -> anyhow::Result<()> {
         let meta = TrainMeta { step, adam_t: step, world_size: 1, global_batch: 8, layout: layout.clone(), config: run.clone() };
         let state = TrainState { meta, master: master.clone(), adam_m: m.clone(), adam_v: v.clone() };
         let model_meta = ModelMeta { stage: Stage::Transformer, step, tokenizer: tok.clone(), transformer: Some(cfg.clone()) };
-        ckpt::checkpoint_files(model.clone(), model_meta, state)
+        move || ckpt::checkpoint_files(model_meta, state)
     };
 
-    // Synchronous: everything on this thread; the disk, writing the same number of bytes
-    // with plain I/O, timed before and after it (the page cache's state changes the speed).
+    // Synchronous saves (everything on this thread) and the disk writing the same number of
+    // bytes with plain I/O, interleaved, three rounds: the disk's speed on this VM varies
+    // by a factor of two or more from one write to the next, so each side is its median.
     let bytes = 4 * 3 * layout.total as u64 + 2 * layout.total as u64;
-    let disk_before = plain_write(&out.join("plain.bin"), bytes, &[&master, &m, &v])?;
-    let start = Instant::now();
-    let dir = ckpt::publish_files(out, 1, files(1)())?;
-    let sync = start.elapsed().as_secs_f64();
-    let disk_after = plain_write(&out.join("plain.bin"), bytes, &[&master, &m, &v])?;
-    let disk = 0.5 * (disk_before + disk_after);
-    let bytes: u64 = ckpt::verify(&dir)?.files.iter().map(|f| f.size).sum();
+    let (mut disk, mut save) = (Vec::new(), Vec::new());
+    for round in 1..=3 {
+        disk.push(plain_write(&out.join("plain.bin"), bytes, &[&master, &m, &v])?);
+        let start = Instant::now();
+        ckpt::publish_files(out, round, files(round)())?;
+        save.push(start.elapsed().as_secs_f64());
+        ckpt::prune(out, 1)?;
+    }
+    let bytes: u64 = ckpt::verify(&ckpt::step_dir(out, 3))?.files.iter().map(|f| f.size).sum();
+    let (disk_s, sync) = (median(&disk), median(&save));
 
     // Background: the training thread pays for the copy out of the model only.
     let mut writer = BackgroundWriter::default();
     let start = Instant::now();
-    writer.submit(out, 2, 0, files(2))?;
+    writer.submit(out, 4, 0, files(4))?;
     let stall = start.elapsed().as_secs_f64();
     writer.finish()?;
     let total = start.elapsed().as_secs_f64();
 
     let gb = bytes as f64 / 1e9;
     println!("checkpoint size: {gb:.2} GB (bf16 weights + f32 master, Adam m, v)");
-    println!("disk, plain write + fsync of {gb:.2} GB: {disk:.2} s ({:.2} GB/s; {disk_before:.2} s before the save, {disk_after:.2} s after)", gb / disk);
-    println!("synchronous save: {sync:.2} s ({:.2} GB/s)", gb / sync);
-    println!("save throughput / disk throughput: {:.3}", disk / sync);
+    let list = |v: &[f64]| v.iter().map(|s| format!("{s:.2}")).collect::<Vec<_>>().join(", ");
+    println!("disk, plain write + fsync of {gb:.2} GB: median {disk_s:.2} s ({:.2} GB/s; rounds {} s)", gb / disk_s, list(&disk));
+    println!("synchronous save: median {sync:.2} s ({:.2} GB/s; rounds {} s)", gb / sync, list(&save));
+    println!("save throughput / disk throughput: {:.3}", disk_s / sync);
     println!("background save:  {total:.2} s to land, training stalled {stall:.2} s");
     println!("stall share (background stall / synchronous save): {:.3}", stall / sync);
     std::fs::remove_dir_all(out)?;
     Ok(())
+}
+
+/// The middle value.
+fn median(v: &[f64]) -> f64 {
+    let mut sorted = v.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    sorted[sorted.len() / 2]
 }
 
 /// Seconds to write `bytes` bytes (cycling through `buffers`' memory) to `path` and fsync.

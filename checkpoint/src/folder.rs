@@ -128,18 +128,60 @@ impl<'a> CheckpointFile<'a> {
 }
 
 /// A file being written: counts and hashes the bytes on their way to the disk, so the
-/// manifest costs no second read.
-struct HashingFile {
+/// manifest costs no second read, and keeps the disk busy from the first chunk on. Each chunk
+/// is handed to writeback as soon as it is written and the one before it is waited for and
+/// dropped from the page cache, so a checkpoint several times the dirty-page limit streams at
+/// the disk's speed instead of stalling in the kernel's throttling, and the hashing of one
+/// chunk overlaps the writing of the last.
+struct StreamingFile {
     file: std::fs::File,
     hasher: Sha256,
     size: u64,
+    /// Bytes handed to writeback so far.
+    started: u64,
+    /// Bytes on the disk and out of the page cache.
+    settled: u64,
 }
 
-impl Write for HashingFile {
+/// Bytes per write and per writeback request.
+const CHUNK: u64 = 32 << 20;
+
+impl StreamingFile {
+    fn new(file: std::fs::File) -> Self {
+        StreamingFile { file, hasher: Sha256::new(), size: 0, started: 0, settled: 0 }
+    }
+
+    #[cfg(target_os = "linux")]
+    fn writeback(&mut self, last: bool) {
+        use std::os::fd::AsRawFd;
+        let fd = self.file.as_raw_fd();
+        if self.size - self.started < CHUNK && !last {
+            return;
+        }
+        // SAFETY: plain syscalls on our own open descriptor; failures only lose the hint.
+        unsafe {
+            libc::sync_file_range(fd, self.started as i64, (self.size - self.started) as i64, libc::SYNC_FILE_RANGE_WRITE);
+            if self.started > self.settled {
+                let flags = libc::SYNC_FILE_RANGE_WAIT_BEFORE | libc::SYNC_FILE_RANGE_WRITE | libc::SYNC_FILE_RANGE_WAIT_AFTER;
+                let len = (self.started - self.settled) as i64;
+                libc::sync_file_range(fd, self.settled as i64, len, flags);
+                libc::posix_fadvise(fd, self.settled as i64, len, libc::POSIX_FADV_DONTNEED);
+                self.settled = self.started;
+            }
+        }
+        self.started = self.size;
+    }
+
+    #[cfg(not(target_os = "linux"))]
+    fn writeback(&mut self, _: bool) {}
+}
+
+impl Write for StreamingFile {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        let n = self.file.write(buf)?;
+        let n = self.file.write(&buf[..buf.len().min(CHUNK as usize)])?;
         self.hasher.update(&buf[..n]);
         self.size += n as u64;
+        self.writeback(false);
         Ok(n)
     }
     fn flush(&mut self) -> std::io::Result<()> {
@@ -151,12 +193,13 @@ impl Write for HashingFile {
 /// fsyncs it and returns its manifest entry.
 fn write_hashed(path: &Path, name: &str, write: WriteFn<'_>) -> Result<ManifestEntry, CheckpointError> {
     let file = std::fs::File::create(path).map_err(io(path))?;
-    let mut out = std::io::BufWriter::with_capacity(1 << 20, HashingFile { file, hasher: Sha256::new(), size: 0 });
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, StreamingFile::new(file));
     write(&mut out).map_err(io(path))?;
-    let hashed = out.into_inner().map_err(|e| io(path)(e.into_error()))?;
-    hashed.file.sync_all().map_err(io(path))?;
-    let sha256 = hex(&hashed.hasher.finalize());
-    Ok(ManifestEntry { file: name.to_string(), size: hashed.size, sha256 })
+    let mut streamed = out.into_inner().map_err(|e| io(path)(e.into_error()))?;
+    streamed.writeback(true);
+    streamed.file.sync_all().map_err(io(path))?;
+    let sha256 = hex(&streamed.hasher.finalize());
+    Ok(ManifestEntry { file: name.to_string(), size: streamed.size, sha256 })
 }
 
 /// Publishes a checkpoint atomically: files into a temporary folder, the manifest last, one

@@ -2,10 +2,12 @@
 //! `metrics.jsonl`), as types.
 //!
 //! # Brief overview
-//! - [`model_safetensors`] / [`load_model`]: a module's weights as bf16 safetensors with
-//!   PyTorch names and layouts (Linear weights `[out, in]`, norms `weight`/`bias`), loadable by
-//!   Python's `safetensors`; loading casts back to f32 and fails on a missing tensor. Its
-//!   header holds a [`ModelMeta`] (stage, step, the configs that rebuild the module).
+//! - [`checkpoint_files`]: `model.safetensors`, the weights as bf16 safetensors with PyTorch
+//!   names and layouts (Linear weights `[out, in]`, norms `weight`/`bias`), loadable by
+//!   Python's `safetensors`, its header holding a [`ModelMeta`] (stage, step, the configs that
+//!   rebuild the module); and the train state. Both stream from the flat master weights;
+//!   [`model_safetensors`] writes the same tensors from a module, [`load_model`] reads them
+//!   back (cast to f32, failing on a missing tensor).
 //! - [`TrainState`]: what exact resume needs (f32 master weights, AdamW moments) with its
 //!   [`TrainMeta`] (step, global batch, [`ParamLayout`], config), streamed from the buffers;
 //!   [`TrainState::resume`] refuses a state the run cannot continue bitwise.
@@ -20,6 +22,7 @@
 #![deny(missing_docs)]
 
 mod background;
+mod bf16;
 mod folder;
 mod layout;
 mod meta;
@@ -39,18 +42,16 @@ pub use resolve::{resolve, Located};
 pub use state::{TrainMeta, TrainState};
 pub use weights::{load_model, model_safetensors};
 
-/// The files of a checkpoint, as a closure for the writer thread: the bf16 weights of
-/// `model` (converted there, not on the training thread) and the train state, streamed.
-pub fn checkpoint_files<M: burn::module::Module + Send + 'static>(
-    model: M,
-    meta: ModelMeta,
-    state: TrainState,
-) -> impl FnOnce() -> Vec<CheckpointFile<'static>> + Send + 'static {
-    move || {
-        let weights = model_safetensors(&model, &meta).expect("weights serialise");
-        drop(model);
-        vec![CheckpointFile::bytes(MODEL_FILE, weights), CheckpointFile { name: STATE_FILE.into(), write: Box::new(move |out| state.write_to(out)) }]
-    }
+/// The files of a checkpoint, both streamed from the train state's buffers on the writer's
+/// thread: `model.safetensors` (the master weights in bf16, PyTorch layout, `meta` in its
+/// header) and `train_state.safetensors`.
+pub fn checkpoint_files(meta: ModelMeta, state: TrainState) -> Vec<CheckpointFile<'static>> {
+    let state = std::sync::Arc::new(state);
+    let weights = state.clone();
+    vec![
+        CheckpointFile { name: MODEL_FILE.into(), write: Box::new(move |out| bf16::write_model(&weights.meta.layout, &weights.master, &meta, out)) },
+        CheckpointFile { name: STATE_FILE.into(), write: Box::new(move |out| state.write_to(out)) },
+    ]
 }
 
 /// File name of the bf16 weights inside a checkpoint folder.

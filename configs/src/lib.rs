@@ -32,5 +32,5 @@ pub use choice::{DeviceSpec, GpuReduce, Precision};
 pub use error::ConfigError;
 pub use load::load_toml;
 pub use mixture::{DataFormat, DatasetSpec, MixtureConfig, RldsSpec};
-pub use model::{TokenizerConfig, TransformerConfig};
+pub use model::{Scales, TokenizerConfig, TransformerConfig};
 pub use run::{AugmentConfig, DataConfig, MotionPromptConfig, OptimConfig, RunConfig, Stage, TrainConfig};

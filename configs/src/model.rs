@@ -93,9 +93,9 @@ pub struct TokenizerConfig {
     /// Entries per codebook (8192 in the paper).
     pub codebook_size: usize,
     /// Side lengths of the context codebook's scales, small to large; the last is the latent size.
-    pub context_scales: Vec<usize>,
+    pub context_scales: Scales,
     /// Side lengths of the future codebook's scales, small to large.
-    pub future_scales: Vec<usize>,
+    pub future_scales: Scales,
     /// Commitment weight β of the VQ loss.
     #[serde(default = "default_beta")]
     pub beta: f64,
@@ -137,6 +137,36 @@ fn default_cross_max_resolution() -> usize {
     32
 }
 
+/// Side lengths `p₁ < … < p_K` of a codebook's scales, small to large: scale `k` holds
+/// `pₖ²` codes, a frame `N = Σ pₖ²`, laid out scale by scale.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct Scales(pub Vec<usize>);
+
+impl Scales {
+    /// Codes per frame, `N = Σ pₖ²`.
+    pub fn tokens(&self) -> usize {
+        self.offset(self.0.len())
+    }
+
+    /// Where scale `k`'s codes start within a frame, `Σ_{j<k} pⱼ²`.
+    pub fn offset(&self, k: usize) -> usize {
+        self.0[..k].iter().map(|p| p * p).sum()
+    }
+
+    /// Scale `k`'s codes within a frame.
+    pub fn range(&self, k: usize) -> std::ops::Range<usize> {
+        self.offset(k)..self.offset(k + 1)
+    }
+}
+
+impl std::ops::Deref for Scales {
+    type Target = [usize];
+    fn deref(&self) -> &[usize] {
+        &self.0
+    }
+}
+
 impl TokenizerConfig {
     /// Side length of the latent grid: `image_size / 2^(stages − 1)`.
     pub fn latent_size(&self) -> usize {
@@ -144,11 +174,11 @@ impl TokenizerConfig {
     }
     /// Codes per context frame, Σ pn².
     pub fn context_tokens(&self) -> usize {
-        self.context_scales.iter().map(|p| p * p).sum()
+        self.context_scales.tokens()
     }
     /// Codes per future frame, Σ pn².
     pub fn future_tokens(&self) -> usize {
-        self.future_scales.iter().map(|p| p * p).sum()
+        self.future_scales.tokens()
     }
 
     /// Side length after encoder stage `i` (every stage but the last halves it).

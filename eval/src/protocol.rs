@@ -153,8 +153,7 @@ pub fn evaluate(
             Tensor::<5>::from_data(TensorData::new(chunk.iter().flat_map(|&(v, _)| f(&clips[v])).collect::<Vec<f32>>(), shape), device)
         };
         let context = stack(&|c| c.frames[..p.context * frame_len].to_vec(), [b, p.context, 3, image_size, image_size]);
-        // The action leading into future frame k is the one recorded at frame k − 1.
-        let actions = stack(&|c| c.actions[(p.context - 1) * action_dim..(t - 1) * action_dim].to_vec(), [b, p.horizon, action_dim, 1, 1])
+        let actions = stack(&|c| c.leading_actions(p.context, t, action_dim).to_vec(), [b, p.horizon, action_dim, 1, 1])
             .reshape([b, p.horizon, action_dim]);
         // Motion prompts when every clip of the batch has one (the index makes them for a
         // prompted model; a single observed frame has none).

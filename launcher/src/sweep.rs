@@ -46,8 +46,7 @@ fn size_file(spec: &SweepSpec, size: &str) -> anyhow::Result<PathBuf> {
 
 /// `model.KEY=VALUE` overrides from a model config file.
 fn size_overrides(path: &Path) -> anyhow::Result<Vec<String>> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let table: toml::Table = text.parse().with_context(|| format!("parsing {}", path.display()))?;
+    let table: toml::Table = sampo_config::load_toml(path)?;
     Ok(table.iter().map(|(k, v)| format!("model.{k}={v}")).collect())
 }
 

@@ -7,6 +7,8 @@
 //! - [`transformer::SampoTransformer`] (`transformer::transformer(..)`): context `f_hat` prefix,
 //!   one start token per future frame carrying the action, teacher-forcing inputs, block-causal
 //!   attention, scale-weighted cross-entropy.
+//! - [`rollout`]: autoregressive prediction of future frames (KV cache or full recompute),
+//!   scale by scale, with top-k / top-p sampling.
 //! - [`params`]: parameter counts against the paper's tables A and B.
 //! - [`pretrained`]: LPIPS (the tokenizer's perceptual loss, the evaluator's metric) and the
 //!   loader of pretrained weight files.

@@ -173,7 +173,7 @@ impl Recompute<'_> {
         let n = m.tokens_per_frame();
         let e = self.context_f_hat.dims()[3];
         let device = action.device();
-        let known: usize = m.scales()[1..=si].iter().map(|p| p * p).sum();
+        let known = m.scales().offset(si + 1) - m.scales().offset(1);
         let mut current = self.current.clone();
         current.push(Tensor::<3>::zeros([b, n - 1 - known, e], &device).cast(m.weight_dtype()));
         let current = Tensor::cat(current, 1);
@@ -190,7 +190,7 @@ impl Recompute<'_> {
         };
         let (logits, _) = m.forward(&batch);
         let v = logits.dims()[2];
-        let start = (frames - 1) * n + m.scales()[..si].iter().map(|p| p * p).sum::<usize>();
+        let start = (frames - 1) * n + m.scales().offset(si);
         let len = m.scales()[si] * m.scales()[si];
         logits.slice([0..b, start..start + len, 0..v])
     }

@@ -18,7 +18,7 @@ use burn::nn::{Dropout, DropoutConfig, Embedding, EmbeddingConfig, Initializer, 
 use burn::prelude::*;
 use burn::tensor::activation::gelu;
 use burn::tensor::{DType, FloatDType};
-use sampo_config::{TokenizerConfig, TransformerConfig};
+use sampo_config::{Scales, TokenizerConfig, TransformerConfig};
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
 use sampo_ops::mask::{block_causal_mask, token_levels};
@@ -198,7 +198,7 @@ pub struct SampoTransformer {
     head: Linear,
     reward_head: Option<Linear>,
     #[module(skip)]
-    scales: Vec<usize>,
+    scales: Scales,
     #[module(skip)]
     width: usize,
 }
@@ -248,13 +248,13 @@ pub fn sincos_time_embedding(frames: &[usize], width: usize, device: &Device) ->
 
 impl SampoTransformer {
     /// Future scales, small to large.
-    pub fn scales(&self) -> &[usize] {
+    pub fn scales(&self) -> &Scales {
         &self.scales
     }
 
     /// Tokens per future frame, `N = Σ pn²`.
     pub fn tokens_per_frame(&self) -> usize {
-        self.scales.iter().map(|p| p * p).sum()
+        self.scales.tokens()
     }
 
     /// Level id (1 + scale) of each position within a future frame, `[N]`.
@@ -348,8 +348,7 @@ impl SampoTransformer {
         let b = action.dims()[0];
         let device = action.device();
         let w = self.width;
-        let offset: usize = self.scales[..si].iter().map(|p| p * p).sum();
-        let n = self.scales[si] * self.scales[si];
+        let (offset, n) = (self.scales.offset(si), self.scales[si] * self.scales[si]);
         let x = match inputs {
             Some(z) if si > 0 => self.word_embed.forward(z),
             _ => self.start_token.val().reshape([1, 1, w]) + self.action_embed.forward(action).reshape([b, 1, w]),

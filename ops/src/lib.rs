@@ -21,7 +21,7 @@
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;
-//! assert_eq!(scale_weights(&[1, 1]), vec![1.0, 1.0]);
+//! assert_eq!(scale_weights(&sampo_config::Scales(vec![1, 1])), vec![1.0, 1.0]);
 //! ```
 #![deny(missing_docs)]
 

@@ -2,11 +2,11 @@
 
 use burn::prelude::*;
 use burn::tensor::activation::log_softmax;
+use sampo_config::Scales;
 
 /// `λ_l = K · L_l² / Σ_k L_k²` (App. A.2); the weights sum to `K`.
-pub fn scale_weights(scales: &[usize]) -> Vec<f64> {
-    let k = scales.len() as f64;
-    let total: f64 = scales.iter().map(|&p| (p * p) as f64).sum();
+pub fn scale_weights(scales: &Scales) -> Vec<f64> {
+    let (k, total) = (scales.len() as f64, scales.tokens() as f64);
     scales.iter().map(|&p| k * (p * p) as f64 / total).collect()
 }
 
@@ -44,11 +44,11 @@ pub struct ScaleLoss {
 pub fn scale_weighted_cross_entropy(
     logits: Tensor<3>,
     targets: Tensor<2, Int>,
-    scales: &[usize],
+    scales: &Scales,
     weights: &[f64],
 ) -> ScaleLoss {
     let [b, len, _] = logits.dims();
-    let n: usize = scales.iter().map(|p| p * p).sum();
+    let n = scales.tokens();
     assert_eq!(len % n, 0, "sequence of {len} tokens is not a whole number of frames of {n}");
     assert_eq!(weights.len(), scales.len(), "one weight per scale");
     let frames = len / n;
@@ -77,7 +77,7 @@ mod tests {
     #[test]
     fn weights_by_hand() {
         // Scales [1, 2, 3]: token counts 1, 4, 9 of 14; K = 3.
-        let w = scale_weights(&[1, 2, 3]);
+        let w = scale_weights(&Scales(vec![1, 2, 3]));
         let want = [3.0 / 14.0, 12.0 / 14.0, 27.0 / 14.0];
         for (a, b) in w.iter().zip(want) {
             assert!((a - b).abs() < 1e-12, "{w:?}");
@@ -88,7 +88,7 @@ mod tests {
     #[test]
     fn weighted_ce_matches_pytorch() {
         let fx = Fixtures::load();
-        let scales = [1, 2, 3];
+        let scales = Scales(vec![1, 2, 3]);
         let out = scale_weighted_cross_entropy(
             fx.float::<3>("ce.logits"),
             fx.int::<2>("ce.targets"),

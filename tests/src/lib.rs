@@ -38,11 +38,7 @@ pub fn run_ok(name: &str, args: &[&str], cwd: &Path) -> Output {
 
 /// Lines of `run_dir/metrics.jsonl` whose `split` is `split`.
 pub fn metrics(run_dir: &Path, split: &str) -> Vec<serde_json::Map<String, serde_json::Value>> {
-    let text = std::fs::read_to_string(run_dir.join("metrics.jsonl")).expect("metrics.jsonl");
-    text.lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap().as_object().unwrap().clone())
-        .filter(|m| m["split"] == split)
-        .collect()
+    sampo_checkpoint::metrics::read_metrics(run_dir, split).expect("metrics.jsonl")
 }
 
 /// Writes a small synthetic mixture under `dir/data` and returns the root.
@@ -59,10 +55,7 @@ pub fn synth_data(dir: &Path) -> PathBuf {
 
 /// The f32 master weights stored in a checkpoint's train state.
 pub fn master_weights(checkpoint: &Path) -> Vec<f32> {
-    let bytes = std::fs::read(checkpoint.join("train_state.safetensors")).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let t = st.tensor("master").unwrap();
-    t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+    sampo_checkpoint::TrainState::read(&checkpoint.join(sampo_checkpoint::STATE_FILE)).unwrap().master
 }
 
 /// `--set` arguments for a short run of `config` writing into `run_dir` on `data_root`.

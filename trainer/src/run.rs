@@ -337,7 +337,7 @@ impl<'a> Checkpointer<'a> {
         let model_meta = ModelMeta { stage: O::STAGE, step, tokenizer: cfg.tokenizer.clone(), transformer: cfg.model.clone() };
         // Only the copy off the device happens here; the bf16 conversion and every write run
         // on the writer's thread.
-        let files = ckpt::checkpoint_files(trainer.model().clone(), model_meta, state);
+        let files = move || ckpt::checkpoint_files(model_meta, state);
         if let Some(dir) = writer.submit(&cfg.run_dir, step, cfg.train.keep_last, files)? {
             tracing::info!("checkpoint {}", dir.display());
         }

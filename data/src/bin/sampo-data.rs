@@ -122,9 +122,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Synth { out, mixture, episodes, test_episodes, frames, size, seed } => {
             anyhow::ensure!(frames >= 1 && size >= 8, "--frames must be >= 1 and --size >= 8");
-            let text = std::fs::read_to_string(&mixture).with_context(|| format!("reading {}", mixture.display()))?;
-            let mix: sampo_config::MixtureConfig =
-                toml::from_str(&text).with_context(|| format!("parsing {}", mixture.display()))?;
+            let mix: sampo_config::MixtureConfig = sampo_config::load_toml(&mixture)?;
             for (i, d) in mix.datasets.iter().enumerate() {
                 // Datasets differ in action width (2, 3, 4, ...) and block count.
                 let spec = SynthSpec { frames, size, action_dim: 2 + i % 3, blocks: 1 + i % 3 };
@@ -146,8 +144,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Prompts { data, mixture, context, clips, size, out } => {
-            let text = std::fs::read_to_string(&mixture).with_context(|| format!("reading {}", mixture.display()))?;
-            let mix: sampo_config::MixtureConfig = toml::from_str(&text).with_context(|| format!("parsing {}", mixture.display()))?;
+            let mix: sampo_config::MixtureConfig = sampo_config::load_toml(&mixture)?;
             let spec = PromptSpec { config: Default::default(), context_frames: context };
             let index = MixtureIndex::build_with(&data, &mix, IndexOptions { motion_prompt: Some(spec), ..Default::default() })?;
             // Episode 0 of every dataset, then episode 1, …: a few clips from each dataset.
@@ -190,8 +187,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
 }
 
 fn import_rlds(data: &str, mixture: &std::path::Path, out: &std::path::Path, skip_corrupt: bool) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(mixture).with_context(|| format!("reading {}", mixture.display()))?;
-    let mut mix: sampo_config::MixtureConfig = toml::from_str(&text).with_context(|| format!("parsing {}", mixture.display()))?;
+    let mut mix: sampo_config::MixtureConfig = sampo_config::load_toml(mixture)?;
     mix.datasets.retain(|d| d.format == sampo_config::DataFormat::Rlds);
     anyhow::ensure!(!mix.datasets.is_empty(), "{}: no dataset has format = \"rlds\"", mixture.display());
     let index = MixtureIndex::build_with(data, &mix, IndexOptions { skip_corrupt, ..Default::default() })?;

@@ -198,8 +198,7 @@ fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
     };
     let (root, mixture) = match &cli.data {
         Some(d) if d.ends_with(".toml") => {
-            let text = std::fs::read_to_string(d).with_context(|| format!("reading {d}"))?;
-            let mixture: MixtureConfig = toml::from_str(&text).with_context(|| format!("parsing {d}"))?;
+            let mixture: MixtureConfig = sampo_config::load_toml(Path::new(d))?;
             let root = cli.data_root.clone().or(run_root).context("--data is a mixture file: pass --data-root")?;
             (root, mixture)
         }

@@ -10,8 +10,8 @@ use sampo_trainer::Collective;
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
-    // SAMPO-B's transformer: 210.4 M parameters (sampo-params); the round figure is 330 M
-    // with the tokenizer's 115 M.
+    // SAMPO-B's transformer: 210.4 M parameters (sampo-params); 330 M is the round figure of
+    // the transformer with the tokenizer's 115 M.
     let n: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(330_000_000);
     let repeats: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(5);
     let mpi = MpiCollective::init().ok_or_else(|| anyhow::anyhow!("MPI already initialised"))?;

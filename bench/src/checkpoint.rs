@@ -33,8 +33,8 @@ fn main() -> anyhow::Result<()> {
     let (m, v) = (master.iter().map(|x| x * 0.1).collect::<Vec<_>>(), master.iter().map(|x| x * x).collect::<Vec<_>>());
     println!("SAMPO-B transformer: {} parameters", layout.total);
 
-    // As the trainer does: the training thread copies the flat state and takes a handle on
-    // the model; the bf16 conversion and every write run in the closure.
+    // As the trainer does: the training thread copies the flat state; the bf16 conversion
+    // and every write run in the closure.
     let files = |step: u64| {
         let meta = TrainMeta { step, adam_t: step, world_size: 1, global_batch: 8, layout: layout.clone(), config: run.clone() };
         let state = TrainState { meta, master: master.clone(), adam_m: m.clone(), adam_v: v.clone() };
@@ -57,7 +57,7 @@ fn main() -> anyhow::Result<()> {
     let bytes: u64 = ckpt::verify(&ckpt::step_dir(out, 3))?.files.iter().map(|f| f.size).sum();
     let (disk_s, sync) = (median(&disk), median(&save));
 
-    // Background: the training thread pays for the copy out of the model only.
+    // Background: the training thread pays for the copy of the flat state only.
     let mut writer = BackgroundWriter::default();
     let start = Instant::now();
     writer.submit(out, 4, 0, files(4))?;

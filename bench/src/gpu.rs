@@ -19,8 +19,8 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::prelude::*;
-use burn::tensor::{Distribution, FloatDType};
-use sampo_config::{load_toml, DeviceSpec, OptimConfig, Precision, TokenizerConfig, TransformerConfig};
+use burn::tensor::Distribution;
+use sampo_config::{load_toml, DeviceSpec, OptimConfig, TokenizerConfig, TransformerConfig};
 use sampo_model::transformer::{transformer, TransformerBatch};
 use sampo_trainer::{Collective, Phases, SingleProcess, StepSettings, Trainer};
 use serde_json::Map;
@@ -45,10 +45,7 @@ fn main() -> anyhow::Result<()> {
     let precisions = arg("--precision", "f32,bf16");
     let runs = sizes.split(',').flat_map(|s| precisions.split(',').map(move |p| (s.to_string(), p.to_string())));
     for (size, precision) in runs {
-        let dtype = match precision.parse().map_err(anyhow::Error::msg)? {
-            Precision::F32 => FloatDType::F32,
-            Precision::Bf16 => FloatDType::BF16,
-        };
+        let dtype = sampo_ops::device::float_dtype(precision.parse().map_err(anyhow::Error::msg)?);
         let mut cfg: TransformerConfig = load_toml(Path::new(&format!("configs/model/{size}.toml")))?;
         cfg.dropout = Some(0.0); // as the reference
         let model = transformer(&cfg, &tok, &device);

@@ -1,6 +1,6 @@
-//! Writing checkpoints off the training thread: the trainer pays only for copying the state
-//! out of the model; serialising, writing, hashing, fsync and the atomic rename happen on a
-//! thread.
+//! Writing checkpoints off the training thread: the trainer pays only for copying the flat
+//! state off the device; the bf16 conversion, writing, hashing, fsync and the atomic rename
+//! happen on a thread.
 
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;

@@ -149,7 +149,7 @@ mod tests {
                 let module = self.stack.last().map(|(_, t)| t.trim_start_matches("Struct:").to_string()).unwrap_or_default();
                 let shape = p.shape().dims::<D>().to_vec();
                 self.layout.push(ParamSpec { path, shape, offset: self.values.len(), decay: false, module });
-                self.values.extend(p.val().into_data().convert::<f32>().to_vec::<f32>().unwrap());
+                self.values.extend(p.val().into_data().convert::<f32>().try_into_vec::<f32>().unwrap());
             }
         }
         let mut v = V::default();

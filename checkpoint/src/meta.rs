@@ -50,11 +50,10 @@ impl ModelMeta {
         let parse = |key: &str| -> Result<Option<serde_json::Value>, CheckpointError> {
             field(key).map(|text| serde_json::from_str(text).map_err(|e| content(format!("metadata {key}: {e}")))).transpose()
         };
-        let required = |key: &str| parse(key)?.ok_or_else(|| content(format!("no {key} in its metadata (not a SAMPO checkpoint?)")));
-        let stage = match field(STAGE) {
-            Some(name) => typed(serde_json::Value::String(name.to_string()), STAGE, path)?,
-            None => return Err(content("no stage in its metadata (not a SAMPO checkpoint?)".into())),
-        };
+        let missing = |key: &str| content(format!("no {key} in its metadata (not a SAMPO checkpoint?)"));
+        let required = |key: &str| parse(key)?.ok_or_else(|| missing(key));
+        let stage = field(STAGE).ok_or_else(|| missing(STAGE))?;
+        let stage = typed(serde_json::Value::String(stage.to_string()), STAGE, path)?;
         Ok(ModelMeta {
             stage,
             step: field(STEP).and_then(|s| s.parse().ok()).unwrap_or(0),

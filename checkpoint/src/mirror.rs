@@ -92,8 +92,13 @@ pub fn fetch_model(store: &Store, local: &Path) -> Result<PathBuf, CheckpointErr
     check_entry(url, &bytes, entry)?;
     let dir = local.join(name);
     std::fs::create_dir_all(&dir).map_err(|source| CheckpointError::Io { path: dir.clone(), source })?;
+    // Written under a temporary name and renamed: ranks that fetch the same checkpoint into
+    // the same folder never read a file another is still writing.
     let path = dir.join(crate::MODEL_FILE);
-    std::fs::write(&path, bytes).map_err(|source| CheckpointError::Io { path: path.clone(), source })?;
+    let partial = dir.join(format!("{}.{}.partial", crate::MODEL_FILE, std::process::id()));
+    let io = |source| CheckpointError::Io { path: path.clone(), source };
+    std::fs::write(&partial, bytes).map_err(io)?;
+    std::fs::rename(&partial, &path).map_err(io)?;
     Ok(path)
 }
 

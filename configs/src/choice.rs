@@ -22,6 +22,29 @@ macro_rules! named {
     };
 }
 
+/// `FromStr` / `Display` (and so serde) for an enum of unit variants, each with its name.
+macro_rules! names {
+    ($ty:ty, $expected:literal, $($variant:ident => $name:literal),+) => {
+        impl FromStr for $ty {
+            type Err = String;
+            fn from_str(s: &str) -> Result<Self, String> {
+                match s {
+                    $($name => Ok(Self::$variant),)+
+                    _ => Err(format!("`{s}`: {}", $expected)),
+                }
+            }
+        }
+        impl fmt::Display for $ty {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(match self {
+                    $(Self::$variant => $name,)+
+                })
+            }
+        }
+        named!($ty);
+    };
+}
+
 /// The device a worker trains or evaluates on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DeviceSpec {
@@ -91,27 +114,7 @@ pub enum Precision {
     Bf16,
 }
 
-impl FromStr for Precision {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "bf16" => Ok(Precision::Bf16),
-            _ => Err(format!("`{s}`: expected f32 or bf16")),
-        }
-    }
-}
-
-impl fmt::Display for Precision {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-        })
-    }
-}
-
-named!(Precision);
+names!(Precision, "expected f32 or bf16", F32 => "f32", Bf16 => "bf16");
 
 /// How several GPU ranks sum their gradients.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -123,27 +126,7 @@ pub enum GpuReduce {
     Host,
 }
 
-impl FromStr for GpuReduce {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "nccl" => Ok(GpuReduce::Nccl),
-            "host" => Ok(GpuReduce::Host),
-            _ => Err(format!("`{s}`: expected nccl or host")),
-        }
-    }
-}
-
-impl fmt::Display for GpuReduce {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            GpuReduce::Nccl => "nccl",
-            GpuReduce::Host => "host",
-        })
-    }
-}
-
-named!(GpuReduce);
+names!(GpuReduce, "expected nccl or host", Nccl => "nccl", Host => "host");
 
 #[cfg(test)]
 mod tests {

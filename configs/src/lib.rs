@@ -7,6 +7,7 @@
 //! - [`TokenizerConfig`]: the asymmetric multi-scale VQ tokenizer (table A).
 //! - [`MixtureConfig`]: the weighted dataset mixture (table D).
 //! - [`RunConfig`]: one training run; nests the three above and the optimiser settings.
+//! - [`Scales`]: a codebook's scale sides, with `N = Σ pₖ²` and each scale's offset.
 //! - [`DeviceSpec`], [`Precision`], [`GpuReduce`]: the closed choices, as enums.
 //! - [`load_toml`]: any config type from a TOML file, with the same file-and-key errors.
 //!

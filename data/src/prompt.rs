@@ -1,6 +1,6 @@
 //! The motion prompt of a clip (paper §3.3), built on the data-loading thread: tracks over
 //! the observed frames — the episode's stored `tracks` when it has them, else the built-in
-//! Lucas–Kanade tracker of `sampo-ops` — filtered to the moving ones and drawn on the last
+//! Lucas–Kanade tracker of [`crate::track`] — filtered to the moving ones and drawn on the last
 //! observed frame.
 
 use sampo_config::MotionPromptConfig;

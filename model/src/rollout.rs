@@ -190,9 +190,9 @@ impl Recompute<'_> {
         };
         let (logits, _) = m.forward(&batch);
         let v = logits.dims()[2];
-        let start = (frames - 1) * n + m.scales().offset(si);
-        let len = m.scales()[si] * m.scales()[si];
-        logits.slice([0..b, start..start + len, 0..v])
+        let scale = m.scales().range(si);
+        let frame = (frames - 1) * n;
+        logits.slice([0..b, frame + scale.start..frame + scale.end, 0..v])
     }
 }
 

@@ -348,7 +348,8 @@ impl SampoTransformer {
         let b = action.dims()[0];
         let device = action.device();
         let w = self.width;
-        let (offset, n) = (self.scales.offset(si), self.scales[si] * self.scales[si]);
+        let scale = self.scales.range(si);
+        let (offset, n) = (scale.start, scale.len());
         let x = match inputs {
             Some(z) if si > 0 => self.word_embed.forward(z),
             _ => self.start_token.val().reshape([1, 1, w]) + self.action_embed.forward(action).reshape([b, 1, w]),

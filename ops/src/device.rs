@@ -4,7 +4,8 @@
 //! the evaluator both take it.
 
 use burn::prelude::*;
-pub use sampo_config::DeviceSpec;
+use burn::tensor::FloatDType;
+pub use sampo_config::{DeviceSpec, Precision};
 
 /// A GPU asked of a CPU-only build.
 #[derive(Debug, thiserror::Error)]
@@ -20,6 +21,14 @@ pub fn local_rank() -> usize {
         .iter()
         .find_map(|k| std::env::var(k).ok()?.parse().ok())
         .unwrap_or(0)
+}
+
+/// The tensor dtype of a precision.
+pub fn float_dtype(precision: Precision) -> FloatDType {
+    match precision {
+        Precision::F32 => FloatDType::F32,
+        Precision::Bf16 => FloatDType::BF16,
+    }
 }
 
 /// The device `spec` names; a bare `cuda` is the GPU of `local_rank`.

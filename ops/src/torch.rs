@@ -394,14 +394,14 @@ mod tests {
             let decay = Tensor::<1>::from_data(TensorData::new(decay, [100]), &device);
             let zeros = Tensor::<1>::zeros([100], &device);
             let mut fused = [buffer(0, 1.0), zeros.clone(), zeros];
-            let mut composed = fused.each_ref().map(on_flex);
+            let mut host = fused.each_ref().map(on_flex);
             for t in 1..=3 {
                 let g = buffer(t, 0.5);
                 fused = adamw(fused, &g, &decay, step(t)).expect("LibTorch tensors take torch's update");
-                composed = crate::adamw::update(composed, &on_flex(&g), &on_flex(&decay), step(t));
+                host = crate::adamw::update(host, &on_flex(&g), &on_flex(&decay), step(t));
             }
-            let composed = composed.map(|t| Tensor::<1>::from_data(t.into_data(), &device));
-            for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(composed)) {
+            let host = host.map(|t| Tensor::<1>::from_data(t.into_data(), &device));
+            for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(host)) {
                 let err = max_rel(flat(got), flat(want));
                 assert!(err <= 1e-6, "{device:?} {name}: {err:.2e}");
             }

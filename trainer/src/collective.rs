@@ -13,7 +13,9 @@ pub trait Collective {
     fn all_reduce_sum(&self, buf: &mut [f32]);
     /// Rank 0's buffer copied to every rank, in place.
     fn broadcast(&self, buf: &mut [f32]);
-    /// Returns once every rank has called it.
+    /// Waits for the other ranks. By default a one-word broadcast, which holds every rank
+    /// until rank 0 arrives (all the trainer needs: rank 0 prepares, the others read); MPI
+    /// overrides it with a full barrier.
     fn barrier(&self) {
         self.broadcast(&mut [0.0]);
     }

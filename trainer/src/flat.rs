@@ -98,13 +98,13 @@ pub fn scatter_values<M: Module>(module: M, values: &[f32]) -> M {
     module
 }
 
-struct DeviceGradGatherer<'a> {
+struct GradGatherer<'a> {
     grads: &'a GradientsParams,
     parts: Vec<Tensor<1>>,
     device: Device,
 }
 
-impl ModuleVisitor for DeviceGradGatherer<'_> {
+impl ModuleVisitor for GradGatherer<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let n = param.shape().num_elements();
         self.parts.push(match self.grads.get::<D>(param.id) {
@@ -119,18 +119,18 @@ impl ModuleVisitor for DeviceGradGatherer<'_> {
 /// Gradients of the module's parameters as one flat f32 `[total]` tensor on `device`, in
 /// visit order (zeros where the loss did not reach a parameter, e.g. an unused Phi).
 pub fn gather_grads<M: Module>(module: &M, grads: &GradientsParams, device: &Device) -> Tensor<1> {
-    let mut g = DeviceGradGatherer { grads, parts: Vec::new(), device: device.clone() };
+    let mut g = GradGatherer { grads, parts: Vec::new(), device: device.clone() };
     module.visit(&mut g);
     Tensor::cat(g.parts, 0)
 }
 
-struct DeviceScatter<'a> {
+struct FlatScatter<'a> {
     values: &'a Tensor<1>,
     offset: usize,
     dtype: FloatDType,
 }
 
-impl ModuleMapper for DeviceScatter<'_> {
+impl ModuleMapper for FlatScatter<'_> {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let (id, tensor, mapper) = param.consume();
         let shape = tensor.shape();
@@ -148,7 +148,7 @@ impl ModuleMapper for DeviceScatter<'_> {
 /// [`scatter_values`] from a flat tensor on the parameters' device (no host round trip), the
 /// parameters cast to `dtype` (bf16 weights over f32 master weights: mixed precision).
 pub fn scatter_as<M: Module>(module: M, values: &Tensor<1>, dtype: FloatDType) -> M {
-    module.map(&mut DeviceScatter { values, offset: 0, dtype })
+    module.map(&mut FlatScatter { values, offset: 0, dtype })
 }
 
 #[cfg(test)]
@@ -159,7 +159,7 @@ mod tests {
     /// The flat gather holds each parameter's gradient at its offset; both scatters write the
     /// values back where the gather of values reads them.
     #[test]
-    fn device_gather_and_scatter_match_the_host_path() {
+    fn gather_and_scatter_by_hand() {
         let device = Device::flex().autodiff();
         let model: Linear = LinearConfig::new(3, 2).init(&device);
         let x = Tensor::<2>::from_data([[1.0f32, -2.0, 0.5], [0.3, 0.1, -1.0]], &device);

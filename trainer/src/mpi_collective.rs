@@ -49,16 +49,14 @@ impl MpiCollective {
             requests.wait_all(&mut finished);
         });
     }
-
-    /// Blocks until every rank arrives.
-    pub fn barrier(&self) {
-        self.world.barrier();
-    }
 }
 
 impl Collective for MpiCollective {
     fn rank(&self) -> usize {
         self.world.rank() as usize
+    }
+    fn barrier(&self) {
+        self.world.barrier();
     }
     fn world_size(&self) -> usize {
         self.world.size() as usize

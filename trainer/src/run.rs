@@ -7,11 +7,12 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{ensure, Context};
-use burn::tensor::{Device, FloatDType};
+use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use sampo_checkpoint::metrics::{MetricsWriter, METRICS_FILE};
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainMeta, TrainState};
-use sampo_config::{Precision, RunConfig, Stage};
+use sampo_config::{RunConfig, Stage};
+use sampo_ops::device::float_dtype;
 use sampo_data::loader::{rank_slots, read_step, Prefetcher, StreamSpec};
 use sampo_data::prompt::PromptSpec;
 use sampo_data::{Clip, IndexOptions, MixtureIndex, Split};
@@ -61,7 +62,7 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         Stage::Transformer => {
             let tok = load_tokenizer(cfg, &base)?;
             let model = transformer(cfg.transformer(), &cfg.tokenizer, &device);
-            let objective = TransformerObjective { tokenizer: tok, shape, device: base.clone(), dtype: dtype(cfg.train.precision) };
+            let objective = TransformerObjective { tokenizer: tok, shape, device: base.clone(), dtype: float_dtype(cfg.train.precision) };
             run_loop(cfg, &objective, model, index, collective, resume, &base)
         }
     }
@@ -92,14 +93,6 @@ fn load_tokenizer(cfg: &RunConfig, device: &Device) -> anyhow::Result<Asymmetric
     Ok(ckpt::load_model(tokenizer(&cfg.tokenizer, device), &file)?)
 }
 
-/// The weights' precision (validated: bf16 only for the transformer on a GPU).
-fn dtype(precision: Precision) -> FloatDType {
-    match precision {
-        Precision::F32 => FloatDType::F32,
-        Precision::Bf16 => FloatDType::BF16,
-    }
-}
-
 fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: ClipShape) -> StreamSpec {
     StreamSpec { split, seed: cfg.seed, slots, seq_len: shape.frames, image_size: shape.size, action_dim: shape.action_dim }
 }
@@ -114,7 +107,7 @@ fn run_loop<O: Objective>(
     base: &Device,
 ) -> anyhow::Result<TrainOutcome> {
     let (rank, world) = (collective.rank(), collective.world_size());
-    let settings = StepSettings { grad_clip: cfg.optim.grad_clip, dtype: dtype(cfg.train.precision), seed: cfg.seed };
+    let settings = StepSettings { grad_clip: cfg.optim.grad_clip, dtype: float_dtype(cfg.train.precision), seed: cfg.seed };
     let mut trainer = Trainer::new(model, &cfg.optim, settings, collective, base);
     let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
     let start = match resume.then(|| resume_state(cfg, collective, mirror.as_ref(), trainer.layout())).transpose()?.flatten() {
@@ -146,14 +139,15 @@ fn run_loop<O: Objective>(
     let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, cfg.data.loader_threads);
     let mut checkpoints = Checkpointer::new(cfg, collective, mirror);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
+    log.start(start);
     let started = Instant::now();
     for step in start..steps {
         let wait = Instant::now();
         let clips = loader.next()?;
         let data_wait = wait.elapsed().as_secs_f64();
         let micro_batches: Vec<&[Clip]> = clips.chunks(micro).collect();
-        let device = base.clone().autodiff();
         let lr = lr_at(&cfg.optim, step, steps);
+        let device = trainer.device().clone();
         let stats = trainer.step(step, lr, &micro_batches, |model, clips| objective.loss(model, clips, &device))?;
         heartbeat.beat(step + 1)?;
         let done = step + 1;
@@ -244,6 +238,13 @@ impl Logger {
             tokens_per_step: cfg.train.batch_size * cfg.tokens_per_clip(),
             window: Window::new(),
         })
+    }
+
+    /// Training starts (or resumes) at `step`: the progress bar and the first window start here.
+    fn start(&mut self, step: u64) {
+        self.progress.set_position(step);
+        self.progress.reset_eta();
+        self.window = Window::new();
     }
 
     fn write(&mut self, line: Value, mut fields: Map<String, Value>) -> anyhow::Result<()> {

@@ -15,7 +15,7 @@ use sampo_trainer::flat;
 
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> T {
     let path = format!("{}/../configs/{path}", env!("CARGO_MANIFEST_DIR"));
-    toml::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap()
+    sampo_config::load_toml(std::path::Path::new(&path)).unwrap()
 }
 
 fn random<const D: usize>(shape: [usize; D], rng: &mut impl Rng, device: &Device) -> Tensor<D> {
@@ -48,7 +48,7 @@ fn step(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, 
     let loss = model.loss(&batch(tok, cfg, &device)).total();
     let value: f32 = loss.clone().into_scalar();
     let grads = GradientsParams::from_grads(loss.backward(), &model);
-    let grads = flat::gather_grads(&model, &grads, base).into_data().convert::<f32>().to_vec().unwrap();
+    let grads = flat::gather_grads(&model, &grads, base).into_data().convert::<f32>().try_into_vec().unwrap();
     (value, flat::gather_values(&model), grads)
 }
 

@@ -149,12 +149,8 @@ fn load_models(at: &Located, device: &Device, dtype: FloatDType) -> anyhow::Resu
 /// `--precision`, or bf16 off the host (the precision checkpoints store the weights in) and
 /// f32 on it.
 fn weight_dtype(cli: &Cli) -> FloatDType {
-    match cli.precision {
-        Some(Precision::Bf16) => FloatDType::BF16,
-        Some(Precision::F32) => FloatDType::F32,
-        None if cli.device.is_host() => FloatDType::F32,
-        None => FloatDType::BF16,
-    }
+    let default = if cli.device.is_host() { Precision::F32 } else { Precision::Bf16 };
+    sampo_ops::device::float_dtype(cli.precision.unwrap_or(default))
 }
 
 /// Refuses a protocol whose clips would run past the end of a test episode (the last frame

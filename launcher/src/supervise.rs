@@ -15,6 +15,9 @@ use crate::plan::{command, env_contract, World};
 pub struct Supervision {
     /// A rank whose heartbeat is older than this has failed (no silent hang).
     pub timeout: Duration,
+    /// How long a rank may take to its first heartbeat (indexing, loading, the first step), when
+    /// longer than `timeout`: startup under load must not read as a hang.
+    pub startup_timeout: Duration,
     /// Restarts after a failure before giving up.
     pub max_restarts: usize,
     /// Pass `--resume` from the first attempt on.
@@ -88,12 +91,15 @@ fn parse_failure(line: &str, pending_rank: &mut Option<usize>) -> Option<(usize,
     None
 }
 
-fn heartbeat_age(run_dir: &Path, rank: usize, started: Instant) -> Duration {
+/// The seconds rank `rank` has gone without progress, if past its limit: `timeout` since its last
+/// heartbeat, or the startup limit since launch while it has none yet.
+fn stalled(run_dir: &Path, rank: usize, started: Instant, sup: &Supervision) -> Option<Duration> {
     let path = run_dir.join("progress").join(format!("rank_{rank}"));
-    match std::fs::metadata(path).and_then(|m| m.modified()) {
-        Ok(t) => SystemTime::now().duration_since(t).unwrap_or_default(),
-        Err(_) => started.elapsed(),
-    }
+    let (age, limit) = match std::fs::metadata(path).and_then(|m| m.modified()) {
+        Ok(t) => (SystemTime::now().duration_since(t).unwrap_or_default(), sup.timeout),
+        Err(_) => (started.elapsed(), sup.timeout.max(sup.startup_timeout)),
+    };
+    (age > limit).then_some(age)
 }
 
 fn kill_group(pid: u32) {
@@ -104,7 +110,7 @@ fn kill_group(pid: u32) {
 }
 
 /// One attempt: `Ok` when every rank finished.
-fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restart: usize, timeout: Duration) -> Result<(), Failure> {
+fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restart: usize, sup: &Supervision) -> Result<(), Failure> {
     let _ = std::fs::remove_dir_all(run_dir.join("progress"));
     std::fs::create_dir_all(run_dir.join("logs")).ok();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
@@ -143,8 +149,7 @@ fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restar
             });
         }
         for rank in 0..world.workers() {
-            let age = heartbeat_age(run_dir, rank, started);
-            if age > timeout {
+            if let Some(age) = stalled(run_dir, rank, started, sup) {
                 kill_group(child.id());
                 let _ = child.wait();
                 return Err(Failure::Hang { rank, seconds: age.as_secs() });
@@ -171,7 +176,7 @@ pub fn supervise(world: &World, worker: &Path, args: &[String], run_dir: &Path, 
         if sup.resume || restart > 0 {
             argv.push("--resume".into());
         }
-        match attempt(world, worker, &argv, run_dir, restart, sup.timeout) {
+        match attempt(world, worker, &argv, run_dir, restart, sup) {
             Ok(()) => return 0,
             Err(failure) => {
                 eprintln!("sampo-launch: {failure}");
@@ -207,5 +212,24 @@ mod tests {
         assert_eq!(parse_failure("srun: error: gpu01: task 3: Exited with exit code 2", &mut None), Some((3, 2)));
         assert_eq!(parse_failure("step 10 validation", &mut None), None);
         assert_eq!(Failure::Exit { rank: Some(1), code: 137 }.to_string(), "rank 1 died on signal 9 (exit code 137)");
+    }
+
+    #[test]
+    fn startup_gets_its_own_limit_and_progress_the_timeout() {
+        let run = tempfile::tempdir().unwrap();
+        let sup = Supervision { timeout: Duration::from_secs(8), startup_timeout: Duration::from_secs(60), max_restarts: 0, resume: false };
+        let launched = |ago| Instant::now() - Duration::from_secs(ago);
+        // No heartbeat yet: 20 s into startup is within the startup limit, 70 s is not.
+        assert_eq!(stalled(run.path(), 0, launched(20), &sup), None);
+        assert!(stalled(run.path(), 0, launched(70), &sup).is_some_and(|age| age >= Duration::from_secs(70)));
+        // Once it has beaten, the timeout counts from the heartbeat, whenever the launch was.
+        std::fs::create_dir_all(run.path().join("progress")).unwrap();
+        let beat = std::fs::File::create(run.path().join("progress/rank_0")).unwrap();
+        assert_eq!(stalled(run.path(), 0, launched(70), &sup), None);
+        beat.set_modified(SystemTime::now() - Duration::from_secs(10)).unwrap();
+        assert!(stalled(run.path(), 0, launched(70), &sup).is_some_and(|age| (10..12).contains(&age.as_secs())));
+        // A startup limit shorter than the timeout does not shorten it.
+        let short = Supervision { startup_timeout: Duration::from_secs(1), ..sup };
+        assert_eq!(stalled(run.path(), 1, launched(5), &short), None);
     }
 }

@@ -1,4 +1,4 @@
-//! `sampo-launch --config FILE --workers N [--hostfile FILE] [--max-restarts K] [--timeout S] [--resume] [--set k=v ...]`
+//! `sampo-launch --config FILE --workers N [--hostfile FILE] [--max-restarts K] [--timeout S] [--startup-timeout S] [--resume] [--set k=v ...]`
 //! `sampo-launch sweep --config FILE --sizes S,B,L [--tokens T | --steps N] [--workers N] [--sweep-dir DIR] [--set k=v ...]`
 
 use std::collections::BTreeMap;
@@ -28,6 +28,9 @@ struct Cli {
     /// Seconds without progress after which a worker counts as failed.
     #[arg(long, default_value_t = 600)]
     timeout: u64,
+    /// Seconds a worker may take to its first step (indexing, loading), if longer than --timeout.
+    #[arg(long, default_value_t = 600)]
+    startup_timeout: u64,
     /// Continue from the run dir's newest valid checkpoint.
     #[arg(long)]
     resume: bool,
@@ -64,6 +67,9 @@ struct SweepCli {
     /// Seconds without progress after which a worker counts as failed.
     #[arg(long, default_value_t = 600)]
     timeout: u64,
+    /// Seconds a worker may take to its first step (indexing, loading), if longer than --timeout.
+    #[arg(long, default_value_t = 600)]
+    startup_timeout: u64,
     /// Overrides for every size.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -89,7 +95,12 @@ fn sweep_main(cli: SweepCli) -> ! {
         tokens: cli.tokens,
         sweep_dir: cli.sweep_dir,
     };
-    let sup = Supervision { timeout: Duration::from_secs(cli.timeout), max_restarts: cli.max_restarts, resume: true };
+    let sup = Supervision {
+        timeout: Duration::from_secs(cli.timeout),
+        startup_timeout: Duration::from_secs(cli.startup_timeout),
+        max_restarts: cli.max_restarts,
+        resume: true,
+    };
     match sampo_launch::sweep::run_sweep(&spec, &world, &worker_binary(), &sup) {
         Ok(code) => std::process::exit(code),
         Err(err) => {
@@ -124,6 +135,11 @@ fn main() {
     for o in &cli.overrides {
         args.extend(["--set".to_string(), o.clone()]);
     }
-    let sup = Supervision { timeout: Duration::from_secs(cli.timeout), max_restarts: cli.max_restarts, resume: cli.resume };
+    let sup = Supervision {
+        timeout: Duration::from_secs(cli.timeout),
+        startup_timeout: Duration::from_secs(cli.startup_timeout),
+        max_restarts: cli.max_restarts,
+        resume: cli.resume,
+    };
     std::process::exit(supervise(&world, &worker, &args, &cfg.run_dir, &sup));
 }

@@ -58,7 +58,20 @@ pub fn master_weights(checkpoint: &Path) -> Vec<f32> {
     sampo_checkpoint::TrainState::read(&checkpoint.join(sampo_checkpoint::STATE_FILE)).unwrap().master
 }
 
-/// `--set` arguments for a short run of `config` writing into `run_dir` on `data_root`.
+/// Overrides that shrink the tiny tokenizer to 32 × 32 frames (an 8 × 8 latent, one scale
+/// fewer per branch). What the end-to-end tests check (bitwise equality, resume, supervision,
+/// learning at all) does not depend on the resolution, and a step costs about a seventh of the
+/// 64 px one: on a slow 2-core machine the difference between minutes and an hour of CI.
+pub const AT_32_PX: &[&str] = &[
+    "tokenizer.image_size=32",
+    "data.image_size=32",
+    "tokenizer.context_scales=[1, 2, 4, 8]",
+    "tokenizer.future_scales=[1, 2, 3]",
+    "tokenizer.cross_attn_max_resolution=16",
+];
+
+/// `--set` arguments for a short run of `config` at 32 px ([`AT_32_PX`]) writing into
+/// `run_dir` on `data_root`; `extra` comes last, so it can override those too.
 pub fn short_run_args(config: &str, run_dir: &Path, data_root: &Path, extra: &[&str]) -> Vec<String> {
     let mut args = vec![
         "--config".to_string(),
@@ -68,7 +81,7 @@ pub fn short_run_args(config: &str, run_dir: &Path, data_root: &Path, extra: &[&
         "--set".into(),
         format!("data.root={}", data_root.display()),
     ];
-    for e in extra {
+    for e in AT_32_PX.iter().chain(extra) {
         args.extend(["--set".to_string(), e.to_string()]);
     }
     args

@@ -1,9 +1,9 @@
-//! Single-worker CPU training on synthetic episodes: the tokenizer's validation PSNR rises
-//! by >= 3 dB and then the transformer's validation CE falls by >= 30 % (on a shortened
-//! schedule; the README runs the full 200-step configs); then `sampo-eval` on the
-//! checkpoints it wrote.
+//! Single-worker CPU training on synthetic episodes at 32 px: the tokenizer's validation PSNR
+//! rises by >= 2.5 dB and then the transformer's validation CE falls by >= 30 % (on a
+//! shortened schedule; the README's demo runs the full 200-step configs at 64 px); then
+//! `sampo-eval` on the checkpoints it wrote.
 
-use sampo_tests::{metrics, repo, run_ok, synth_data};
+use sampo_tests::{assert_ok, metrics, repo, run_args, run_ok, short_run_args, synth_data};
 
 fn f(m: &serde_json::Map<String, serde_json::Value>, key: &str) -> f64 {
     m[key].as_f64().unwrap_or_else(|| panic!("{key} in {m:?}"))
@@ -13,49 +13,30 @@ fn f(m: &serde_json::Map<String, serde_json::Value>, key: &str) -> f64 {
 fn tokenizer_then_transformer_learn() {
     let dir = tempfile::tempdir().unwrap();
     let root = synth_data(dir.path());
-    let root_arg = format!("data.root={}", root.display());
     let tok_dir = dir.path().join("tok");
-    let tok_cfg = repo().join("configs/runs/tiny_tokenizer.toml");
-    let tok_run = format!("run_dir={}", tok_dir.display());
-    run_ok(
-        "sampo-train",
-        &[
-            "--config", tok_cfg.to_str().unwrap(), "--set", &tok_run, "--set", &root_arg,
-            "--set", "train.steps=100", "--set", "train.batch_size=8", "--set", "train.eval_every=100",
-            "--set", "train.eval_batches=1", "--set", "optim.warmup_steps=5",
-        ],
-        dir.path(),
-    );
+    // 40 steps leave the tokenizer at its first plateau (~+3 dB; the 64 px demo goes on to
+    // +4.4 in 200): enough to tell learning from not learning.
+    let tok = ["train.steps=40", "train.batch_size=8", "train.eval_every=40", "train.eval_batches=1", "optim.warmup_steps=5"];
+    assert_ok(&run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &tok_dir, &root, &tok), dir.path()), "tokenizer");
     let val = metrics(&tok_dir, "val");
     let (first, last) = (f(&val[0], "psnr"), f(val.last().unwrap(), "psnr"));
-    assert!(last - first >= 3.0, "tokenizer PSNR {first:.2} → {last:.2} dB");
-    assert!(tok_dir.join("checkpoints/step_00000100/model.safetensors").exists());
+    assert!(last - first >= 2.5, "tokenizer PSNR {first:.2} → {last:.2} dB");
+    assert!(tok_dir.join("checkpoints/step_00000040/model.safetensors").exists());
 
     let tr_dir = dir.path().join("tr");
-    let tr_cfg = repo().join("configs/runs/tiny_transformer.toml");
-    let tr_run = format!("run_dir={}", tr_dir.display());
     let tok_ckpt = format!("tokenizer_checkpoint={}", tok_dir.display());
-    run_ok(
-        "sampo-train",
-        &[
-            "--config", tr_cfg.to_str().unwrap(), "--set", &tr_run, "--set", &root_arg, "--set", &tok_ckpt,
-            "--set", "train.steps=40", "--set", "train.batch_size=4", "--set", "train.eval_every=40",
-            "--set", "train.eval_batches=1", "--set", "optim.warmup_steps=5",
-        ],
-        dir.path(),
-    );
+    let tr = ["train.steps=40", "train.batch_size=4", "train.eval_every=40", "train.eval_batches=1", "optim.warmup_steps=5", &tok_ckpt];
+    let tr_args = short_run_args("tiny_transformer.toml", &tr_dir, &root, &tr);
+    assert_ok(&run_args("sampo-train", &tr_args, dir.path()), "transformer");
     let val = metrics(&tr_dir, "val");
     let (first, last) = (f(&val[0], "ce"), f(val.last().unwrap(), "ce"));
     assert!(last <= 0.7 * first, "transformer validation CE {first:.3} → {last:.3}");
     let train = metrics(&tr_dir, "train");
-    assert!(train.iter().all(|m| f(m, "grad_norm").is_finite() && m["ce_scale"].as_array().unwrap().len() == 4));
+    assert!(train.iter().all(|m| f(m, "grad_norm").is_finite() && m["ce_scale"].as_array().unwrap().len() == 3));
 
     // A tokenizer config that differs from the checkpoint's is refused, naming the file.
-    let out = sampo_tests::run(
-        "sampo-train",
-        &["--config", tr_cfg.to_str().unwrap(), "--set", &tr_run, "--set", &root_arg, "--set", &tok_ckpt, "--set", "tokenizer.codebook_size=256"],
-        dir.path(),
-    );
+    let other_tokenizer = [&tr_args[..], &["--set".into(), "tokenizer.codebook_size=256".into()]].concat();
+    let out = run_args("sampo-train", &other_tokenizer, dir.path());
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("trained with a different tokenizer config"));
 
@@ -84,7 +65,7 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
     let png = std::fs::read(out.join("grid.png")).unwrap();
     let dim = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
     assert_eq!(&png[1..4], b"PNG");
-    assert_eq!((dim(16), dim(20)), (4 * 66 + 2, 12 * 66 + 2 + 2 * 6), "3 videos × (truth, best, random, copy-last) rows, 4 frames");
+    assert_eq!((dim(16), dim(20)), (4 * 34 + 2, 12 * 34 + 2 + 2 * 6), "3 videos × (truth, best, random, copy-last) rows, 4 frames of 32 px");
     // Both baselines, on the same videos and metrics.
     for name in ["copy_last_frame", "tokenizer_reconstruction"] {
         let b = &rep["baselines"][name];

@@ -106,13 +106,15 @@ cpu_libtorch_for_gpu_binaries() {
 
 case "${1:-run}" in
 check)
-    # CI, without a GPU: the GPU build compiles, and the LibTorch islands (torch's fused ops
-    # in burn's graph) match burn's composed ops on LibTorch's CPU device.
-    export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-tch-cpu}"
+    # CI, without a GPU: the GPU build's crates and binaries compile (as unit-test harnesses,
+    # so nothing lands on the CPU build's target/release/ binaries), and their unit tests pass
+    # on LibTorch's CPU device, the LibTorch islands (torch's fused ops in burn's graph)
+    # against burn's composed ops among them. In the workspace's own target dir: what this
+    # build shares with the CPU one (gemm, burn's flex and autodiff backends, tokio, the TLS
+    # stack, …) is compiled once.
     cpu_libtorch
-    cargo check --release --no-default-features --features nccl -p sampo-bench -p sampo-trainer --bins
-    cargo test --release --no-default-features --features tch -p sampo-ops --lib torch::
-    cargo test --release --no-default-features --features tch -p sampo-trainer --test libtorch_step
+    cargo test --release --no-default-features --features sampo-bench/nccl,sampo-eval/tch \
+        -p sampo-ops -p sampo-trainer -p sampo-bench -p sampo-eval --lib --bins
     ;;
 build)
     export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-target-gpu}"

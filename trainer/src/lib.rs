@@ -17,6 +17,8 @@
 pub mod collective;
 pub mod device;
 pub mod flat;
+#[cfg(all(test, feature = "tch"))]
+mod libtorch_step_tests;
 #[cfg(feature = "nccl")]
 pub mod nccl;
 #[cfg(feature = "mpi")]

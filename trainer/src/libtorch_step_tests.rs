@@ -2,8 +2,9 @@
 //! as torch's fused kernels (`sampo_ops::torch`) — against the same step on burn's flex backend
 //! with burn's composed ops: the same weights and batch give the same loss and gradients, with
 //! a motion prompt kept by one sample and withheld by the other (a mask per sample). Runs on
-//! LibTorch's CPU device: `bash bench/gpu.sh check`.
-#![cfg(feature = "tch")]
+//! LibTorch's CPU device: `bash bench/gpu.sh check`. A unit test rather than an integration
+//! test: `cargo test` builds a package's binaries for its integration tests, and the check
+//! must not put a build without MPI where the CPU build's `target/release/sampo-train` is.
 #![allow(deprecated)] // burn's LibTorch backend (see the trainer's `tch` feature)
 
 use burn::optim::GradientsParams;
@@ -11,7 +12,7 @@ use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_model::transformer::{transformer, PromptBatch, TransformerBatch};
-use sampo_trainer::flat;
+use crate::flat;
 
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> T {
     let path = format!("{}/../configs/{path}", env!("CARGO_MANIFEST_DIR"));

@@ -311,6 +311,11 @@ run)
         depth=$([ $size = S ] && echo 12 || echo 16)
         mib=$( { peak "$py" bench/python/torch_step.py --depth $depth --batch 16 > "$out/torch_$size.json"; } 3>&1 )
         echo "{\"size\": \"$size\", \"impl\": \"pytorch\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/torch_$size.json")}" >> "$out/results.jsonl"
+        # torch.compile of the same model: the strongest thing a PyTorch user would try. It
+        # needs Triton and a C compiler on the machine; a failure is recorded, not fatal.
+        mib=$( { peak "$py" bench/python/torch_step.py --depth $depth --batch 16 --compile > "$out/compiled_$size.json" 2> "$out/compiled_$size.err" || true; } 3>&1 )
+        [ -s "$out/compiled_$size.json" ] || echo '{"failed": true}' > "$out/compiled_$size.json"
+        echo "{\"size\": \"$size\", \"impl\": \"compiled\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/compiled_$size.json")}" >> "$out/results.jsonl"
         # Ours in bf16 (f32 at batch 16 does not fit: see BENCHMARKS.md); a run that fails
         # (out of memory) is recorded as such.
         mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 > "$out/sampo_$size.json" 2> "$out/sampo_$size.err"; } 3>&1 )
@@ -321,17 +326,18 @@ run)
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 by = {(r["size"], r["impl"]): r for r in rows}
-print("| size | seq | ours tokens/s | PyTorch tokens/s | ratio | our MFU | PyTorch MFU | our peak GiB | PyTorch peak GiB |")
-print("|---|---|---|---|---|---|---|---|---|")
+print("| size | seq | ours tokens/s | PyTorch tokens/s | ratio | torch.compile tokens/s | ratio to compiled | our MFU | PyTorch MFU "
+      "| our peak GiB | PyTorch peak GiB |")
+print("|---|---|---|---|---|---|---|---|---|---|---|")
 mfu = lambda r: r["run"]["flops_per_step"] / r["run"]["step_s"] / 989e12
 for size in ["S", "B"]:
-    o, t = by[(size, "sampo")], by[(size, "pytorch")]
-    if o["run"].get("failed"):
-        print(f"| {size} | {t['run']['seq_len']} | failed (see sampo_{size}.err) | {t['run']['tokens_per_s']:.0f} | — | — | "
-              f"{100 * mfu(t):.1f}% | {o['smi_peak_mib'] / 1024:.1f} | {t['smi_peak_mib'] / 1024:.1f} |")
-        continue
-    print(f"| {size} | {o['run']['seq_len']} | {o['run']['tokens_per_s']:.0f} | {t['run']['tokens_per_s']:.0f} | "
-          f"{o['run']['tokens_per_s'] / t['run']['tokens_per_s']:.3f} | {100 * mfu(o):.1f}% | {100 * mfu(t):.1f}% | "
+    o, t, c = by[(size, "sampo")], by[(size, "pytorch")], by[(size, "compiled")]
+    ours = None if o["run"].get("failed") else o["run"]["tokens_per_s"]
+    compiled = None if c["run"].get("failed") else c["run"]["tokens_per_s"]
+    cell = lambda v, fmt: "failed" if v is None else format(v, fmt)
+    ratio = lambda a, b: "—" if a is None or b is None else f"{a / b:.3f}"
+    print(f"| {size} | {t['run']['seq_len']} | {cell(ours, '.0f')} | {t['run']['tokens_per_s']:.0f} | {ratio(ours, t['run']['tokens_per_s'])} | "
+          f"{cell(compiled, '.0f')} | {ratio(ours, compiled)} | {'—' if ours is None else f'{100 * mfu(o):.1f}%'} | {100 * mfu(t):.1f}% | "
           f"{o['smi_peak_mib'] / 1024:.1f} | {t['smi_peak_mib'] / 1024:.1f} |")
 # The coarse profile: each phase of the step ended by a sync, ours against PyTorch's.
 print()

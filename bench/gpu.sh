@@ -330,14 +330,14 @@ print("| size | seq | ours tokens/s | PyTorch tokens/s | ratio | torch.compile t
       "| our peak GiB | PyTorch peak GiB |")
 print("|---|---|---|---|---|---|---|---|---|---|---|")
 mfu = lambda r: r["run"]["flops_per_step"] / r["run"]["step_s"] / 989e12
+tokens = lambda r: None if r["run"].get("failed") else r["run"]["tokens_per_s"]
+ratio = lambda a, b: "—" if a is None or b is None else f"{a / b:.3f}"
 for size in ["S", "B"]:
     o, t, c = by[(size, "sampo")], by[(size, "pytorch")], by[(size, "compiled")]
-    ours = None if o["run"].get("failed") else o["run"]["tokens_per_s"]
-    compiled = None if c["run"].get("failed") else c["run"]["tokens_per_s"]
-    cell = lambda v, fmt: "failed" if v is None else format(v, fmt)
-    ratio = lambda a, b: "—" if a is None or b is None else f"{a / b:.3f}"
-    print(f"| {size} | {t['run']['seq_len']} | {cell(ours, '.0f')} | {t['run']['tokens_per_s']:.0f} | {ratio(ours, t['run']['tokens_per_s'])} | "
-          f"{cell(compiled, '.0f')} | {ratio(ours, compiled)} | {'—' if ours is None else f'{100 * mfu(o):.1f}%'} | {100 * mfu(t):.1f}% | "
+    ours, eager, compiled = tokens(o), tokens(t), tokens(c)
+    cell = lambda v, err: f"failed (see {err}_{size}.err)" if v is None else f"{v:.0f}"
+    print(f"| {size} | {t['run']['seq_len']} | {cell(ours, 'sampo')} | {eager:.0f} | {ratio(ours, eager)} | "
+          f"{cell(compiled, 'compiled')} | {ratio(ours, compiled)} | {'—' if ours is None else f'{100 * mfu(o):.1f}%'} | {100 * mfu(t):.1f}% | "
           f"{o['smi_peak_mib'] / 1024:.1f} | {t['smi_peak_mib'] / 1024:.1f} |")
 # The coarse profile: each phase of the step ended by a sync, ours against PyTorch's.
 print()

@@ -6,7 +6,7 @@
 #   bash bench/gpu.sh build            # here: cargo build --features tch → bench/bin/
 #   bash bench/gpu.sh check            # CI: the GPU code path compiles, the torch islands pass on CPU
 #   bash bench/gpu.sh dry-run [OUT]    # here, after build: the recipe's stages, 2 steps each, on LibTorch's CPU
-#   bash bench/gpu.sh cpu [OUT]        # here, after build: the tiny step on flex and LibTorch's CPU against PyTorch's
+#   bash bench/gpu.sh cpu [OUT]        # here: the tiny step on flex and LibTorch's CPU against PyTorch's
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
@@ -39,56 +39,8 @@ torch_libs() {
     fi
 }
 
-# The libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked once into
-# .tools/libtorch.
-fetch_libtorch() {
-    [ -d .tools/libtorch/lib ] && return
-    local tmp; tmp=$(mktemp -d)
-    python3 -m pip download -q --no-deps torch==2.11.0 -d "$tmp"
-    python3 - "$tmp"/torch-2.11.0-*.whl .tools/libtorch <<'PY'
-import sys, zipfile, pathlib, shutil
-wheel, dest = sys.argv[1], pathlib.Path(sys.argv[2])
-z = zipfile.ZipFile(wheel)
-names = [n for n in z.namelist() if n.startswith(("torch/lib/", "torch/include/", "torch/share/"))]
-z.extractall(dest.parent / "libtorch.tmp", names)
-shutil.move(str(dest.parent / "libtorch.tmp" / "torch"), str(dest))
-PY
-    rm -rf "$tmp" .tools/libtorch.tmp
-}
-
-# The same libtorch for a machine without a GPU (.tools/libtorch-cpu): its CPU libraries only,
-# with an empty libtorch.so (the real one pulls in libtorch_cuda and all of CUDA), plus the
-# two CUDA libraries libtorch_cpu itself needs (cudart, cupti: small PyPI wheels).
-cpu_libtorch() {
-    fetch_libtorch
-    local dir=.tools/libtorch-cpu
-    if [ ! -e "$dir/lib/libtorch.so" ]; then
-        mkdir -p "$dir/lib" "$dir/cuda"
-        ln -sfn ../libtorch/include "$dir/include"
-        ln -sfn ../libtorch/share "$dir/share"
-        for lib in .tools/libtorch/lib/*; do
-            case $(basename "$lib") in
-            libtorch.so | libtorch_cuda* | libc10_cuda* | libcaffe2_nvrtc* | libtorch_nvshmem* | libtorch_python*) ;;
-            *) ln -sfn "../../libtorch/lib/$(basename "$lib")" "$dir/lib/" ;;
-            esac
-        done
-        local tmp; tmp=$(mktemp -d)
-        python3 -m pip download -q --no-deps "nvidia-cuda-runtime==13.*" "nvidia-cuda-cupti==13.*" -d "$tmp"
-        python3 - "$dir/cuda" "$tmp"/*.whl <<'PY'
-import sys, zipfile, pathlib
-dest = pathlib.Path(sys.argv[1])
-for wheel in sys.argv[2:]:
-    z = zipfile.ZipFile(wheel)
-    for n in z.namelist():
-        if pathlib.Path(n).name.startswith(("libcudart.so", "libcupti.so")):
-            (dest / pathlib.Path(n).name).write_bytes(z.read(n))
-PY
-        rm -rf "$tmp"
-        echo "" | cc -shared -fPIC -x c - -o "$dir/lib/libtorch.so" -Wl,-soname,libtorch.so
-    fi
-    export LIBTORCH="$PWD/$dir" LIBTORCH_BYPASS_VERSION_CHECK=1
-    export LD_LIBRARY_PATH="$PWD/$dir/lib:$PWD/$dir/cuda:${LD_LIBRARY_PATH:-}"
-}
+# fetch_libtorch (the GPU build's libtorch) and cpu_libtorch (the CPU build's).
+source scripts/libtorch.sh
 
 # cpu_libtorch for binaries built against the full libtorch (bench/bin): they link
 # libtorch_cuda for two entry points tch's wrapper references and the CPU never calls; on a
@@ -138,16 +90,18 @@ build)
     ;;
 cpu)
     # Here: the tiny transformer step on this machine's CPU, ours on flex and on LibTorch's CPU
-    # device (the bench/bin build) against bench/python/torch_step.py on
-    # PyTorch's CPU, all on the same threads (PYTHON: a python with torch). Batches 4 and 8.
+    # device (the CPU build's `device = "cpu"`, which scripts/demo.sh and scripts/test.sh build)
+    # against bench/python/torch_step.py on PyTorch's CPU, all on the same threads (PYTHON: a
+    # python with torch). Batches 4 and 8.
     out="${2:-runs/cpu_bench}"
     mkdir -p "$out"
-    cpu_libtorch_for_gpu_binaries
+    cpu_libtorch
+    cargo build --release --bins "${CPU_BUILD_FEATURES[@]}"
     threads=$(nproc)
     : > "$out/results.jsonl"
     for batch in 4 8; do
-        for dev in cpu libtorch-cpu; do
-            bench/bin/bench-gpu --device $dev --sizes tiny --precision f32 --frames 4 --batch $batch --steps 20 \
+        for dev in flex libtorch-cpu; do
+            RAYON_NUM_THREADS=$threads target/release/bench-gpu --device $dev --sizes tiny --precision f32 --frames 4 --batch $batch --steps 20 \
                 | sed "s/^{/{\"backend\": \"$dev\", /" >> "$out/results.jsonl"
         done
         OMP_NUM_THREADS=$threads "${PYTHON:-python3}" bench/python/torch_step.py --depth 2 --frames 4 --device cpu --batch $batch --steps 20 \

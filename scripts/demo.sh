@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
-# The main job, end to end on the embedded CPU default (burn's pure-Rust flex backend):
+# The main job, end to end on the CPU (`device = "cpu"`: torch's CPU kernels through LibTorch,
+# which this build links; a plain `cargo build` falls back to burn's pure-Rust flex backend):
 # synthetic mixture → 2-worker tokenizer training → 2-worker transformer training (MPI,
 # through sampo-launch) → checkpoints → evaluation report (sampo-eval: rollouts, PSNR, SSIM,
-# LPIPS, FVD, PNG grid). About 12 minutes on 2 cores after the build.
+# LPIPS, FVD, PNG grid).
 # Idempotent: installs nothing twice, regenerates nothing that exists.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+source scripts/libtorch.sh
+cpu_libtorch
 
-cargo build --release --bins
+cargo build --release --bins "${CPU_BUILD_FEATURES[@]}"
 
 data=runs/data/synthetic
 [ -d "$data/synth_push" ] || ./target/release/sampo-data synth --out "$data" --mixture configs/mixtures/synthetic.toml

@@ -4,9 +4,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+source scripts/libtorch.sh
+cpu_libtorch
 
-cargo build --release --bins
-cargo test --release --workspace
+# The CPU build the demo runs (LibTorch's CPU kernels behind `device = "cpu"`), and its tests;
+# flex, the fallback of a plain build, is tested through `device = "flex"` and the unit tests.
+cargo build --release --bins "${CPU_BUILD_FEATURES[@]}"
+cargo test --release --workspace "${CPU_BUILD_FEATURES[@]}"
 
 # The GPU code path (feature tch, burn's LibTorch backend) compiles, without a GPU.
 bash bench/gpu.sh check

@@ -48,9 +48,13 @@ macro_rules! names {
 /// The device a worker trains or evaluates on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum DeviceSpec {
-    /// The host CPU (burn's flex backend).
+    /// The host CPU on the fastest backend the build has: LibTorch's CPU kernels in a build
+    /// with LibTorch (what `scripts/demo.sh` and `scripts/test.sh` build), else burn's flex.
     #[default]
     Cpu,
+    /// The host CPU on burn's pure-Rust flex backend, which every build has and which needs
+    /// nothing installed.
+    Flex,
     /// An NVIDIA GPU through LibTorch: `cuda:N`, or bare `cuda` for the GPU of this process's
     /// local rank, as torchrun binds them.
     Cuda(Option<usize>),
@@ -60,16 +64,17 @@ pub enum DeviceSpec {
 }
 
 impl DeviceSpec {
-    /// Whether the tensors live in host memory of burn's own backend.
+    /// Whether this is the plain CPU (`cpu` or `flex`), where training stays in f32; the GPU
+    /// code path's dry run on LibTorch's CPU (`libtorch-cpu`) is not.
     pub fn is_host(self) -> bool {
-        self == DeviceSpec::Cpu
+        matches!(self, DeviceSpec::Cpu | DeviceSpec::Flex)
     }
 
     /// The GPU this process binds to, given its local rank; `None` off the GPU.
     pub fn gpu_index(self, local_rank: usize) -> Option<usize> {
         match self {
             DeviceSpec::Cuda(index) => Some(index.unwrap_or(local_rank)),
-            DeviceSpec::Cpu | DeviceSpec::LibTorchCpu => None,
+            DeviceSpec::Cpu | DeviceSpec::Flex | DeviceSpec::LibTorchCpu => None,
         }
     }
 }
@@ -79,13 +84,14 @@ impl FromStr for DeviceSpec {
     fn from_str(s: &str) -> Result<Self, String> {
         match s {
             "cpu" => Ok(DeviceSpec::Cpu),
+            "flex" => Ok(DeviceSpec::Flex),
             "libtorch-cpu" => Ok(DeviceSpec::LibTorchCpu),
             "cuda" => Ok(DeviceSpec::Cuda(None)),
             _ => s
                 .strip_prefix("cuda:")
                 .and_then(|n| n.parse().ok())
                 .map(|n| DeviceSpec::Cuda(Some(n)))
-                .ok_or_else(|| format!("`{s}`: expected cpu, cuda, cuda:N or libtorch-cpu")),
+                .ok_or_else(|| format!("`{s}`: expected cpu, flex, cuda, cuda:N or libtorch-cpu")),
         }
     }
 }
@@ -94,6 +100,7 @@ impl fmt::Display for DeviceSpec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             DeviceSpec::Cpu => f.write_str("cpu"),
+            DeviceSpec::Flex => f.write_str("flex"),
             DeviceSpec::LibTorchCpu => f.write_str("libtorch-cpu"),
             DeviceSpec::Cuda(None) => f.write_str("cuda"),
             DeviceSpec::Cuda(Some(n)) => write!(f, "cuda:{n}"),
@@ -134,12 +141,12 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_wrong_ones_say_what_would_do() {
-        for name in ["cpu", "cuda", "cuda:3", "libtorch-cpu"] {
+        for name in ["cpu", "flex", "cuda", "cuda:3", "libtorch-cpu"] {
             assert_eq!(name.parse::<DeviceSpec>().unwrap().to_string(), name);
         }
         assert_eq!("cuda".parse::<DeviceSpec>().unwrap().gpu_index(2), Some(2));
         assert_eq!("cuda:1".parse::<DeviceSpec>().unwrap().gpu_index(2), Some(1));
-        assert_eq!("cuda:x".parse::<DeviceSpec>().unwrap_err(), "`cuda:x`: expected cpu, cuda, cuda:N or libtorch-cpu");
+        assert_eq!("cuda:x".parse::<DeviceSpec>().unwrap_err(), "`cuda:x`: expected cpu, flex, cuda, cuda:N or libtorch-cpu");
         assert_eq!("f16".parse::<Precision>().unwrap_err(), "`f16`: expected f32 or bf16");
         assert_eq!(serde_json::to_string(&Precision::Bf16).unwrap(), "\"bf16\"");
         assert_eq!(serde_json::from_str::<GpuReduce>("\"host\"").unwrap(), GpuReduce::Host);

@@ -266,7 +266,8 @@ pub struct RunConfig {
     pub optim: OptimConfig,
     /// Loop.
     pub train: TrainConfig,
-    /// `cpu`, `cuda` (each rank on the GPU of its local rank), `cuda:N` or `libtorch-cpu`.
+    /// `cpu` (LibTorch's CPU kernels where the build has them, else flex), `flex`, `cuda` (each
+    /// rank on the GPU of its local rank), `cuda:N` or `libtorch-cpu`.
     #[serde(default)]
     pub device: DeviceSpec,
 }

@@ -95,7 +95,7 @@ fn bad_augmentation_ranges_are_named() {
 #[test]
 fn device_and_precision_are_checked() {
     let err = load("tiny_tokenizer.toml", &["device=\"gpu0\""]).unwrap_err();
-    assert!(err.contains("device: `gpu0`: expected cpu, cuda, cuda:N or libtorch-cpu"), "{err}");
+    assert!(err.contains("device: `gpu0`: expected cpu, flex, cuda, cuda:N or libtorch-cpu"), "{err}");
     let err = load("tiny_transformer.toml", &["train.precision=\"bf16\""]).unwrap_err();
     assert!(err.contains("train.precision: bf16 is for the transformer stage on a GPU"), "{err}");
     assert!(load("tiny_transformer.toml", &["device=\"cuda:1\"", "train.precision=\"bf16\""]).is_ok());

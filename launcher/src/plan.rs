@@ -119,21 +119,27 @@ pub struct LaunchCommand {
     pub env: BTreeMap<String, String>,
 }
 
-/// The env contract every rank receives. Rank and local rank come from the launcher itself
-/// (`OMPI_COMM_WORLD_RANK`/`_LOCAL_RANK` under mpirun, `SLURM_PROCID`/`SLURM_LOCALID` under srun).
-pub fn env_contract(run_dir: &Path, world: &World, restart: usize, cores: usize) -> BTreeMap<String, String> {
+/// Threads each rank gets when nobody says: the host's `cores` split among the ranks that
+/// share it, instead of each spawning one thread per core.
+pub fn threads_per_rank(world: &World, cores: usize) -> usize {
     let per_host = match world {
         World::Local { workers } => *workers,
         World::Slurm { tasks_per_node, .. } => *tasks_per_node,
         World::Hostfile { .. } => 1,
     };
+    (cores / per_host.max(1)).max(1)
+}
+
+/// The env contract every rank receives, `threads` compute threads each (flex's pool and
+/// LibTorch's both read `RAYON_NUM_THREADS`). Rank and local rank come from the launcher itself
+/// (`OMPI_COMM_WORLD_RANK`/`_LOCAL_RANK` under mpirun, `SLURM_PROCID`/`SLURM_LOCALID` under srun).
+pub fn env_contract(run_dir: &Path, world: &World, restart: usize, threads: usize) -> BTreeMap<String, String> {
     BTreeMap::from([
         ("SAMPO_RUN_DIR".into(), run_dir.display().to_string()),
         ("SAMPO_LOG_DIR".into(), run_dir.join("logs").display().to_string()),
         ("SAMPO_WORLD_SIZE".into(), world.workers().to_string()),
         ("SAMPO_RESTART_COUNT".into(), restart.to_string()),
-        // Ranks sharing a machine split its cores instead of each spawning one thread per core.
-        ("RAYON_NUM_THREADS".into(), (cores / per_host.max(1)).max(1).to_string()),
+        ("RAYON_NUM_THREADS".into(), threads.to_string()),
         // NVLink multicast stays off wherever NCCL runs.
         ("NCCL_NVLS_ENABLE".into(), "0".into()),
     ])
@@ -192,7 +198,7 @@ mod tests {
         .collect();
         let world = resolve_world(None, None, &env).unwrap();
         assert_eq!(world, World::Slurm { workers: 8, job_id: "4242".into(), mpi: "pmix".into(), tasks_per_node: 4 });
-        let contract = env_contract(Path::new("/runs/b"), &world, 1, 16);
+        let contract = env_contract(Path::new("/runs/b"), &world, 1, threads_per_rank(&world, 16));
         let cmd = command(&world, Path::new("/opt/sampo-train"), &["--config".into(), "b.toml".into()], contract, false);
         assert_eq!(cmd.program, "srun");
         assert_eq!(
@@ -218,14 +224,15 @@ mod tests {
                 .collect();
         let world = resolve_world(None, None, &env).unwrap();
         assert_eq!(world, World::Slurm { workers: 5, job_id: "7".into(), mpi: "pmi2".into(), tasks_per_node: 3 });
-        assert_eq!(env_contract(Path::new("/r"), &world, 0, 12)["RAYON_NUM_THREADS"], "4");
+        assert_eq!(threads_per_rank(&world, 12), 4);
     }
 
     #[test]
     fn local_mpirun_command_and_contract() {
         let world = resolve_world(Some(2), None, &BTreeMap::new()).unwrap();
-        let contract = env_contract(Path::new("runs/x"), &world, 0, 2);
-        assert_eq!(contract["RAYON_NUM_THREADS"], "1", "two ranks share two cores");
+        assert_eq!(threads_per_rank(&world, 2), 1, "two ranks share two cores");
+        let contract = env_contract(Path::new("runs/x"), &world, 0, 1);
+        assert_eq!(contract["RAYON_NUM_THREADS"], "1");
         let cmd = command(&world, Path::new("sampo-train"), &[], contract, true);
         assert_eq!(cmd.program, "mpirun");
         assert_eq!(&cmd.args[..6], ["--allow-run-as-root", "--oversubscribe", "--bind-to", "none", "-np", "2"]);

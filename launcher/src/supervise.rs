@@ -8,7 +8,7 @@ use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
-use crate::plan::{command, env_contract, World};
+use crate::plan::{command, env_contract, threads_per_rank, World};
 
 /// How a run is watched.
 #[derive(Debug, Clone)]
@@ -22,6 +22,8 @@ pub struct Supervision {
     pub max_restarts: usize,
     /// Pass `--resume` from the first attempt on.
     pub resume: bool,
+    /// Compute threads per worker; `None`: the host's cores split among its workers.
+    pub threads_per_worker: Option<usize>,
 }
 
 /// Why an attempt ended without success.
@@ -114,7 +116,8 @@ fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restar
     let _ = std::fs::remove_dir_all(run_dir.join("progress"));
     std::fs::create_dir_all(run_dir.join("logs")).ok();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let cmd = command(world, worker, args, env_contract(run_dir, world, restart, cores), unsafe { libc::geteuid() } == 0);
+    let threads = sup.threads_per_worker.unwrap_or_else(|| threads_per_rank(world, cores));
+    let cmd = command(world, worker, args, env_contract(run_dir, world, restart, threads), unsafe { libc::geteuid() } == 0);
     tracing::info!("{} {}", cmd.program, cmd.args.join(" "));
     let mut child = match Command::new(&cmd.program).args(&cmd.args).envs(&cmd.env).stderr(Stdio::piped()).process_group(0).spawn() {
         Ok(c) => c,
@@ -217,7 +220,7 @@ mod tests {
     #[test]
     fn startup_gets_its_own_limit_and_progress_the_timeout() {
         let run = tempfile::tempdir().unwrap();
-        let sup = Supervision { timeout: Duration::from_secs(8), startup_timeout: Duration::from_secs(60), max_restarts: 0, resume: false };
+        let sup = Supervision { timeout: Duration::from_secs(8), startup_timeout: Duration::from_secs(60), max_restarts: 0, resume: false, threads_per_worker: None };
         let launched = |ago| Instant::now() - Duration::from_secs(ago);
         // No heartbeat yet: 20 s into startup is within the startup limit, 70 s is not.
         assert_eq!(stalled(run.path(), 0, launched(20), &sup), None);

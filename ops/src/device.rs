@@ -1,7 +1,7 @@
-//! Which burn device a [`DeviceSpec`] names: `cpu` is burn's flex backend, `cuda[:N]` burn's
-//! LibTorch backend on that GPU and `libtorch-cpu` LibTorch's CPU device (the GPU code path
-//! run end to end on a machine without a GPU), both with the `tch` feature. The trainer and
-//! the evaluator both take it.
+//! Which burn device a [`DeviceSpec`] names: `flex` is burn's pure-Rust CPU backend, `cuda[:N]`
+//! burn's LibTorch backend on that GPU and `libtorch-cpu` LibTorch's CPU device, both with the
+//! `tch` feature; `cpu` is LibTorch's CPU device where the build has it (4-6× flex on the
+//! tiny configs) and flex where it does not. The trainer and the evaluator both take it.
 
 use burn::prelude::*;
 use burn::tensor::FloatDType;
@@ -34,9 +34,20 @@ pub fn float_dtype(precision: Precision) -> FloatDType {
 /// The device `spec` names; a bare `cuda` is the GPU of `local_rank`.
 pub fn select(spec: DeviceSpec, local_rank: usize) -> Result<Device, DeviceError> {
     match spec {
-        DeviceSpec::Cpu => Ok(Device::flex()),
+        DeviceSpec::Cpu if cfg!(feature = "tch") => libtorch_cpu(spec),
+        DeviceSpec::Cpu | DeviceSpec::Flex => Ok(Device::flex()),
         DeviceSpec::LibTorchCpu => libtorch_cpu(spec),
         DeviceSpec::Cuda(_) => cuda(spec, spec.gpu_index(local_rank).expect("a GPU spec")),
+    }
+}
+
+/// The backend [`select`] picks for `spec` in this build, for logs and reports.
+pub fn backend_name(spec: DeviceSpec) -> &'static str {
+    match spec {
+        DeviceSpec::Cpu if cfg!(feature = "tch") => "LibTorch CPU",
+        DeviceSpec::Cpu | DeviceSpec::Flex => "flex",
+        DeviceSpec::LibTorchCpu => "LibTorch CPU",
+        DeviceSpec::Cuda(_) => "LibTorch CUDA",
     }
 }
 
@@ -49,6 +60,13 @@ fn cuda(_: DeviceSpec, index: usize) -> Result<Device, DeviceError> {
 #[cfg(feature = "tch")]
 #[allow(deprecated)]
 fn libtorch_cpu(_: DeviceSpec) -> Result<Device, DeviceError> {
+    // Ranks sharing a host split its cores (the launcher's RAYON_NUM_THREADS, which flex's
+    // pool reads too); LibTorch would otherwise start one thread per core in every rank. Its
+    // CPU reductions split their work by thread count, so equal threads per rank are also what
+    // keeps two runs of the same batch bitwise equal.
+    if let Some(threads) = std::env::var("RAYON_NUM_THREADS").ok().and_then(|n| n.parse().ok()).filter(|&n: &i32| n > 0) {
+        tch::set_num_threads(threads);
+    }
     Ok(Device::libtorch())
 }
 

@@ -19,9 +19,22 @@ pub fn bin(name: &str) -> PathBuf {
     path
 }
 
+/// Compute threads of a worker the tests start on its own: one, as each of two workers gets
+/// on a 2-core machine, so that its parameters compare bitwise with theirs (LibTorch's CPU
+/// reductions split their work by thread count). Launches that compare world sizes pass
+/// `--threads-per-worker` the same.
+pub const THREADS: &str = "1";
+
+/// A command for a workspace binary, computing on [`THREADS`] threads.
+pub fn command(name: &str) -> Command {
+    let mut command = Command::new(bin(name));
+    command.env("RAYON_NUM_THREADS", THREADS);
+    command
+}
+
 /// Runs a binary with `args` in `cwd`.
 pub fn run(name: &str, args: &[&str], cwd: &Path) -> Output {
-    Command::new(bin(name)).args(args).current_dir(cwd).env("RAYON_NUM_THREADS", "2").output().unwrap()
+    command(name).args(args).current_dir(cwd).output().unwrap()
 }
 
 /// Runs and panics with its output unless it succeeds.

@@ -4,7 +4,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use sampo_tests::checkpoint_at as step;
-use sampo_tests::{assert_bitwise, bin, repo, run_args, short_run_args, synth_data};
+use sampo_tests::{assert_bitwise, command, repo, run_args, short_run_args, synth_data};
 
 const CFG: &[&str] = &["train.steps=8", "train.checkpoint_every=2", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
 
@@ -52,7 +52,7 @@ fn kill_and_resume_is_bitwise() {
 
     let crashed = dir.path().join("crashed");
     let args = short_run_args("tiny_tokenizer.toml", &crashed, &data, CFG);
-    let mut child = std::process::Command::new(bin("sampo-train")).args(&args).current_dir(dir.path()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let mut child = command("sampo-train").args(&args).current_dir(dir.path()).stderr(std::process::Stdio::null()).spawn().unwrap();
     let start = Instant::now();
     // Kill somewhere after the step-2 checkpoint and before the end.
     while !step(&crashed, 2).join("manifest.json").exists() {
@@ -134,7 +134,7 @@ fn kill_during_checkpoint_write_keeps_the_previous_one() {
 
     let run = dir.path().join("run");
     let args = short_run_args("tiny_tokenizer.toml", &run, &data, CFG);
-    let out = std::process::Command::new(bin("sampo-train"))
+    let out = command("sampo-train")
         .args(&args)
         .current_dir(dir.path())
         .env("SAMPO_FAULT_KILL_DURING_CHECKPOINT", "4")

@@ -12,8 +12,16 @@ fn last_checkpoint(run_dir: &Path) -> std::path::PathBuf {
     run_dir.join("checkpoints").join(latest.trim())
 }
 
-/// 2 workers × batch b == 1 worker × batch 2b after 20 steps, bitwise,
-/// for both stages (micro-batches of b are summed in slot order either way).
+/// `sampo-launch --workers N` of `config` into `dir/name`, each worker on one thread.
+fn launch_workers(dir: &Path, name: &str, workers: &str, config: &str, data: &Path, set: &[&str]) {
+    let mut args = short_run_args(config, &dir.join(name), data, set);
+    args.extend(["--workers", workers, "--threads-per-worker", "1"].map(String::from));
+    assert_ok(&run_args("sampo-launch", &args, dir), name);
+}
+
+/// 2 workers × batch b == 1 worker × batch 2b after 20 steps, bitwise, for both stages
+/// (micro-batches of b are summed in slot order either way), on the build's `cpu` device at one
+/// thread per worker.
 #[test]
 fn two_workers_equal_one_worker_bitwise() {
     let dir = tempfile::tempdir().unwrap();
@@ -22,21 +30,35 @@ fn two_workers_equal_one_worker_bitwise() {
     let mut tok = TOKENIZER.to_vec();
     tok.push(steps);
     for (workers, name) in [("1", "tok1"), ("2", "tok2")] {
-        let mut args = short_run_args("tiny_tokenizer.toml", &dir.path().join(name), &data, &tok);
-        args.extend(["--workers".into(), workers.into()]);
-        assert_ok(&run_args("sampo-launch", &args, dir.path()), name);
+        launch_workers(dir.path(), name, workers, "tiny_tokenizer.toml", &data, &tok);
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tok1")), &last_checkpoint(&dir.path().join("tok2")));
 
     let tok_ckpt = format!("tokenizer_checkpoint={}", dir.path().join("tok1").display());
     let tr = [steps, "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5", tok_ckpt.as_str()];
     for (workers, name) in [("1", "tr1"), ("2", "tr2")] {
-        let mut args = short_run_args("tiny_transformer.toml", &dir.path().join(name), &data, &tr);
-        args.extend(["--workers".into(), workers.into()]);
-        assert_ok(&run_args("sampo-launch", &args, dir.path()), name);
+        launch_workers(dir.path(), name, workers, "tiny_transformer.toml", &data, &tr);
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tr1")), &last_checkpoint(&dir.path().join("tr2")));
     assert!(dir.path().join("tr2/logs/rank_1.log").exists(), "per-rank logs");
+}
+
+/// On flex, the embedded fallback of a build without LibTorch, the same holds at any thread
+/// count: 1 worker on both cores equals 2 workers on one core each.
+#[test]
+fn flex_workers_equal_one_worker_at_any_thread_count() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let mut tok = TOKENIZER.to_vec();
+    tok.extend(["train.steps=10", "device=flex"]);
+    for (workers, threads, name) in [("1", "2", "flex1"), ("2", "1", "flex2")] {
+        let mut args = short_run_args("tiny_tokenizer.toml", &dir.path().join(name), &data, &tok);
+        args.extend(["--workers", workers, "--threads-per-worker", threads].map(String::from));
+        assert_ok(&run_args("sampo-launch", &args, dir.path()), name);
+    }
+    assert_bitwise(&last_checkpoint(&dir.path().join("flex1")), &last_checkpoint(&dir.path().join("flex2")));
+    let log = std::fs::read_to_string(dir.path().join("flex2/logs/rank_0.log")).unwrap();
+    assert!(log.contains("device flex (flex)"), "ran on another backend: {log}");
 }
 
 /// The 2-worker smoke run CI executes completes, checkpoints, and its
@@ -58,7 +80,7 @@ fn two_worker_smoke_run_through_a_hostfile() {
 }
 
 fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
-    std::process::Command::new(sampo_tests::bin("sampo-launch"))
+    sampo_tests::command("sampo-launch")
         .args(args)
         .current_dir(cwd)
         .stderr(std::process::Stdio::piped())

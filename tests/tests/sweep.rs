@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use sampo_tests::{bin, repo, run_args, short_run_args, synth_data};
+use sampo_tests::{command, repo, run_args, short_run_args, synth_data};
 
 fn sweep_args(sweep_dir: &Path, data: &Path, tok: &Path) -> Vec<String> {
     let mut args = vec!["sweep".to_string()];
@@ -31,7 +31,7 @@ fn sweep_over_three_tiny_depths_resumes_what_is_missing() {
     let sweep = dir.path().join("sweep");
     let args = sweep_args(&sweep, &data, &tok);
     // Interrupt once the first size is done and the second has started.
-    let mut child = std::process::Command::new(bin("sampo-launch")).args(&args).current_dir(dir.path()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let mut child = command("sampo-launch").args(&args).current_dir(dir.path()).stderr(std::process::Stdio::null()).spawn().unwrap();
     let start = Instant::now();
     while !sweep.join("tiny-2/progress/rank_0").exists() {
         assert!(start.elapsed() < Duration::from_secs(300), "the sweep never reached tiny-2");

@@ -125,10 +125,12 @@ fn run_loop<O: Objective>(
     if rank == 0 {
         let (decayed, plain) = trainer.layout().decay_counts();
         tracing::info!(
-            "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {local} clips ({micro} per micro-step); {} tokens per step",
+            "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {local} clips ({micro} per micro-step); {} tokens per step; device {} ({})",
             O::STAGE.name(),
             trainer.layout().total,
             global_batch * cfg.tokens_per_clip(),
+            cfg.device,
+            crate::device::backend_name(cfg.device),
         );
     }
     let eval_batches: Vec<Vec<Clip>> = (0..cfg.train.eval_batches as u64)

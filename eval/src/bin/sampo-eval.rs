@@ -75,8 +75,10 @@ struct Cli {
     /// Evaluate a prompted model without its motion prompts.
     #[arg(long)]
     no_prompt: bool,
-    /// Where rollouts and the metric networks run: `cpu`, or `cuda[:N]` or `libtorch-cpu` (a
-    /// build with the `tch` feature: `bash bench/gpu.sh build`).
+    /// Where rollouts and the metric networks run: `cpu` (LibTorch's CPU kernels where the
+    /// build has them, else flex), `flex`, or `cuda[:N]` or `libtorch-cpu` (a build with the
+    /// `tch` feature: `bash scripts/test.sh` builds it for the CPU, `bash bench/gpu.sh build`
+    /// for the GPU).
     #[arg(long, default_value = "cpu")]
     device: DeviceSpec,
     /// The weights of the transformer and the tokenizer's decoders during rollouts: `bf16` or

@@ -1,7 +1,8 @@
-//! `sampo-launch --config FILE --workers N [--hostfile FILE] [--max-restarts K] [--timeout S] [--startup-timeout S] [--resume] [--set k=v ...]`
+//! `sampo-launch --config FILE --workers N [--hostfile FILE] [--max-restarts K] [--timeout S] [--startup-timeout S] [--threads-per-worker T] [--resume] [--set k=v ...]`
 //! `sampo-launch sweep --config FILE --sizes S,B,L [--tokens T | --steps N] [--workers N] [--sweep-dir DIR] [--set k=v ...]`
 
 use std::collections::BTreeMap;
+use std::num::NonZeroUsize;
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -34,6 +35,11 @@ struct Cli {
     /// Continue from the run dir's newest valid checkpoint.
     #[arg(long)]
     resume: bool,
+    /// Compute threads per worker (default: this host's cores split among its workers). Give
+    /// two runs the same value to keep them bitwise comparable across world sizes on
+    /// LibTorch's CPU device, whose reductions split their work by thread count.
+    #[arg(long)]
+    threads_per_worker: Option<NonZeroUsize>,
     /// Config overrides passed to every worker (`--set train.steps=50`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -70,6 +76,11 @@ struct SweepCli {
     /// Seconds a worker may take to its first step (indexing, loading), if longer than --timeout.
     #[arg(long, default_value_t = 600)]
     startup_timeout: u64,
+    /// Compute threads per worker (default: this host's cores split among its workers). Give
+    /// two runs the same value to keep them bitwise comparable across world sizes on
+    /// LibTorch's CPU device, whose reductions split their work by thread count.
+    #[arg(long)]
+    threads_per_worker: Option<NonZeroUsize>,
     /// Overrides for every size.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -100,6 +111,7 @@ fn sweep_main(cli: SweepCli) -> ! {
         startup_timeout: Duration::from_secs(cli.startup_timeout),
         max_restarts: cli.max_restarts,
         resume: true,
+        threads_per_worker: cli.threads_per_worker.map(NonZeroUsize::get),
     };
     match sampo_launch::sweep::run_sweep(&spec, &world, &worker_binary(), &sup) {
         Ok(code) => std::process::exit(code),
@@ -140,6 +152,7 @@ fn main() {
         startup_timeout: Duration::from_secs(cli.startup_timeout),
         max_restarts: cli.max_restarts,
         resume: cli.resume,
+        threads_per_worker: cli.threads_per_worker.map(NonZeroUsize::get),
     };
     std::process::exit(supervise(&world, &worker, &args, &cfg.run_dir, &sup));
 }

@@ -1,0 +1,61 @@
+# LibTorch for the build, sourced by scripts/demo.sh, scripts/test.sh and bench/gpu.sh from
+# the repository root. The PyPI torch==2.11.0 wheel's libtorch, unpacked once into
+# .tools/libtorch (the GPU build links it), and its CPU libraries alone in .tools/libtorch-cpu
+# (the CPU build links them: torch's CPU kernels serve `device = "cpu"`, flex stays the
+# fallback of a plain `cargo build`). Idempotent: nothing is fetched twice.
+
+# The cargo features of the CPU build: LibTorch in every binary that trains or evaluates.
+CPU_BUILD_FEATURES=(--features sampo-trainer/tch,sampo-eval/tch,sampo-bench/tch)
+
+# The libtorch of the PyPI torch wheel the GPU machine runs (2.11.0), unpacked once into
+# .tools/libtorch.
+fetch_libtorch() {
+    [ -d .tools/libtorch/lib ] && return
+    local tmp; tmp=$(mktemp -d)
+    echo "setup: pip download torch==2.11.0 (its libtorch, about 1 GB, once)"
+    python3 -m pip download -q --no-deps torch==2.11.0 -d "$tmp"
+    python3 - "$tmp"/torch-2.11.0-*.whl .tools/libtorch <<'PY'
+import sys, zipfile, pathlib, shutil
+wheel, dest = sys.argv[1], pathlib.Path(sys.argv[2])
+z = zipfile.ZipFile(wheel)
+names = [n for n in z.namelist() if n.startswith(("torch/lib/", "torch/include/", "torch/share/"))]
+z.extractall(dest.parent / "libtorch.tmp", names)
+shutil.move(str(dest.parent / "libtorch.tmp" / "torch"), str(dest))
+PY
+    rm -rf "$tmp" .tools/libtorch.tmp
+}
+
+# The same libtorch for a machine without a GPU (.tools/libtorch-cpu): its CPU libraries only,
+# with an empty libtorch.so (the real one pulls in libtorch_cuda and all of CUDA), plus the
+# two CUDA libraries libtorch_cpu itself needs (cudart, cupti: small PyPI wheels).
+cpu_libtorch() {
+    fetch_libtorch
+    local dir=.tools/libtorch-cpu
+    if [ ! -e "$dir/lib/libtorch.so" ]; then
+        mkdir -p "$dir/lib" "$dir/cuda"
+        ln -sfn ../libtorch/include "$dir/include"
+        ln -sfn ../libtorch/share "$dir/share"
+        for lib in .tools/libtorch/lib/*; do
+            case $(basename "$lib") in
+            libtorch.so | libtorch_cuda* | libc10_cuda* | libcaffe2_nvrtc* | libtorch_nvshmem* | libtorch_python*) ;;
+            *) ln -sfn "../../libtorch/lib/$(basename "$lib")" "$dir/lib/" ;;
+            esac
+        done
+        local tmp; tmp=$(mktemp -d)
+        python3 -m pip download -q --no-deps "nvidia-cuda-runtime==13.*" "nvidia-cuda-cupti==13.*" -d "$tmp"
+        python3 - "$dir/cuda" "$tmp"/*.whl <<'PY'
+import sys, zipfile, pathlib
+dest = pathlib.Path(sys.argv[1])
+for wheel in sys.argv[2:]:
+    z = zipfile.ZipFile(wheel)
+    for n in z.namelist():
+        if pathlib.Path(n).name.startswith(("libcudart.so", "libcupti.so")):
+            (dest / pathlib.Path(n).name).write_bytes(z.read(n))
+PY
+        rm -rf "$tmp"
+        echo "" | cc -shared -fPIC -x c - -o "$dir/lib/libtorch.so" -Wl,-soname,libtorch.so
+    fi
+    export LIBTORCH="$PWD/$dir" LIBTORCH_BYPASS_VERSION_CHECK=1
+    export LD_LIBRARY_PATH="$PWD/$dir/lib:$PWD/$dir/cuda:${LD_LIBRARY_PATH:-}"
+}
+

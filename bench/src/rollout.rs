@@ -94,7 +94,8 @@ fn gpu(spec: &str) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    if let Some(spec) = flag("--device").filter(|d| d != "cpu") {
+    // The CPU table compares the two attention paths on flex, the backend they were written for.
+    if let Some(spec) = flag("--device").filter(|d| d != "cpu" && d != "flex") {
         return gpu(&spec);
     }
     let device = Device::flex();

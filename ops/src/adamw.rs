@@ -1,7 +1,7 @@
 //! AdamW and gradient-norm clipping over flat f32 buffers, one kernel per backend: torch's
 //! kernels on the LibTorch backend (feature `tch`, nine passes over the buffers), a loop over
-//! host memory on any other (flex on the CPU). The loop is `torch.optim.AdamW`'s arithmetic in
-//! its order, so CPU runs reproduce to the bit.
+//! host memory on any other (flex). The loop is `torch.optim.AdamW`'s arithmetic in its order,
+//! so flex runs reproduce to the bit.
 
 use burn::prelude::*;
 

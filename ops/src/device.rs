@@ -1,6 +1,6 @@
 //! Which burn device a [`DeviceSpec`] names: `flex` is burn's pure-Rust CPU backend, `cuda[:N]`
 //! burn's LibTorch backend on that GPU and `libtorch-cpu` LibTorch's CPU device, both with the
-//! `tch` feature; `cpu` is LibTorch's CPU device where the build has it (4-6× flex on the
+//! `tch` feature; `cpu` is LibTorch's CPU device where the build has it (3-6× flex on the
 //! tiny configs) and flex where it does not. The trainer and the evaluator both take it.
 
 use burn::prelude::*;
@@ -11,7 +11,7 @@ pub use sampo_config::{DeviceSpec, Precision};
 #[derive(Debug, thiserror::Error)]
 pub enum DeviceError {
     /// The build has no LibTorch backend.
-    #[error("device `{0}`: this build has no GPU support; build with `bash bench/gpu.sh build` (feature tch)")]
+    #[error("device `{0}`: this build has no LibTorch; `bash scripts/test.sh` builds it for the CPU, `bash bench/gpu.sh build` for the GPU (feature tch)")]
     NoGpuSupport(DeviceSpec),
 }
 

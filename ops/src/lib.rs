@@ -12,7 +12,7 @@
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
 //! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's kernels on
-//!   LibTorch, `torch.optim.AdamW`'s loop on the host).
+//!   LibTorch, `torch.optim.AdamW`'s loop on flex).
 //! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`).
 //!
 //! With the `tch` feature, attention, layer norm, the cross-entropy and AdamW run as torch's

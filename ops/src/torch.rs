@@ -221,7 +221,7 @@ mod tests {
     //! Each island against burn's composed op (`attention::reference`, `LayerNorm::forward`,
     //! `loss::token_nll_reference`) on LibTorch's CPU device and, where there is one, its GPU:
     //! outputs and the gradients of every input, attention with one mask for the batch and one
-    //! per sample, f32 and bf16. `bash bench/gpu.sh check` runs them on the CPU (CI), `bash
+    //! per sample, f32 and bf16. `bash scripts/test.sh` runs them on the CPU (CI), `bash
     //! bench/gpu.sh test` on the GPU machine.
     use super::*;
     use crate::attention::reference;

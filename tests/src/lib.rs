@@ -1,5 +1,6 @@
 //! Helpers for the end-to-end tests: find the workspace's release binaries, run them in a
-//! temp dir, read `metrics.jsonl`. Build the binaries first: `cargo build --release --bins`.
+//! temp dir, read `metrics.jsonl`. Build the binaries first (`scripts/test.sh` builds them
+//! with LibTorch, `CPU_BUILD_FEATURES` of `scripts/libtorch.sh`).
 #![deny(missing_docs)]
 
 use std::path::{Path, PathBuf};

@@ -164,7 +164,7 @@ fn resume_on_another_world_size() {
 
     let two = dir.path().join("two");
     let mut args = short_run_args("tiny_tokenizer.toml", &two, &data, CFG);
-    args.extend(["--workers".into(), "2".into()]);
+    args.extend(["--workers", "2", "--threads-per-worker", sampo_tests::THREADS].map(String::from));
     ok(run_args("sampo-launch", &args, dir.path()), "2 workers");
     for s in [6, 8] {
         std::fs::remove_dir_all(step(&two, s)).unwrap();

@@ -1,6 +1,6 @@
 //! AdamW over the flat parameter buffer, kept on the training device (paper table C's
 //! optimiser), and the warm-up + cosine schedule. The arithmetic is `sampo_ops::adamw`'s:
-//! torch's kernels on a GPU, `torch.optim.AdamW`'s loop on the host.
+//! torch's kernels on LibTorch (GPU or CPU), `torch.optim.AdamW`'s loop on flex.
 
 use burn::prelude::*;
 use sampo_config::OptimConfig;

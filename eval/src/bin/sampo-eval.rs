@@ -82,7 +82,7 @@ struct Cli {
     #[arg(long, default_value = "cpu")]
     device: DeviceSpec,
     /// The weights of the transformer and the tokenizer's decoders during rollouts: `bf16` or
-    /// `f32` (default: bf16 on a GPU, f32 on the CPU). The tokenizer's encoders and
+    /// `f32` (default: f32 on `cpu` and `flex`, bf16 elsewhere). The tokenizer's encoders and
     /// quantisers and the metric networks run in f32.
     #[arg(long)]
     precision: Option<Precision>,

@@ -1,5 +1,5 @@
 //! `sampo-launch --config FILE --workers N [--hostfile FILE] [--max-restarts K] [--timeout S] [--startup-timeout S] [--threads-per-worker T] [--resume] [--set k=v ...]`
-//! `sampo-launch sweep --config FILE --sizes S,B,L [--tokens T | --steps N] [--workers N] [--sweep-dir DIR] [--set k=v ...]`
+//! `sampo-launch sweep --config FILE --sizes S,B,L [--tokens T | --steps N] [--workers N] [--sweep-dir DIR] [--threads-per-worker T] [--set k=v ...]`
 
 use std::collections::BTreeMap;
 use std::num::NonZeroUsize;

@@ -31,10 +31,19 @@ pub fn float_dtype(precision: Precision) -> FloatDType {
     }
 }
 
+/// What `spec` means in this build: `cpu` becomes `libtorch-cpu` where the build has LibTorch
+/// and `flex` where it does not; every other spec names one backend already.
+fn resolve(spec: DeviceSpec) -> DeviceSpec {
+    match spec {
+        DeviceSpec::Cpu if cfg!(feature = "tch") => DeviceSpec::LibTorchCpu,
+        DeviceSpec::Cpu => DeviceSpec::Flex,
+        other => other,
+    }
+}
+
 /// The device `spec` names; a bare `cuda` is the GPU of `local_rank`.
 pub fn select(spec: DeviceSpec, local_rank: usize) -> Result<Device, DeviceError> {
-    match spec {
-        DeviceSpec::Cpu if cfg!(feature = "tch") => libtorch_cpu(spec),
+    match resolve(spec) {
         DeviceSpec::Cpu | DeviceSpec::Flex => Ok(Device::flex()),
         DeviceSpec::LibTorchCpu => libtorch_cpu(spec),
         DeviceSpec::Cuda(_) => cuda(spec, spec.gpu_index(local_rank).expect("a GPU spec")),
@@ -43,8 +52,7 @@ pub fn select(spec: DeviceSpec, local_rank: usize) -> Result<Device, DeviceError
 
 /// The backend [`select`] picks for `spec` in this build, for logs and reports.
 pub fn backend_name(spec: DeviceSpec) -> &'static str {
-    match spec {
-        DeviceSpec::Cpu if cfg!(feature = "tch") => "LibTorch CPU",
+    match resolve(spec) {
         DeviceSpec::Cpu | DeviceSpec::Flex => "flex",
         DeviceSpec::LibTorchCpu => "LibTorch CPU",
         DeviceSpec::Cuda(_) => "LibTorch CUDA",

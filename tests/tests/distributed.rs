@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::time::Duration;
 
-use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, kill, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step};
+use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, kill, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step, THREADS};
 
 const TOKENIZER: &[&str] = &["train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5"];
 
@@ -12,10 +12,10 @@ fn last_checkpoint(run_dir: &Path) -> std::path::PathBuf {
     run_dir.join("checkpoints").join(latest.trim())
 }
 
-/// `sampo-launch --workers N` of `config` into `dir/name`, each worker on one thread.
-fn launch_workers(dir: &Path, name: &str, workers: &str, config: &str, data: &Path, set: &[&str]) {
+/// `sampo-launch --workers N --threads-per-worker T` of `config` into `dir/name`.
+fn launch_workers(dir: &Path, name: &str, workers: &str, threads: &str, config: &str, data: &Path, set: &[&str]) {
     let mut args = short_run_args(config, &dir.join(name), data, set);
-    args.extend(["--workers", workers, "--threads-per-worker", "1"].map(String::from));
+    args.extend(["--workers", workers, "--threads-per-worker", threads].map(String::from));
     assert_ok(&run_args("sampo-launch", &args, dir), name);
 }
 
@@ -30,14 +30,14 @@ fn two_workers_equal_one_worker_bitwise() {
     let mut tok = TOKENIZER.to_vec();
     tok.push(steps);
     for (workers, name) in [("1", "tok1"), ("2", "tok2")] {
-        launch_workers(dir.path(), name, workers, "tiny_tokenizer.toml", &data, &tok);
+        launch_workers(dir.path(), name, workers, THREADS, "tiny_tokenizer.toml", &data, &tok);
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tok1")), &last_checkpoint(&dir.path().join("tok2")));
 
     let tok_ckpt = format!("tokenizer_checkpoint={}", dir.path().join("tok1").display());
     let tr = [steps, "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5", tok_ckpt.as_str()];
     for (workers, name) in [("1", "tr1"), ("2", "tr2")] {
-        launch_workers(dir.path(), name, workers, "tiny_transformer.toml", &data, &tr);
+        launch_workers(dir.path(), name, workers, THREADS, "tiny_transformer.toml", &data, &tr);
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tr1")), &last_checkpoint(&dir.path().join("tr2")));
     assert!(dir.path().join("tr2/logs/rank_1.log").exists(), "per-rank logs");
@@ -52,9 +52,7 @@ fn flex_workers_equal_one_worker_at_any_thread_count() {
     let mut tok = TOKENIZER.to_vec();
     tok.extend(["train.steps=10", "device=flex"]);
     for (workers, threads, name) in [("1", "2", "flex1"), ("2", "1", "flex2")] {
-        let mut args = short_run_args("tiny_tokenizer.toml", &dir.path().join(name), &data, &tok);
-        args.extend(["--workers", workers, "--threads-per-worker", threads].map(String::from));
-        assert_ok(&run_args("sampo-launch", &args, dir.path()), name);
+        launch_workers(dir.path(), name, workers, threads, "tiny_tokenizer.toml", &data, &tok);
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("flex1")), &last_checkpoint(&dir.path().join("flex2")));
     let log = std::fs::read_to_string(dir.path().join("flex2/logs/rank_0.log")).unwrap();

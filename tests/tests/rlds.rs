@@ -80,7 +80,7 @@ fn an_rlds_and_npz_mixture_trains_locally_and_from_s3_alike() {
     let run = |name: &str, data: &str, workers: &str| {
         let run_dir = dir.path().join(name);
         let mut args = short_run_args("tiny_tokenizer.toml", &run_dir, Path::new(data), &[&cfg[..], &[mix.as_str()]].concat());
-        args.extend(["--workers", workers, "--threads-per-worker", "1"].map(String::from));
+        args.extend(["--workers", workers, "--threads-per-worker", sampo_tests::THREADS].map(String::from));
         assert_ok(&run_args("sampo-launch", &args, dir.path()), name);
         run_dir.join("checkpoints/step_00000002")
     };

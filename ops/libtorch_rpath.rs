@@ -3,6 +3,8 @@
 //! `scripts/libtorch.sh` sets) into them as their library search path, so that
 //! `target/release/sampo-train` starts without LD_LIBRARY_PATH. torch-sys adds none of its own.
 //!
+//! (`ops/build.rs` calls it as a module, beside compiling the torch shim.)
+//!
 //! DT_RPATH rather than DT_RUNPATH: libtorch_cpu.so finds its own CUDA-runtime dependencies
 //! (`cuda/`) only through the executable's DT_RPATH. A GPU libtorch (one with
 //! libtorch_cuda.so) gets nothing here: the GPU machine points LD_LIBRARY_PATH at its own
@@ -10,7 +12,7 @@
 
 use std::path::PathBuf;
 
-fn main() {
+pub fn main() {
     println!("cargo:rerun-if-env-changed=LIBTORCH");
     let Some(root) = std::env::var_os("LIBTORCH").map(PathBuf::from) else { return };
     if root.join("lib/libtorch_cuda.so").exists() {

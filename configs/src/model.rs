@@ -31,6 +31,12 @@ pub struct TransformerConfig {
     /// token and the tokens of the prompt image.
     #[serde(default)]
     pub motion_prompt: bool,
+    /// Future frames per query chunk of the training step's attention; the context is a
+    /// chunk of its own. Each chunk attends only to the keys before its end, so what the
+    /// block-causal mask blocks outright is never computed (the result is the same). Default:
+    /// all future frames in one chunk.
+    #[serde(default)]
+    pub attention_chunk_frames: Option<usize>,
 }
 
 fn default_mlp_ratio() -> f64 {
@@ -69,6 +75,7 @@ impl TransformerConfig {
         c.require(self.mlp_ratio > 0.0, "mlp_ratio", "must be > 0");
         c.require((0.0..1.0).contains(&self.dropout()), "dropout", "must be in [0, 1)");
         c.require(self.action_dim >= 1, "action_dim", "must be >= 1");
+        c.require(self.attention_chunk_frames != Some(0), "attention_chunk_frames", "must be >= 1");
     }
 }
 

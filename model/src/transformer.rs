@@ -19,14 +19,15 @@ use burn::prelude::*;
 use burn::tensor::activation::gelu;
 use burn::tensor::{DType, FloatDType};
 use sampo_config::{Scales, TokenizerConfig, TransformerConfig};
-use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
+use sampo_ops::attention::{masked, merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
-use sampo_ops::mask::{block_causal_mask, token_levels};
+use sampo_ops::linear;
+use sampo_ops::mask::{token_levels, SequenceMask};
 use sampo_ops::norm::layer_norm;
 
 const INIT_STD: f64 = 0.02;
 
-fn linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
+fn init_linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
     LinearConfig::new(d_in, d_out).with_initializer(Initializer::Normal { mean: 0.0, std: INIT_STD }).init(device)
 }
 
@@ -66,7 +67,7 @@ impl SelfAttention {
     /// `x: [batch, L_new, width]` → `[batch, L_new, width]`
     fn forward_cached(&self, x: Tensor<3>, cache: &mut Option<(Tensor<4>, Tensor<4>)>) -> Tensor<3> {
         let [b, l, w] = x.dims();
-        let qkv = self.qkv.forward(x).reshape([b, l, 3, w]);
+        let qkv = linear::forward(&self.qkv, x).reshape([b, l, 3, w]);
         let part = |i: usize| split_heads(qkv.clone().slice([0..b, 0..l, i..i + 1]).reshape([b, l, w]), self.heads);
         let (mut k, mut v) = (part(1), part(2));
         if let Some((k0, v0)) = cache.take() {
@@ -75,17 +76,17 @@ impl SelfAttention {
         }
         let out = scaled_dot_product(part(0), k.clone(), v.clone(), None);
         *cache = Some((k, v));
-        self.proj.forward(merge_heads(out))
+        linear::forward(&self.proj, merge_heads(out))
     }
 
     /// # Shapes
-    /// `x: [batch, L, width]`, `blocked: [1 or batch, L, L]` → `[batch, L, width]`
-    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<3, Bool>>) -> Tensor<3> {
+    /// `x: [batch, L, width]`, `mask` over `L` → `[batch, L, width]`
+    fn forward(&self, x: Tensor<3>, mask: &SequenceMask) -> Tensor<3> {
         let [b, l, w] = x.dims();
-        let qkv = self.qkv.forward(x).reshape([b, l, 3, w]);
+        let qkv = linear::forward(&self.qkv, x).reshape([b, l, 3, w]);
         let part = |i: usize| split_heads(qkv.clone().slice([0..b, 0..l, i..i + 1]).reshape([b, l, w]), self.heads);
-        let out = scaled_dot_product(part(0), part(1), part(2), blocked); // [b, heads, L, head_dim]
-        self.proj.forward(merge_heads(out))
+        let out = masked(part(0), part(1), part(2), mask); // [b, heads, L, head_dim]
+        linear::forward(&self.proj, merge_heads(out))
     }
 }
 
@@ -105,16 +106,16 @@ impl Block {
         let w = cfg.width();
         Block {
             ln1: LayerNormConfig::new(w).init(device),
-            attn: SelfAttention { qkv: linear(w, 3 * w, device), proj: linear(w, w, device), heads: cfg.heads() },
+            attn: SelfAttention { qkv: init_linear(w, 3 * w, device), proj: init_linear(w, w, device), heads: cfg.heads() },
             ln2: LayerNormConfig::new(w).init(device),
-            fc1: linear(w, cfg.mlp_width(), device),
-            fc2: linear(cfg.mlp_width(), w, device),
+            fc1: init_linear(w, cfg.mlp_width(), device),
+            fc2: init_linear(cfg.mlp_width(), w, device),
             drop: DropoutConfig::new(cfg.dropout()).init(),
         }
     }
 
-    fn forward(&self, x: Tensor<3>, blocked: Option<Tensor<3, Bool>>) -> Tensor<3> {
-        let x = x.clone() + self.drop.forward(self.attn.forward(layer_norm(&self.ln1, x), blocked));
+    fn forward(&self, x: Tensor<3>, mask: &SequenceMask) -> Tensor<3> {
+        let x = x.clone() + self.drop.forward(self.attn.forward(layer_norm(&self.ln1, x), mask));
         self.mlp(x)
     }
 
@@ -124,7 +125,7 @@ impl Block {
     }
 
     fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = self.fc2.forward(gelu(self.fc1.forward(layer_norm(&self.ln2, x.clone()))));
+        let h = linear::forward(&self.fc2, gelu(linear::forward(&self.fc1, layer_norm(&self.ln2, x.clone()))));
         x + self.drop.forward(h)
     }
 }
@@ -201,6 +202,9 @@ pub struct SampoTransformer {
     scales: Scales,
     #[module(skip)]
     width: usize,
+    /// Future frames per query chunk of the training step's attention (`None`: all in one).
+    #[module(skip)]
+    attention_chunk_frames: Option<usize>,
 }
 
 /// Builds the transformer for a model config over a tokenizer's code layout.
@@ -212,10 +216,10 @@ pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Devi
         Param::from_tensor(Tensor::random(shape, burn::tensor::Distribution::Normal(0.0, INIT_STD), device))
     };
     SampoTransformer {
-        context_embed: linear(tok.embed_dim, w, device),
-        word_embed: linear(tok.embed_dim, w, device),
+        context_embed: init_linear(tok.embed_dim, w, device),
+        word_embed: init_linear(tok.embed_dim, w, device),
         start_token: normal([1, w]),
-        action_embed: linear(cfg.action_dim, w, device),
+        action_embed: init_linear(cfg.action_dim, w, device),
         separator: cfg.motion_prompt.then(|| normal([1, w])),
         prompt_marker: cfg.motion_prompt.then(|| normal([1, w])),
         level_embed: EmbeddingConfig::new(tok.future_scales.len() + 1, w)
@@ -225,10 +229,11 @@ pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Devi
         pos_future: normal([n_future, w]),
         blocks: (0..cfg.depth).map(|_| Block::new(cfg, device)).collect(),
         head_norm: LayerNormConfig::new(w).init(device),
-        head: linear(w, tok.codebook_size, device),
-        reward_head: cfg.reward_head.then(|| linear(w, 1, device)),
+        head: init_linear(w, tok.codebook_size, device),
+        reward_head: cfg.reward_head.then(|| init_linear(w, 1, device)),
         scales: tok.future_scales.clone(),
         width: w,
+        attention_chunk_frames: cfg.attention_chunk_frames,
     }
 }
 
@@ -273,7 +278,7 @@ impl SampoTransformer {
         let [b, tc, n, _] = context_f_hat.dims();
         let device = context_f_hat.device();
         let w = self.width;
-        let x = self.context_embed.forward(context_f_hat); // [b, Tc, n, w]
+        let x = linear::forward(&self.context_embed, context_f_hat); // [b, Tc, n, w]
         let level = self.level_embed.weight.val().slice(0..1).reshape([1, 1, 1, w]);
         let pos = self.pos_context.val().reshape([1, 1, n, w]);
         let frames: Vec<usize> = (0..tc).collect();
@@ -303,7 +308,7 @@ impl SampoTransformer {
         let time = sincos_time_embedding(&[context_frames - 1], w, &device).reshape([1, 1, w]).cast(level.dtype());
         let sep = (separator.reshape([1, 1, w]) + level.clone() + time.clone()).expand([b, 1, w]);
         let pos = self.pos_context.val().reshape([1, n, w]);
-        let tokens = self.context_embed.forward(f_hat) + level + pos + time + marker.reshape([1, 1, w]);
+        let tokens = linear::forward(&self.context_embed, f_hat) + level + pos + time + marker.reshape([1, 1, w]);
         Tensor::cat(vec![sep, tokens], 1)
     }
 
@@ -329,8 +334,8 @@ impl SampoTransformer {
         let device = actions.device();
         let w = self.width;
         let n = self.tokens_per_frame();
-        let start = self.start_token.val().reshape([1, 1, 1, w]) + self.action_embed.forward(actions).reshape([b, tf, 1, w]);
-        let x = if n > 1 { Tensor::cat(vec![start, self.word_embed.forward(teacher_forcing)], 2) } else { start };
+        let start = self.start_token.val().reshape([1, 1, 1, w]) + linear::forward(&self.action_embed, actions).reshape([b, tf, 1, w]);
+        let x = if n > 1 { Tensor::cat(vec![start, linear::forward(&self.word_embed, teacher_forcing)], 2) } else { start };
         let level = self.level_embed.forward(self.future_level_ids(&device)).reshape([1, 1, n, w]);
         let pos = self.pos_future.val().reshape([1, 1, n, w]);
         let frames: Vec<usize> = (first_frame..first_frame + tf).collect();
@@ -351,8 +356,8 @@ impl SampoTransformer {
         let scale = self.scales.range(si);
         let (offset, n) = (scale.start, scale.len());
         let x = match inputs {
-            Some(z) if si > 0 => self.word_embed.forward(z),
-            _ => self.start_token.val().reshape([1, 1, w]) + self.action_embed.forward(action).reshape([b, 1, w]),
+            Some(z) if si > 0 => linear::forward(&self.word_embed, z),
+            _ => self.start_token.val().reshape([1, 1, w]) + linear::forward(&self.action_embed, action).reshape([b, 1, w]),
         };
         let ids = Tensor::<1, Int>::from_data(TensorData::new(vec![1 + si as i64], [1]), &device).reshape([1, 1]);
         let level = self.level_embed.forward(ids).reshape([1, 1, w]);
@@ -371,10 +376,18 @@ impl SampoTransformer {
         x
     }
 
+    /// Where the training sequence's queries are cut into attention chunks: after the
+    /// `prefix` (context and prompt slot), then every `attention_chunk_frames` future frames.
+    fn chunk_cuts(&self, prefix: usize, future_frames: usize) -> Vec<usize> {
+        let frames = self.attention_chunk_frames.unwrap_or(future_frames).max(1);
+        let n = self.tokens_per_frame();
+        std::iter::once(prefix).chain((frames..future_frames).step_by(frames).map(|f| prefix + f * n)).collect()
+    }
+
     /// Runs the blocks over an embedded sequence.
-    pub fn blocks_forward(&self, mut x: Tensor<3>, blocked: Option<Tensor<3, Bool>>) -> Tensor<3> {
+    pub fn blocks_forward(&self, mut x: Tensor<3>, mask: &SequenceMask) -> Tensor<3> {
         for block in &self.blocks {
-            x = block.forward(x, blocked.clone());
+            x = block.forward(x, mask);
         }
         x
     }
@@ -392,7 +405,7 @@ impl SampoTransformer {
 
     /// Code logits from hidden states, `[batch, len, width]` → `[batch, len, V]`.
     pub fn logits(&self, hidden: Tensor<3>) -> Tensor<3> {
-        self.head.forward(layer_norm(&self.head_norm, hidden))
+        linear::forward(&self.head, layer_norm(&self.head_norm, hidden))
     }
 
     /// Teacher-forced logits of every future token.
@@ -408,20 +421,11 @@ impl SampoTransformer {
         let prefix = ctx.dims()[1];
         let x = Tensor::cat(vec![ctx, fut], 1);
         let [b, l, w] = x.dims();
-        let blocked = block_causal_mask(&token_levels(prefix, &self.scales, tf), &device).reshape([1, l, l]);
-        let blocked = match (slot.is_empty(), batch.prompt.as_ref().map(|p| p.keep.as_slice())) {
-            (true, _) => blocked,
-            (false, Some(keep)) if keep.iter().all(|&k| k) => blocked,
-            (false, keep) => {
-                // Withheld prompts: nobody attends to their slot's keys.
-                let keep = keep.map_or_else(|| vec![false; b], <[bool]>::to_vec);
-                let slot = &slot;
-                let hide: Vec<bool> = keep.iter().flat_map(|&k| (0..l).map(move |j| !k && slot.contains(&j))).collect();
-                let hide = Tensor::<1, Bool>::from_data(TensorData::new(hide, [b * l]), &device).reshape([b, 1, l]).expand([b, l, l]);
-                blocked.expand([b, l, l]).bool_or(hide)
-            }
-        };
-        let hidden = self.blocks_forward(x, Some(blocked)).slice([0..b, prefix..l, 0..w]);
+        let mask = SequenceMask::block_causal(&token_levels(prefix, &self.scales, tf), &self.chunk_cuts(prefix, tf), &device);
+        // Withheld prompts (no prompt at all: every sample's): nobody attends to their slot's keys.
+        let keep = batch.prompt.as_ref().map_or_else(|| vec![false; b], |p| p.keep.clone());
+        let mask = mask.hide_keys(&slot.collect::<Vec<_>>(), &keep);
+        let hidden = self.blocks_forward(x, &mask).slice([0..b, prefix..l, 0..w]);
         (self.logits(hidden.clone()), hidden)
     }
 
@@ -449,7 +453,7 @@ impl SampoTransformer {
                 let n = self.tokens_per_frame();
                 // §3.4: a linear head on each frame's last-token hidden state.
                 let last = hidden.reshape([b, tf, n, self.width]).slice([0..b, 0..tf, n - 1..n]).reshape([b, tf, self.width]);
-                let pred = head.forward(last).reshape([b, tf]);
+                let pred = linear::forward(head, last).reshape([b, tf]);
                 Some((pred - rewards.clone()).square().mean())
             }
             _ => None,

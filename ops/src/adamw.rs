@@ -1,6 +1,6 @@
 //! AdamW and gradient-norm clipping over flat f32 buffers, one kernel per backend: torch's
-//! kernels on the LibTorch backend (feature `tch`, nine passes over the buffers), a loop over
-//! host memory on any other (flex). The loop is `torch.optim.AdamW`'s arithmetic in its order,
+//! fused AdamW kernel on the LibTorch backend (feature `tch`, one pass over the buffers), a
+//! loop over host memory on any other (flex). The loop is `torch.optim.AdamW`'s arithmetic in its order,
 //! so flex runs reproduce to the bit.
 
 use burn::prelude::*;
@@ -35,23 +35,59 @@ impl AdamWStep {
     }
 }
 
+/// Where decoupled weight decay applies in a flat buffer: a 0/1 mask for the host loop, and
+/// the same as runs of equal flags, the parameter groups of torch's fused kernel.
+#[derive(Debug, Clone)]
+pub struct DecayMask {
+    /// 1 where weight decay applies, else 0.
+    pub mask: Tensor<1>,
+    /// `(start, len, decays)`, covering the buffer in order.
+    pub(crate) runs: Vec<(usize, usize, bool)>,
+}
+
+impl DecayMask {
+    /// The mask `flags` (1 = decays) on `device`.
+    pub fn new(flags: &[f32], device: &Device) -> Self {
+        let mut runs: Vec<(usize, usize, bool)> = Vec::new();
+        for (i, &f) in flags.iter().enumerate() {
+            match runs.last_mut() {
+                Some((_, len, decays)) if *decays == (f != 0.0) => *len += 1,
+                _ => runs.push((i, 1, f != 0.0)),
+            }
+        }
+        let mask = Tensor::from_data(TensorData::new(flags.to_vec(), [flags.len()]), device);
+        DecayMask { mask, runs }
+    }
+}
+
 /// `[master, m, v]` (weights, first and second moments) after one step with gradient `grad`;
-/// `decay` is 1 where weight decay applies and 0 elsewhere (decoupled decay, before the Adam
-/// step, as torch's AdamW). The old state is taken by value, so each buffer can be freed as
-/// soon as its successor exists.
-pub fn update(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &Tensor<1>, s: AdamWStep) -> [Tensor<1>; 3] {
+/// `decay` says where weight decay applies (decoupled decay, before the Adam step, as torch's
+/// AdamW). The old state is taken by value, so its buffers can be updated in place or freed
+/// as soon as their successors exist.
+pub fn update(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &DecayMask, s: AdamWStep) -> [Tensor<1>; 3] {
     #[cfg(feature = "tch")]
     let state = match crate::torch::adamw(state, grad, decay, s) {
         Ok(out) => return out,
         Err(state) => state,
     };
     let [mut p, mut m, mut v] = state.map(host);
-    update_host(&mut p, &mut m, &mut v, &host(grad.clone()), &host(decay.clone()), s);
+    update_host(&mut p, &mut m, &mut v, &host(grad.clone()), &host(decay.mask.clone()), s);
     let device = grad.device();
     [p, m, v].map(|buffer| {
         let n = buffer.len();
         Tensor::from_data(TensorData::new(buffer, [n]), &device)
     })
+}
+
+/// The flat f32 buffer the update runs over, from per-parameter parts of any float precision
+/// (bf16 gradients of bf16 weights): on LibTorch one pass, torch's `cat` converting each part
+/// as it copies it; elsewhere each part is cast first.
+pub fn flat_f32(parts: Vec<Tensor<1>>) -> Tensor<1> {
+    #[cfg(feature = "tch")]
+    if let Some(flat) = crate::torch::cat_f32(&parts) {
+        return flat;
+    }
+    Tensor::cat(parts.into_iter().map(|p| p.cast(burn::tensor::FloatDType::F32)).collect(), 0)
 }
 
 fn host(t: Tensor<1>) -> Vec<f32> {
@@ -105,7 +141,8 @@ mod tests {
     fn matches_torch_adamw() {
         let device = Device::flex();
         let flat = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &device);
-        let decay = flat(&[1.0, 1.0, 1.0, 0.0, 0.0]);
+        let decay = DecayMask::new(&[1.0, 1.0, 1.0, 0.0, 0.0], &device);
+        assert_eq!(decay.runs, vec![(0, 3, true), (3, 2, false)]);
         let mut state = [flat(&[0.5, -1.0, 2.0, 0.25, 3.0]), flat(&[0.0; 5]), flat(&[0.0; 5])];
         let grads = [[0.1, -0.2, 0.3, 1.0, -0.5], [-0.4, 0.0, 0.2, 0.5, 0.5], [0.3, 0.1, -0.1, -2.0, 0.25]];
         for (t, g) in grads.iter().enumerate() {

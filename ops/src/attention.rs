@@ -5,6 +5,8 @@ use burn::prelude::*;
 use burn::tensor::module::{attention, attention_fallback};
 use burn::tensor::ops::AttentionModuleOptions;
 
+use crate::mask::SequenceMask;
+
 /// `softmax(q·kᵀ/√d + mask)·v` per head: torch's fused attention on the LibTorch backend
 /// (feature `tch`), burn's attention on any other.
 ///
@@ -19,6 +21,34 @@ pub fn scaled_dot_product(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, blocked: Opt
     }
     let mask = blocked.map(|m| head_mask(m, &q, &k));
     attention(q, k, v, mask, None, AttentionModuleOptions::default())
+}
+
+/// [`scaled_dot_product`] under a training sequence's mask, each query chunk over only the
+/// keys before its end (see [`SequenceMask`]): the same result as the whole mask, without
+/// the work on tiles the mask blocks entirely. On LibTorch the chunks are one node of the
+/// graph (torch splits the queries and concatenates the outputs, and its backward does the
+/// reverse); on any other backend burn slices and concatenates.
+///
+/// # Shapes
+/// `q, k, v: [batch, heads, L, d]` → `[batch, heads, L, d]`
+pub fn masked(q: Tensor<4>, k: Tensor<4>, v: Tensor<4>, mask: &SequenceMask) -> Tensor<4> {
+    if let [chunk] = mask.chunks.as_slice() {
+        return scaled_dot_product(q, k, v, chunk.blocked.clone());
+    }
+    #[cfg(feature = "tch")]
+    if let Some(out) = crate::torch::chunked_attention(&q, &k, &v, &mask.chunks) {
+        return out;
+    }
+    let [b, h, _, d] = q.dims();
+    let outs = mask
+        .chunks
+        .iter()
+        .map(|c| {
+            let keys = |t: &Tensor<4>| t.clone().slice([0..b, 0..h, 0..c.end, 0..d]);
+            scaled_dot_product(q.clone().slice([0..b, 0..h, c.start..c.end, 0..d]), keys(&k), keys(&v), c.blocked.clone())
+        })
+        .collect();
+    Tensor::cat(outs, 2)
 }
 
 /// burn's composed attention (matmul → mask → softmax → matmul), the reference the fused
@@ -63,5 +93,35 @@ mod tests {
         let out: Vec<f32> = scaled_dot_product(q, k, v, Some(blocked)).to_data().try_to_vec().unwrap();
         // Equal scores: query 0 → 1, query 1 → mean(1, 5) = 3.
         assert!((out[0] - 1.0).abs() < 1e-6 && (out[1] - 3.0).abs() < 1e-6, "{out:?}");
+    }
+
+    /// Chunked attention against attention under the whole mask, outputs and gradients, one
+    /// mask for the batch and one per sample (a hidden key).
+    #[test]
+    fn chunks_match_the_whole_mask() {
+        use crate::mask::token_levels;
+        let device = Device::flex();
+        // Deterministic values, no shared RNG: a sine of the index, varied by `seed`.
+        let random = |shape: &[usize; 4], seed: usize, device: &Device| {
+            let v: Vec<f32> = (0..shape.iter().product::<usize>()).map(|i| ((i * 7 + seed * 13) as f32 * 0.37).sin()).collect();
+            Tensor::<4>::from_data(TensorData::new(v, *shape), device)
+        };
+        let levels = token_levels(3, &[1, 2], 2);
+        let n = levels.len();
+        for hidden in [vec![], vec![1]] {
+            let mask = SequenceMask::block_causal(&levels, &[3, 8], &device).hide_keys(&hidden, &[true, false]);
+            let [q, k, v] = [0, 1, 2].map(|s| random(&[2, 2, n, 4], s, &device));
+            let w = random(&[2, 2, n, 4], 3, &device);
+            let run = |chunked: bool| {
+                let [q, k, v] = [&q, &k, &v].map(|t| t.clone().autodiff().require_grad());
+                let out = if chunked { masked(q.clone(), k.clone(), v.clone(), &mask) } else { reference(q.clone(), k.clone(), v.clone(), Some(mask.blocked.clone())) };
+                let grads = (out.clone() * w.clone()).sum().backward();
+                [out.detach(), q.grad(&grads).unwrap(), k.grad(&grads).unwrap(), v.grad(&grads).unwrap()].map(|t| t.to_data().try_to_vec::<f32>().unwrap())
+            };
+            for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(run(true).into_iter().zip(run(false))) {
+                let err = got.iter().zip(&want).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(err < 1e-5, "hidden {hidden:?} {name}: {err:.2e}");
+            }
+        }
     }
 }

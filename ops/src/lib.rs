@@ -9,13 +9,14 @@
 //! - [`attention`]: multi-head scaled dot-product attention with a block mask.
 //! - [`mask`]: token levels and the block-causal attention mask.
 //! - [`norm`]: layer normalisation.
+//! - [`linear`]: linear layers.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
 //! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's kernels on
 //!   LibTorch, `torch.optim.AdamW`'s loop on flex).
 //! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`).
 //!
-//! With the `tch` feature, attention, layer norm, the cross-entropy and AdamW run as torch's
+//! With the `tch` feature, attention, layer norm, linear layers, the cross-entropy and AdamW run as torch's
 //! fused kernels on the LibTorch backend (`torch`: each one node of burn's graph,
 //! differentiated by torch).
 //!
@@ -29,6 +30,7 @@ pub mod adamw;
 pub mod attention;
 pub mod device;
 pub mod loss;
+pub mod linear;
 pub mod mask;
 pub mod norm;
 pub mod quant;

@@ -37,6 +37,80 @@ pub fn block_causal_mask(levels: &[i64], device: &Device) -> Tensor<2, Bool> {
     q.lower(k)
 }
 
+/// The attention mask of a training sequence and the query chunks attention is cut into.
+///
+/// The block-causal mask is block-lower-triangular over levels, so queries cut at a level
+/// boundary `end` see no key at or after it: a chunk of queries `start..end` needs only the
+/// keys `..end`, and the tiles right of its corner are never computed. Where the corner blocks
+/// nothing (a chunk of one level, such as the context) the chunk needs no mask at all.
+#[derive(Debug, Clone)]
+pub struct SequenceMask {
+    /// `[1 or batch, L, L]`, `true` where a query may not attend to a key.
+    pub blocked: Tensor<3, Bool>,
+    /// The query chunks, in order, covering the sequence.
+    pub chunks: Vec<QueryChunk>,
+}
+
+/// Queries `start..end` of a sequence, none of which attends to a key at or after `end`.
+#[derive(Debug, Clone)]
+pub struct QueryChunk {
+    /// First query.
+    pub start: usize,
+    /// One past the last query, and the number of keys the chunk attends over.
+    pub end: usize,
+    /// `blocked[.., start..end, ..end]`, or `None` where that corner blocks nothing.
+    pub blocked: Option<Tensor<3, Bool>>,
+}
+
+impl SequenceMask {
+    /// The block-causal mask of `levels` (non-decreasing), its queries cut at `cuts`, each a
+    /// level boundary (`levels[cut − 1] < levels[cut]`).
+    pub fn block_causal(levels: &[i64], cuts: &[usize], device: &Device) -> Self {
+        assert!(levels.windows(2).all(|w| w[0] <= w[1]), "levels of a training sequence do not decrease");
+        let n = levels.len();
+        let blocked = block_causal_mask(levels, device).reshape([1, n, n]);
+        let bounds: Vec<usize> = std::iter::once(0).chain(cuts.iter().copied().filter(|&c| c > 0 && c < n)).chain([n]).collect();
+        let chunks = bounds
+            .windows(2)
+            .map(|w| {
+                let (start, end) = (w[0], w[1]);
+                assert!(end == n || levels[end - 1] < levels[end], "query chunk cut at {end} inside a level");
+                let one_level = levels[start] == levels[end - 1];
+                QueryChunk { start, end, blocked: (!one_level).then(|| corner(&blocked, start, end)) }
+            })
+            .collect();
+        SequenceMask { blocked, chunks }
+    }
+
+    /// The mask with the keys `hidden` also blocked for every query of the samples where
+    /// `keep` is false (a withheld motion prompt's slot).
+    pub fn hide_keys(self, hidden: &[usize], keep: &[bool]) -> Self {
+        if hidden.is_empty() || keep.iter().all(|&k| k) {
+            return self;
+        }
+        let [_, l, _] = self.blocked.dims();
+        let b = keep.len();
+        let device = self.blocked.device();
+        let hide: Vec<bool> = keep.iter().flat_map(|&k| (0..l).map(move |j| !k && hidden.contains(&j))).collect();
+        let hide = Tensor::<1, Bool>::from_data(TensorData::new(hide, [b * l]), &device).reshape([b, 1, l]).expand([b, l, l]);
+        let blocked = self.blocked.expand([b, l, l]).bool_or(hide);
+        let chunks = self
+            .chunks
+            .into_iter()
+            .map(|c| {
+                let untouched = c.blocked.is_none() && hidden.iter().all(|&j| j >= c.end);
+                QueryChunk { blocked: if untouched { None } else { Some(corner(&blocked, c.start, c.end)) }, ..c }
+            })
+            .collect();
+        SequenceMask { blocked, chunks }
+    }
+}
+
+fn corner(blocked: &Tensor<3, Bool>, start: usize, end: usize) -> Tensor<3, Bool> {
+    let b = blocked.dims()[0];
+    blocked.clone().slice([0..b, start..end, 0..end])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -75,5 +149,48 @@ mod tests {
         }
         assert!(!mask[7 * n + 6], "frame 1's start token sees frame 0's last scale");
         assert!(mask[6 * n + 7], "frame 0 never sees frame 1");
+    }
+
+    #[test]
+    fn chunks_skip_only_blocked_keys() {
+        // Context of 2, then two frames of scales [1, 2]: levels -1 -1 0 1 1 1 1 2 3 3 3 3.
+        let levels = token_levels(2, &[1, 2], 2);
+        let device = Device::flex();
+        let mask = SequenceMask::block_causal(&levels, &[2, 7], &device);
+        let spans: Vec<(usize, usize, bool)> = mask.chunks.iter().map(|c| (c.start, c.end, c.blocked.is_some())).collect();
+        assert_eq!(spans, vec![(0, 2, false), (2, 7, true), (7, 12, true)], "the context is one level: no mask");
+        let full: Vec<bool> = mask.blocked.to_data().try_to_vec().unwrap();
+        let n = levels.len();
+        for c in &mask.chunks {
+            // Every key at or after the chunk's end is blocked for its queries ...
+            for i in c.start..c.end {
+                assert!((c.end..n).all(|j| full[i * n + j]), "query {i}");
+            }
+            // ... and its corner is the full mask's.
+            if let Some(corner) = &c.blocked {
+                let got: Vec<bool> = corner.to_data().try_to_vec().unwrap();
+                let full = &full;
+                let want: Vec<bool> = (c.start..c.end).flat_map(|i| (0..c.end).map(move |j| full[i * n + j])).collect();
+                assert_eq!(got, want);
+            }
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "inside a level")]
+    fn a_cut_inside_a_level_is_refused() {
+        SequenceMask::block_causal(&token_levels(1, &[1, 2], 1), &[3], &Device::flex());
+    }
+
+    #[test]
+    fn hidden_keys_mask_the_chunks_that_see_them() {
+        let levels = token_levels(3, &[1, 2], 1);
+        let mask = SequenceMask::block_causal(&levels, &[3], &Device::flex()).hide_keys(&[1], &[true, false]);
+        assert_eq!(mask.blocked.dims(), [2, 8, 8]);
+        let context = mask.chunks[0].blocked.as_ref().expect("key 1 is hidden from sample 1");
+        let got: Vec<bool> = context.to_data().try_to_vec().unwrap();
+        // Sample 0 sees the whole context, sample 1 all of it but key 1.
+        let want: Vec<bool> = (0..2).flat_map(|s| (0..3).flat_map(move |_| (0..3).map(move |j| s == 1 && j == 1))).collect();
+        assert_eq!(got, want);
     }
 }

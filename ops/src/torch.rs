@@ -11,6 +11,8 @@
 // made offline (it downloads an LLVM bundle); LibTorch is our GPU backend.
 #![allow(deprecated)]
 
+use std::sync::Arc;
+
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
@@ -20,7 +22,11 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, BackendTensor, DispatchKindConversion, DispatchTensor, LibTorch};
 use burn::tensor::{Bool, Int, Tensor};
 
-use crate::adamw::AdamWStep;
+use crate::adamw::{AdamWStep, DecayMask};
+use crate::mask::QueryChunk;
+use shim::GradEdge;
+
+mod shim;
 
 /// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).
 type Tracked = Autodiff<LibTorch, NoCheckpointing>;
@@ -39,8 +45,39 @@ pub(crate) fn attention(
         None => None,
     };
     let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
-    let out = island(inputs, |[q, k, v]| {
+    let out = island(inputs, Output::Saved, |[q, k, v]| {
         tch::Tensor::scaled_dot_product_attention(q, k, v, allowed.as_ref(), 0.0, false, None, false)
+    })?;
+    Some(Tensor::from_dispatch(out))
+}
+
+/// [`crate::attention::masked`] as one island: torch splits the queries into `chunks`, runs
+/// its fused attention on each over the keys before the chunk's end (no mask where the
+/// chunk's corner blocks nothing, which lets torch pick its flash kernel), and concatenates
+/// the outputs; its backward concatenates the queries' gradients and adds each chunk's into
+/// the keys' and values'.
+pub(crate) fn chunked_attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, chunks: &[QueryChunk]) -> Option<Tensor<4>> {
+    let allowed: Vec<Option<tch::Tensor>> = chunks
+        .iter()
+        .map(|c| match &c.blocked {
+            Some(m) => torch_untracked(m.clone().into_dispatch()).map(|m| Some(m.logical_not().unsqueeze(1))),
+            None => Some(None),
+        })
+        .collect::<Option<_>>()?;
+    let sizes: Vec<i64> = chunks.iter().map(|c| (c.end - c.start) as i64).collect();
+    let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
+    // torch keeps each chunk's output for its backward, not the concatenation burn gets.
+    let out = island(inputs, Output::Unsaved, |[q, k, v]| {
+        let outs: Vec<tch::Tensor> = q
+            .split_with_sizes(&sizes, 2)
+            .iter()
+            .zip(chunks.iter().zip(&allowed))
+            .map(|(q, (c, allowed))| {
+                let keys = |t: &tch::Tensor| t.narrow(2, 0, c.end as i64);
+                tch::Tensor::scaled_dot_product_attention(q, &keys(k), &keys(v), allowed.as_ref(), 0.0, false, None, false)
+            })
+            .collect();
+        tch::Tensor::cat(&outs, 2)
     })?;
     Some(Tensor::from_dispatch(out))
 }
@@ -50,7 +87,19 @@ pub(crate) fn attention(
 pub(crate) fn layer_norm<const D: usize>(x: &Tensor<D>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f64) -> Option<Tensor<D>> {
     let [width] = gamma.dims();
     let inputs = [x.clone().into_dispatch(), gamma.into_dispatch(), beta.into_dispatch()];
-    let out = island(inputs, |[x, gamma, beta]| x.layer_norm([width as i64], Some(*gamma), Some(*beta), epsilon, true))?;
+    let out = island(inputs, Output::Unsaved, |[x, gamma, beta]| x.layer_norm([width as i64], Some(*gamma), Some(*beta), epsilon, true))?;
+    Some(Tensor::from_dispatch(out))
+}
+
+/// `x·weight + bias` over the last axis of `x` by torch's `linear`, which adds the bias in the
+/// matmul's epilogue (burn's `Linear` adds it in a pass of its own); `weight: [d_in, d_out]`,
+/// burn's layout, the transpose of torch's.
+pub(crate) fn linear<const D: usize>(x: &Tensor<D>, weight: &Tensor<2>, bias: Option<&Tensor<1>>) -> Option<Tensor<D>> {
+    let (x, weight) = (x.clone().into_dispatch(), weight.clone().into_dispatch());
+    let out = match bias {
+        Some(bias) => island([x, weight, bias.clone().into_dispatch()], Output::Unsaved, |[x, w, b]| x.linear(&w.tr(), Some(*b)))?,
+        None => island([x, weight], Output::Unsaved, |[x, w]| x.linear::<tch::Tensor>(&w.tr(), None))?,
+    };
     Some(Tensor::from_dispatch(out))
 }
 
@@ -59,7 +108,7 @@ pub(crate) fn layer_norm<const D: usize>(x: &Tensor<D>, gamma: Tensor<1>, beta: 
 pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<Tensor<2>> {
     let [b, len, vocab] = logits.dims().map(|d| d as i64);
     let targets = torch_untracked(targets.clone().into_dispatch())?.reshape([b * len]).to_kind(tch::Kind::Int64);
-    let out = island([logits.clone().into_dispatch()], |[logits]| {
+    let out = island([logits.clone().into_dispatch()], Output::Unsaved, |[logits]| {
         logits
             .reshape([b * len, vocab])
             .cross_entropy_loss::<tch::Tensor>(&targets, None, tch::Reduction::None, -100, 0.0)
@@ -73,32 +122,42 @@ pub(crate) fn is_libtorch(t: &Tensor<1>) -> bool {
     plain_float(t.clone().into_dispatch()).is_some()
 }
 
-/// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors in nine torch kernels,
-/// each old buffer released once its successor exists; the in-place ops write only into
-/// buffers made here, never into one burn holds. Other tensors come back unchanged.
-pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &Tensor<1>, s: AdamWStep) -> Result<[Tensor<1>; 3], [Tensor<1>; 3]> {
-    let torch = |t: &Tensor<1>| plain_float(t.clone().into_dispatch());
-    // 1 − lr·wd where weight decay applies, 1 elsewhere.
-    let shrink = decay.clone().mul_scalar(s.shrink() - 1.0).add_scalar(1.0);
-    let (Some(g), Some(shrink)) = (torch(grad), torch(&shrink)) else { return Err(state) };
+/// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors by torch's fused
+/// kernel (`torch.optim.AdamW(fused=True)`'s): one pass over the buffers, two parameter groups
+/// (the decaying runs of the buffer and the rest) as views. It updates in place only buffers
+/// no other tensor shares (the state is taken by value); a shared one is copied first. Other
+/// tensors come back unchanged.
+pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &DecayMask, s: AdamWStep) -> Result<[Tensor<1>; 3], [Tensor<1>; 3]> {
+    let Some(g) = plain_float(grad.clone().into_dispatch()) else { return Err(state) };
     let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err(state) };
     drop(state);
-    let [p, m, v] = tensors.map(|t| t.tensor);
-    let (bc1, bc2_sqrt) = s.bias_corrections();
-    let out = tch::no_grad(|| {
-        let m_new = m.lerp(&g.tensor, 1.0 - s.beta1);
-        drop(m);
-        let v_new = v.lerp(&(&g.tensor * &g.tensor), 1.0 - s.beta2);
-        drop(v);
-        let mut denom = v_new.sqrt();
-        let _ = denom.g_div_scalar_(bc2_sqrt);
-        let _ = denom.g_add_scalar_(s.eps);
-        let mut p_new = &p * &shrink.tensor;
-        drop(p);
-        let _ = p_new.addcdiv_(&(&m_new * (-s.lr / bc1)), &denom);
-        [p_new, m_new, v_new]
+    let [p, m, v] = tensors.map(|t| if t.can_mut() { t.tensor } else { t.tensor.copy() });
+    let step = tch::Tensor::from_slice(&[s.t as f32]).to_device(p.device());
+    tch::no_grad(|| {
+        for decays in [true, false] {
+            let runs: Vec<_> = decay.runs.iter().filter(|r| r.2 == decays).collect();
+            if runs.is_empty() {
+                continue;
+            }
+            let views = |t: &tch::Tensor| runs.iter().map(|&&(start, len, _)| t.narrow(0, start as i64, len as i64)).collect::<Vec<_>>();
+            let weight_decay = if decays { s.weight_decay } else { 0.0 };
+            let group = shim::FusedAdamW { lr: s.lr, beta1: s.beta1, beta2: s.beta2, weight_decay, eps: s.eps };
+            shim::fused_adamw(&views(&p), &views(&g.tensor), &views(&m), &views(&v), &step, group);
+        }
     });
-    Ok(out.map(|t| Tensor::from_dispatch(from_plain(t))))
+    Ok([p, m, v].map(|t| Tensor::from_dispatch(from_plain(t))))
+}
+
+/// `parts` concatenated into a new f32 buffer by one `cat` (each part converted as it is
+/// copied); `None` unless all are plain LibTorch float tensors.
+pub(crate) fn cat_f32(parts: &[Tensor<1>]) -> Option<Tensor<1>> {
+    let parts: Vec<TchTensor> = parts.iter().map(|p| plain_float(p.clone().into_dispatch())).collect::<Option<_>>()?;
+    let first = parts.first()?;
+    let total: i64 = parts.iter().map(|p| p.tensor.numel() as i64).sum();
+    let out = tch::Tensor::empty([total], (tch::Kind::Float, first.tensor.device()));
+    let parts: Vec<&tch::Tensor> = parts.iter().map(|p| &p.tensor).collect();
+    let out = tch::no_grad(|| tch::Tensor::cat_out(&out, &parts, 0));
+    Some(Tensor::from_dispatch(from_plain(out)))
 }
 
 /// The torch tensor behind a LibTorch bool or int tensor (tracked graphs leave these
@@ -131,17 +190,26 @@ fn from_plain(t: tch::Tensor) -> DispatchTensor {
     <DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(BackendTensor::Float(TchTensor::new(t)))
 }
 
+/// Whether torch's backward of an island reads the island's output (attention's does): burn
+/// must then not write into that buffer in place before the backward has run.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Output {
+    Saved,
+    Unsaved,
+}
+
 /// `f` over the torch tensors behind `inputs`, as one node of burn's graph when they are
 /// tracked; `None` unless all are LibTorch float tensors of one kind (tracked or plain).
 fn island<const N: usize>(
     inputs: [DispatchTensor; N],
+    output: Output,
     f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor,
 ) -> Option<DispatchTensor> {
     if let Some(inputs) = all(&inputs, |t| match tracked(t)? {
         BackendTensor::Float(t) => Some(t),
         _ => None,
     }) {
-        let out = BackendTensor::Float(tracked_island(inputs, f));
+        let out = BackendTensor::Float(tracked_island(inputs, output, f));
         return Some(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(out));
     }
     let inputs = all(&inputs, plain_float)?;
@@ -158,6 +226,7 @@ fn all<T, const N: usize>(inputs: &[DispatchTensor; N], convert: impl Fn(Dispatc
 /// registered in burn's graph as one step whose backward runs torch's.
 fn tracked_island<const N: usize>(
     inputs: [TrackedTensor; N],
+    output: Output,
     f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor,
 ) -> TrackedTensor {
     let guards = inputs.each_ref().map(|t| t.node());
@@ -167,10 +236,12 @@ fn tracked_island<const N: usize>(
             let leaves = inputs.each_ref().map(|t| t.tensor.detach().set_requires_grad(true));
             let graph = tch::with_grad(|| f(&leaves.each_ref()));
             let value = TchTensor::new(graph.detach());
+            let pinned_output = (output == Output::Saved).then(|| value.clone());
             let state = IslandState {
-                graph: TchTensor::new(graph),
+                graph: Arc::new(GradEdge::of(&graph)),
+                kind: graph.kind(),
                 leaves: leaves.map(TchTensor::new).into(),
-                pinned: inputs.into_iter().chain([value.clone()]).collect(),
+                pinned: inputs.into_iter().chain(pinned_output).collect(),
             };
             prep.finish(state, value)
         }
@@ -181,13 +252,17 @@ fn tracked_island<const N: usize>(
     }
 }
 
-/// What an island's backward needs: torch's graph up to the island's output and its leaves.
+/// What an island's backward needs: where torch's graph of the island's output begins (not
+/// the output itself, whose buffer is freed when burn is done with it unless torch saved it),
+/// the output's kind, and the graph's leaves.
 #[derive(Clone, Debug)]
 struct IslandState {
-    graph: TchTensor,
+    graph: Arc<GradEdge>,
+    kind: tch::Kind,
     leaves: Vec<TchTensor>,
-    /// burn's handles on the inputs and the output, held until backward: torch saved these
-    /// buffers for its backward, and burn writes in place into a buffer only it holds.
+    /// burn's handles on the inputs (and the output, if torch saved it), held until backward:
+    /// torch saved these buffers for its backward, and burn writes in place into a buffer only
+    /// it holds.
     pinned: Vec<TchTensor>,
 }
 
@@ -199,16 +274,16 @@ impl<const N: usize> Backward<LibTorch, N> for TorchBackward<N> {
 
     fn backward(self, ops: Ops<IslandState, N>, grads: &mut Gradients, _: &mut Checkpointer) {
         let grad = grads.consume::<LibTorch>(&ops.node);
-        let IslandState { graph, leaves, pinned } = ops.state;
+        let IslandState { graph, kind, leaves, pinned } = ops.state;
         let wanted: Vec<_> = ops.parents.into_iter().zip(&leaves).filter_map(|(p, leaf)| Some((p?, leaf))).collect();
         if wanted.is_empty() {
             return;
         }
-        // torch's autograd differentiates a scalar: ⟨output, incoming gradient⟩ has the
-        // incoming gradient as its gradient with respect to the output.
-        let dot = tch::with_grad(|| (&graph.tensor * &grad.tensor).sum(None));
+        // burn's incoming gradient is the output's gradient as torch's engine takes it (in the
+        // output's precision: a cast is free when they agree).
+        let grad = grad.tensor.to_kind(kind);
         let inputs: Vec<&tch::Tensor> = wanted.iter().map(|(_, leaf)| &leaf.tensor).collect();
-        let got = tch::Tensor::run_backward(&[dot], &inputs, false, false);
+        let got = shim::backward(&[&graph], &[&grad], &inputs);
         drop(pinned);
         for ((node, _), g) in wanted.iter().zip(got) {
             grads.register::<LibTorch>(node.id, TchTensor::new(g));
@@ -381,7 +456,7 @@ mod tests {
         }
     }
 
-    /// Three AdamW steps in torch's kernels against the host loop (itself tested against
+    /// Three AdamW steps of torch's fused kernel against the host loop (itself tested against
     /// torch.optim.AdamW), with weight decay on part of the buffer: master weights and both
     /// moments within float rounding.
     #[test]
@@ -390,15 +465,17 @@ mod tests {
         let on_flex = |t: &Tensor<1>| Tensor::<1>::from_data(t.to_data(), &Device::flex());
         for device in devices() {
             let buffer = |seed, scale| random([1, 1, 4, 25], scale, seed, &device, DType::F32).reshape([100]);
-            let decay: Vec<f32> = (0..100).map(|i| if i < 60 { 1.0 } else { 0.0 }).collect();
-            let decay = Tensor::<1>::from_data(TensorData::new(decay, [100]), &device);
+            // Decay on two runs with a gap between: two groups, three views for torch's kernel.
+            let flags: Vec<f32> = (0..100).map(|i| if i < 40 || (70..90).contains(&i) { 1.0 } else { 0.0 }).collect();
+            let decay = DecayMask::new(&flags, &device);
+            let host_decay = DecayMask::new(&flags, &Device::flex());
             let zeros = Tensor::<1>::zeros([100], &device);
             let mut fused = [buffer(0, 1.0), zeros.clone(), zeros];
             let mut host = fused.each_ref().map(on_flex);
             for t in 1..=3 {
                 let g = buffer(t, 0.5);
                 fused = adamw(fused, &g, &decay, step(t)).expect("LibTorch tensors take torch's update");
-                host = crate::adamw::update(host, &on_flex(&g), &on_flex(&decay), step(t));
+                host = crate::adamw::update(host, &on_flex(&g), &host_decay, step(t));
             }
             let host = host.map(|t| Tensor::<1>::from_data(t.into_data(), &device));
             for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(host)) {
@@ -407,7 +484,83 @@ mod tests {
             }
         }
         let flex = Tensor::<1>::zeros([3], &Device::flex());
-        assert!(adamw([flex.clone(), flex.clone(), flex.clone()], &flex, &flex, step(1)).is_err());
+        assert!(adamw([flex.clone(), flex.clone(), flex.clone()], &flex, &DecayMask::new(&[1.0; 3], &Device::flex()), step(1)).is_err());
+    }
+
+    /// torch's `linear` against burn's `Linear::forward`: output and the gradients of input,
+    /// weight and bias, with and without a bias, f32 and bf16.
+    #[test]
+    fn torch_linear_matches_burns() {
+        for device in devices() {
+            for (dtype, tol) in [(DType::F32, 1e-5), (DType::BF16, 3e-2)] {
+                for with_bias in [true, false] {
+                    let tracked = device.clone().autodiff();
+                    let mut layer: burn::nn::Linear = burn::nn::LinearConfig::new(24, 10).with_bias(with_bias).init(&tracked);
+                    layer.weight = layer.weight.map(|_| random([1, 1, 24, 10], 0.5, 2, &device, dtype).reshape([24, 10]).autodiff().require_grad());
+                    layer.bias = layer.bias.map(|b| b.map(|_| random([1, 1, 1, 10], 0.5, 3, &device, dtype).reshape([10]).autodiff().require_grad()));
+                    let x = random([2, 3, 5, 24], 2.0, 0, &device, dtype);
+                    let w = random([2, 3, 5, 10], 1.0, 1, &device, dtype);
+                    let run = |fused: bool| {
+                        let x = x.clone().autodiff().require_grad();
+                        let out = if fused {
+                            linear(&x, &layer.weight.val(), layer.bias.as_ref().map(|b| b.val()).as_ref()).expect("LibTorch tensors take the island")
+                        } else {
+                            layer.forward(x.clone())
+                        };
+                        let grads = loss_of(out.clone(), w.clone()).backward();
+                        let mut got = vec![flat(out.detach()), flat(x.grad(&grads).unwrap()), flat(layer.weight.val().grad(&grads).unwrap())];
+                        got.extend(layer.bias.as_ref().map(|b| flat(b.val().grad(&grads).unwrap())));
+                        got
+                    };
+                    for (name, (got, want)) in ["out", "dx", "dweight", "dbias"].iter().zip(run(true).into_iter().zip(run(false))) {
+                        let err = max_rel(got, want);
+                        assert!(err <= tol, "{device:?} {dtype:?} bias={with_bias} {name}: {err:.2e}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// Chunked attention in one torch island against burn's composed attention under the
+    /// whole mask, outputs and gradients, f32 and bf16, a mask for the batch and one per sample.
+    #[test]
+    fn chunked_attention_matches_the_whole_mask() {
+        use crate::mask::{token_levels, SequenceMask};
+        let levels = token_levels(4, &[1, 2, 3], 3);
+        let len = levels.len();
+        for device in devices() {
+            for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+                for hidden in [vec![], vec![1, 2]] {
+                    let mask = SequenceMask::block_causal(&levels, &[4, 4 + 14, 4 + 28], &device).hide_keys(&hidden, &[true, false]);
+                    assert_eq!(mask.chunks.len(), 4, "the context and three frames");
+                    let qkv = [0, 1, 2].map(|s| random([2, 3, len, 16], 2.0, s, &device, dtype));
+                    let w = random([2, 3, len, 16], 1.0, 3, &device, dtype);
+                    let chunked = run(|q, k, v| chunked_attention(&q, &k, &v, &mask.chunks).expect("LibTorch tensors take the island"), &qkv, &w);
+                    let whole = run(|q, k, v| reference(q, k, v, Some(mask.blocked.clone())), &qkv, &w);
+                    for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(chunked.into_iter().zip(whole)) {
+                        let err = max_rel(got, want);
+                        assert!(err <= tol, "{device:?} {dtype:?} hidden {hidden:?} {name}: {err:.2e}");
+                    }
+                }
+            }
+        }
+    }
+
+    /// The one-pass gather of bf16 and f32 parts into an f32 buffer equals casting each and
+    /// concatenating.
+    #[test]
+    fn cat_f32_converts_as_it_copies() {
+        for device in devices() {
+            let parts = vec![
+                random([1, 1, 1, 7], 1.0, 0, &device, DType::BF16).reshape([7]),
+                random([1, 1, 1, 5], 1.0, 1, &device, DType::F32).reshape([5]),
+                random([1, 1, 1, 3], 1.0, 2, &device, DType::BF16).reshape([3]),
+            ];
+            let want = Tensor::cat(parts.iter().map(|p| p.clone().cast(DType::F32)).collect(), 0);
+            let got = cat_f32(&parts).expect("plain LibTorch tensors");
+            assert_eq!(got.dtype(), DType::F32);
+            assert_eq!(got.to_data().try_to_vec::<f32>().unwrap(), want.to_data().try_to_vec::<f32>().unwrap());
+        }
     }
 
     #[test]

@@ -108,9 +108,9 @@ impl ModuleVisitor for GradGatherer<'_> {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         let n = param.shape().num_elements();
         self.parts.push(match self.grads.get::<D>(param.id) {
-            // Reduced-precision weights have reduced-precision gradients; the sum is f32
-            // (a cast to the dtype a tensor has is a no-op).
-            Some(g) => g.reshape([n]).cast(FloatDType::F32),
+            // Reduced-precision weights have reduced-precision gradients; the flat buffer
+            // is f32 (`flat_f32` converts them).
+            Some(g) => g.reshape([n]),
             None => Tensor::zeros([n], &self.device),
         });
     }
@@ -121,7 +121,7 @@ impl ModuleVisitor for GradGatherer<'_> {
 pub fn gather_grads<M: Module>(module: &M, grads: &GradientsParams, device: &Device) -> Tensor<1> {
     let mut g = GradGatherer { grads, parts: Vec::new(), device: device.clone() };
     module.visit(&mut g);
-    Tensor::cat(g.parts, 0)
+    sampo_ops::adamw::flat_f32(g.parts)
 }
 
 struct FlatScatter<'a> {

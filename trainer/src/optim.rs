@@ -4,7 +4,7 @@
 
 use burn::prelude::*;
 use sampo_config::OptimConfig;
-use sampo_ops::adamw::{self, AdamWStep};
+use sampo_ops::adamw::{self, AdamWStep, DecayMask};
 
 use crate::flat::ParamLayout;
 
@@ -19,8 +19,8 @@ pub struct FlatAdamW {
     pub m: Tensor<1>,
     /// Second moments.
     pub v: Tensor<1>,
-    /// 1 where weight decay applies, else 0.
-    decay: Tensor<1>,
+    /// Where weight decay applies.
+    decay: DecayMask,
     /// Updates applied so far.
     pub t: u64,
 }
@@ -37,7 +37,7 @@ impl FlatAdamW {
     /// Fresh state (zero moments, `t = 0`) over the weights `master`.
     pub fn new(cfg: &OptimConfig, layout: &ParamLayout, master: &[f32], device: &Device) -> Self {
         let zeros = Tensor::zeros([layout.total], device);
-        FlatAdamW { cfg: cfg.clone(), master: upload(master, device), m: zeros.clone(), v: zeros, decay: upload(&layout.decay_mask(), device), t: 0 }
+        FlatAdamW { cfg: cfg.clone(), master: upload(master, device), m: zeros.clone(), v: zeros, decay: DecayMask::new(&layout.decay_mask(), device), t: 0 }
     }
 
     /// Replaces the state with a checkpoint's.

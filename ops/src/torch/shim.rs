@@ -1,0 +1,113 @@
+//! Safe calls into `shim/torch_shim.cpp`: torch's autograd engine run from a graph edge with
+//! incoming gradients, and torch's fused AdamW kernel. A C++ exception comes back as a panic
+//! carrying torch's message, as `tch`'s own unchecked calls do.
+
+use std::ffi::{c_char, c_double, c_int, c_void, CStr};
+
+type Handle = *mut c_void;
+
+extern "C" {
+    fn sampo_shim_free_error(error: *mut c_char);
+    fn sampo_shim_grad_edge(output: Handle, edge: *mut *mut c_void) -> *mut c_char;
+    fn sampo_shim_free_edge(edge: *mut c_void);
+    fn sampo_shim_backward(edges: *const *mut c_void, grads: *const Handle, noutputs: c_int, inputs: *const Handle, ninputs: c_int, results: *mut Handle) -> *mut c_char;
+    #[allow(clippy::too_many_arguments)]
+    fn sampo_shim_fused_adamw(
+        params: *const Handle,
+        grads: *const Handle,
+        exp_avgs: *const Handle,
+        exp_avg_sqs: *const Handle,
+        n: c_int,
+        step: Handle,
+        lr: c_double,
+        beta1: c_double,
+        beta2: c_double,
+        weight_decay: c_double,
+        eps: c_double,
+) -> *mut c_char;
+}
+
+fn handle(t: &tch::Tensor) -> Handle {
+    t.as_ptr() as Handle
+}
+
+/// Panics with torch's message if the call failed.
+fn check(error: *mut c_char, what: &str) {
+    if error.is_null() {
+        return;
+    }
+    // SAFETY: a non-null error is a NUL-terminated string the shim allocated for us to free.
+    let message = unsafe { CStr::from_ptr(error) }.to_string_lossy().into_owned();
+    unsafe { sampo_shim_free_error(error) };
+    panic!("torch {what}: {message}");
+}
+
+/// Where torch's autograd graph of one output begins (its grad_fn and output slot): what
+/// the graph's backward starts from, without holding the output's buffer.
+#[derive(Debug)]
+pub(crate) struct GradEdge(*mut c_void);
+
+// SAFETY: an autograd edge is a shared pointer to a graph node, which torch's engine runs on
+// any thread; nothing here mutates it.
+unsafe impl Send for GradEdge {}
+unsafe impl Sync for GradEdge {}
+
+impl GradEdge {
+    /// The edge of `output`, which torch's autograd recorded.
+    pub(crate) fn of(output: &tch::Tensor) -> Self {
+        let mut edge = std::ptr::null_mut();
+        // SAFETY: a live tensor; on success the shim wrote a new edge we now own.
+        check(unsafe { sampo_shim_grad_edge(handle(output), &mut edge) }, "gradient edge");
+        GradEdge(edge)
+    }
+}
+
+impl Drop for GradEdge {
+    fn drop(&mut self) {
+        // SAFETY: the edge was made by sampo_shim_grad_edge and is freed once.
+        unsafe { sampo_shim_free_edge(self.0) }
+    }
+}
+
+/// The gradients of the leaves `inputs`, given the gradient `grads[i]` of the output whose
+/// graph starts at `edges[i]`; leaves the outputs do not reach get zeros. Frees the graph's
+/// buffers.
+pub(crate) fn backward(edges: &[&GradEdge], grads: &[&tch::Tensor], inputs: &[&tch::Tensor]) -> Vec<tch::Tensor> {
+    assert_eq!(edges.len(), grads.len(), "one incoming gradient per output");
+    let roots: Vec<*mut c_void> = edges.iter().map(|e| e.0).collect();
+    let gs: Vec<Handle> = grads.iter().map(|t| handle(t)).collect();
+    let ins: Vec<Handle> = inputs.iter().map(|t| handle(t)).collect();
+    let mut results: Vec<Handle> = vec![std::ptr::null_mut(); ins.len()];
+    // SAFETY: live edges and tensors for the call's duration; on success the shim wrote one
+    // new tensor handle per input into `results`, which the tch tensors now own.
+    unsafe {
+        check(sampo_shim_backward(roots.as_ptr(), gs.as_ptr(), roots.len() as c_int, ins.as_ptr(), ins.len() as c_int, results.as_mut_ptr()), "backward");
+        results.into_iter().map(|r| tch::Tensor::from_ptr(r as *mut _)).collect()
+    }
+}
+
+/// The scalars of one fused AdamW step (torch's `_fused_adamw_` arguments).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct FusedAdamW {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub weight_decay: f64,
+    pub eps: f64,
+}
+
+/// One AdamW step of torch's fused kernel over one parameter group, in place on `params`,
+/// `exp_avgs` and `exp_avg_sqs` (each list element the shape, kind and device of its
+/// gradient in `grads`; views into larger buffers are updated where they lie); `step` is the
+/// step number, from 1, as a one-element f32 tensor on their device.
+pub(crate) fn fused_adamw(params: &[tch::Tensor], grads: &[tch::Tensor], exp_avgs: &[tch::Tensor], exp_avg_sqs: &[tch::Tensor], step: &tch::Tensor, s: FusedAdamW) {
+    let n = params.len();
+    assert!(grads.len() == n && exp_avgs.len() == n && exp_avg_sqs.len() == n, "one gradient and two moments per parameter");
+    let handles = |ts: &[tch::Tensor]| ts.iter().map(handle).collect::<Vec<_>>();
+    let [p, g, m, v] = [params, grads, exp_avgs, exp_avg_sqs].map(handles);
+    // SAFETY: live tch tensors; the shim writes into the parameters and moments only.
+    let error = unsafe {
+        sampo_shim_fused_adamw(p.as_ptr(), g.as_ptr(), m.as_ptr(), v.as_ptr(), n as c_int, handle(step), s.lr, s.beta1, s.beta2, s.weight_decay, s.eps)
+    };
+    check(error, "_fused_adamw_");
+}

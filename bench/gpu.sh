@@ -8,7 +8,8 @@
 #   bash bench/gpu.sh dry-run [OUT]    # here, after build: the recipe's stages, 2 steps each, on LibTorch's CPU
 #   bash bench/gpu.sh cpu [OUT]        # here: the tiny step on flex and LibTorch's CPU against PyTorch's
 #   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
-#   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml
+#   bash bench/gpu.sh chunks [OUT_DIR] # on the GPU machine: our step at each attention_chunk_frames
+#   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml, and bench-gpu at its shapes
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
 #   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all)
@@ -187,6 +188,47 @@ train)
     bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" --set "data.root=$data" 2>&1 | tail -20
     cp "$out/run/metrics.jsonl" "$out/metrics.jsonl"
     rm -rf "$out/run/checkpoints"
+    # The benchmark's step at the run's shapes (tiny tokenizer, 8 frames, batch 16, bf16): the
+    # trainer's tokens/s should be the benchmark's.
+    bench/bin/bench-gpu --device cuda:0 --sizes S --precision bf16 --batch 16 --frames 8 \
+        --tokenizer configs/tokenizer/tiny.toml > "$out/bench_same_shapes.json"
+    "$py" - "$out" <<'PY'
+import json, statistics, sys
+d = sys.argv[1]
+lines = [json.loads(l) for l in open(f"{d}/metrics.jsonl")]
+# Training windows only; the first holds start-up and the windows ending at a validation step
+# include its batches.
+windows = [l["tokens_per_s"] for l in lines if l.get("split") == "train" and "tokens_per_s" in l][1:]
+bench = json.load(open(f"{d}/bench_same_shapes.json"))
+train = statistics.median(windows)
+print(f"sampo-train median window tokens/s {train:.0f} ({len(windows)} windows), bench-gpu {bench['tokens_per_s']:.0f}: "
+      f"train / bench = {train / bench['tokens_per_s']:.3f}")
+PY
+    ;;
+chunks)
+    # Our S and B steps (bf16, batch 16) with the attention's query chunks of 1, 2, 3, 7 future
+    # frames and with all future frames in one (the context is always a chunk of its own).
+    out="${2:-runs/gpu_chunks}"
+    mkdir -p "$out"
+    torch_libs
+    : > "$out/chunks.jsonl"
+    for size in S B; do
+        for frames in all 1 2 3 7; do
+            bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 --steps 10 \
+                --attention-chunk-frames $frames >> "$out/chunks.jsonl" || echo "{\"size\": \"$size\", \"chunk\": \"$frames\", \"failed\": true}" >> "$out/chunks.jsonl"
+        done
+    done
+    "$py" - "$out/chunks.jsonl" <<'PY'
+import json, sys
+print("| size | future frames per chunk | tokens/s | step ms | forward ms | backward ms |")
+print("|---|---|---|---|---|---|")
+for r in map(json.loads, open(sys.argv[1])):
+    if r.get("failed"):
+        print(f"| {r['size']} | {r['chunk']} | failed | | | |")
+        continue
+    print(f"| {r['size']} | {r['attention_chunk_frames'] or 'all'} | {r['tokens_per_s']:.0f} | {1e3 * r['step_s']:.1f} | "
+          f"{1e3 * r['forward_s']:.1f} | {1e3 * r['backward_s']:.1f} |")
+PY
     ;;
 rollout)
     # The BAIR protocol (1 observed + 15 predicted frames, batch 16, SAMPO-S over the 64 px
@@ -306,7 +348,7 @@ for size in ["S", "B"]:
 PY
     ;;
 *)
-    echo "usage: bash bench/gpu.sh build | check | test | nccl [FLOATS] | run [OUT_DIR] | scale [OUT_DIR] | train [OUT_DIR]" >&2
+    echo "usage: bash bench/gpu.sh build | check | test | nccl [FLOATS] | run [OUT_DIR] | chunks [OUT_DIR] | scale [OUT_DIR] | train [OUT_DIR]" >&2
     exit 2
     ;;
 esac

@@ -4,7 +4,13 @@
 //! `bench/gpu.sh` runs it beside the PyTorch reference (`bench/python/torch_step.py`, same
 //! model and shapes) and prints the ratio.
 //!
-//! `bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20] [--reduce nccl]`
+//! `bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20] [--reduce nccl]
+//! [--attention-chunk-frames N|all] [--tokenizer configs/tokenizer/64px.toml]`
+//!
+//! `--attention-chunk-frames` overrides the model config's `attention_chunk_frames` (future
+//! frames per query chunk of the attention; `all`: one chunk for every future frame).
+//! `--tokenizer` sets the code layout (`tiny.toml` with `--frames 8`: the sequences of
+//! `configs/runs/gpu_S_transformer.toml`, whose metrics the step is compared with).
 //!
 //! `--reduce nccl` (feature `nccl`) adds the data-parallel all-reduce to every step, as
 //! `sampo-train` runs it with several GPU ranks: one process per GPU under `mpirun` (`--device
@@ -39,7 +45,7 @@ fn main() -> anyhow::Result<()> {
     let batch: usize = arg("--batch", "16").parse()?;
     let frames: usize = arg("--frames", "16").parse()?;
     let steps: usize = arg("--steps", "20").parse()?;
-    let tok: TokenizerConfig = load_toml(Path::new("configs/tokenizer/64px.toml"))?;
+    let tok: TokenizerConfig = load_toml(Path::new(&arg("--tokenizer", "configs/tokenizer/64px.toml")))?;
     let optim: OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
     let sizes = arg("--sizes", "S,B");
     let precisions = arg("--precision", "f32,bf16");
@@ -48,6 +54,11 @@ fn main() -> anyhow::Result<()> {
         let dtype = sampo_ops::device::float_dtype(precision.parse().map_err(anyhow::Error::msg)?);
         let mut cfg: TransformerConfig = load_toml(Path::new(&format!("configs/model/{size}.toml")))?;
         cfg.dropout = Some(0.0); // as the reference
+        match arg("--attention-chunk-frames", "").as_str() {
+            "" => {}
+            "all" => cfg.attention_chunk_frames = None,
+            n => cfg.attention_chunk_frames = Some(n.parse()?),
+        }
         let model = transformer(&cfg, &tok, &device);
         let settings = StepSettings { grad_clip: 1.0, dtype, seed: 0 };
         let mut trainer = Trainer::new(model, &optim, settings, collective, &base);
@@ -114,7 +125,7 @@ fn main() -> anyhow::Result<()> {
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "ranks": world, "step_s": dt, "forward_s": per_step(phases.forward_s), "backward_s": per_step(phases.backward_s),
                 "reduce_s": per_step(phases.reduce_s), "update_s": per_step(phases.update_s),
-                "params_equal_across_ranks": params_equal, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": last_loss,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": last_loss,
             })
         );
     }

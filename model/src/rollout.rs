@@ -201,7 +201,6 @@ mod tests {
     use super::*;
     use crate::tokenizer::tokenizer;
     use crate::transformer::transformer;
-    use burn::tensor::Distribution;
     use rand::SeedableRng;
     use sampo_config::{TokenizerConfig, TransformerConfig};
 
@@ -225,8 +224,45 @@ mod tests {
                 p.map(|t| t.mul_scalar(25.0))
             }
         }
-        let model = transformer(&model, &tok, device);
-        (tokenizer(&tok, device), if sharpen { model.map(&mut Sharpen) } else { model })
+        let (tok, model) = (tokenizer(&tok, device), transformer(&model, &tok, device));
+        let (tok, model) = (tok.map(&mut Redraw::seeded(1)), model.map(&mut Redraw::seeded(2)));
+        (tok, if sharpen { model.map(&mut Sharpen) } else { model })
+    }
+
+    /// Every weight redrawn from a seeded stream at its initial mean and spread: flex's own
+    /// generator is shared by the tests running beside this one, so seeding it does not fix
+    /// what a test draws.
+    struct Redraw(rand_chacha::ChaCha8Rng);
+
+    impl Redraw {
+        fn seeded(seed: u64) -> Self {
+            Redraw(rand_chacha::ChaCha8Rng::seed_from_u64(seed))
+        }
+
+        /// `n` values of mean 0 and variance 1 (uniform on ±√3).
+        fn unit(&mut self, n: usize) -> Vec<f32> {
+            use rand::Rng;
+            (0..n).map(|_| 3f32.sqrt() * (2.0 * self.0.random::<f32>() - 1.0)).collect()
+        }
+    }
+
+    impl burn::module::ModuleMapper for Redraw {
+        fn map_float<const D: usize>(&mut self, p: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+            p.map(|t| {
+                let old: Vec<f32> = t.to_data().convert::<f32>().try_into_vec().unwrap();
+                let mean = old.iter().sum::<f32>() / old.len() as f32;
+                let spread = (old.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / old.len() as f32).sqrt();
+                let new: Vec<f32> = self.unit(old.len()).into_iter().map(|z| mean + spread * z).collect();
+                Tensor::from_data(TensorData::new(new, t.shape()), &t.device())
+            })
+        }
+    }
+
+    /// Seeded inputs uniform on `[-1, 1]`, independent of the tests beside this one.
+    fn uniform<const D: usize>(shape: [usize; D], seed: u64, device: &Device) -> Tensor<D> {
+        let n = shape.iter().product();
+        let v: Vec<f32> = Redraw::seeded(seed).unit(n).into_iter().map(|z| z / 3f32.sqrt()).collect();
+        Tensor::from_data(TensorData::new(v, shape), device)
     }
 
     fn codes(r: &Rollout) -> Vec<i64> {
@@ -238,10 +274,9 @@ mod tests {
     #[test]
     fn greedy_rollout_with_cache_equals_recomputation() {
         let device = Device::flex();
-        device.seed(3);
         let (tok, model) = models(&device, true);
-        let context = Tensor::<5>::random([2, 2, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
-        let actions = Tensor::<3>::random([2, 3, 3], Distribution::Normal(0.0, 1.0), &device);
+        let context = uniform([2, 2, 3, 16, 16], 3, &device);
+        let actions = uniform([2, 3, 3], 4, &device);
         let run = |attention| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
             rollout(&tok, &model, context.clone(), actions.clone(), None, &SamplingConfig::greedy(), attention, &mut rng)
@@ -260,9 +295,9 @@ mod tests {
     fn greedy_rollout_with_a_prompt_matches_too() {
         let device = Device::flex();
         let (tok, model) = models_with(&device, true, true);
-        let context = Tensor::<5>::random([1, 2, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
-        let actions = Tensor::<3>::random([1, 2, 3], Distribution::Normal(0.0, 1.0), &device);
-        let prompt = Tensor::<4>::random([1, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
+        let context = uniform([1, 2, 3, 16, 16], 3, &device);
+        let actions = uniform([1, 2, 3], 4, &device);
+        let prompt = uniform([1, 3, 16, 16], 5, &device);
         let run = |attention, prompt: Option<Tensor<4>>| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
             codes(&rollout(&tok, &model, context.clone(), actions.clone(), prompt, &SamplingConfig::greedy(), attention, &mut rng))
@@ -278,10 +313,9 @@ mod tests {
     #[test]
     fn bf16_weights_roll_out_close_to_f32() {
         let device = Device::flex();
-        device.seed(3);
         let (tok, model) = models(&device, true);
-        let context = Tensor::<5>::random([2, 2, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
-        let actions = Tensor::<3>::random([2, 3, 3], Distribution::Normal(0.0, 1.0), &device);
+        let context = uniform([2, 2, 3, 16, 16], 3, &device);
+        let actions = uniform([2, 3, 3], 4, &device);
         let run = |model: &SampoTransformer, attention| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
             codes(&rollout(&tok, model, context.clone(), actions.clone(), None, &SamplingConfig::greedy(), attention, &mut rng))
@@ -300,7 +334,7 @@ mod tests {
     fn sampled_rollout_is_seeded() {
         let device = Device::flex();
         let (tok, model) = models(&device, false);
-        let context = Tensor::<5>::random([1, 1, 3, 16, 16], Distribution::Uniform(-1.0, 1.0), &device);
+        let context = uniform([1, 1, 3, 16, 16], 3, &device);
         let actions = Tensor::<3>::zeros([1, 2, 3], &device);
         let run = |seed| {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);

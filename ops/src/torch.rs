@@ -546,6 +546,34 @@ mod tests {
         }
     }
 
+    /// The same at SAMPO's training shapes (the 64 px layout: 2 × 256 context tokens, 14
+    /// frames of 91; 12 heads of 64) on the GPU, against torch's SDPA under the whole mask,
+    /// with the chunks of the S and B configs (1 and 3 frames, and all future frames in one).
+    #[test]
+    fn chunked_attention_matches_sdpa_at_training_shapes() {
+        use crate::mask::{token_levels, SequenceMask};
+        if !tch::Cuda::is_available() {
+            return;
+        }
+        let device = Device::libtorch_cuda(0);
+        let levels = token_levels(512, &[1, 2, 3, 4, 5, 6], 14);
+        let len = levels.len();
+        for (dtype, tol) in [(DType::F32, 1e-3), (DType::BF16, 3e-2)] {
+            for frames in [1, 3, 14] {
+                let cuts: Vec<usize> = std::iter::once(512).chain((frames..14).step_by(frames).map(|f| 512 + 91 * f)).collect();
+                let mask = SequenceMask::block_causal(&levels, &cuts, &device);
+                let qkv = [0, 1, 2].map(|s| random([2, 12, len, 64], 2.0, s, &device, dtype));
+                let w = random([2, 12, len, 64], 1.0, 3, &device, dtype);
+                let chunked = run(|q, k, v| chunked_attention(&q, &k, &v, &mask.chunks).expect("CUDA tensors take the island"), &qkv, &w);
+                let sdpa = run(|q, k, v| attention(&q, &k, &v, Some(&mask.blocked)).expect("CUDA tensors take the island"), &qkv, &w);
+                for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(chunked.into_iter().zip(sdpa)) {
+                    let err = max_rel(got, want);
+                    assert!(err <= tol, "{dtype:?} {frames} frames per chunk {name}: {err:.2e}");
+                }
+            }
+        }
+    }
+
     /// The one-pass gather of bf16 and f32 parts into an f32 buffer equals casting each and
     /// concatenating.
     #[test]

@@ -11,6 +11,7 @@ use std::path::PathBuf;
 fn main() {
     libtorch_rpath::main();
     println!("cargo:rerun-if-changed=shim/torch_shim.cpp");
+    println!("cargo:rerun-if-env-changed=LIBTORCH_CXX11_ABI");
     if std::env::var_os("CARGO_FEATURE_TCH").is_none() {
         return;
     }
@@ -23,7 +24,7 @@ fn main() {
         .file("shim/torch_shim.cpp")
         .include(root.join("include"))
         .flag("-std=c++17")
-        .flag("-D_GLIBCXX_USE_CXX11_ABI=1")
+        .flag(format!("-D_GLIBCXX_USE_CXX11_ABI={}", std::env::var("LIBTORCH_CXX11_ABI").unwrap_or_else(|_| "1".into())))
         .flag("-DGLOG_USE_GLOG_EXPORT")
         .warnings(false)
         .compile("sampo_torch_shim");

@@ -33,8 +33,9 @@ pub struct TransformerConfig {
     pub motion_prompt: bool,
     /// Future frames per query chunk of the training step's attention; the context is a
     /// chunk of its own. Each chunk attends only to the keys before its end, so what the
-    /// block-causal mask blocks outright is never computed (the result is the same). Default:
-    /// all future frames in one chunk.
+    /// block-causal mask blocks outright is never computed (the result is the same up to float
+    /// rounding: torch may pick another attention kernel). Default: all future frames in one
+    /// chunk.
     #[serde(default)]
     pub attention_chunk_frames: Option<usize>,
 }

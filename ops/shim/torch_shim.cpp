@@ -8,26 +8,46 @@
 #include <torch/csrc/autograd/engine.h>
 #include <torch/csrc/autograd/variable.h>
 
+#include <cstdlib>
 #include <cstring>
 #include <exception>
 #include <vector>
 
 using tensor = at::Tensor *;
 
-static char *error_of(const std::exception &e) { return strdup(e.what()); }
+// What an error message is when copying the message itself fails; never freed.
+static char out_of_memory[] = "out of memory (copying a torch error message)";
 
-extern "C" void sampo_shim_free_error(char *error) { free(error); }
+static char *error_of(const char *what) {
+    char *copy = strdup(what);
+    return copy ? copy : out_of_memory;
+}
+
+// Runs `body`, turning any C++ exception into an error message.
+template <typename F> static char *guarded(F body) {
+    try {
+        body();
+        return nullptr;
+    } catch (const std::exception &e) {
+        return error_of(e.what());
+    } catch (...) {
+        return error_of("a C++ exception that is not a std::exception");
+    }
+}
+
+extern "C" void sampo_shim_free_error(char *error) {
+    if (error != out_of_memory) free(error);
+}
 
 // The entry into the autograd graph that produced `output` (its grad_fn and output slot),
 // held in place of the tensor, so an island's output buffer is freed when nothing else
 // needs it rather than kept alive until backward by the graph's root.
 extern "C" char *sampo_shim_grad_edge(tensor output, void **edge) {
-    try {
-        *edge = new torch::autograd::Edge(torch::autograd::impl::gradient_edge(*output));
-        return nullptr;
-    } catch (const std::exception &e) {
-        return error_of(e);
-    }
+    return guarded([&] {
+        auto e = torch::autograd::impl::gradient_edge(*output);
+        TORCH_CHECK(e.is_valid(), "the island's output has no autograd graph (does it require grad?)");
+        *edge = new torch::autograd::Edge(std::move(e));
+    });
 }
 
 extern "C" void sampo_shim_free_edge(void *edge) { delete static_cast<torch::autograd::Edge *>(edge); }
@@ -37,7 +57,7 @@ extern "C" void sampo_shim_free_edge(void *edge) { delete static_cast<torch::aut
 // (new handles; zeros for a leaf the outputs do not reach). Frees the graph's buffers.
 extern "C" char *sampo_shim_backward(void **edges, tensor *grads, int noutputs, tensor *inputs, int ninputs,
                                      tensor *results) {
-    try {
+    return guarded([&] {
         torch::autograd::edge_list roots, leaves;
         torch::autograd::variable_list gs;
         for (int i = 0; i < noutputs; ++i) {
@@ -49,12 +69,11 @@ extern "C" char *sampo_shim_backward(void **edges, tensor *grads, int noutputs, 
                                                                           /*create_graph=*/false,
                                                                           /*accumulate_grad=*/false, leaves);
         for (int i = 0; i < ninputs; ++i) {
-            results[i] = new at::Tensor(got[i].defined() ? got[i] : at::zeros_like(*inputs[i]));
+            if (!got[i].defined()) got[i] = at::zeros_like(*inputs[i]);
         }
-        return nullptr;
-    } catch (const std::exception &e) {
-        return error_of(e);
-    }
+        // Nothing below throws: either every result is handed over or none is.
+        for (int i = 0; i < ninputs; ++i) results[i] = new at::Tensor(std::move(got[i]));
+    });
 }
 
 static std::vector<at::Tensor> list(tensor *ts, int n) {
@@ -69,12 +88,9 @@ static std::vector<at::Tensor> list(tensor *ts, int n) {
 extern "C" char *sampo_shim_fused_adamw(tensor *params, tensor *grads, tensor *exp_avgs, tensor *exp_avg_sqs, int n,
                                         tensor step, double lr, double beta1, double beta2, double weight_decay,
                                         double eps) {
-    try {
+    return guarded([&] {
         std::vector<at::Tensor> steps(n, *step);
         at::_fused_adamw_(list(params, n), list(grads, n), list(exp_avgs, n), list(exp_avg_sqs, n), {}, steps, lr,
                           beta1, beta2, weight_decay, eps, /*amsgrad=*/false, /*maximize=*/false);
-        return nullptr;
-    } catch (const std::exception &e) {
-        return error_of(e);
-    }
+    });
 }

@@ -41,18 +41,26 @@ impl AdamWStep {
 pub struct DecayMask {
     /// 1 where weight decay applies, else 0.
     pub mask: Tensor<1>,
-    /// `(start, len, decays)`, covering the buffer in order.
-    pub(crate) runs: Vec<(usize, usize, bool)>,
+    /// The buffer in order as runs of elements that all decay or all do not.
+    pub(crate) runs: Vec<DecayRun>,
+}
+
+/// Elements `start..start + len` of a flat buffer, all decaying or all not.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct DecayRun {
+    pub start: usize,
+    pub len: usize,
+    pub decays: bool,
 }
 
 impl DecayMask {
     /// The mask `flags` (1 = decays) on `device`.
     pub fn new(flags: &[f32], device: &Device) -> Self {
-        let mut runs: Vec<(usize, usize, bool)> = Vec::new();
-        for (i, &f) in flags.iter().enumerate() {
+        let mut runs: Vec<DecayRun> = Vec::new();
+        for (start, &f) in flags.iter().enumerate() {
             match runs.last_mut() {
-                Some((_, len, decays)) if *decays == (f != 0.0) => *len += 1,
-                _ => runs.push((i, 1, f != 0.0)),
+                Some(run) if run.decays == (f != 0.0) => run.len += 1,
+                _ => runs.push(DecayRun { start, len: 1, decays: f != 0.0 }),
             }
         }
         let mask = Tensor::from_data(TensorData::new(flags.to_vec(), [flags.len()]), device);
@@ -142,7 +150,7 @@ mod tests {
         let device = Device::flex();
         let flat = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &device);
         let decay = DecayMask::new(&[1.0, 1.0, 1.0, 0.0, 0.0], &device);
-        assert_eq!(decay.runs, vec![(0, 3, true), (3, 2, false)]);
+        assert_eq!(decay.runs, vec![DecayRun { start: 0, len: 3, decays: true }, DecayRun { start: 3, len: 2, decays: false }]);
         let mut state = [flat(&[0.5, -1.0, 2.0, 0.25, 3.0]), flat(&[0.0; 5]), flat(&[0.0; 5])];
         let grads = [[0.1, -0.2, 0.3, 1.0, -0.5], [-0.4, 0.0, 0.2, 0.5, 0.5], [0.3, 0.1, -0.1, -2.0, 0.25]];
         for (t, g) in grads.iter().enumerate() {

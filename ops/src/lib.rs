@@ -6,19 +6,21 @@
 //!   matrix products, matching PyTorch's `F.interpolate`.
 //! - [`quant`]: [`MultiScaleQuantizer`], VAR-style residual quantisation over scales with the
 //!   shared Phi refiners, its straight-through output and VQ loss, and teacher-forcing inputs.
-//! - [`attention`]: multi-head scaled dot-product attention with a block mask.
-//! - [`mask`]: token levels and the block-causal attention mask.
+//! - [`attention`]: multi-head scaled dot-product attention with a block mask, and under a
+//!   training sequence's mask by query chunks.
+//! - [`mask`]: token levels, the block-causal attention mask and [`mask::SequenceMask`], its
+//!   query chunks.
 //! - [`norm`]: layer normalisation.
 //! - [`linear`]: linear layers.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
-//! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's kernels on
+//! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's fused AdamW on
 //!   LibTorch, `torch.optim.AdamW`'s loop on flex).
 //! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`).
 //!
-//! With the `tch` feature, attention, layer norm, linear layers, the cross-entropy and AdamW run as torch's
-//! fused kernels on the LibTorch backend (`torch`: each one node of burn's graph,
-//! differentiated by torch).
+//! With the `tch` feature, attention, layer norm, linear layers and the cross-entropy run as
+//! torch's fused kernels on the LibTorch backend (`torch`: each one node of burn's graph,
+//! differentiated by torch's engine), and the AdamW update as torch's fused optimiser kernel.
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;
@@ -29,8 +31,8 @@
 pub mod adamw;
 pub mod attention;
 pub mod device;
-pub mod loss;
 pub mod linear;
+pub mod loss;
 pub mod mask;
 pub mod norm;
 pub mod quant;

@@ -42,7 +42,15 @@ pub fn block_causal_mask(levels: &[i64], device: &Device) -> Tensor<2, Bool> {
 /// The block-causal mask is block-lower-triangular over levels, so queries cut at a level
 /// boundary `end` see no key at or after it: a chunk of queries `start..end` needs only the
 /// keys `..end`, and the tiles right of its corner are never computed. Where the corner blocks
-/// nothing (a chunk of one level, such as the context) the chunk needs no mask at all.
+/// nothing (a chunk of one level, such as the context) the chunk needs no mask at all. For the
+/// example above (`[-1, 0, 1, 1, 1, 1]`) cut at 1 and 2:
+///
+/// ```text
+///        k: ctx s0 s1 s1 s1 s1
+/// q ctx     .                      chunk 0..1: keys ..1, one level, no mask
+/// q s0      .   .                  chunk 1..2: keys ..2, one level, no mask
+/// q s1      .   .  .  .  .  .      chunk 2..6: keys ..6, one level, no mask (×4 rows)
+/// ```
 #[derive(Debug, Clone)]
 pub struct SequenceMask {
     /// `[1 or batch, L, L]`, `true` where a query may not attend to a key.
@@ -67,6 +75,7 @@ impl SequenceMask {
     /// level boundary (`levels[cut − 1] < levels[cut]`).
     pub fn block_causal(levels: &[i64], cuts: &[usize], device: &Device) -> Self {
         assert!(levels.windows(2).all(|w| w[0] <= w[1]), "levels of a training sequence do not decrease");
+        assert!(cuts.windows(2).all(|w| w[0] < w[1]), "query chunk cuts must increase: {cuts:?}");
         let n = levels.len();
         let blocked = block_causal_mask(levels, device).reshape([1, n, n]);
         let bounds: Vec<usize> = std::iter::once(0).chain(cuts.iter().copied().filter(|&c| c > 0 && c < n)).chain([n]).collect();

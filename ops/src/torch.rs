@@ -3,9 +3,11 @@
 //! burn's autodiff records an operator as the primitives it is built from: attention becomes
 //! matmul → mask → softmax → matmul, and the `[batch, heads, len, len]` scores stay alive until
 //! backward. On the LibTorch backend an island runs one torch function instead (torch's fused
-//! scaled-dot-product attention), lets torch's autograd record it, and burn's backward step for
-//! the island hands the incoming gradient to torch's backward. Tensors of any other backend
-//! (the flex CPU backend) give `None`, and the caller takes its burn path.
+//! scaled-dot-product attention, layer norm, cross-entropy, `linear`), lets torch's autograd
+//! record it, and burn's backward step for the island hands the incoming gradient to torch's
+//! engine (through `shim`, which tch lacks). Tensors of any other backend (the flex CPU
+//! backend) give `None`, and the caller takes its burn path. Outside the graph, the flat AdamW
+//! update runs torch's fused kernel and the gradient gather one `cat`.
 
 // burn marks its LibTorch backend deprecated in favour of CubeCL, whose CUDA build cannot be
 // made offline (it downloads an LLVM bundle); LibTorch is our GPU backend.
@@ -45,7 +47,7 @@ pub(crate) fn attention(
         None => None,
     };
     let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
-    let out = island(inputs, Output::Saved, |[q, k, v]| {
+    let out = island(inputs, Output::SavedByTorch, |[q, k, v]| {
         tch::Tensor::scaled_dot_product_attention(q, k, v, allowed.as_ref(), 0.0, false, None, false)
     })?;
     Some(Tensor::from_dispatch(out))
@@ -67,7 +69,7 @@ pub(crate) fn chunked_attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, chu
     let sizes: Vec<i64> = chunks.iter().map(|c| (c.end - c.start) as i64).collect();
     let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
     // torch keeps each chunk's output for its backward, not the concatenation burn gets.
-    let out = island(inputs, Output::Unsaved, |[q, k, v]| {
+    let out = island(inputs, Output::NotSaved, |[q, k, v]| {
         let outs: Vec<tch::Tensor> = q
             .split_with_sizes(&sizes, 2)
             .iter()
@@ -87,7 +89,7 @@ pub(crate) fn chunked_attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, chu
 pub(crate) fn layer_norm<const D: usize>(x: &Tensor<D>, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f64) -> Option<Tensor<D>> {
     let [width] = gamma.dims();
     let inputs = [x.clone().into_dispatch(), gamma.into_dispatch(), beta.into_dispatch()];
-    let out = island(inputs, Output::Unsaved, |[x, gamma, beta]| x.layer_norm([width as i64], Some(*gamma), Some(*beta), epsilon, true))?;
+    let out = island(inputs, Output::NotSaved, |[x, gamma, beta]| x.layer_norm([width as i64], Some(*gamma), Some(*beta), epsilon, true))?;
     Some(Tensor::from_dispatch(out))
 }
 
@@ -97,8 +99,8 @@ pub(crate) fn layer_norm<const D: usize>(x: &Tensor<D>, gamma: Tensor<1>, beta: 
 pub(crate) fn linear<const D: usize>(x: &Tensor<D>, weight: &Tensor<2>, bias: Option<&Tensor<1>>) -> Option<Tensor<D>> {
     let (x, weight) = (x.clone().into_dispatch(), weight.clone().into_dispatch());
     let out = match bias {
-        Some(bias) => island([x, weight, bias.clone().into_dispatch()], Output::Unsaved, |[x, w, b]| x.linear(&w.tr(), Some(*b)))?,
-        None => island([x, weight], Output::Unsaved, |[x, w]| x.linear::<tch::Tensor>(&w.tr(), None))?,
+        Some(bias) => island([x, weight, bias.clone().into_dispatch()], Output::NotSaved, |[x, w, b]| x.linear(&w.tr(), Some(*b)))?,
+        None => island([x, weight], Output::NotSaved, |[x, w]| x.linear::<tch::Tensor>(&w.tr(), None))?,
     };
     Some(Tensor::from_dispatch(out))
 }
@@ -108,7 +110,7 @@ pub(crate) fn linear<const D: usize>(x: &Tensor<D>, weight: &Tensor<2>, bias: Op
 pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<Tensor<2>> {
     let [b, len, vocab] = logits.dims().map(|d| d as i64);
     let targets = torch_untracked(targets.clone().into_dispatch())?.reshape([b * len]).to_kind(tch::Kind::Int64);
-    let out = island([logits.clone().into_dispatch()], Output::Unsaved, |[logits]| {
+    let out = island([logits.clone().into_dispatch()], Output::NotSaved, |[logits]| {
         logits
             .reshape([b * len, vocab])
             .cross_entropy_loss::<tch::Tensor>(&targets, None, tch::Reduction::None, -100, 0.0)
@@ -132,14 +134,15 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &DecayMask, 
     let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err(state) };
     drop(state);
     let [p, m, v] = tensors.map(|t| if t.can_mut() { t.tensor } else { t.tensor.copy() });
-    let step = tch::Tensor::from_slice(&[s.t as f32]).to_device(p.device());
+    // Made on the device by a fill (an upload from host memory would wait for the GPU's queue).
+    let step = tch::Tensor::full([1], s.t as f64, (tch::Kind::Float, p.device()));
     tch::no_grad(|| {
         for decays in [true, false] {
-            let runs: Vec<_> = decay.runs.iter().filter(|r| r.2 == decays).collect();
+            let runs: Vec<_> = decay.runs.iter().filter(|r| r.decays == decays).collect();
             if runs.is_empty() {
                 continue;
             }
-            let views = |t: &tch::Tensor| runs.iter().map(|&&(start, len, _)| t.narrow(0, start as i64, len as i64)).collect::<Vec<_>>();
+            let views = |t: &tch::Tensor| runs.iter().map(|r| t.narrow(0, r.start as i64, r.len as i64)).collect::<Vec<_>>();
             let weight_decay = if decays { s.weight_decay } else { 0.0 };
             let group = shim::FusedAdamW { lr: s.lr, beta1: s.beta1, beta2: s.beta2, weight_decay, eps: s.eps };
             shim::fused_adamw(&views(&p), &views(&g.tensor), &views(&m), &views(&v), &step, group);
@@ -190,12 +193,14 @@ fn from_plain(t: tch::Tensor) -> DispatchTensor {
     <DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(BackendTensor::Float(TchTensor::new(t)))
 }
 
-/// Whether torch's backward of an island reads the island's output (attention's does): burn
-/// must then not write into that buffer in place before the backward has run.
+/// Whether torch's backward of an island reads the island's output: burn must then not write
+/// into that buffer in place before the backward has run.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Output {
-    Saved,
-    Unsaved,
+    /// torch saved the output for its backward (attention's does).
+    SavedByTorch,
+    /// torch's backward needs only the inputs (and what it keeps of its own).
+    NotSaved,
 }
 
 /// `f` over the torch tensors behind `inputs`, as one node of burn's graph when they are
@@ -236,9 +241,9 @@ fn tracked_island<const N: usize>(
             let leaves = inputs.each_ref().map(|t| t.tensor.detach().set_requires_grad(true));
             let graph = tch::with_grad(|| f(&leaves.each_ref()));
             let value = TchTensor::new(graph.detach());
-            let pinned_output = (output == Output::Saved).then(|| value.clone());
+            let pinned_output = (output == Output::SavedByTorch).then(|| value.clone());
             let state = IslandState {
-                graph: Arc::new(GradEdge::of(&graph)),
+                root: Arc::new(GradEdge::of(&graph)),
                 kind: graph.kind(),
                 leaves: leaves.map(TchTensor::new).into(),
                 pinned: inputs.into_iter().chain(pinned_output).collect(),
@@ -257,7 +262,7 @@ fn tracked_island<const N: usize>(
 /// the output's kind, and the graph's leaves.
 #[derive(Clone, Debug)]
 struct IslandState {
-    graph: Arc<GradEdge>,
+    root: Arc<GradEdge>,
     kind: tch::Kind,
     leaves: Vec<TchTensor>,
     /// burn's handles on the inputs (and the output, if torch saved it), held until backward:
@@ -274,7 +279,7 @@ impl<const N: usize> Backward<LibTorch, N> for TorchBackward<N> {
 
     fn backward(self, ops: Ops<IslandState, N>, grads: &mut Gradients, _: &mut Checkpointer) {
         let grad = grads.consume::<LibTorch>(&ops.node);
-        let IslandState { graph, kind, leaves, pinned } = ops.state;
+        let IslandState { root, kind, leaves, pinned } = ops.state;
         let wanted: Vec<_> = ops.parents.into_iter().zip(&leaves).filter_map(|(p, leaf)| Some((p?, leaf))).collect();
         if wanted.is_empty() {
             return;
@@ -283,7 +288,7 @@ impl<const N: usize> Backward<LibTorch, N> for TorchBackward<N> {
         // output's precision: a cast is free when they agree).
         let grad = grad.tensor.to_kind(kind);
         let inputs: Vec<&tch::Tensor> = wanted.iter().map(|(_, leaf)| &leaf.tensor).collect();
-        let got = shim::backward(&[&graph], &[&grad], &inputs);
+        let got = shim::backward(&[&root], &[&grad], &inputs);
         drop(pinned);
         for ((node, _), g) in wanted.iter().zip(got) {
             grads.register::<LibTorch>(node.id, TchTensor::new(g));
@@ -294,9 +299,10 @@ impl<const N: usize> Backward<LibTorch, N> for TorchBackward<N> {
 #[cfg(test)]
 mod tests {
     //! Each island against burn's composed op (`attention::reference`, `LayerNorm::forward`,
-    //! `loss::token_nll_reference`) on LibTorch's CPU device and, where there is one, its GPU:
-    //! outputs and the gradients of every input, attention with one mask for the batch and one
-    //! per sample, f32 and bf16. `bash scripts/test.sh` runs them on the CPU (CI), `bash
+    //! `loss::token_nll_reference`, `Linear::forward`) on LibTorch's CPU device and, where there
+    //! is one, its GPU: outputs and the gradients of every input, attention (whole and chunked)
+    //! with one mask for the batch and one per sample, f32 and bf16; on the GPU also chunked
+    //! attention against SDPA at the training shapes; the fused AdamW against the host loop. `bash scripts/test.sh` runs them on the CPU (CI), `bash
     //! bench/gpu.sh test` on the GPU machine.
     use super::*;
     use crate::attention::reference;
@@ -548,7 +554,7 @@ mod tests {
 
     /// The same at SAMPO's training shapes (the 64 px layout: 2 × 256 context tokens, 14
     /// frames of 91; 12 heads of 64) on the GPU, against torch's SDPA under the whole mask,
-    /// with the chunks of the S and B configs (1 and 3 frames, and all future frames in one).
+    /// with chunks of 1 and 3 future frames and with all future frames in one.
     #[test]
     fn chunked_attention_matches_sdpa_at_training_shapes() {
         use crate::mask::{token_levels, SequenceMask};

@@ -1,6 +1,6 @@
 //! AdamW over the flat parameter buffer, kept on the training device (paper table C's
 //! optimiser), and the warm-up + cosine schedule. The arithmetic is `sampo_ops::adamw`'s:
-//! torch's kernels on LibTorch (GPU or CPU), `torch.optim.AdamW`'s loop on flex.
+//! torch's fused AdamW kernel on LibTorch (GPU or CPU), `torch.optim.AdamW`'s loop on flex.
 
 use burn::prelude::*;
 use sampo_config::OptimConfig;
@@ -56,8 +56,8 @@ impl FlatAdamW {
         self.t += 1;
         let c = &self.cfg;
         let s = AdamWStep { lr, beta1: c.beta1, beta2: c.beta2, eps: c.eps, weight_decay: c.weight_decay, t: self.t };
-        // Moved out (0-element stand-ins meanwhile), so the update can free each old buffer
-        // as soon as its successor exists.
+        // Moved out (0-element stand-ins meanwhile), so the update can write into the buffers
+        // in place where no other tensor shares them.
         let device = self.master.device();
         let state = [&mut self.master, &mut self.m, &mut self.v].map(|t| std::mem::replace(t, Tensor::empty([0], &device)));
         [self.master, self.m, self.v] = adamw::update(state, &grad, &self.decay, s);

@@ -155,7 +155,9 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         // The mean over micro-batches is the gradient of the global batch's mean loss.
         let micro_steps = n_local * self.collective.world_size();
         let loss_value = loss_sum / micro_steps as f64;
-        let (grad, grad_norm) = clip_grad_norm(grad.mul_scalar(1.0 / micro_steps as f32), self.settings.grad_clip);
+        // (One micro-step: the mean is the sum, and a pass over the buffer saved.)
+        let grad = if micro_steps > 1 { grad.mul_scalar(1.0 / micro_steps as f32) } else { grad };
+        let (grad, grad_norm) = clip_grad_norm(grad, self.settings.grad_clip);
         if !loss_value.is_finite() || !grad_norm.is_finite() {
             bail!("step {step}: non-finite loss {loss_value} or gradient norm {grad_norm}; stopping before the update");
         }

@@ -10,7 +10,14 @@ extern "C" {
     fn sampo_shim_free_error(error: *mut c_char);
     fn sampo_shim_grad_edge(output: Handle, edge: *mut *mut c_void) -> *mut c_char;
     fn sampo_shim_free_edge(edge: *mut c_void);
-    fn sampo_shim_backward(edges: *const *mut c_void, grads: *const Handle, noutputs: c_int, inputs: *const Handle, ninputs: c_int, results: *mut Handle) -> *mut c_char;
+    fn sampo_shim_backward(
+        edges: *const *mut c_void,
+        grads: *const Handle,
+        noutputs: c_int,
+        inputs: *const Handle,
+        ninputs: c_int,
+        results: *mut Handle,
+    ) -> *mut c_char;
     #[allow(clippy::too_many_arguments)]
     fn sampo_shim_fused_adamw(
         params: *const Handle,
@@ -24,7 +31,7 @@ extern "C" {
         beta2: c_double,
         weight_decay: c_double,
         eps: c_double,
-) -> *mut c_char;
+    ) -> *mut c_char;
 }
 
 fn handle(t: &tch::Tensor) -> Handle {
@@ -38,6 +45,7 @@ fn check(error: *mut c_char, what: &str) {
     }
     // SAFETY: a non-null error is a NUL-terminated string the shim allocated for us to free.
     let message = unsafe { CStr::from_ptr(error) }.to_string_lossy().into_owned();
+    // SAFETY: freed once, by the shim that allocated it.
     unsafe { sampo_shim_free_error(error) };
     panic!("torch {what}: {message}");
 }
@@ -47,8 +55,9 @@ fn check(error: *mut c_char, what: &str) {
 #[derive(Debug)]
 pub(crate) struct GradEdge(*mut c_void);
 
-// SAFETY: an autograd edge is a shared pointer to a graph node, which torch's engine runs on
-// any thread; nothing here mutates it.
+// SAFETY: an edge is a shared pointer to a graph node (atomic reference count); torch's engine
+// runs nodes on its own threads and locks a node it mutates. Sync because burn's graph holds
+// the edge behind an Arc; nothing here touches the node but the engine.
 unsafe impl Send for GradEdge {}
 unsafe impl Sync for GradEdge {}
 

@@ -11,6 +11,7 @@ usage: python3 attention_chunks.py [--heads 12] [--batch 16] [--steps 20]
 """
 
 import argparse
+import contextlib
 import json
 import time
 
@@ -78,7 +79,7 @@ def run(attend):
 
 
 def time_it(attend, backend):
-    ctx = sdpa_kernel([backend]) if backend is not None else torch.autocast("cpu", enabled=False)
+    ctx = sdpa_kernel([backend]) if backend is not None else contextlib.nullcontext()
     with ctx:
         for _ in range(3):
             run(attend)

@@ -207,10 +207,15 @@ PY
     ;;
 chunks)
     # Our S and B steps (bf16, batch 16) with the attention's query chunks of 1, 2, 3, 7 future
-    # frames and with all future frames in one (the context is always a chunk of its own).
+    # frames and with all future frames in one (the context is always a chunk of its own);
+    # before them, bench/python/attention_chunks.py times the attention alone in PyTorch.
     out="${2:-runs/gpu_chunks}"
     mkdir -p "$out"
     torch_libs
+    # The attention alone in PyTorch, whole mask against the same chunks (and SDPA's backends).
+    for heads in 12 16; do
+        "$py" bench/python/attention_chunks.py --heads $heads >> "$out/torch_attention.jsonl" || true
+    done
     : > "$out/chunks.jsonl"
     for size in S B; do
         for frames in all 1 2 3 7; do

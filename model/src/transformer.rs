@@ -424,7 +424,7 @@ impl SampoTransformer {
         let mask = SequenceMask::block_causal(&token_levels(prefix, &self.scales, tf), &self.chunk_cuts(prefix, tf), &device);
         // Withheld prompts (no prompt at all: every sample's): nobody attends to their slot's keys.
         let keep = batch.prompt.as_ref().map_or_else(|| vec![false; b], |p| p.keep.clone());
-        let mask = mask.hide_keys(&slot.collect::<Vec<_>>(), &keep);
+        let mask = mask.hide_keys(slot, &keep);
         let hidden = self.blocks_forward(x, &mask).slice([0..b, prefix..l, 0..w]);
         (self.logits(hidden.clone()), hidden)
     }

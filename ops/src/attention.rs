@@ -108,8 +108,8 @@ mod tests {
         };
         let levels = token_levels(3, &[1, 2], 2);
         let n = levels.len();
-        for hidden in [vec![], vec![1]] {
-            let mask = SequenceMask::block_causal(&levels, &[3, 8], &device).hide_keys(&hidden, &[true, false]);
+        for hidden in [0..0, 1..2] {
+            let mask = SequenceMask::block_causal(&levels, &[3, 8], &device).hide_keys(hidden.clone(), &[true, false]);
             let [q, k, v] = [0, 1, 2].map(|s| random(&[2, 2, n, 4], s, &device));
             let w = random(&[2, 2, n, 4], 3, &device);
             let run = |chunked: bool| {

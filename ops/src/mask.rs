@@ -93,21 +93,22 @@ impl SequenceMask {
 
     /// The mask with the keys `hidden` also blocked for every query of the samples where
     /// `keep` is false (a withheld motion prompt's slot).
-    pub fn hide_keys(self, hidden: &[usize], keep: &[bool]) -> Self {
+    pub fn hide_keys(self, hidden: std::ops::Range<usize>, keep: &[bool]) -> Self {
         if hidden.is_empty() || keep.iter().all(|&k| k) {
             return self;
         }
         let [_, l, _] = self.blocked.dims();
         let b = keep.len();
         let device = self.blocked.device();
-        let hide: Vec<bool> = keep.iter().flat_map(|&k| (0..l).map(move |j| !k && hidden.contains(&j))).collect();
+        let slot = &hidden;
+        let hide: Vec<bool> = keep.iter().flat_map(|&k| (0..l).map(move |j| !k && slot.contains(&j))).collect();
         let hide = Tensor::<1, Bool>::from_data(TensorData::new(hide, [b * l]), &device).reshape([b, 1, l]).expand([b, l, l]);
         let blocked = self.blocked.expand([b, l, l]).bool_or(hide);
         let chunks = self
             .chunks
             .into_iter()
             .map(|c| {
-                let untouched = c.blocked.is_none() && hidden.iter().all(|&j| j >= c.end);
+                let untouched = c.blocked.is_none() && hidden.start >= c.end;
                 QueryChunk { blocked: if untouched { None } else { Some(corner(&blocked, c.start, c.end)) }, ..c }
             })
             .collect();
@@ -194,7 +195,7 @@ mod tests {
     #[test]
     fn hidden_keys_mask_the_chunks_that_see_them() {
         let levels = token_levels(3, &[1, 2], 1);
-        let mask = SequenceMask::block_causal(&levels, &[3], &Device::flex()).hide_keys(&[1], &[true, false]);
+        let mask = SequenceMask::block_causal(&levels, &[3], &Device::flex()).hide_keys(1..2, &[true, false]);
         assert_eq!(mask.blocked.dims(), [2, 8, 8]);
         let context = mask.chunks[0].blocked.as_ref().expect("key 1 is hidden from sample 1");
         let got: Vec<bool> = context.to_data().try_to_vec().unwrap();

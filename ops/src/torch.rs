@@ -43,7 +43,7 @@ pub(crate) fn attention(
     blocked: Option<&Tensor<3, Bool>>,
 ) -> Option<Tensor<4>> {
     let allowed = match blocked {
-        Some(m) => Some(torch_untracked(m.clone().into_dispatch())?.logical_not().unsqueeze(1)),
+        Some(m) => Some(allowed_mask(m)?),
         None => None,
     };
     let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
@@ -62,7 +62,7 @@ pub(crate) fn chunked_attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, chu
     let allowed: Vec<Option<tch::Tensor>> = chunks
         .iter()
         .map(|c| match &c.blocked {
-            Some(m) => torch_untracked(m.clone().into_dispatch()).map(|m| Some(m.logical_not().unsqueeze(1))),
+            Some(m) => allowed_mask(m).map(Some),
             None => Some(None),
         })
         .collect::<Option<_>>()?;
@@ -82,6 +82,12 @@ pub(crate) fn chunked_attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, chu
         tch::Tensor::cat(&outs, 2)
     })?;
     Some(Tensor::from_dispatch(out))
+}
+
+/// SDPA's `attn_mask` (`true` = may attend, a head axis of 1) for burn's `blocked`
+/// (`[1 or batch, len_q, len_k]`, `true` = may not); `None` unless it is a LibTorch tensor.
+fn allowed_mask(blocked: &Tensor<3, Bool>) -> Option<tch::Tensor> {
+    Some(torch_untracked(blocked.clone().into_dispatch())?.logical_not().unsqueeze(1))
 }
 
 /// Torch's fused layer norm over the last axis of `x` (on CUDA it accumulates in f32 whatever
@@ -536,8 +542,8 @@ mod tests {
         let len = levels.len();
         for device in devices() {
             for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
-                for hidden in [vec![], vec![1, 2]] {
-                    let mask = SequenceMask::block_causal(&levels, &[4, 4 + 14, 4 + 28], &device).hide_keys(&hidden, &[true, false]);
+                for hidden in [0..0, 1..3] {
+                    let mask = SequenceMask::block_causal(&levels, &[4, 4 + 14, 4 + 28], &device).hide_keys(hidden.clone(), &[true, false]);
                     assert_eq!(mask.chunks.len(), 4, "the context and three frames");
                     let qkv = [0, 1, 2].map(|s| random([2, 3, len, 16], 2.0, s, &device, dtype));
                     let w = random([2, 3, len, 16], 1.0, 3, &device, dtype);

@@ -7,7 +7,7 @@
 #   bash bench/gpu.sh check            # CI: the GPU code path compiles, the torch islands pass on CPU
 #   bash bench/gpu.sh dry-run [OUT]    # here, after build: the recipe's stages, 2 steps each, on LibTorch's CPU
 #   bash bench/gpu.sh cpu [OUT]        # here: the tiny step on flex and LibTorch's CPU against PyTorch's
-#   bash bench/gpu.sh run [OUT_DIR]    # on the GPU machine (no Rust; its PyTorch for the reference)
+#   bash bench/gpu.sh run [OUT_DIR] [BENCH_GPU_ARGS…]  # on the GPU machine (no Rust; its PyTorch for the reference)
 #   bash bench/gpu.sh chunks [OUT_DIR] # on the GPU machine: our step at each attention_chunk_frames
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml, and bench-gpu at its shapes
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
@@ -319,7 +319,7 @@ run)
         echo "{\"size\": \"$size\", \"impl\": \"compiled\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/compiled_$size.json")}" >> "$out/results.jsonl"
         # Ours in bf16 (f32 at batch 16 does not fit: see BENCHMARKS.md); a run that fails
         # (out of memory) is recorded as such.
-        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 > "$out/sampo_$size.json" 2> "$out/sampo_$size.err"; } 3>&1 )
+        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 "${@:3}" > "$out/sampo_$size.json" 2> "$out/sampo_$size.err"; } 3>&1 )
         [ -s "$out/sampo_$size.json" ] || echo '{"failed": true}' > "$out/sampo_$size.json"
         echo "{\"size\": \"$size\", \"impl\": \"sampo\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/sampo_$size.json")}" >> "$out/results.jsonl"
     done

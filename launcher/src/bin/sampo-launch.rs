@@ -23,23 +23,11 @@ struct Cli {
     /// Open MPI hostfile (`host slots=N` per line).
     #[arg(long)]
     hostfile: Option<PathBuf>,
-    /// Restarts from the newest valid checkpoint after a failure.
-    #[arg(long, default_value_t = 0)]
-    max_restarts: usize,
-    /// Seconds without progress after which a worker counts as failed.
-    #[arg(long, default_value_t = 600)]
-    timeout: u64,
-    /// Seconds a worker may take to its first step (indexing, loading), if longer than --timeout.
-    #[arg(long, default_value_t = 600)]
-    startup_timeout: u64,
+    #[command(flatten)]
+    supervision: SupervisionArgs,
     /// Continue from the run dir's newest valid checkpoint.
     #[arg(long)]
     resume: bool,
-    /// Compute threads per worker (default: this host's cores split among its workers). Give
-    /// two runs the same value to keep them bitwise comparable across world sizes on
-    /// LibTorch's CPU device, whose reductions split their work by thread count.
-    #[arg(long)]
-    threads_per_worker: Option<NonZeroUsize>,
     /// Config overrides passed to every worker (`--set train.steps=50`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
@@ -67,7 +55,17 @@ struct SweepCli {
     /// Folder of the sweep (one run dir per size, sweep.csv, fit.json, sweep.png).
     #[arg(long, default_value = "runs/sweep")]
     sweep_dir: PathBuf,
-    /// Restarts per size after a failure.
+    #[command(flatten)]
+    supervision: SupervisionArgs,
+    /// Overrides for every size.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
+/// How workers are watched and restarted, the same for one run and for each size of a sweep.
+#[derive(clap::Args)]
+struct SupervisionArgs {
+    /// Restarts from the newest valid checkpoint after a failure (per size in a sweep).
     #[arg(long, default_value_t = 0)]
     max_restarts: usize,
     /// Seconds without progress after which a worker counts as failed.
@@ -81,9 +79,18 @@ struct SweepCli {
     /// LibTorch's CPU device, whose reductions split their work by thread count.
     #[arg(long)]
     threads_per_worker: Option<NonZeroUsize>,
-    /// Overrides for every size.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    overrides: Vec<String>,
+}
+
+impl SupervisionArgs {
+    fn supervision(&self, resume: bool) -> Supervision {
+        Supervision {
+            timeout: Duration::from_secs(self.timeout),
+            startup_timeout: Duration::from_secs(self.startup_timeout),
+            max_restarts: self.max_restarts,
+            resume,
+            threads_per_worker: self.threads_per_worker.map(NonZeroUsize::get),
+        }
+    }
 }
 
 fn worker_binary() -> PathBuf {
@@ -106,13 +113,8 @@ fn sweep_main(cli: SweepCli) -> ! {
         tokens: cli.tokens,
         sweep_dir: cli.sweep_dir,
     };
-    let sup = Supervision {
-        timeout: Duration::from_secs(cli.timeout),
-        startup_timeout: Duration::from_secs(cli.startup_timeout),
-        max_restarts: cli.max_restarts,
-        resume: true,
-        threads_per_worker: cli.threads_per_worker.map(NonZeroUsize::get),
-    };
+    // Each size resumes its own run dir, so a rerun sweep continues where it stopped.
+    let sup = cli.supervision.supervision(true);
     match sampo_launch::sweep::run_sweep(&spec, &world, &worker_binary(), &sup) {
         Ok(code) => std::process::exit(code),
         Err(err) => {
@@ -147,12 +149,6 @@ fn main() {
     for o in &cli.overrides {
         args.extend(["--set".to_string(), o.clone()]);
     }
-    let sup = Supervision {
-        timeout: Duration::from_secs(cli.timeout),
-        startup_timeout: Duration::from_secs(cli.startup_timeout),
-        max_restarts: cli.max_restarts,
-        resume: cli.resume,
-        threads_per_worker: cli.threads_per_worker.map(NonZeroUsize::get),
-    };
+    let sup = cli.supervision.supervision(cli.resume);
     std::process::exit(supervise(&world, &worker, &args, &cfg.run_dir, &sup));
 }

@@ -308,20 +308,24 @@ run)
         sort -n "$f" | tail -1 >&3; rm -f "$f"; return $rc
     }
     : > "$out/results.jsonl"
+    depth() { [ "$1" = S ] && echo 12 || echo 16; }
+    # Eager PyTorch and ours first, for both sizes: the comparison that matters most comes
+    # back even if the call is cut short while torch.compile compiles.
     for size in S B; do
-        depth=$([ $size = S ] && echo 12 || echo 16)
-        mib=$( { peak "$py" bench/python/torch_step.py --depth $depth --batch 16 > "$out/torch_$size.json"; } 3>&1 )
+        mib=$( { peak "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 > "$out/torch_$size.json"; } 3>&1 )
         echo "{\"size\": \"$size\", \"impl\": \"pytorch\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/torch_$size.json")}" >> "$out/results.jsonl"
-        # torch.compile of the same model: the strongest thing a PyTorch user would try. It
-        # needs Triton and a C compiler on the machine; a failure is recorded, not fatal.
-        mib=$( { peak "$py" bench/python/torch_step.py --depth $depth --batch 16 --compile > "$out/compiled_$size.json" 2> "$out/compiled_$size.err" || true; } 3>&1 )
-        [ -s "$out/compiled_$size.json" ] || echo '{"failed": true}' > "$out/compiled_$size.json"
-        echo "{\"size\": \"$size\", \"impl\": \"compiled\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/compiled_$size.json")}" >> "$out/results.jsonl"
         # Ours in bf16 (f32 at batch 16 does not fit: see BENCHMARKS.md); a run that fails
         # (out of memory) is recorded as such.
         mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 "${@:3}" > "$out/sampo_$size.json" 2> "$out/sampo_$size.err"; } 3>&1 )
         [ -s "$out/sampo_$size.json" ] || echo '{"failed": true}' > "$out/sampo_$size.json"
         echo "{\"size\": \"$size\", \"impl\": \"sampo\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/sampo_$size.json")}" >> "$out/results.jsonl"
+    done
+    # torch.compile of the same model: the strongest thing a PyTorch user would try. It needs
+    # Triton and a C compiler on the machine; a failure is recorded, not fatal.
+    for size in S B; do
+        mib=$( { peak "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 --compile > "$out/compiled_$size.json" 2> "$out/compiled_$size.err" || true; } 3>&1 )
+        [ -s "$out/compiled_$size.json" ] || echo '{"failed": true}' > "$out/compiled_$size.json"
+        echo "{\"size\": \"$size\", \"impl\": \"compiled\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/compiled_$size.json")}" >> "$out/results.jsonl"
     done
     "$py" - "$out/results.jsonl" <<'PY'
 import json, sys
@@ -334,7 +338,7 @@ mfu = lambda r: r["run"]["flops_per_step"] / r["run"]["step_s"] / 989e12
 tokens = lambda r: None if r["run"].get("failed") else r["run"]["tokens_per_s"]
 ratio = lambda a, b: "—" if a is None or b is None else f"{a / b:.3f}"
 for size in ["S", "B"]:
-    o, t, c = by[(size, "sampo")], by[(size, "pytorch")], by[(size, "compiled")]
+    o, t, c = by[(size, "sampo")], by[(size, "pytorch")], by.get((size, "compiled"), {"run": {"failed": True}})
     ours, eager, compiled = tokens(o), tokens(t), tokens(c)
     cell = lambda v, err: f"failed (see {err}_{size}.err)" if v is None else f"{v:.0f}"
     print(f"| {size} | {t['run']['seq_len']} | {cell(ours, 'sampo')} | {eager:.0f} | {ratio(ours, eager)} | "

@@ -84,13 +84,16 @@ static std::vector<at::Tensor> list(tensor *ts, int n) {
 
 // One AdamW step of torch's fused multi-tensor kernel (`torch.optim.AdamW(fused=True)`'s) over
 // one parameter group of `n` tensors, in place: params, exp_avgs and exp_avg_sqs are updated;
-// `step` holds the step number (from 1) as a one-element f32 tensor on their device.
+// `step` holds the step number (from 1) as a one-element f32 tensor on their device; a non-null
+// `grad_scale` (the same kind of tensor) divides the gradients, which get the quotient written back.
 extern "C" char *sampo_shim_fused_adamw(tensor *params, tensor *grads, tensor *exp_avgs, tensor *exp_avg_sqs, int n,
-                                        tensor step, double lr, double beta1, double beta2, double weight_decay,
-                                        double eps) {
+                                        tensor step, tensor grad_scale, double lr, double beta1, double beta2,
+                                        double weight_decay, double eps) {
     return guarded([&] {
         std::vector<at::Tensor> steps(n, *step);
+        std::optional<at::Tensor> scale;
+        if (grad_scale) scale = *grad_scale;
         at::_fused_adamw_(list(params, n), list(grads, n), list(exp_avgs, n), list(exp_avg_sqs, n), {}, steps, lr,
-                          beta1, beta2, weight_decay, eps, /*amsgrad=*/false, /*maximize=*/false);
+                          beta1, beta2, weight_decay, eps, /*amsgrad=*/false, /*maximize=*/false, scale);
     });
 }

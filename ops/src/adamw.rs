@@ -20,6 +20,10 @@ pub struct AdamWStep {
     pub weight_decay: f64,
     /// The update's number, from 1 (for the bias corrections).
     pub t: u64,
+    /// What the gradient is multiplied by before use: the clipping factor of
+    /// [`clip_factor`] (1: the gradient as it is). Applied inside the update's own pass, so
+    /// clipping costs no pass over the buffer of its own.
+    pub grad_factor: f64,
 }
 
 impl AdamWStep {
@@ -68,19 +72,19 @@ impl DecayMask {
     }
 }
 
-/// `[master, m, v]` (weights, first and second moments) after one step with gradient `grad`;
-/// `decay` says where weight decay applies (decoupled decay, before the Adam step, as torch's
-/// AdamW). The old state is taken by value, so its buffers can be updated in place or freed
-/// as soon as their successors exist.
-pub fn update(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &DecayMask, s: AdamWStep) -> [Tensor<1>; 3] {
+/// `[master, m, v]` (weights, first and second moments) after one step with gradient `grad`
+/// (times `s.grad_factor`); `decay` says where weight decay applies (decoupled decay, before
+/// the Adam step, as torch's AdamW). The old state and the gradient are taken by value, so
+/// their buffers can be updated in place or freed as soon as their successors exist.
+pub fn update(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s: AdamWStep) -> [Tensor<1>; 3] {
     #[cfg(feature = "tch")]
-    let state = match crate::torch::adamw(state, grad, decay, s) {
+    let (state, grad) = match crate::torch::adamw(state, grad, decay, s) {
         Ok(out) => return out,
-        Err(state) => state,
+        Err(unchanged) => unchanged,
     };
-    let [mut p, mut m, mut v] = state.map(host);
-    update_host(&mut p, &mut m, &mut v, &host(grad.clone()), &host(decay.mask.clone()), s);
     let device = grad.device();
+    let [mut p, mut m, mut v] = state.map(host);
+    update_host(&mut p, &mut m, &mut v, &host(grad), &host(decay.mask.clone()), s);
     [p, m, v].map(|buffer| {
         let n = buffer.len();
         Tensor::from_data(TensorData::new(buffer, [n]), &device)
@@ -108,31 +112,33 @@ pub fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay
     let (bc1, bc2_sqrt) = s.bias_corrections();
     let step_size = (s.lr / bc1) as f32;
     let (b1, b2, eps, bc2_sqrt, shrink) = (s.beta1 as f32, s.beta2 as f32, s.eps as f32, bc2_sqrt as f32, s.shrink() as f32);
+    let factor = s.grad_factor as f32;
     for i in 0..p.len() {
         if decay[i] != 0.0 {
             p[i] *= shrink;
         }
-        m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-        v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+        let g = g[i] * factor;
+        m[i] = b1 * m[i] + (1.0 - b1) * g;
+        v[i] = b2 * v[i] + (1.0 - b2) * g * g;
         let denom = v[i].sqrt() / bc2_sqrt + eps;
         p[i] -= step_size * m[i] / denom;
     }
 }
 
-/// Scales `grad` so its L2 norm is at most `max_norm` (torch's `clip_grad_norm_`: factor
-/// `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns clipping off); returns the
-/// clipped gradient and the norm before clipping. The norm is summed in f64 on the host and
-/// in f32 on an accelerator, where one scalar crosses to the host.
-pub fn clip_grad_norm(grad: Tensor<1>, max_norm: f64) -> (Tensor<1>, f64) {
-    let norm = squared_norm(&grad).sqrt();
+/// The factor that scales `grad` to an L2 norm of at most `max_norm` (torch's
+/// `clip_grad_norm_`: `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns clipping
+/// off), for [`AdamWStep::grad_factor`], and the norm. The norm is summed in f64 on the host
+/// and in f32 on an accelerator, where one scalar crosses to the host.
+pub fn clip_factor(grad: &Tensor<1>, max_norm: f64) -> (f64, f64) {
+    let norm = squared_norm(grad).sqrt();
     let factor = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
-    (if (factor as f32) < 1.0 { grad.mul_scalar(factor as f32) } else { grad }, norm)
+    (factor, norm)
 }
 
 fn squared_norm(grad: &Tensor<1>) -> f64 {
     #[cfg(feature = "tch")]
-    if crate::torch::is_libtorch(grad) {
-        return grad.clone().square().sum().into_scalar::<f32>() as f64;
+    if let Some(squared) = crate::torch::squared_norm(grad) {
+        return squared;
     }
     host(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum()
 }
@@ -154,8 +160,8 @@ mod tests {
         let mut state = [flat(&[0.5, -1.0, 2.0, 0.25, 3.0]), flat(&[0.0; 5]), flat(&[0.0; 5])];
         let grads = [[0.1, -0.2, 0.3, 1.0, -0.5], [-0.4, 0.0, 0.2, 0.5, 0.5], [0.3, 0.1, -0.1, -2.0, 0.25]];
         for (t, g) in grads.iter().enumerate() {
-            let s = AdamWStep { lr: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.1, t: t as u64 + 1 };
-            state = update(state, &flat(g), &decay, s);
+            let s = AdamWStep { lr: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.1, t: t as u64 + 1, grad_factor: 1.0 };
+            state = update(state, flat(g), &decay, s);
         }
         let params = host(state[0].clone());
         let torch = [0.49384776, -0.97855657, 1.96881342, 0.23274177, 3.00695920];
@@ -164,14 +170,32 @@ mod tests {
         }
     }
 
-    /// Clipping by hand: a 3-4-5 gradient clipped to norm 1; below the limit it is untouched.
+    /// Clipping by hand: a 3-4-5 gradient clipped to norm 1 (factor 1 / (5 + 1e-6)); below
+    /// the limit, and with clipping off, the factor is 1.
     #[test]
     fn clipping_by_hand() {
         let g = Tensor::<1>::from_data([3.0f32, 4.0], &Device::flex());
-        let (clipped, norm) = clip_grad_norm(g.clone(), 1.0);
+        let (factor, norm) = clip_factor(&g, 1.0);
         assert_eq!(norm, 5.0);
-        let c = host(clipped);
-        assert!((c[0] - 0.6).abs() < 1e-6 && (c[1] - 0.8).abs() < 1e-6);
-        assert_eq!(host(clip_grad_norm(g, 10.0).0), vec![3.0, 4.0]);
+        assert_eq!(factor, 1.0 / (5.0 + 1e-6));
+        assert_eq!(clip_factor(&g, 10.0), (1.0, 5.0));
+        assert_eq!(clip_factor(&g, 0.0), (1.0, 5.0));
+    }
+
+    /// The update with a gradient factor is the update of the gradient scaled beforehand,
+    /// bit for bit on the host (the same product, taken inside the loop).
+    #[test]
+    fn gradient_factor_scales_the_gradient() {
+        let device = Device::flex();
+        let flat = |v: &[f32]| Tensor::<1>::from_data(TensorData::new(v.to_vec(), [v.len()]), &device);
+        let decay = DecayMask::new(&[1.0, 0.0, 1.0], &device);
+        let state = || [flat(&[0.5, -1.0, 2.0]), flat(&[0.1, 0.2, -0.3]), flat(&[0.01, 0.02, 0.03])];
+        let s = AdamWStep { lr: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.1, t: 2, grad_factor: 1.0 };
+        let factor = 0.37f32;
+        let folded = update(state(), flat(&[3.0, -4.0, 0.5]), &decay, AdamWStep { grad_factor: factor as f64, ..s });
+        let scaled = update(state(), flat(&[3.0 * factor, -4.0 * factor, 0.5 * factor]), &decay, s);
+        for (a, b) in folded.into_iter().zip(scaled) {
+            assert_eq!(host(a), host(b));
+        }
     }
 }

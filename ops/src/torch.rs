@@ -125,23 +125,27 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
     Some(Tensor::from_dispatch(out))
 }
 
-/// Whether `t` is a plain LibTorch float tensor (one torch's own kernels can take).
-pub(crate) fn is_libtorch(t: &Tensor<1>) -> bool {
-    plain_float(t.clone().into_dispatch()).is_some()
-}
-
 /// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors by torch's fused
 /// kernel (`torch.optim.AdamW(fused=True)`'s): one pass over the buffers, two parameter groups
 /// (the decaying runs of the buffer and the rest) as views. It updates in place only buffers
 /// no other tensor shares (the state is taken by value); a shared one is copied first. Other
 /// tensors come back unchanged.
-pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &DecayMask, s: AdamWStep) -> Result<[Tensor<1>; 3], [Tensor<1>; 3]> {
-    let Some(g) = plain_float(grad.clone().into_dispatch()) else { return Err(state) };
-    let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err(state) };
-    drop(state);
+pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s: AdamWStep) -> Result<[Tensor<1>; 3], ([Tensor<1>; 3], Tensor<1>)> {
+    let Some(g) = plain_float(grad.clone().into_dispatch()) else { return Err((state, grad)) };
+    let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err((state, grad)) };
+    drop((state, grad));
     let [p, m, v] = tensors.map(|t| if t.can_mut() { t.tensor } else { t.tensor.copy() });
     // Made on the device by a fill (an upload from host memory would wait for the GPU's queue).
-    let step = tch::Tensor::full([1], s.t as f64, (tch::Kind::Float, p.device()));
+    let scalar = |x: f64| tch::Tensor::full([1], x, (tch::Kind::Float, p.device()));
+    let step = scalar(s.t as f64);
+    // torch's kernel divides the gradient by `grad_scale` and writes the quotient back, so it
+    // gets one only where the gradient's buffer is ours alone; a shared one is scaled into a
+    // new buffer instead.
+    let (g, grad_scale) = match (s.grad_factor as f32) < 1.0 {
+        false => (g.tensor, None),
+        true if g.can_mut() => (g.tensor, Some(scalar(1.0 / s.grad_factor))),
+        true => (tch::no_grad(|| &g.tensor * s.grad_factor), None),
+    };
     tch::no_grad(|| {
         for decays in [true, false] {
             let runs: Vec<_> = decay.runs.iter().filter(|r| r.decays == decays).collect();
@@ -151,10 +155,18 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: &Tensor<1>, decay: &DecayMask, 
             let views = |t: &tch::Tensor| runs.iter().map(|r| t.narrow(0, r.start as i64, r.len as i64)).collect::<Vec<_>>();
             let weight_decay = if decays { s.weight_decay } else { 0.0 };
             let group = shim::FusedAdamW { lr: s.lr, beta1: s.beta1, beta2: s.beta2, weight_decay, eps: s.eps };
-            shim::fused_adamw(&views(&p), &views(&g.tensor), &views(&m), &views(&v), &step, group);
+            shim::fused_adamw(&views(&p), &views(&g), &views(&m), &views(&v), &step, grad_scale.as_ref(), group);
         }
     });
     Ok([p, m, v].map(|t| Tensor::from_dispatch(from_plain(t))))
+}
+
+/// The squared L2 norm of a plain LibTorch float tensor: torch's norm, one read of the
+/// buffer and one scalar to the host; `None` for other tensors.
+pub(crate) fn squared_norm(t: &Tensor<1>) -> Option<f64> {
+    let t = plain_float(t.clone().into_dispatch())?;
+    let norm = tch::no_grad(|| t.tensor.norm()).double_value(&[]);
+    Some(norm * norm)
 }
 
 /// `parts` concatenated into a new f32 buffer by one `cat` (each part converted as it is
@@ -473,7 +485,9 @@ mod tests {
     /// moments within float rounding.
     #[test]
     fn torch_adamw_matches_the_host_update() {
-        let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1, t };
+        // The second step's gradient clipped (torch's kernel unscales it), the third's clipped
+        // while another tensor shares its buffer (scaled into a new one first).
+        let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1, t, grad_factor: if t == 1 { 1.0 } else { 0.3 } };
         let on_flex = |t: &Tensor<1>| Tensor::<1>::from_data(t.to_data(), &Device::flex());
         for device in devices() {
             let buffer = |seed, scale| random([1, 1, 4, 25], scale, seed, &device, DType::F32).reshape([100]);
@@ -486,8 +500,12 @@ mod tests {
             let mut host = fused.each_ref().map(on_flex);
             for t in 1..=3 {
                 let g = buffer(t, 0.5);
-                fused = adamw(fused, &g, &decay, step(t)).expect("LibTorch tensors take torch's update");
-                host = crate::adamw::update(host, &on_flex(&g), &host_decay, step(t));
+                let on_host = on_flex(&g);
+                let sharer = (t == 3).then(|| g.clone());
+                let Ok(updated) = adamw(fused, g, &decay, step(t)) else { panic!("LibTorch tensors take torch's update") };
+                drop(sharer);
+                fused = updated;
+                host = crate::adamw::update(host, on_host, &host_decay, step(t));
             }
             let host = host.map(|t| Tensor::<1>::from_data(t.into_data(), &device));
             for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(host)) {
@@ -496,7 +514,7 @@ mod tests {
             }
         }
         let flex = Tensor::<1>::zeros([3], &Device::flex());
-        assert!(adamw([flex.clone(), flex.clone(), flex.clone()], &flex, &DecayMask::new(&[1.0; 3], &Device::flex()), step(1)).is_err());
+        assert!(adamw([flex.clone(), flex.clone(), flex.clone()], flex, &DecayMask::new(&[1.0; 3], &Device::flex()), step(1)).is_err());
     }
 
     /// torch's `linear` against burn's `Linear::forward`: output and the gradients of input,

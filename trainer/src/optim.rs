@@ -51,16 +51,17 @@ impl FlatAdamW {
         (download(&self.master), download(&self.m), download(&self.v))
     }
 
-    /// One update with the (already averaged and clipped) gradient `grad`.
-    pub fn step(&mut self, grad: Tensor<1>, lr: f64) {
+    /// One update with the (already averaged) gradient `grad` times `clip` (the clipping
+    /// factor, 1 for none: applied inside the update's pass).
+    pub fn step(&mut self, grad: Tensor<1>, clip: f64, lr: f64) {
         self.t += 1;
         let c = &self.cfg;
-        let s = AdamWStep { lr, beta1: c.beta1, beta2: c.beta2, eps: c.eps, weight_decay: c.weight_decay, t: self.t };
+        let s = AdamWStep { lr, beta1: c.beta1, beta2: c.beta2, eps: c.eps, weight_decay: c.weight_decay, t: self.t, grad_factor: clip };
         // Moved out (0-element stand-ins meanwhile), so the update can write into the buffers
         // in place where no other tensor shares them.
         let device = self.master.device();
         let state = [&mut self.master, &mut self.m, &mut self.v].map(|t| std::mem::replace(t, Tensor::empty([0], &device)));
-        [self.master, self.m, self.v] = adamw::update(state, &grad, &self.decay, s);
+        [self.master, self.m, self.v] = adamw::update(state, grad, &self.decay, s);
     }
 }
 
@@ -109,7 +110,7 @@ mod tests {
         let device = Device::flex();
         let mut opt = FlatAdamW::new(&cfg(), &layout, &[0.5, -1.0, 2.0, 0.25, 3.0], &device);
         for g in [[0.1, -0.2, 0.3, 1.0, -0.5], [-0.4, 0.0, 0.2, 0.5, 0.5], [0.3, 0.1, -0.1, -2.0, 0.25]] {
-            opt.step(upload(&g, &device), 0.01);
+            opt.step(upload(&g, &device), 1.0, 0.01);
         }
         let torch = [0.49384776, -0.97855657, 1.96881342, 0.23274177, 3.00695920];
         let (params, _, _) = opt.download();

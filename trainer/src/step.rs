@@ -12,7 +12,7 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_checkpoint::TrainState;
 use sampo_config::OptimConfig;
-use sampo_ops::adamw::clip_grad_norm;
+use sampo_ops::adamw::clip_factor;
 use serde_json::{Map, Value};
 
 use crate::collective::Collective;
@@ -157,11 +157,11 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         let loss_value = loss_sum / micro_steps as f64;
         // (One micro-step: the mean is the sum, and a pass over the buffer saved.)
         let grad = if micro_steps > 1 { grad.mul_scalar(1.0 / micro_steps as f32) } else { grad };
-        let (grad, grad_norm) = clip_grad_norm(grad, self.settings.grad_clip);
+        let (clip, grad_norm) = clip_factor(&grad, self.settings.grad_clip);
         if !loss_value.is_finite() || !grad_norm.is_finite() {
             bail!("step {step}: non-finite loss {loss_value} or gradient norm {grad_norm}; stopping before the update");
         }
-        self.optimizer.step(grad, lr);
+        self.optimizer.step(grad, clip, lr);
         self.write_back();
         phases.update_s = clock.lap(Some(&self.optimizer.master));
         Ok(StepStats { loss: loss_value, grad_norm, parts, phases })

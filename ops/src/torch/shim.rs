@@ -26,6 +26,7 @@ extern "C" {
         exp_avg_sqs: *const Handle,
         n: c_int,
         step: Handle,
+        grad_scale: Handle,
         lr: c_double,
         beta1: c_double,
         beta2: c_double,
@@ -108,15 +109,19 @@ pub(crate) struct FusedAdamW {
 /// One AdamW step of torch's fused kernel over one parameter group, in place on `params`,
 /// `exp_avgs` and `exp_avg_sqs` (each list element the shape, kind and device of its
 /// gradient in `grads`; views into larger buffers are updated where they lie); `step` is the
-/// step number, from 1, as a one-element f32 tensor on their device.
-pub(crate) fn fused_adamw(params: &[tch::Tensor], grads: &[tch::Tensor], exp_avgs: &[tch::Tensor], exp_avg_sqs: &[tch::Tensor], step: &tch::Tensor, s: FusedAdamW) {
+/// step number, from 1, as a one-element f32 tensor on their device. With `grad_scale` (the
+/// same kind of tensor) the kernel divides each gradient by it and writes the quotient back
+/// into `grads`.
+pub(crate) fn fused_adamw(params: &[tch::Tensor], grads: &[tch::Tensor], exp_avgs: &[tch::Tensor], exp_avg_sqs: &[tch::Tensor], step: &tch::Tensor, grad_scale: Option<&tch::Tensor>, s: FusedAdamW) {
     let n = params.len();
     assert!(grads.len() == n && exp_avgs.len() == n && exp_avg_sqs.len() == n, "one gradient and two moments per parameter");
     let handles = |ts: &[tch::Tensor]| ts.iter().map(handle).collect::<Vec<_>>();
     let [p, g, m, v] = [params, grads, exp_avgs, exp_avg_sqs].map(handles);
-    // SAFETY: live tch tensors; the shim writes into the parameters and moments only.
+    let grad_scale = grad_scale.map_or(std::ptr::null_mut(), handle);
+    // SAFETY: live tch tensors (a null grad_scale is none); the shim writes into the
+    // parameters, the moments and, with a grad_scale, the gradients only.
     let error = unsafe {
-        sampo_shim_fused_adamw(p.as_ptr(), g.as_ptr(), m.as_ptr(), v.as_ptr(), n as c_int, handle(step), s.lr, s.beta1, s.beta2, s.weight_decay, s.eps)
+        sampo_shim_fused_adamw(p.as_ptr(), g.as_ptr(), m.as_ptr(), v.as_ptr(), n as c_int, handle(step), grad_scale, s.lr, s.beta1, s.beta2, s.weight_decay, s.eps)
     };
     check(error, "_fused_adamw_");
 }

@@ -130,17 +130,17 @@ pub fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay
 /// off), for [`AdamWStep::grad_factor`], and the norm. The norm is summed in f64 on the host
 /// and in f32 on an accelerator, where one scalar crosses to the host.
 pub fn clip_factor(grad: &Tensor<1>, max_norm: f64) -> (f64, f64) {
-    let norm = squared_norm(grad).sqrt();
+    let norm = l2_norm(grad);
     let factor = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
     (factor, norm)
 }
 
-fn squared_norm(grad: &Tensor<1>) -> f64 {
+fn l2_norm(grad: &Tensor<1>) -> f64 {
     #[cfg(feature = "tch")]
-    if let Some(squared) = crate::torch::squared_norm(grad) {
-        return squared;
+    if let Some(norm) = crate::torch::l2_norm(grad) {
+        return norm;
     }
-    host(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum()
+    host(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>().sqrt()
 }
 
 #[cfg(test)]

@@ -161,12 +161,11 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s
     Ok([p, m, v].map(|t| Tensor::from_dispatch(from_plain(t))))
 }
 
-/// The squared L2 norm of a plain LibTorch float tensor: torch's norm, one read of the
-/// buffer and one scalar to the host; `None` for other tensors.
-pub(crate) fn squared_norm(t: &Tensor<1>) -> Option<f64> {
+/// The L2 norm of a plain LibTorch float tensor: torch's norm, one read of the buffer and
+/// one scalar to the host; `None` for other tensors.
+pub(crate) fn l2_norm(t: &Tensor<1>) -> Option<f64> {
     let t = plain_float(t.clone().into_dispatch())?;
-    let norm = tch::no_grad(|| t.tensor.norm()).double_value(&[]);
-    Some(norm * norm)
+    Some(tch::no_grad(|| t.tensor.norm()).double_value(&[]))
 }
 
 /// `parts` concatenated into a new f32 buffer by one `cat` (each part converted as it is

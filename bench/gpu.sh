@@ -332,8 +332,13 @@ import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
 by = {(r["size"], r["impl"]): r for r in rows}
 print("| size | seq | ours tokens/s | PyTorch tokens/s | ratio | torch.compile tokens/s | ratio to compiled | our MFU | PyTorch MFU "
-      "| our peak GiB | PyTorch peak GiB |")
+      "| our peak GiB, tensors / process | PyTorch peak GiB, tensors / process |")
 print("|---|---|---|---|---|---|---|---|---|---|---|")
+# Tensors: the caching allocator's peak (torch.cuda.max_memory_allocated, over the timed steps);
+# process: nvidia-smi's peak over the whole run (CUDA context and the allocator's cache too).
+def peaks(r):
+    tensors = r["run"].get("peak_mem_gb")
+    return f"{'—' if tensors is None else f'{tensors * 1e9 / 2**30:.1f}'} / {r['smi_peak_mib'] / 1024:.1f}"
 mfu = lambda r: r["run"]["flops_per_step"] / r["run"]["step_s"] / 989e12
 tokens = lambda r: None if r["run"].get("failed") else r["run"]["tokens_per_s"]
 ratio = lambda a, b: "—" if a is None or b is None else f"{a / b:.3f}"
@@ -343,7 +348,7 @@ for size in ["S", "B"]:
     cell = lambda v, err: f"failed (see {err}_{size}.err)" if v is None else f"{v:.0f}"
     print(f"| {size} | {t['run']['seq_len']} | {cell(ours, 'sampo')} | {eager:.0f} | {ratio(ours, eager)} | "
           f"{cell(compiled, 'compiled')} | {ratio(ours, compiled)} | {'—' if ours is None else f'{100 * mfu(o):.1f}%'} | {100 * mfu(t):.1f}% | "
-          f"{o['smi_peak_mib'] / 1024:.1f} | {t['smi_peak_mib'] / 1024:.1f} |")
+          f"{peaks(o)} | {peaks(t)} |")
 # The coarse profile: each phase of the step ended by a sync, ours against PyTorch's.
 print()
 print("| size | phase | ours ms | PyTorch ms | ours / PyTorch |")

@@ -40,7 +40,8 @@ fn main() -> anyhow::Result<()> {
     let gpu_spec: DeviceSpec = arg("--device", "cuda:0").parse().map_err(anyhow::Error::msg)?;
     let reduction = reduction(&arg("--reduce", "none"), gpu_spec)?;
     let collective: &dyn Collective = reduction.as_deref().unwrap_or(&SingleProcess);
-    let base = sampo_trainer::device::select(gpu_spec, sampo_trainer::device::local_rank())?;
+    let local_rank = sampo_trainer::device::local_rank();
+    let base = sampo_trainer::device::select(gpu_spec, local_rank)?;
     let device = base.clone().autodiff();
     let batch: usize = arg("--batch", "16").parse()?;
     let frames: usize = arg("--frames", "16").parse()?;
@@ -89,6 +90,8 @@ fn main() -> anyhow::Result<()> {
         for _ in 0..3 {
             run(&mut trainer)?;
         }
+        // Peak memory over the timed and profiled passes, as torch_step.py measures it.
+        sampo_ops::device::take_memory_peak(gpu_spec, local_rank);
         let sync = |t: &Tensor<1>| {
             let _: f32 = t.clone().slice(0..1).into_scalar();
         };
@@ -105,6 +108,7 @@ fn main() -> anyhow::Result<()> {
             phases += run(&mut trainer)?.phases;
         }
         let per_step = |p: f64| p / steps as f64;
+        let peak_mem_gb = sampo_ops::device::take_memory_peak(gpu_spec, local_rank).map(|b| b as f64 / 1e9);
         let world = collective.world_size();
         let params_equal = reduction.as_ref().map(|c| same_on_every_rank(c.as_ref(), &trainer.optimizer().master));
         if collective.rank() != 0 {
@@ -125,7 +129,7 @@ fn main() -> anyhow::Result<()> {
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "ranks": world, "step_s": dt, "forward_s": per_step(phases.forward_s), "backward_s": per_step(phases.backward_s),
                 "reduce_s": per_step(phases.reduce_s), "update_s": per_step(phases.update_s),
-                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "loss": last_loss,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "peak_mem_gb": peak_mem_gb, "loss": last_loss,
             })
         );
     }

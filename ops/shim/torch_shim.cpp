@@ -2,6 +2,7 @@
 // nullptr on success or an error message the caller frees with sampo_shim_free_error; no C++
 // exception crosses into Rust. Tensors are tch's handles (`torch::Tensor *`, i.e. `at::Tensor *`).
 
+#include <ATen/DeviceAccelerator.h>
 #include <ATen/ops/_fused_adamw.h>
 #include <ATen/ops/cat.h>
 #include <ATen/ops/scaled_dot_product_attention.h>
@@ -77,6 +78,17 @@ extern "C" char *sampo_shim_backward(void **edges, tensor *grads, int noutputs, 
         }
         // Nothing below throws: either every result is handed over or none is.
         for (int i = 0; i < ninputs; ++i) results[i] = new at::Tensor(std::move(got[i]));
+    });
+}
+
+// The peak of the bytes the accelerator's caching allocator (CUDA's) has handed out on device
+// `index` since the last reset (what torch.cuda.max_memory_allocated reports), and a new peak
+// begun from here.
+extern "C" char *sampo_shim_take_memory_peak(int index, int64_t *peak) {
+    return guarded([&] {
+        auto stats = at::accelerator::getDeviceStats(index);
+        *peak = stats.allocated_bytes[static_cast<size_t>(c10::CachingAllocator::StatType::AGGREGATE)].peak;
+        at::accelerator::resetPeakStats(index);
     });
 }
 

@@ -71,6 +71,14 @@ pub fn compute_threads(spec: DeviceSpec) -> Option<usize> {
     }
 }
 
+/// The peak of the bytes torch's caching allocator has handed out on the GPU `spec` names
+/// since the last call (`torch.cuda.max_memory_allocated`'s measure after
+/// `reset_peak_memory_stats`: tensors only, not the CUDA context or the allocator's cache);
+/// the next peak begins here. `None` off a LibTorch GPU.
+pub fn take_memory_peak(spec: DeviceSpec, local_rank: usize) -> Option<u64> {
+    gpu_memory_peak(spec.gpu_index(local_rank)?)
+}
+
 /// The launcher's `RAYON_NUM_THREADS` (threads per rank), if set to a positive count.
 fn rayon_num_threads() -> Option<usize> {
     std::env::var("RAYON_NUM_THREADS").ok()?.parse().ok().filter(|&n| n > 0)
@@ -93,6 +101,16 @@ fn libtorch_cpu(_: DeviceSpec) -> Result<Device, DeviceError> {
         tch::set_num_threads(threads as i32);
     }
     Ok(Device::libtorch())
+}
+
+#[cfg(feature = "tch")]
+fn gpu_memory_peak(index: usize) -> Option<u64> {
+    Some(crate::torch::take_memory_peak(index))
+}
+
+#[cfg(not(feature = "tch"))]
+fn gpu_memory_peak(_: usize) -> Option<u64> {
+    None
 }
 
 #[cfg(not(feature = "tch"))]

@@ -18,9 +18,10 @@
 //!   LibTorch, `torch.optim.AdamW`'s loop on flex).
 //! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`).
 //!
-//! With the `tch` feature, attention, layer norm, linear layers and the cross-entropy run as
-//! torch's fused kernels on the LibTorch backend (`torch`: each one node of burn's graph,
-//! differentiated by torch's engine), and the AdamW update as torch's fused optimiser kernel.
+//! With the `tch` feature, attention, layer norm and linear layers run as torch's fused
+//! kernels on the LibTorch backend (`torch`: each one node of burn's graph, differentiated by
+//! torch's engine), the cross-entropy as torch's log-softmax with a backward of its own, and
+//! the AdamW update as torch's fused optimiser kernel.
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;

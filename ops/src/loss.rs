@@ -11,7 +11,7 @@ pub fn scale_weights(scales: &Scales) -> Vec<f64> {
 }
 
 /// `−log softmax(logits)[target]` per token, `[batch, len, vocab]` → `[batch, len]`: torch's
-/// fused cross-entropy on the LibTorch backend (feature `tch`), burn's log-softmax elsewhere.
+/// log-softmax on the LibTorch backend (feature `tch`), burn's elsewhere.
 pub fn token_nll(logits: Tensor<3>, targets: Tensor<2, Int>) -> Tensor<2> {
     #[cfg(feature = "tch")]
     if let Some(nll) = crate::torch::token_nll(&logits, &targets) {

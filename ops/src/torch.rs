@@ -99,18 +99,67 @@ pub(crate) fn linear<const D: usize>(x: &Tensor<D>, weight: &Tensor<2>, bias: Op
     Some(Tensor::from_dispatch(out))
 }
 
-/// `−log softmax(logits)[target]` per token by torch's fused cross-entropy:
-/// `logits: [batch, len, vocab]`, `targets: [batch, len]` → `[batch, len]`.
+/// `−log softmax(logits)[target]` per token by torch's log-softmax and gather:
+/// `logits: [batch, len, vocab]`, `targets: [batch, len]` → `[batch, len]`, f32 whatever the
+/// logits' precision.
+///
+/// Tracked, it is a node of its own rather than an island: its backward needs only the
+/// log-probabilities, and an island would hold its input until then (torch's graph keeps a
+/// leaf's buffer, and this one is the f32 logits, the largest activation of the step).
 pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<Tensor<2>> {
     let [b, len, vocab] = logits.dims().map(|d| d as i64);
-    let targets = torch_untracked(targets.clone().into_dispatch())?.reshape([b * len]).to_kind(tch::Kind::Int64);
-    let out = island([logits.clone().into_dispatch()], Output::NotSaved, |[logits]| {
-        logits
-            .reshape([b * len, vocab])
-            .cross_entropy_loss::<tch::Tensor>(&targets, None, tch::Reduction::None, -100, 0.0)
-            .reshape([b, len])
-    })?;
-    Some(Tensor::from_dispatch(out))
+    let targets = torch_untracked(targets.clone().into_dispatch())?.reshape([b * len, 1]).to_kind(tch::Kind::Int64);
+    let nll = |log_probs: &tch::Tensor| log_probs.gather(1, &targets, false).neg().reshape([b, len]);
+    let log_probs = |logits: &tch::Tensor| logits.reshape([b * len, vocab]).log_softmax(-1, tch::Kind::Float);
+    let logits = logits.clone().into_dispatch();
+    let Some(BackendTensor::Float(node_input)) = tracked(logits.clone()) else {
+        let logits = plain_float(logits)?;
+        return Some(Tensor::from_dispatch(from_plain(tch::no_grad(|| nll(&log_probs(&logits.tensor))))));
+    };
+    let guards = [node_input.node()];
+    let logits = node_input.into_primitive();
+    let out = match TokenNllBackward.prepare::<NoCheckpointing>(guards).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let log_probs = tch::no_grad(|| log_probs(&logits.tensor));
+            let out = tch::no_grad(|| nll(&log_probs));
+            let state = TokenNllState { log_probs: TchTensor::new(log_probs), targets: TchTensor::new(targets), shape: [b, len, vocab], kind: logits.tensor.kind() };
+            prep.finish(state, TchTensor::new(out))
+        }
+        OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(tch::no_grad(|| nll(&log_probs(&logits.tensor))))),
+    };
+    Some(Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(out))))
+}
+
+/// What [`token_nll`]'s backward needs: the log-probabilities `[tokens, vocab]` (f32), the
+/// targets `[tokens, 1]`, and the logits' shape and kind.
+#[derive(Clone, Debug)]
+struct TokenNllState {
+    log_probs: TchTensor,
+    targets: TchTensor,
+    shape: [i64; 3],
+    kind: tch::Kind,
+}
+
+#[derive(Debug)]
+struct TokenNllBackward;
+
+impl Backward<LibTorch, 1> for TokenNllBackward {
+    type State = TokenNllState;
+
+    /// `∂/∂logits = g · (softmax − onehot(target))`, computed in the log-probabilities' own
+    /// buffer (the state is this backward's alone): one pass to exponentiate and scale, one
+    /// scatter.
+    fn backward(self, ops: Ops<TokenNllState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = grads.consume::<LibTorch>(&ops.node);
+        let [Some(parent)] = ops.parents else { return };
+        let TokenNllState { log_probs, targets, shape, kind } = ops.state;
+        let mut grad = log_probs.tensor;
+        let g = g.tensor.to_kind(tch::Kind::Float).reshape([-1, 1]);
+        tch::no_grad(|| {
+            let _ = grad.exp_().g_mul_(&g).scatter_add_(1, &targets.tensor, &g.neg());
+        });
+        grads.register::<LibTorch>(parent.id, TchTensor::new(grad.reshape(shape).to_kind(kind)));
+    }
 }
 
 /// One AdamW update ([`crate::adamw::update`]) of plain LibTorch tensors by torch's fused
@@ -147,6 +196,11 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s
         }
     });
     Ok([p, m, v].map(|t| Tensor::from_dispatch(from_plain(t))))
+}
+
+/// [`shim::take_memory_peak`] of GPU `index` (see [`crate::device::take_memory_peak`]).
+pub(crate) fn take_memory_peak(index: usize) -> u64 {
+    shim::take_memory_peak(index)
 }
 
 /// The L2 norm of a plain LibTorch float tensor: torch's norm, one read of the buffer and
@@ -433,26 +487,40 @@ mod tests {
         }
     }
 
+    /// The loss and its gradient against burn's log-softmax on the same values (bf16 logits
+    /// against the f32 reference of their values: torch takes the log-softmax in f32 either
+    /// way), tracked and, for the loss, untracked.
     #[test]
     fn fused_cross_entropy_matches_burns() {
         for device in devices() {
-            let logits = random([2, 7, 1, 33], 4.0, 0, &device, DType::F32).reshape([2, 7, 33]);
-            let targets: Vec<i64> = (0..14).map(|i| (i * 5 % 33) as i64).collect();
-            let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [2, 7]), &device);
-            let w = random([1, 1, 2, 7], 1.0, 1, &device, DType::F32).reshape([2, 7]);
-            let run = |fused: bool| {
-                let logits = logits.clone().autodiff().require_grad();
-                let nll = if fused {
-                    token_nll(&logits, &targets).expect("LibTorch tensors take the island")
-                } else {
-                    crate::loss::token_nll_reference(logits.clone(), targets.clone())
+            for (dtype, grad_tol) in [(DType::F32, 1e-5), (DType::BF16, 1e-2)] {
+                let logits = random([2, 7, 1, 33], 4.0, 0, &device, dtype).reshape([2, 7, 33]);
+                let targets: Vec<i64> = (0..14).map(|i| (i * 5 % 33) as i64).collect();
+                let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [2, 7]), &device);
+                let w = random([1, 1, 2, 7], 1.0, 1, &device, DType::F32).reshape([2, 7]);
+                let run = |fused: bool| {
+                    let logits = if fused { logits.clone() } else { logits.clone().cast(DType::F32) }.autodiff().require_grad();
+                    let nll = if fused {
+                        token_nll(&logits, &targets).expect("LibTorch tensors take the node")
+                    } else {
+                        crate::loss::token_nll_reference(logits.clone(), targets.clone())
+                    };
+                    let grads = loss_of(nll.clone(), w.clone()).backward();
+                    let dlogits = logits.grad(&grads).unwrap();
+                    if fused {
+                        assert_eq!(dlogits.dtype(), dtype, "the gradient comes back in the logits' precision");
+                    }
+                    [flat(nll.detach()), flat(dlogits)]
                 };
-                let grads = loss_of(nll.clone(), w.clone()).backward();
-                [flat(nll.detach()), flat(logits.grad(&grads).unwrap())]
-            };
-            for (name, (got, want)) in ["nll", "dlogits"].iter().zip(run(true).into_iter().zip(run(false))) {
-                let err = max_rel(got, want);
-                assert!(err <= 1e-5, "{device:?} {name}: {err:.2e}");
+                let [nll, dlogits] = run(true);
+                let [want_nll, want_dlogits] = run(false);
+                let untracked = token_nll(&logits, &targets).expect("plain LibTorch tensors take the node");
+                for (name, got, want, tol) in
+                    [("nll", nll, want_nll.clone(), 1e-5), ("dlogits", dlogits, want_dlogits, grad_tol), ("untracked nll", flat(untracked), want_nll, 1e-5)]
+                {
+                    let err = max_rel(got, want);
+                    assert!(err <= tol, "{device:?} {dtype:?} {name}: {err:.2e}");
+                }
             }
         }
     }

@@ -1,6 +1,6 @@
 //! Safe calls into `shim/torch_shim.cpp`: torch's autograd engine run from a graph edge with
-//! incoming gradients, block-causal attention by query chunks with its own backward, and
-//! torch's fused AdamW kernel. A C++ exception comes back as a panic
+//! incoming gradients, block-causal attention by query chunks with its own backward,
+//! torch's fused AdamW kernel, and its GPU allocator's peak. A C++ exception comes back as a panic
 //! carrying torch's message, as `tch`'s own unchecked calls do.
 
 use std::ffi::{c_char, c_double, c_int, c_void, CStr};
@@ -19,6 +19,7 @@ extern "C" {
         ninputs: c_int,
         results: *mut Handle,
     ) -> *mut c_char;
+    fn sampo_shim_take_memory_peak(index: c_int, peak: *mut i64) -> *mut c_char;
     fn sampo_shim_chunked_attention(q: Handle, k: Handle, v: Handle, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
     #[allow(clippy::too_many_arguments)]
     fn sampo_shim_fused_adamw(
@@ -96,6 +97,16 @@ pub(crate) fn backward(edges: &[&GradEdge], grads: &[&tch::Tensor], inputs: &[&t
         check(sampo_shim_backward(roots.as_ptr(), gs.as_ptr(), roots.len() as c_int, ins.as_ptr(), ins.len() as c_int, results.as_mut_ptr()), "backward");
         results.into_iter().map(|r| tch::Tensor::from_ptr(r as *mut _)).collect()
     }
+}
+
+/// The peak of the bytes torch's caching allocator has handed out on GPU `index` since the
+/// last call (`torch.cuda.max_memory_allocated` after `reset_peak_memory_stats`); the next
+/// peak begins here.
+pub(crate) fn take_memory_peak(index: usize) -> u64 {
+    let mut peak = 0i64;
+    // SAFETY: `peak` outlives the call, which writes it on success.
+    check(unsafe { sampo_shim_take_memory_peak(index as c_int, &mut peak) }, "memory peak");
+    peak as u64
 }
 
 /// Attention under a block-causal mask by query chunks, as one node of torch's graph: chunk

@@ -3,11 +3,12 @@
 //! burn's autodiff records an operator as the primitives it is built from: attention becomes
 //! matmul → mask → softmax → matmul, and the `[batch, heads, len, len]` scores stay alive until
 //! backward. On the LibTorch backend an island runs one torch function instead (torch's fused
-//! scaled-dot-product attention, layer norm, cross-entropy, `linear`), lets torch's autograd
-//! record it, and burn's backward step for the island hands the incoming gradient to torch's
-//! engine (through `shim`, which tch lacks). Tensors of any other backend (the flex CPU
-//! backend) give `None`, and the caller takes its burn path. Outside the graph, the flat AdamW
-//! update runs torch's fused kernel and the gradient gather one `cat`.
+//! scaled-dot-product attention, layer norm, `linear`), lets torch's autograd record it, and
+//! burn's backward step for the island hands the incoming gradient to torch's engine (through
+//! `shim`, which tch lacks). The cross-entropy is a node with a backward of its own instead
+//! (an island would hold its input, the f32 logits, until backward). Tensors of any other
+//! backend (the flex CPU backend) give `None`, and the caller takes its burn path. Outside the
+//! graph, the flat AdamW update runs torch's fused kernel and the gradient gather one `cat`.
 
 // burn marks its LibTorch backend deprecated in favour of CubeCL, whose CUDA build cannot be
 // made offline (it downloads an LLVM bundle); LibTorch is our GPU backend.
@@ -29,6 +30,7 @@ use crate::mask::QueryChunk;
 use shim::GradEdge;
 
 mod shim;
+pub(crate) use shim::take_memory_peak;
 
 /// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).
 type Tracked = Autodiff<LibTorch, NoCheckpointing>;
@@ -111,10 +113,10 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
     let targets = torch_untracked(targets.clone().into_dispatch())?.reshape([b * len, 1]).to_kind(tch::Kind::Int64);
     let nll = |log_probs: &tch::Tensor| log_probs.gather(1, &targets, false).neg().reshape([b, len]);
     let log_probs = |logits: &tch::Tensor| logits.reshape([b * len, vocab]).log_softmax(-1, tch::Kind::Float);
+    let untracked = |logits: &tch::Tensor| tch::no_grad(|| nll(&log_probs(logits)));
     let logits = logits.clone().into_dispatch();
     let Some(BackendTensor::Float(node_input)) = tracked(logits.clone()) else {
-        let logits = plain_float(logits)?;
-        return Some(Tensor::from_dispatch(from_plain(tch::no_grad(|| nll(&log_probs(&logits.tensor))))));
+        return Some(Tensor::from_dispatch(from_plain(untracked(&plain_float(logits)?.tensor))));
     };
     let guards = [node_input.node()];
     let logits = node_input.into_primitive();
@@ -125,7 +127,7 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
             let state = TokenNllState { log_probs: TchTensor::new(log_probs), targets: TchTensor::new(targets), shape: [b, len, vocab], kind: logits.tensor.kind() };
             prep.finish(state, TchTensor::new(out))
         }
-        OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(tch::no_grad(|| nll(&log_probs(&logits.tensor))))),
+        OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(untracked(&logits.tensor))),
     };
     Some(Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(out))))
 }
@@ -196,11 +198,6 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s
         }
     });
     Ok([p, m, v].map(|t| Tensor::from_dispatch(from_plain(t))))
-}
-
-/// [`shim::take_memory_peak`] of GPU `index` (see [`crate::device::take_memory_peak`]).
-pub(crate) fn take_memory_peak(index: usize) -> u64 {
-    shim::take_memory_peak(index)
 }
 
 /// The L2 norm of a plain LibTorch float tensor: torch's norm, one read of the buffer and

@@ -2,15 +2,16 @@
 //! `sampo-data import-1x`: converts the 1X World Model raw videos to that layout.
 //! `sampo-data import-rlds`: converts a mixture's RLDS datasets (TFDS shards) to that layout.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use rayon::prelude::*;
 use sampo_data::import_1x::{import_split, Import1x};
 use sampo_data::picture::write_frame_rows;
 use sampo_data::prompt::PromptSpec;
 use sampo_data::synth::{synth_episode, SynthSpec};
-use sampo_data::{IndexOptions, MixtureIndex, Split};
+use sampo_data::{Episode, IndexOptions, MixtureIndex, Split};
 
 #[derive(Parser)]
 #[command(name = "sampo-data", about = "SAMPO data tools")]
@@ -110,6 +111,14 @@ enum Command {
     },
 }
 
+/// Writes then renames, so an interrupted run leaves no torn episode.
+fn write_episode(path: &Path, episode: &Episode) -> anyhow::Result<()> {
+    let tmp = path.with_extension("npz.tmp");
+    std::fs::write(&tmp, episode.to_npz()?).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
 fn main() {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::from_default_env()).init();
     if let Err(err) = run(Cli::parse()) {
@@ -129,15 +138,12 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 let dir = out.join(&d.name);
                 std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
                 for (split, count, tag) in [("train", episodes, 0u64), ("test", test_episodes, 1u64)] {
-                    for e in 0..count {
+                    // Each episode has its own seed, so generating them on every core writes
+                    // the same files as one core does (a 512-episode mixture: minutes on one).
+                    (0..count).into_par_iter().try_for_each(|e| {
                         let ep_seed = seed ^ ((i as u64) << 40) ^ (tag << 32) ^ e as u64;
-                        let bytes = synth_episode(ep_seed, &spec).to_npz()?;
-                        let path = dir.join(format!("{split}_eps_{e:08}.npz"));
-                        // Write then rename, so an interrupted run leaves no torn episode.
-                        let tmp = path.with_extension("npz.tmp");
-                        std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-                        std::fs::rename(&tmp, &path)?;
-                    }
+                        write_episode(&dir.join(format!("{split}_eps_{e:08}.npz")), &synth_episode(ep_seed, &spec))
+                    })?;
                 }
                 println!("{}: {episodes} train + {test_episodes} test episodes ({frames} frames, {size} px, {} action dims)", dir.display(), spec.action_dim);
             }
@@ -186,7 +192,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     }
 }
 
-fn import_rlds(data: &str, mixture: &std::path::Path, out: &std::path::Path, skip_corrupt: bool) -> anyhow::Result<()> {
+fn import_rlds(data: &str, mixture: &Path, out: &Path, skip_corrupt: bool) -> anyhow::Result<()> {
     let mut mix: sampo_config::MixtureConfig = sampo_config::load_toml(mixture)?;
     mix.datasets.retain(|d| d.format == sampo_config::DataFormat::Rlds);
     anyhow::ensure!(!mix.datasets.is_empty(), "{}: no dataset has format = \"rlds\"", mixture.display());

@@ -188,21 +188,26 @@ train)
     bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" --set "data.root=$data" 2>&1 | tail -20
     cp "$out/run/metrics.jsonl" "$out/metrics.jsonl"
     rm -rf "$out/run/checkpoints"
-    # The benchmark's step at the run's shapes (tiny tokenizer, 8 frames, batch 16, bf16): the
-    # trainer's tokens/s should be the benchmark's.
-    bench/bin/bench-gpu --device cuda:0 --sizes S --precision bf16 --batch 16 --frames 8 \
-        --tokenizer configs/tokenizer/tiny.toml > "$out/bench_same_shapes.json"
+    # The benchmark's step at the run's shapes (tiny tokenizer, 8 frames, batch 16, bf16) and
+    # with the run's dropout: the trainer's tokens/s should be the benchmark's, less what the
+    # run adds to each step (tokenizing the batch on the GPU, the loss parts read back, the
+    # loader). Beside it the same step without dropout, as the PyTorch comparison times it.
+    same=(--device cuda:0 --sizes S --precision bf16 --batch 16 --frames 8 --tokenizer configs/tokenizer/tiny.toml)
+    bench/bin/bench-gpu "${same[@]}" --dropout config > "$out/bench_same_shapes.json"
+    bench/bin/bench-gpu "${same[@]}" --dropout 0 > "$out/bench_same_shapes_no_dropout.json"
     "$py" - "$out" <<'PY'
 import json, statistics, sys
 d = sys.argv[1]
 lines = [json.loads(l) for l in open(f"{d}/metrics.jsonl")]
 # Training windows only; the first holds start-up and the windows ending at a validation step
 # include its batches.
-windows = [l["tokens_per_s"] for l in lines if l.get("split") == "train" and "tokens_per_s" in l][1:]
-bench = json.load(open(f"{d}/bench_same_shapes.json"))
-train = statistics.median(windows)
-print(f"sampo-train median window tokens/s {train:.0f} ({len(windows)} windows), bench-gpu {bench['tokens_per_s']:.0f}: "
-      f"train / bench = {train / bench['tokens_per_s']:.3f}")
+windows = [l for l in lines if l.get("split") == "train" and "tokens_per_s" in l][1:]
+bench, no_dropout = (json.load(open(f"{d}/{f}.json")) for f in ("bench_same_shapes", "bench_same_shapes_no_dropout"))
+train = statistics.median(l["tokens_per_s"] for l in windows)
+wait = statistics.median(l["data_wait_share"] for l in windows)
+print(f"sampo-train median window tokens/s {train:.0f} ({len(windows)} windows, median data-wait share {wait:.3f}), "
+      f"bench-gpu {bench['tokens_per_s']:.0f} (dropout {bench['dropout']}): train / bench = {train / bench['tokens_per_s']:.3f}; "
+      f"bench-gpu without dropout {no_dropout['tokens_per_s']:.0f}")
 PY
     ;;
 chunks)

@@ -5,12 +5,14 @@
 //! model and shapes) and prints the ratio.
 //!
 //! `bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20] [--reduce nccl]
-//! [--attention-chunk-frames N|all] [--tokenizer configs/tokenizer/64px.toml]`
+//! [--attention-chunk-frames N|all] [--tokenizer configs/tokenizer/64px.toml] [--dropout 0|RATE|config]`
 //!
 //! `--attention-chunk-frames` overrides the model config's `attention_chunk_frames` (future
 //! frames per query chunk of the attention; `all`: one chunk for every future frame).
 //! `--tokenizer` sets the code layout (`tiny.toml` with `--frames 8`: the sequences of
 //! `configs/runs/gpu_S_transformer.toml`, whose metrics the step is compared with).
+//! `--dropout` is the model's dropout rate: 0 as in the reference, or `config` for the model
+//! config's own (SAMPO-S: 0.05), as a `sampo-train` run trains it.
 //!
 //! `--reduce nccl` (feature `nccl`) adds the data-parallel all-reduce to every step, as
 //! `sampo-train` runs it with several GPU ranks: one process per GPU under `mpirun` (`--device
@@ -24,6 +26,7 @@
 use std::path::Path;
 use std::time::Instant;
 
+use anyhow::Context;
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use sampo_config::{load_toml, DeviceSpec, OptimConfig, TokenizerConfig, TransformerConfig};
@@ -48,13 +51,17 @@ fn main() -> anyhow::Result<()> {
     let steps: usize = arg("--steps", "20").parse()?;
     let tok: TokenizerConfig = load_toml(Path::new(&arg("--tokenizer", "configs/tokenizer/64px.toml")))?;
     let optim: OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
+    let dropout = arg("--dropout", "0");
     let sizes = arg("--sizes", "S,B");
     let precisions = arg("--precision", "f32,bf16");
     let runs = sizes.split(',').flat_map(|s| precisions.split(',').map(move |p| (s.to_string(), p.to_string())));
     for (size, precision) in runs {
         let dtype = sampo_ops::device::float_dtype(precision.parse().map_err(anyhow::Error::msg)?);
         let mut cfg: TransformerConfig = load_toml(Path::new(&format!("configs/model/{size}.toml")))?;
-        cfg.dropout = Some(0.0); // as the reference
+        if dropout != "config" {
+            let rate = dropout.parse().ok().filter(|r| (0.0..1.0).contains(r));
+            cfg.dropout = Some(rate.with_context(|| format!("--dropout {dropout:?}: a rate in [0, 1), or `config`"))?);
+        }
         match arg("--attention-chunk-frames", "").as_str() {
             "" => {}
             "all" => cfg.attention_chunk_frames = None,
@@ -129,7 +136,7 @@ fn main() -> anyhow::Result<()> {
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "ranks": world, "step_s": dt, "forward_s": per_step(phases.forward_s), "backward_s": per_step(phases.backward_s),
                 "reduce_s": per_step(phases.reduce_s), "update_s": per_step(phases.update_s),
-                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "peak_mem_gb": peak_mem_gb, "loss": last_loss,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "peak_mem_gb": peak_mem_gb, "loss": last_loss,
             })
         );
     }

@@ -248,7 +248,7 @@ pub fn sincos_time_embedding(frames: &[usize], width: usize, device: &Device) ->
             data[r * width + half + i] = (t as f64 * freq).cos() as f32;
         }
     }
-    Tensor::from_data(TensorData::new(data, [frames.len(), width]), device)
+    sampo_ops::device::upload(&data, [frames.len(), width], device)
 }
 
 impl SampoTransformer {
@@ -264,10 +264,11 @@ impl SampoTransformer {
 
     /// Level id (1 + scale) of each position within a future frame, `[N]`.
     fn future_level_ids(&self, device: &Device) -> Tensor<2, Int> {
-        let ids: Vec<i64> =
-            self.scales.iter().enumerate().flat_map(|(s, &pn)| std::iter::repeat_n(1 + s as i64, pn * pn)).collect();
+        // Uploaded as floats (exact) and cast on the device: see `sampo_ops::device::upload`.
+        let ids: Vec<f32> =
+            self.scales.iter().enumerate().flat_map(|(s, &pn)| std::iter::repeat_n(1.0 + s as f32, pn * pn)).collect();
         let n = ids.len();
-        Tensor::from_data(TensorData::new(ids, [1, n]), device)
+        sampo_ops::device::upload(&ids, [1, n], device).int()
     }
 
     /// Embeds the context prefix.
@@ -359,7 +360,7 @@ impl SampoTransformer {
             Some(z) if si > 0 => linear::forward(&self.word_embed, z),
             _ => self.start_token.val().reshape([1, 1, w]) + linear::forward(&self.action_embed, action).reshape([b, 1, w]),
         };
-        let ids = Tensor::<1, Int>::from_data(TensorData::new(vec![1 + si as i64], [1]), &device).reshape([1, 1]);
+        let ids = Tensor::<2, Int>::full([1, 1], 1 + si as i64, &device);
         let level = self.level_embed.forward(ids).reshape([1, 1, w]);
         let pos = self.pos_future.val().slice(offset..offset + n).reshape([1, n, w]);
         let time = sincos_time_embedding(&[frame], w, &device).reshape([1, 1, w]).cast(x.dtype());

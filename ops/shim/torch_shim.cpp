@@ -5,6 +5,7 @@
 #include <ATen/DeviceAccelerator.h>
 #include <ATen/ops/_fused_adamw.h>
 #include <ATen/ops/cat.h>
+#include <ATen/ops/from_blob.h>
 #include <ATen/ops/scaled_dot_product_attention.h>
 #include <ATen/ops/zeros_like.h>
 #include <torch/csrc/autograd/autograd.h>
@@ -89,6 +90,18 @@ extern "C" char *sampo_shim_take_memory_peak(int index, int64_t *peak) {
         auto stats = at::accelerator::getDeviceStats(index);
         *peak = stats.allocated_bytes[static_cast<size_t>(c10::CachingAllocator::StatType::AGGREGATE)].peak;
         at::accelerator::resetPeakStats(index);
+    });
+}
+
+// `sizes` of f32 host data as a new tensor on GPU `index`: copied into a pinned block of torch's
+// host allocator, then to the GPU asynchronously on the current stream. A copy from pageable
+// memory first waits for every kernel already queued; this one does not. The allocator keeps
+// the pinned block until the copy has run, so `data` may be reused as soon as this returns.
+extern "C" char *sampo_shim_upload_pinned(const float *data, const int64_t *sizes, int ndim, int index, tensor *out) {
+    return guarded([&] {
+        auto host = at::from_blob(const_cast<float *>(data), at::IntArrayRef(sizes, ndim), at::kFloat);
+        auto device = at::Device(at::kCUDA, static_cast<c10::DeviceIndex>(index));
+        *out = new at::Tensor(host.pin_memory().to(device, /*non_blocking=*/true));
     });
 }
 

@@ -71,6 +71,19 @@ pub fn compute_threads(spec: DeviceSpec) -> Option<usize> {
     }
 }
 
+/// Host values as an f32 tensor of `shape` on `device`. On a LibTorch GPU the copy is queued
+/// behind the kernels already launched instead of waiting for them (a plain upload from
+/// pageable memory drains the GPU's queue first), so batches, tables and weights built on the
+/// host can be uploaded while the GPU still runs the last step. On an autodiff device the
+/// tensor is a constant of the graph, as `from_data` makes it.
+pub fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
+    #[cfg(feature = "tch")]
+    if let Some(t) = crate::torch::upload(values, shape, &device.clone().inner()) {
+        return if device.is_autodiff() { t.autodiff() } else { t };
+    }
+    Tensor::from_data(TensorData::new(values.to_vec(), shape), device)
+}
+
 /// The peak of the bytes torch's caching allocator has handed out on the GPU `spec` names
 /// since the last call (`torch.cuda.max_memory_allocated`'s measure after
 /// `reset_peak_memory_stats`: tensors only, not the CUDA context or the allocator's cache);

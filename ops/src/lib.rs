@@ -16,12 +16,14 @@
 //! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
 //! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's fused AdamW on
 //!   LibTorch, `torch.optim.AdamW`'s loop on flex).
-//! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`).
+//! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`),
+//!   and host data uploaded to it without draining a GPU's queue.
 //!
 //! With the `tch` feature, attention, layer norm and linear layers run as torch's fused
 //! kernels on the LibTorch backend (`torch`: each one node of burn's graph, differentiated by
 //! torch's engine), the cross-entropy as torch's log-softmax with a backward of its own, and
-//! the AdamW update as torch's fused optimiser kernel.
+//! the AdamW update as torch's fused optimiser kernel, and uploads to a GPU go through torch's
+//! pinned host memory.
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;

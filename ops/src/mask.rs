@@ -31,7 +31,10 @@ pub fn token_levels(prefix: usize, scales: &[usize], future_frames: usize) -> Ve
 /// `[L, L]` mask, `true` where query `i` must not attend to key `j` (`level[i] < level[j]`).
 pub fn block_causal_mask(levels: &[i64], device: &Device) -> Tensor<2, Bool> {
     let n = levels.len();
-    let lv = Tensor::<1, Int>::from_data(TensorData::new(levels.to_vec(), [n]), device);
+    // As floats (levels are small integers, exact in f32): the upload then queues behind the
+    // GPU's work instead of waiting for it (`device::upload`).
+    let levels: Vec<f32> = levels.iter().map(|&l| l as f32).collect();
+    let lv = crate::device::upload(&levels, [n], device);
     let q = lv.clone().reshape([n, 1]).expand([n, n]);
     let k = lv.reshape([1, n]).expand([n, n]);
     q.lower(k)
@@ -101,8 +104,9 @@ impl SequenceMask {
         let b = keep.len();
         let device = self.blocked.device();
         let slot = &hidden;
-        let hide: Vec<bool> = keep.iter().flat_map(|&k| (0..l).map(move |j| !k && slot.contains(&j))).collect();
-        let hide = Tensor::<1, Bool>::from_data(TensorData::new(hide, [b * l]), &device).reshape([b, 1, l]).expand([b, l, l]);
+        // 1 where hidden, uploaded as floats and compared on the device (see `block_causal_mask`).
+        let hide: Vec<f32> = keep.iter().flat_map(|&k| (0..l).map(move |j| if !k && slot.contains(&j) { 1.0 } else { 0.0 })).collect();
+        let hide = crate::device::upload(&hide, [b * l], &device).greater_elem(0.5).reshape([b, 1, l]).expand([b, l, l]);
         let blocked = self.blocked.expand([b, l, l]).bool_or(hide);
         let chunks = self
             .chunks

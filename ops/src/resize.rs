@@ -50,8 +50,8 @@ pub fn bicubic_weights(n_in: usize, n_out: usize) -> Vec<f32> {
 fn resize_separable(x: Tensor<4>, w_h: Vec<f32>, w_w: Vec<f32>, out: [usize; 2]) -> Tensor<4> {
     let [b, c, h, w] = x.dims();
     let device = x.device();
-    let w_h = Tensor::<2>::from_data(TensorData::new(w_h, [out[0], h]), &device);
-    let w_w = Tensor::<2>::from_data(TensorData::new(w_w, [out[1], w]), &device);
+    let w_h = crate::device::upload(&w_h, [out[0], h], &device);
+    let w_w = crate::device::upload(&w_w, [out[1], w], &device);
     let x = x.reshape([b * c * h, w]).matmul(w_w.transpose()); // [b·c·h, out_w]
     let x = x.reshape([b, c, h, out[1]]).swap_dims(2, 3).reshape([b * c * out[1], h]);
     let x = x.matmul(w_h.transpose()); // [b·c·out_w, out_h]

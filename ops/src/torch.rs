@@ -8,7 +8,8 @@
 //! `shim`, which tch lacks). The cross-entropy is a node with a backward of its own instead
 //! (an island would hold its input, the f32 logits, until backward). Tensors of any other
 //! backend (the flex CPU backend) give `None`, and the caller takes its burn path. Outside the
-//! graph, the flat AdamW update runs torch's fused kernel and the gradient gather one `cat`.
+//! graph, the flat AdamW update runs torch's fused kernel, the gradient gather one `cat`, and
+//! host data goes to the GPU through pinned memory without draining its queue.
 
 // burn marks its LibTorch backend deprecated in favour of CubeCL, whose CUDA build cannot be
 // made offline (it downloads an LLVM bundle); LibTorch is our GPU backend.
@@ -22,8 +23,8 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::libtorch::TchTensor;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, BackendTensor, DispatchKindConversion, DispatchTensor, LibTorch};
-use burn::tensor::{Bool, Int, Tensor};
+use burn::backend::{Autodiff, BackendTensor, DispatchDevice, DispatchKindConversion, DispatchTensor, LibTorch, LibTorchDevice};
+use burn::tensor::{Bool, Device, Int, Tensor};
 
 use crate::adamw::{AdamWStep, DecayMask};
 use crate::mask::QueryChunk;
@@ -217,6 +218,15 @@ pub(crate) fn cat_f32(parts: &[Tensor<1>]) -> Option<Tensor<1>> {
     let parts: Vec<&tch::Tensor> = parts.iter().map(|p| &p.tensor).collect();
     let out = tch::no_grad(|| tch::Tensor::cat_out(&out, &parts, 0));
     Some(Tensor::from_dispatch(from_plain(out)))
+}
+
+/// `values` as an f32 tensor of `shape` on `device` when it is a LibTorch GPU without
+/// autodiff, staged in pinned memory and copied without waiting for the GPU's queue; `None`
+/// for any other device.
+pub(crate) fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device) -> Option<Tensor<D>> {
+    let DispatchDevice::LibTorch(LibTorchDevice::Cuda(index)) = device.as_dispatch() else { return None };
+    let sizes = shape.map(|d| d as i64);
+    Some(Tensor::from_dispatch(from_plain(shim::upload_pinned(values, &sizes, *index))))
 }
 
 /// The torch tensor behind a LibTorch bool or int tensor (tracked graphs leave these
@@ -670,6 +680,27 @@ mod tests {
             let got = cat_f32(&parts).expect("plain LibTorch tensors");
             assert_eq!(got.dtype(), DType::F32);
             assert_eq!(got.to_data().try_to_vec::<f32>().unwrap(), want.to_data().try_to_vec::<f32>().unwrap());
+        }
+    }
+
+    /// An upload equals `from_data`'s tensor: on the GPU through pinned memory, queued behind
+    /// a matmul and unaffected by the host buffer changing right after; on an autodiff device
+    /// a graph constant; on LibTorch's CPU device plain `from_data`.
+    #[test]
+    fn uploads_match_from_data() {
+        for device in devices() {
+            let mut values: Vec<f32> = (0..6000).map(|i| i as f32 * 0.5 - 7.0).collect();
+            let want = Tensor::<3>::from_data(TensorData::new(values.clone(), [10, 20, 30]), &device).to_data();
+            let busy = random([4, 4, 256, 64], 1.0, 0, &device, DType::F32);
+            let busy = busy.clone().matmul(busy.swap_dims(2, 3));
+            assert_eq!(upload(&values, [10, 20, 30], &device).is_some(), device != Device::libtorch(), "the pinned path on the GPU only");
+            let got = crate::device::upload(&values, [10, 20, 30], &device);
+            let tracked = crate::device::upload(&values, [10, 20, 30], &device.clone().autodiff());
+            values.fill(f32::NAN);
+            assert!(tracked.is_autodiff());
+            assert_eq!(got.to_data(), want);
+            assert_eq!(tracked.inner().to_data(), want);
+            assert!(busy.slice([0..1, 0..1, 0..1, 0..1]).into_scalar::<f32>().is_finite());
         }
     }
 

@@ -7,10 +7,11 @@
 //!   writes `run_dir/checkpoints/` off the training thread.
 //! - [`Trainer::step`]: forward, loss and backward per micro-batch, the gradient sum
 //!   all-reduced over ranks ([`Collective`]: MPI, or NCCL on GPUs), averaged, clipped,
-//!   checked, and one AdamW update; `sampo-train`, the tests and `bench-gpu` all call it.
+//!   checked, and one AdamW update; the tests and `bench-gpu` call it, `sampo-train` its
+//!   [`Trainer::step_overlapping`], which prepares the next batch while the GPU runs the backward.
 //! - [`flat`]: parameters and gradients as one flat buffer in module visit order.
 //! - [`optim`]: AdamW over the flat buffers on the training device; warm-up + cosine schedule.
-//! - [`stage`]: each stage's loss and validation metrics.
+//! - [`stage`]: each stage's batch preparation (upload, tokenization), loss and validation metrics.
 //! - [`tensors`]: the loader's host batches as tensors.
 #![deny(missing_docs)]
 

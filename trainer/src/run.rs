@@ -144,14 +144,26 @@ fn run_loop<O: Objective>(
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     log.start(start);
     let started = Instant::now();
-    for step in start..steps {
+    // Each step's micro-batches are read and prepared while the GPU runs the step before (with
+    // the seconds the loop waited for the loader). A batch that fails to load fails the step
+    // that needs it, once the step before is logged and checkpointed.
+    let fetch = || -> anyhow::Result<(Vec<O::Batch>, f64)> {
         let wait = Instant::now();
         let clips = loader.next()?;
         let data_wait = wait.elapsed().as_secs_f64();
-        let micro_batches: Vec<&[Clip]> = clips.chunks(micro).collect();
+        Ok((clips.chunks(micro).map(|c| objective.prepare(c)).collect(), data_wait))
+    };
+    let mut next = if start < steps { Some(fetch()) } else { None };
+    for step in start..steps {
+        let (micro_batches, data_wait) = next.take().expect("a batch prepared for every step")?;
         let lr = lr_at(&cfg.optim, step, steps);
-        let device = trainer.device().clone();
-        let stats = trainer.step(step, lr, &micro_batches, |model, clips| objective.loss(model, clips, &device))?;
+        let prepare_next = || {
+            if step + 1 < steps {
+                next = Some(fetch());
+            }
+            Ok(())
+        };
+        let stats = trainer.step_overlapping(step, lr, &micro_batches, |model, b| objective.loss(model, b), prepare_next)?;
         heartbeat.beat(step + 1)?;
         let done = step + 1;
         let stop = time_is_up(cfg.train.time_limit_s, started, collective);

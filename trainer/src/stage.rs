@@ -15,14 +15,21 @@ use serde_json::{json, Map, Value};
 use crate::tensors::{leading_actions, leading_rewards, ClipTensors};
 use sampo_data::loader::ClipBatch;
 
-/// A stage: its model, its training loss, its validation metrics.
+/// A stage: its model, how it prepares a batch, its training loss, its validation metrics.
 pub trait Objective {
     /// The trained module.
     type Model: Module + Clone + Send + 'static;
+    /// A micro-batch made ready for the loss on the training device: everything about it that
+    /// does not depend on the weights under training.
+    type Batch;
     /// The stage it trains.
     const STAGE: Stage;
-    /// Training loss on autodiff `device`, plus named parts to log.
-    fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>);
+    /// Uploads `clips` (and tokenizes them, for the transformer). The trainer calls it for the
+    /// next step while the GPU still runs the current one's backward, so it reads nothing back
+    /// from the device: a read would wait for all the work queued so far.
+    fn prepare(&self, clips: &[Clip]) -> Self::Batch;
+    /// Training loss on the autodiff device, plus named parts to log.
+    fn loss(&self, model: &Self::Model, batch: &Self::Batch) -> (Tensor<1>, Map<String, Value>);
     /// Validation metrics over held-out batches (no dropout, no autodiff).
     fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value>;
 }
@@ -67,7 +74,8 @@ impl ClipShape {
 pub struct TokenizerObjective {
     /// Clip layout.
     pub shape: ClipShape,
-    /// The training device without autodiff (validation runs there).
+    /// The training device without autodiff (validation runs there; training on its
+    /// autodiff version).
     pub device: Device,
     /// The perceptual term: the LPIPS network (frozen, on the autodiff device) and its weight.
     pub perceptual: Option<(Lpips, f64)>,
@@ -108,12 +116,15 @@ fn mean(v: &[f64]) -> f64 {
 
 impl Objective for TokenizerObjective {
     type Model = AsymmetricTokenizer;
+    type Batch = ClipTensors;
     const STAGE: Stage = Stage::Tokenizer;
 
-    fn loss(&self, model: &Self::Model, clips: &[Clip], device: &Device) -> (Tensor<1>, Map<String, Value>) {
-        let s = self.shape;
-        let batch = ClipTensors::of(&s.collate(clips), device);
-        let out = model.forward(batch.frames.clone(), s.context);
+    fn prepare(&self, clips: &[Clip]) -> ClipTensors {
+        ClipTensors::of(&self.shape.collate(clips), &self.device.clone().autodiff())
+    }
+
+    fn loss(&self, model: &Self::Model, batch: &ClipTensors) -> (Tensor<1>, Map<String, Value>) {
+        let out = model.forward(batch.frames.clone(), self.shape.context);
         let mut parts = json!({
             "l1": scalar(out.l1.clone()),
             "vq_context": scalar(out.vq_context.clone()),
@@ -126,7 +137,7 @@ impl Objective for TokenizerObjective {
         if let Some((net, weight)) = &self.perceptual {
             let [b, t, c, h, w] = batch.frames.dims();
             let recon = Tensor::cat(vec![out.recon_context, out.recon_future], 1).reshape([b * t, c, h, w]);
-            let lpips = net.distance(recon, batch.frames.reshape([b * t, c, h, w])).mean();
+            let lpips = net.distance(recon, batch.frames.clone().reshape([b * t, c, h, w])).mean();
             parts.insert("lpips".into(), json!(scalar(lpips.clone())));
             loss = loss + lpips.mul_scalar(*weight);
         }
@@ -185,7 +196,7 @@ pub struct TransformerObjective {
 
 impl TransformerObjective {
     /// Tokenizes clips on the inner backend and lays them out for the transformer.
-    fn batch(&self, clips: &[Clip]) -> TransformerBatch {
+    fn tokenize(&self, clips: &[Clip]) -> TransformerBatch {
         let s = self.shape;
         let host = s.collate(clips);
         let clip = ClipTensors::of(&host, &self.device);
@@ -229,10 +240,15 @@ fn ce_fields(total: f64, per_scale: Vec<f64>, reward: Option<f64>) -> Map<String
 
 impl Objective for TransformerObjective {
     type Model = SampoTransformer;
+    type Batch = TransformerBatch;
     const STAGE: Stage = Stage::Transformer;
 
-    fn loss(&self, model: &Self::Model, clips: &[Clip], _device: &Device) -> (Tensor<1>, Map<String, Value>) {
-        let batch = self.batch(clips);
+    fn prepare(&self, clips: &[Clip]) -> TransformerBatch {
+        self.tokenize(clips)
+    }
+
+    fn loss(&self, model: &Self::Model, batch: &TransformerBatch) -> (Tensor<1>, Map<String, Value>) {
+        let batch = batch.clone();
         let batch = TransformerBatch {
             context_f_hat: batch.context_f_hat.autodiff(),
             teacher_forcing: batch.teacher_forcing.autodiff(),
@@ -252,7 +268,7 @@ impl Objective for TransformerObjective {
         let k = model.scales().len();
         let (mut total, mut per_scale, mut reward) = (0.0, vec![0.0; k], None::<f64>);
         for clips in batches {
-            let loss = model.loss(&self.batch(clips));
+            let loss = model.loss(&self.tokenize(clips));
             total += scalar(loss.ce.total);
             for (acc, ce) in per_scale.iter_mut().zip(loss.ce.per_scale) {
                 *acc += scalar(ce);
@@ -312,14 +328,13 @@ mod tests {
         let device = Device::flex();
         device.seed(7);
         let objective = TransformerObjective { tokenizer: tokenizer(&tok_cfg, &device), shape: SHAPE, device: device.clone(), dtype: FloatDType::F32 };
-        let autodiff = device.clone().autodiff();
-        let model = transformer(&model_cfg, &tok_cfg, &autodiff);
+        let model = transformer(&model_cfg, &tok_cfg, &device.clone().autodiff());
         let settings = StepSettings { grad_clip: 0.0, dtype: FloatDType::F32, seed: 7 };
         let mut trainer = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);
-        let train: Vec<Vec<Clip>> = (0..4).map(|i| clips(16, i)).collect();
+        let train: Vec<TransformerBatch> = (0..4).map(|i| objective.prepare(&clips(16, i))).collect();
         for step in 0..300 {
-            let batch = [train[step % train.len()].as_slice()];
-            trainer.step(step as u64, optim.lr, &batch, |m, clips| objective.loss(m, clips, &autodiff)).unwrap();
+            let batch = std::slice::from_ref(&train[step % train.len()]);
+            trainer.step(step as u64, optim.lr, batch, |m, b| objective.loss(m, b)).unwrap();
         }
         let held_out = objective.evaluate(trainer.model(), &[clips(64, 99)]);
         let mse = held_out["reward_mse"].as_f64().unwrap();

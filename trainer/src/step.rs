@@ -30,7 +30,9 @@ pub struct StepSettings {
     pub seed: u64,
 }
 
-/// Seconds spent in each phase of a step, summed over its micro-batches.
+/// Seconds spent in each phase of a step, summed over its micro-batches. Unless profiling,
+/// the kernels [`Trainer::step_overlapping`]'s `meanwhile` queues (the next batch's tokenizer)
+/// run on the GPU ahead of the all-reduce and the update, and their time lands in those.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Phases {
     /// Forward and loss, to the loss read back.
@@ -128,6 +130,22 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// holds as many micro-batches) and averaged, clipped, checked for non-finite values, and
     /// applied. The loss is averaged the same way.
     pub fn step<B>(&mut self, step: u64, lr: f64, micro_batches: &[B], loss: impl Fn(&M, &B) -> (Tensor<1>, Map<String, Value>)) -> anyhow::Result<StepStats> {
+        self.step_overlapping(step, lr, micro_batches, loss, || Ok(()))
+    }
+
+    /// [`step`](Self::step), running `meanwhile` on the host once the last backward is queued
+    /// on the device and before the step first waits for it: the GPU's backward covers what
+    /// `meanwhile` does, such as preparing the next step's batches. Its host time is in no
+    /// phase (when profiling, the backward's lap has waited for the GPU, so nothing overlaps).
+    /// An error from `meanwhile` ends the step before the update.
+    pub fn step_overlapping<B>(
+        &mut self,
+        step: u64,
+        lr: f64,
+        micro_batches: &[B],
+        loss: impl Fn(&M, &B) -> (Tensor<1>, Map<String, Value>),
+        meanwhile: impl FnOnce() -> anyhow::Result<()>,
+    ) -> anyhow::Result<StepStats> {
         let mut phases = Phases::default();
         let mut clock = Clock::new(self.profile);
         let n_local = micro_batches.len();
@@ -150,6 +168,10 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
             parts = batch_parts;
         }
         let Some(grad) = grad_sum else { bail!("step {step}: no micro-batch on rank {}", self.collective.rank()) };
+        // The GPU is still on the backward: the host is free until the all-reduce or the
+        // gradient norm waits for it.
+        meanwhile()?;
+        clock.lap(None);
         let (grad, loss_sum) = all_reduce(grad, loss_sum, self.collective);
         phases.reduce_s = clock.lap(Some(&grad));
         // The mean over micro-batches is the gradient of the global batch's mean loss.
@@ -267,6 +289,33 @@ mod tests {
         let (w, s) = (whole.optimizer().download().0, split.optimizer().download().0);
         assert!(w.iter().zip(&s).all(|(a, b)| (a - b).abs() < 1e-6), "{w:?} vs {s:?}");
         assert_eq!(whole.optimizer().t, 3);
+    }
+
+    /// `meanwhile` runs once, after every micro-batch's loss and before the update; its error
+    /// ends the step with the weights unchanged.
+    #[test]
+    fn meanwhile_runs_after_the_backward_and_before_the_update() {
+        let device = Device::flex();
+        let optim: OptimConfig = toml::from_str("lr = 1e-2\n").unwrap();
+        let settings = StepSettings { grad_clip: 1.0, dtype: FloatDType::F32, seed: 0 };
+        let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
+        let mut trainer = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);
+        let losses = std::cell::Cell::new(0);
+        let loss = |m: &Linear, _: &()| {
+            losses.set(losses.get() + 1);
+            (m.weight.val().sum(), Map::new())
+        };
+        let mut seen = Vec::new();
+        trainer.step_overlapping(0, 1e-2, &[(), ()], loss, || {
+            seen.push(losses.get());
+            Ok(())
+        })
+        .unwrap();
+        assert_eq!(seen, vec![2]);
+        let before = trainer.optimizer().download().0;
+        let err = trainer.step_overlapping(1, 1e-2, &[()], loss, || bail!("the next batch is unreadable")).unwrap_err();
+        assert_eq!(err.to_string(), "the next batch is unreadable");
+        assert_eq!(trainer.optimizer().download().0, before);
     }
 
     /// A non-finite loss stops the step before the update: the weights are unchanged.

@@ -7,6 +7,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 use burn::tensor::module::{conv2d, max_pool2d};
 use burn::tensor::ops::{ConvOptions, MaxPoolOptions};
+use sampo_ops::device::upload;
 
 use super::weights::{Weights, WeightsError};
 
@@ -51,8 +52,8 @@ impl Lpips {
     /// `a, b: [batch, 3, H, W]` in `[-1, 1]` → `[batch]`
     pub fn distance(&self, a: Tensor<4>, b: Tensor<4>) -> Tensor<1> {
         let device = a.device();
-        let shift = Tensor::<1>::from_floats([-0.030, -0.088, -0.188], &device).reshape([1, 3, 1, 1]);
-        let scale = Tensor::<1>::from_floats([0.458, 0.448, 0.450], &device).reshape([1, 3, 1, 1]);
+        let shift = upload(&[-0.030, -0.088, -0.188], [1, 3, 1, 1], &device);
+        let scale = upload(&[0.458, 0.448, 0.450], [1, 3, 1, 1], &device);
         let prep = |x: Tensor<4>| (x - shift.clone()) / scale.clone();
         let (fa, fb) = (self.features(prep(a)), self.features(prep(b)));
         let batch = fa[0].dims()[0];

@@ -1,7 +1,8 @@
 //! Safe calls into `shim/torch_shim.cpp`: torch's autograd engine run from a graph edge with
 //! incoming gradients, block-causal attention by query chunks with its own backward,
-//! torch's fused AdamW kernel, and its GPU allocator's peak. A C++ exception comes back as a panic
-//! carrying torch's message, as `tch`'s own unchecked calls do.
+//! torch's fused AdamW kernel, its GPU allocator's peak, and uploads through its pinned host
+//! allocator. A C++ exception comes back as a panic carrying torch's message, as `tch`'s own
+//! unchecked calls do.
 
 use std::ffi::{c_char, c_double, c_int, c_void, CStr};
 
@@ -20,6 +21,7 @@ extern "C" {
         results: *mut Handle,
     ) -> *mut c_char;
     fn sampo_shim_take_memory_peak(index: c_int, peak: *mut i64) -> *mut c_char;
+    fn sampo_shim_upload_pinned(data: *const f32, sizes: *const i64, ndim: c_int, index: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_chunked_attention(q: Handle, k: Handle, v: Handle, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
     #[allow(clippy::too_many_arguments)]
     fn sampo_shim_fused_adamw(
@@ -107,6 +109,20 @@ pub(crate) fn take_memory_peak(index: usize) -> u64 {
     // SAFETY: `peak` outlives the call, which writes it on success.
     check(unsafe { sampo_shim_take_memory_peak(index as c_int, &mut peak) }, "memory peak");
     peak as u64
+}
+
+/// `values` as an f32 tensor of `sizes` on GPU `index`, staged in pinned host memory and
+/// copied without waiting for the kernels already queued there.
+pub(crate) fn upload_pinned(values: &[f32], sizes: &[i64], index: usize) -> tch::Tensor {
+    assert_eq!(values.len() as i64, sizes.iter().product::<i64>(), "one value per element");
+    let mut out: Handle = std::ptr::null_mut();
+    // SAFETY: `values` holds the elements `sizes` describes and outlives the call, which copies
+    // them; on success the shim wrote a new tensor handle into `out`, which the tch tensor owns.
+    unsafe {
+        let error = sampo_shim_upload_pinned(values.as_ptr(), sizes.as_ptr(), sizes.len() as c_int, index as c_int, &mut out);
+        check(error, "pinned upload");
+        tch::Tensor::from_ptr(out as *mut _)
+    }
 }
 
 /// Attention under a block-causal mask by query chunks, as one node of torch's graph: chunk

@@ -291,15 +291,20 @@ mod tests {
         assert_eq!(whole.optimizer().t, 3);
     }
 
-    /// `meanwhile` runs once, after every micro-batch's loss and before the update; its error
-    /// ends the step with the weights unchanged.
-    #[test]
-    fn meanwhile_runs_after_the_backward_and_before_the_update() {
+    /// A 3 → 2 linear layer on flex, clipped at 1, lr 1e-2, alone.
+    fn linear_trainer() -> Trainer<'static, Linear> {
         let device = Device::flex();
         let optim: OptimConfig = toml::from_str("lr = 1e-2\n").unwrap();
         let settings = StepSettings { grad_clip: 1.0, dtype: FloatDType::F32, seed: 0 };
         let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
-        let mut trainer = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);
+        Trainer::new(model, &optim, settings, &crate::SingleProcess, &device)
+    }
+
+    /// `meanwhile` runs once, after every micro-batch's loss and before the update; its error
+    /// ends the step with the weights unchanged.
+    #[test]
+    fn meanwhile_runs_after_the_backward_and_before_the_update() {
+        let mut trainer = linear_trainer();
         let losses = std::cell::Cell::new(0);
         let loss = |m: &Linear, _: &()| {
             losses.set(losses.get() + 1);
@@ -321,11 +326,7 @@ mod tests {
     /// A non-finite loss stops the step before the update: the weights are unchanged.
     #[test]
     fn a_non_finite_loss_is_refused_before_the_update() {
-        let device = Device::flex();
-        let optim: OptimConfig = toml::from_str("lr = 1e-2\n").unwrap();
-        let settings = StepSettings { grad_clip: 1.0, dtype: FloatDType::F32, seed: 0 };
-        let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
-        let mut trainer = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);
+        let mut trainer = linear_trainer();
         let before = trainer.optimizer().download().0;
         let nan = |m: &Linear, _: &()| (m.weight.val().sum().mul_scalar(f32::NAN), Map::new());
         let err = trainer.step(4, 1e-2, &[()], nan).unwrap_err().to_string();

@@ -45,7 +45,8 @@ pub struct DataConfig {
     /// Skip an unreadable episode with a warning (counted in the metrics) instead of failing.
     #[serde(default)]
     pub skip_corrupt: bool,
-    /// Threads that read and augment clips ahead of the trainer; 0 = half the cores.
+    /// Threads that read and augment clips ahead of the trainer; 0 = half the rank's cores
+    /// when the model trains on the CPU, all but two when it trains on a GPU.
     #[serde(default)]
     pub loader_threads: usize,
     /// Trajectory-aware motion prompts built from each clip's observed frames (the model

@@ -126,14 +126,16 @@ fn read_step_parallel(pool: &rayon::ThreadPool, index: &MixtureIndex, spec: &Str
     })
 }
 
-/// Loader threads when the config says 0: half the cores (the other half feeds the
-/// accelerator or computes), at least one.
-pub fn default_loader_threads() -> usize {
-    std::thread::available_parallelism().map_or(1, |n| (n.get() / 2).max(1))
+/// Loader threads when the config says 0, of the `cores` a rank has: where the model computes
+/// on those cores, half of them (the other half computes); where it runs on a GPU, all but two
+/// (the training thread only launches kernels, and one to spare). At least one.
+pub fn default_loader_threads(cores: usize, model_on_cpu: bool) -> usize {
+    let threads = if model_on_cpu { cores / 2 } else { cores.saturating_sub(2) };
+    threads.max(1)
 }
 
 /// A background thread reading steps `start..end` ahead of the trainer (two batches deep),
-/// each step's clips spread over `threads` loader threads (0: [`default_loader_threads`]).
+/// each step's clips spread over `threads` loader threads.
 pub struct Prefetcher {
     rx: Receiver<Result<Vec<Clip>, DataError>>,
 }
@@ -141,7 +143,7 @@ pub struct Prefetcher {
 impl Prefetcher {
     /// Starts reading.
     pub fn spawn(index: Arc<MixtureIndex>, spec: StreamSpec, steps: Range<u64>, threads: usize) -> Self {
-        let threads = if threads == 0 { default_loader_threads() } else { threads };
+        let threads = threads.max(1);
         let (tx, rx) = sync_channel(2);
         std::thread::spawn(move || {
             let pool = (threads > 1).then(|| rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("loader threads"));
@@ -169,6 +171,15 @@ impl Prefetcher {
 mod tests {
     use super::*;
     use crate::synth::{synth_episode, SynthSpec};
+
+    /// Half the cores beside a CPU model, all but two beside a GPU one, never none.
+    #[test]
+    fn loader_threads_leave_the_model_its_cores() {
+        assert_eq!(default_loader_threads(16, true), 8);
+        assert_eq!(default_loader_threads(16, false), 14);
+        assert_eq!(default_loader_threads(2, false), 1);
+        assert_eq!(default_loader_threads(1, true), 1);
+    }
 
     /// Several loader threads read exactly the clips, in the order, one thread reads; the
     /// ranks' slots tile the global batch in order.

@@ -67,8 +67,14 @@ pub fn compute_threads(spec: DeviceSpec) -> Option<usize> {
         #[cfg(feature = "tch")]
         DeviceSpec::LibTorchCpu => Some(tch::get_num_threads().max(1) as usize),
         // flex's pool is rayon's, sized as rayon sizes its global pool.
-        _ => Some(rayon_num_threads().unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from))),
+        _ => Some(rank_cores()),
     }
+}
+
+/// The cores this rank may use: the launcher's `RAYON_NUM_THREADS` (its share of the host),
+/// else all of the machine's.
+pub fn rank_cores() -> usize {
+    rayon_num_threads().unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from))
 }
 
 /// Host values as an f32 tensor of `shape` on `device`. On a LibTorch GPU the copy is queued

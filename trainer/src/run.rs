@@ -13,7 +13,7 @@ use sampo_checkpoint::metrics::{MetricsWriter, METRICS_FILE};
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainMeta, TrainState};
 use sampo_config::{RunConfig, Stage};
 use sampo_ops::device::float_dtype;
-use sampo_data::loader::{rank_slots, read_step, Prefetcher, StreamSpec};
+use sampo_data::loader::{default_loader_threads, rank_slots, read_step, Prefetcher, StreamSpec};
 use sampo_data::prompt::PromptSpec;
 use sampo_data::{Clip, IndexOptions, MixtureIndex, Split};
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
@@ -139,7 +139,7 @@ fn run_loop<O: Objective>(
         .collect::<Result<_, _>>()?;
     let mut log = Logger::open(cfg, rank, index.clone())?;
     let mut final_eval = if start == 0 { log.validation(0, objective.evaluate(trainer.model(), &eval_batches))? } else { Map::new() };
-    let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, cfg.data.loader_threads);
+    let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, loader_threads(cfg));
     let mut checkpoints = Checkpointer::new(cfg, collective, mirror);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     log.start(start);
@@ -185,6 +185,14 @@ fn run_loop<O: Objective>(
     log.finish();
     let checkpoint = checkpoints.finish()?.or_else(|| ckpt::newest_valid(&cfg.run_dir)).unwrap_or_default();
     Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+/// The config's loader threads; for 0, the default for where the model computes.
+fn loader_threads(cfg: &RunConfig) -> usize {
+    match cfg.data.loader_threads {
+        0 => default_loader_threads(crate::device::rank_cores(), crate::device::compute_threads(cfg.device).is_some()),
+        n => n,
+    }
 }
 
 /// The train state to continue from: rank 0 first fetches a newer remote checkpoint into the

@@ -195,26 +195,6 @@ pub struct TransformerObjective {
 }
 
 impl TransformerObjective {
-    /// Tokenizes clips on the inner backend and lays them out for the transformer.
-    fn tokenize(&self, clips: &[Clip]) -> TransformerBatch {
-        let s = self.shape;
-        let host = s.collate(clips);
-        let clip = ClipTensors::of(&host, &self.device);
-        let codes = self.tokenizer.encode_clip(clip.frames, s.context);
-        let b = clips.len();
-        // Each future frame's start token carries the action leading into it.
-        let actions = leading_actions(&host, s.context, &self.device);
-        let rewards = leading_rewards(&host, s.context, &self.device);
-        let prompt = clip.prompts.map(|(images, keep)| {
-            let [_, c, h, w] = images.dims();
-            let f_hat = self.tokenizer.context_f_hat(images.reshape([b, 1, c, h, w]));
-            let [_, _, n, e] = f_hat.dims();
-            PromptBatch { f_hat: f_hat.reshape([b, n, e]), keep }
-        });
-        let batch = TransformerBatch { context_f_hat: codes.context_f_hat, teacher_forcing: codes.teacher_forcing, actions, targets: codes.targets, rewards, prompt };
-        self.cast(batch)
-    }
-
     /// The batch's float inputs in the model's precision (the tokenizer works in f32; a cast
     /// to the dtype a tensor already has is a no-op).
     fn cast(&self, b: TransformerBatch) -> TransformerBatch {
@@ -243,8 +223,24 @@ impl Objective for TransformerObjective {
     type Batch = TransformerBatch;
     const STAGE: Stage = Stage::Transformer;
 
+    /// Tokenizes clips on the inner backend and lays them out for the transformer.
     fn prepare(&self, clips: &[Clip]) -> TransformerBatch {
-        self.tokenize(clips)
+        let s = self.shape;
+        let host = s.collate(clips);
+        let clip = ClipTensors::of(&host, &self.device);
+        let codes = self.tokenizer.encode_clip(clip.frames, s.context);
+        let b = clips.len();
+        // Each future frame's start token carries the action leading into it.
+        let actions = leading_actions(&host, s.context, &self.device);
+        let rewards = leading_rewards(&host, s.context, &self.device);
+        let prompt = clip.prompts.map(|(images, keep)| {
+            let [_, c, h, w] = images.dims();
+            let f_hat = self.tokenizer.context_f_hat(images.reshape([b, 1, c, h, w]));
+            let [_, _, n, e] = f_hat.dims();
+            PromptBatch { f_hat: f_hat.reshape([b, n, e]), keep }
+        });
+        let batch = TransformerBatch { context_f_hat: codes.context_f_hat, teacher_forcing: codes.teacher_forcing, actions, targets: codes.targets, rewards, prompt };
+        self.cast(batch)
     }
 
     fn loss(&self, model: &Self::Model, batch: &TransformerBatch) -> (Tensor<1>, Map<String, Value>) {
@@ -268,7 +264,7 @@ impl Objective for TransformerObjective {
         let k = model.scales().len();
         let (mut total, mut per_scale, mut reward) = (0.0, vec![0.0; k], None::<f64>);
         for clips in batches {
-            let loss = model.loss(&self.tokenize(clips));
+            let loss = model.loss(&self.prepare(clips));
             total += scalar(loss.ce.total);
             for (acc, ce) in per_scale.iter_mut().zip(loss.ce.per_scale) {
                 *acc += scalar(ce);

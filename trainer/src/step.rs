@@ -110,11 +110,6 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         &self.layout
     }
 
-    /// The autodiff device the model trains on.
-    pub fn device(&self) -> &Device {
-        &self.device
-    }
-
     /// The optimiser's flat state on the training device.
     pub fn optimizer(&self) -> &FlatAdamW {
         &self.optimizer

@@ -31,8 +31,7 @@ use burn::prelude::*;
 use burn::tensor::Distribution;
 use sampo_config::{load_toml, DeviceSpec, OptimConfig, TokenizerConfig, TransformerConfig};
 use sampo_model::transformer::{transformer, TransformerBatch};
-use sampo_trainer::{Collective, Phases, SingleProcess, StepSettings, Trainer};
-use serde_json::Map;
+use sampo_trainer::{Collective, LossParts, Phases, SingleProcess, StepSettings, Trainer};
 
 fn arg(name: &str, default: &str) -> String {
     let args: Vec<String> = std::env::args().collect();
@@ -82,12 +81,12 @@ fn main() -> anyhow::Result<()> {
             rewards: None,
             prompt: None,
         };
-        // `sampo-train`'s own step. The timed steps sync only where it does (reading the
-        // loss, and the gradient norm for the finiteness check); a second, profiled pass ends
-        // each phase on a one-element read-back, so its time is the GPU's, not the launch
-        // queue's: forward (to the loss), backward (to the flat gradient), all-reduce (with
+        // `sampo-train`'s own step. The timed steps sync only where it does (once: the
+        // gradient norm and the loss read back together for the finiteness check); a second,
+        // profiled pass ends each phase on a one-element read-back, so its time is the GPU's,
+        // not the launch queue's: forward (to the loss), backward (to the flat gradient), all-reduce (with
         // `--reduce`), clipping and AdamW. torch_step.py times its steps the same two ways.
-        let loss = |model: &sampo_model::transformer::SampoTransformer, b: &TransformerBatch| (model.loss(b).total(), Map::new());
+        let loss = |model: &sampo_model::transformer::SampoTransformer, b: &TransformerBatch| (model.loss(b).total(), LossParts::default());
         let batches = [b];
         let mut step = 0u64;
         let mut run = |trainer: &mut Trainer<'_, _>| -> anyhow::Result<sampo_trainer::StepStats> {

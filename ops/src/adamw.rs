@@ -125,22 +125,39 @@ pub fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay
     }
 }
 
-/// The factor that scales `grad` to an L2 norm of at most `max_norm` (torch's
-/// `clip_grad_norm_`: `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns clipping
-/// off), for [`AdamWStep::grad_factor`], and the norm. The norm is summed in f64 on the host
-/// and in f32 on an accelerator, where one scalar crosses to the host.
-pub fn clip_factor(grad: &Tensor<1>, max_norm: f64) -> (f64, f64) {
-    let norm = l2_norm(grad);
-    let factor = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
-    (factor, norm)
+/// What [`clip_factor`] reads back: the clipping factor, the gradient's norm, and the
+/// riders' values in order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Clipping {
+    /// Scales the gradient to an L2 norm of at most `max_norm`, for [`AdamWStep::grad_factor`].
+    pub factor: f64,
+    /// The gradient's L2 norm before clipping.
+    pub norm: f64,
+    /// The riders' values.
+    pub riders: Vec<f32>,
 }
 
-fn l2_norm(grad: &Tensor<1>) -> f64 {
+/// The factor that scales `grad` to an L2 norm of at most `max_norm` (torch's
+/// `clip_grad_norm_`: `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns clipping
+/// off), and the norm. The norm is summed in f64 on the host and in f32 on an accelerator.
+/// `riders` (one-dimensional f32 tensors on `grad`'s device, such as the loss) come back in
+/// the same transfer as the norm: on a GPU each read waits for all the work queued before
+/// it, so one read per step keeps the device's queue full.
+pub fn clip_factor(grad: &Tensor<1>, max_norm: f64, riders: Vec<Tensor<1>>) -> Clipping {
+    let (norm, riders) = norm_and_riders(grad, riders);
+    let factor = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
+    Clipping { factor, norm, riders }
+}
+
+fn norm_and_riders(grad: &Tensor<1>, riders: Vec<Tensor<1>>) -> (f64, Vec<f32>) {
     #[cfg(feature = "tch")]
     if let Some(norm) = crate::torch::l2_norm(grad) {
-        return norm;
+        let mut values = host(Tensor::cat([vec![norm], riders].concat(), 0));
+        let norm = values.remove(0) as f64;
+        return (norm, values);
     }
-    host(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>().sqrt()
+    let norm = host(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>().sqrt();
+    (norm, if riders.is_empty() { Vec::new() } else { host(Tensor::cat(riders, 0)) })
 }
 
 #[cfg(test)]
@@ -171,15 +188,18 @@ mod tests {
     }
 
     /// Clipping by hand: a 3-4-5 gradient clipped to norm 1 (factor 1 / (5 + 1e-6)); below
-    /// the limit, and with clipping off, the factor is 1.
+    /// the limit, and with clipping off, the factor is 1. Riders come back in order.
     #[test]
     fn clipping_by_hand() {
-        let g = Tensor::<1>::from_data([3.0f32, 4.0], &Device::flex());
-        let (factor, norm) = clip_factor(&g, 1.0);
-        assert_eq!(norm, 5.0);
-        assert_eq!(factor, 1.0 / (5.0 + 1e-6));
-        assert_eq!(clip_factor(&g, 10.0), (1.0, 5.0));
-        assert_eq!(clip_factor(&g, 0.0), (1.0, 5.0));
+        let device = Device::flex();
+        let g = Tensor::<1>::from_data([3.0f32, 4.0], &device);
+        let riders = vec![Tensor::<1>::from_data([0.5f32], &device), Tensor::<1>::from_data([-1.0f32, 2.0], &device)];
+        let clipping = clip_factor(&g, 1.0, riders);
+        assert_eq!((clipping.factor, clipping.norm), (1.0 / (5.0 + 1e-6), 5.0));
+        assert_eq!(clipping.riders, vec![0.5, -1.0, 2.0]);
+        let unclipped = Clipping { factor: 1.0, norm: 5.0, riders: Vec::new() };
+        assert_eq!(clip_factor(&g, 10.0, Vec::new()), unclipped);
+        assert_eq!(clip_factor(&g, 0.0, Vec::new()), unclipped);
     }
 
     /// The update with a gradient factor is the update of the gradient scaled beforehand,

@@ -201,11 +201,11 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s
     Ok([p, m, v].map(|t| Tensor::from_dispatch(from_plain(t))))
 }
 
-/// The L2 norm of a plain LibTorch float tensor: torch's norm, one read of the buffer and
-/// one scalar to the host; `None` for other tensors.
-pub(crate) fn l2_norm(t: &Tensor<1>) -> Option<f64> {
+/// The L2 norm of a plain LibTorch float tensor as a one-element tensor on its device:
+/// torch's norm, one read of the buffer; `None` for other tensors.
+pub(crate) fn l2_norm(t: &Tensor<1>) -> Option<Tensor<1>> {
     let t = plain_float(t.clone().into_dispatch())?;
-    Some(tch::no_grad(|| t.tensor.norm()).double_value(&[]))
+    Some(Tensor::from_dispatch(from_plain(tch::no_grad(|| t.tensor.norm().reshape([1])))))
 }
 
 /// `parts` concatenated into a new f32 buffer by one `cat` (each part converted as it is
@@ -701,6 +701,25 @@ mod tests {
             assert_eq!(got.to_data(), want);
             assert_eq!(tracked.inner().to_data(), want);
             assert!(busy.slice([0..1, 0..1, 0..1, 0..1]).into_scalar::<f32>().is_finite());
+        }
+    }
+
+    /// The clipping norm on LibTorch (torch's f32 norm, read back with the riders) against
+    /// flex's f64 sum of squares, the riders unchanged by the trip.
+    #[test]
+    fn clip_norm_comes_back_with_its_riders() {
+        let values: Vec<f32> = (0..5000).map(|i| ((i * 37) % 101) as f32 * 0.01 - 0.5).collect();
+        let on = |device: &Device| {
+            let grad = Tensor::<1>::from_data(TensorData::new(values.clone(), [values.len()]), device);
+            let riders = vec![Tensor::<1>::from_data([2.5f32], device), Tensor::<1>::from_data([-1.0f32, 0.125], device)];
+            crate::adamw::clip_factor(&grad, 1.0, riders)
+        };
+        let want = on(&Device::flex());
+        for device in devices() {
+            assert!(l2_norm(&Tensor::<1>::zeros([3], &device)).is_some(), "torch's norm on {device:?}");
+            let got = on(&device);
+            assert!((got.norm - want.norm).abs() < 1e-5 * want.norm, "{got:?} vs {want:?}");
+            assert_eq!(got.riders, vec![2.5, -1.0, 0.125]);
         }
     }
 

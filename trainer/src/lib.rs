@@ -11,6 +11,7 @@
 //!   [`Trainer::step_overlapping`], which prepares the next batch while the GPU runs the backward.
 //! - [`flat`]: parameters and gradients as one flat buffer in module visit order.
 //! - [`optim`]: AdamW over the flat buffers on the training device; warm-up + cosine schedule.
+//! - [`parts`]: a loss's logged parts, left on the device until the step's one read-back.
 //! - [`stage`]: each stage's batch preparation (upload, tokenization), loss and validation metrics.
 //! - [`tensors`]: the loader's host batches as tensors.
 #![deny(missing_docs)]
@@ -25,6 +26,7 @@ pub mod nccl;
 #[cfg(feature = "mpi")]
 pub mod mpi_collective;
 pub mod optim;
+pub mod parts;
 mod run;
 pub mod stage;
 mod step;
@@ -32,4 +34,5 @@ pub mod tensors;
 
 pub use collective::{Collective, SingleProcess};
 pub use run::{train, TrainOutcome};
+pub use parts::LossParts;
 pub use step::{Phases, StepSettings, StepStats, Trainer};

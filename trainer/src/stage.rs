@@ -12,6 +12,7 @@ use sampo_model::tokenizer::AsymmetricTokenizer;
 use sampo_model::transformer::{PromptBatch, SampoTransformer, TransformerBatch};
 use serde_json::{json, Map, Value};
 
+use crate::parts::LossParts;
 use crate::tensors::{leading_actions, leading_rewards, ClipTensors};
 use sampo_data::loader::ClipBatch;
 
@@ -28,8 +29,8 @@ pub trait Objective {
     /// next step while the GPU still runs the current one's backward, so it reads nothing back
     /// from the device: a read would wait for all the work queued so far.
     fn prepare(&self, clips: &[Clip]) -> Self::Batch;
-    /// Training loss on the autodiff device, plus named parts to log.
-    fn loss(&self, model: &Self::Model, batch: &Self::Batch) -> (Tensor<1>, Map<String, Value>);
+    /// Training loss on the autodiff device, plus named parts to log (read back by the step).
+    fn loss(&self, model: &Self::Model, batch: &Self::Batch) -> (Tensor<1>, LossParts);
     /// Validation metrics over held-out batches (no dropout, no autodiff).
     fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value>;
 }
@@ -123,22 +124,15 @@ impl Objective for TokenizerObjective {
         ClipTensors::of(&self.shape.collate(clips), &self.device.clone().autodiff())
     }
 
-    fn loss(&self, model: &Self::Model, batch: &ClipTensors) -> (Tensor<1>, Map<String, Value>) {
+    fn loss(&self, model: &Self::Model, batch: &ClipTensors) -> (Tensor<1>, LossParts) {
         let out = model.forward(batch.frames.clone(), self.shape.context);
-        let mut parts = json!({
-            "l1": scalar(out.l1.clone()),
-            "vq_context": scalar(out.vq_context.clone()),
-            "vq_future": scalar(out.vq_future.clone()),
-        })
-        .as_object()
-        .cloned()
-        .unwrap();
+        let mut parts = LossParts::default().one("l1", out.l1.clone()).one("vq_context", out.vq_context.clone()).one("vq_future", out.vq_future.clone());
         let mut loss = out.loss();
         if let Some((net, weight)) = &self.perceptual {
             let [b, t, c, h, w] = batch.frames.dims();
             let recon = Tensor::cat(vec![out.recon_context, out.recon_future], 1).reshape([b * t, c, h, w]);
             let lpips = net.distance(recon, batch.frames.clone().reshape([b * t, c, h, w])).mean();
-            parts.insert("lpips".into(), json!(scalar(lpips.clone())));
+            parts = parts.one("lpips", lpips.clone());
             loss = loss + lpips.mul_scalar(*weight);
         }
         (loss, parts)
@@ -243,7 +237,7 @@ impl Objective for TransformerObjective {
         self.cast(batch)
     }
 
-    fn loss(&self, model: &Self::Model, batch: &TransformerBatch) -> (Tensor<1>, Map<String, Value>) {
+    fn loss(&self, model: &Self::Model, batch: &TransformerBatch) -> (Tensor<1>, LossParts) {
         let batch = batch.clone();
         let batch = TransformerBatch {
             context_f_hat: batch.context_f_hat.autodiff(),
@@ -254,8 +248,10 @@ impl Objective for TransformerObjective {
             prompt: batch.prompt.map(|p| PromptBatch { f_hat: p.f_hat.autodiff(), keep: p.keep }),
         };
         let loss = model.loss(&batch);
-        let per_scale = loss.ce.per_scale.iter().cloned().map(scalar).collect();
-        let parts = ce_fields(scalar(loss.ce.total.clone()), per_scale, loss.reward_mse.clone().map(scalar));
+        let mut parts = LossParts::default().one("ce", loss.ce.total.clone()).each("ce_scale", loss.ce.per_scale.clone());
+        if let Some(r) = &loss.reward_mse {
+            parts = parts.one("reward_mse", r.clone());
+        }
         (loss.total(), parts)
     }
 

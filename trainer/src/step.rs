@@ -12,12 +12,13 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_checkpoint::TrainState;
 use sampo_config::OptimConfig;
-use sampo_ops::adamw::clip_factor;
+use sampo_ops::adamw::{clip_factor, Clipping};
 use serde_json::{Map, Value};
 
 use crate::collective::Collective;
 use crate::flat::{self, ParamLayout};
 use crate::optim::FlatAdamW;
+use crate::parts::LossParts;
 
 /// How the step treats its gradients and randomness.
 #[derive(Debug, Clone, Copy)]
@@ -35,7 +36,7 @@ pub struct StepSettings {
 /// run on the GPU ahead of the all-reduce and the update, and their time lands in those.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Phases {
-    /// Forward and loss, to the loss read back.
+    /// Forward and loss.
     pub forward_s: f64,
     /// Backward, to the flat gradient summed over micro-batches.
     pub backward_s: f64,
@@ -124,7 +125,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// rank's `micro_batches`, gradients summed in order, then summed over ranks (every rank
     /// holds as many micro-batches) and averaged, clipped, checked for non-finite values, and
     /// applied. The loss is averaged the same way.
-    pub fn step<B>(&mut self, step: u64, lr: f64, micro_batches: &[B], loss: impl Fn(&M, &B) -> (Tensor<1>, Map<String, Value>)) -> anyhow::Result<StepStats> {
+    pub fn step<B>(&mut self, step: u64, lr: f64, micro_batches: &[B], loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts)) -> anyhow::Result<StepStats> {
         self.step_overlapping(step, lr, micro_batches, loss, || Ok(()))
     }
 
@@ -133,36 +134,37 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// `meanwhile` does, such as preparing the next step's batches. Its host time is in no
     /// phase (when profiling, the backward's lap has waited for the GPU, so nothing overlaps).
     /// An error from `meanwhile` ends the step before the update.
+    ///
+    /// The step waits for the device once: the loss and its parts come back with the gradient
+    /// norm, after the all-reduce, and both are checked before the update.
     pub fn step_overlapping<B>(
         &mut self,
         step: u64,
         lr: f64,
         micro_batches: &[B],
-        loss: impl Fn(&M, &B) -> (Tensor<1>, Map<String, Value>),
+        loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts),
         meanwhile: impl FnOnce() -> anyhow::Result<()>,
     ) -> anyhow::Result<StepStats> {
         let mut phases = Phases::default();
         let mut clock = Clock::new(self.profile);
         let n_local = micro_batches.len();
-        let (mut grad_sum, mut loss_sum, mut parts) = (None::<Tensor<1>>, 0.0f64, Map::new());
+        let (mut grad_sum, mut loss_sum, mut parts) = (None::<Tensor<1>>, None::<Tensor<1>>, LossParts::default());
         for (i, batch) in micro_batches.iter().enumerate() {
             let model = self.model();
             // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
             self.device.seed(step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
             let (value, batch_parts) = loss(model, batch);
-            loss_sum += value.clone().into_scalar::<f32>() as f64; // note: a host sync point
-            phases.forward_s += clock.lap(None);
+            let loss_now = value.clone().inner().cast(FloatDType::F32).reshape([1]);
+            phases.forward_s += clock.lap(Some(&loss_now));
+            loss_sum = Some(add(loss_sum, loss_now));
             let grads = GradientsParams::from_grads(value.backward(), model);
             let grad = flat::gather_grads(model, &grads, &self.optimizer.master.device());
-            let grad = match grad_sum {
-                Some(sum) => sum + grad,
-                None => grad,
-            };
+            let grad = add(grad_sum, grad);
             phases.backward_s += clock.lap(Some(&grad));
             grad_sum = Some(grad);
             parts = batch_parts;
         }
-        let Some(grad) = grad_sum else { bail!("step {step}: no micro-batch on rank {}", self.collective.rank()) };
+        let (Some(grad), Some(loss_sum)) = (grad_sum, loss_sum) else { bail!("step {step}: no micro-batch on rank {}", self.collective.rank()) };
         // The GPU is still on the backward: the host is free until the all-reduce or the
         // gradient norm waits for it.
         meanwhile()?;
@@ -171,10 +173,12 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         phases.reduce_s = clock.lap(Some(&grad));
         // The mean over micro-batches is the gradient of the global batch's mean loss.
         let micro_steps = n_local * self.collective.world_size();
-        let loss_value = loss_sum / micro_steps as f64;
         // (One micro-step: the mean is the sum, and a pass over the buffer saved.)
         let grad = if micro_steps > 1 { grad.mul_scalar(1.0 / micro_steps as f32) } else { grad };
-        let (clip, grad_norm) = clip_factor(&grad, self.settings.grad_clip);
+        let riders = [vec![loss_sum], parts.tensors()].concat();
+        let Clipping { factor: clip, norm: grad_norm, riders } = clip_factor(&grad, self.settings.grad_clip, riders);
+        let loss_value = riders[0] as f64 / micro_steps as f64;
+        let parts = parts.fields(&riders[1..]);
         if !loss_value.is_finite() || !grad_norm.is_finite() {
             bail!("step {step}: non-finite loss {loss_value} or gradient norm {grad_norm}; stopping before the update");
         }
@@ -207,18 +211,23 @@ impl Clock {
     }
 }
 
-/// Sums the gradient over ranks, the loss sum packed behind it so one reduction carries both
-/// (as f32: one rank rounds it the same way, so one and several ranks log the same loss).
-/// One rank skips the collective entirely.
-fn all_reduce(grad: Tensor<1>, loss_sum: f64, collective: &dyn Collective) -> (Tensor<1>, f64) {
+/// `sum + t`, or `t` to start the sum.
+fn add(sum: Option<Tensor<1>>, t: Tensor<1>) -> Tensor<1> {
+    match sum {
+        Some(sum) => sum + t,
+        None => t,
+    }
+}
+
+/// Sums the gradient over ranks, the (one-element) loss sum packed behind it so one
+/// reduction carries both. One rank skips the collective entirely.
+fn all_reduce(grad: Tensor<1>, loss_sum: Tensor<1>, collective: &dyn Collective) -> (Tensor<1>, Tensor<1>) {
     if collective.world_size() == 1 {
-        return (grad, loss_sum as f32 as f64);
+        return (grad, loss_sum);
     }
     let n = grad.dims()[0];
-    let loss = Tensor::<1>::from_data([loss_sum as f32], &grad.device());
-    let summed = collective.all_reduce_sum_device(Tensor::cat(vec![grad, loss], 0));
-    let loss_sum: f32 = summed.clone().slice(n..n + 1).into_scalar();
-    (summed.slice(0..n), loss_sum as f64)
+    let summed = collective.all_reduce_sum_device(Tensor::cat(vec![grad, loss_sum], 0));
+    (summed.clone().slice(0..n), summed.slice(n..n + 1))
 }
 
 /// Seed of one micro-step's randomness (dropout).
@@ -254,11 +263,12 @@ mod tests {
     #[test]
     fn gradients_reduce_with_the_loss_packed_behind() {
         let device = Device::flex();
-        let (reduced, loss) = all_reduce(Tensor::from_data([1.0f32, -2.0, 3.5], &device), 0.25, &TwoAlike);
+        let quarter = || Tensor::<1>::from_data([0.25f32], &device);
+        let (reduced, loss) = all_reduce(Tensor::from_data([1.0f32, -2.0, 3.5], &device), quarter(), &TwoAlike);
         assert_eq!(reduced.into_data().try_into_vec::<f32>().unwrap(), vec![2.0, -4.0, 7.0]);
-        assert_eq!(loss, 0.5);
-        let (alone, loss) = all_reduce(Tensor::from_data([1.0f32], &device), 0.25, &crate::SingleProcess);
-        assert!(alone.dims() == [1] && loss == 0.25);
+        assert_eq!(loss.into_scalar::<f32>(), 0.5);
+        let (alone, loss) = all_reduce(Tensor::from_data([1.0f32], &device), quarter(), &crate::SingleProcess);
+        assert!(alone.dims() == [1] && loss.into_scalar::<f32>() == 0.25);
     }
 
     /// Two micro-batches of one sample each take the step one batch of both takes: the mean
@@ -271,7 +281,7 @@ mod tests {
         let rows = [[1.0f32, -2.0, 0.5], [0.3, 0.1, -1.0]];
         let loss = |m: &Linear, x: &Vec<[f32; 3]>| {
             let x = Tensor::<2>::from_data(TensorData::new(x.concat(), [x.len(), 3]), &device.clone().autodiff());
-            (m.forward(x).square().mean(), Map::new())
+            (m.forward(x).square().mean(), LossParts::default())
         };
         let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
         let mut whole = Trainer::new(model.clone(), &optim, settings, &crate::SingleProcess, &device);
@@ -303,7 +313,7 @@ mod tests {
         let losses = std::cell::Cell::new(0);
         let loss = |m: &Linear, _: &()| {
             losses.set(losses.get() + 1);
-            (m.weight.val().sum(), Map::new())
+            (m.weight.val().sum(), LossParts::default())
         };
         let mut seen = Vec::new();
         trainer.step_overlapping(0, 1e-2, &[(), ()], loss, || {
@@ -318,12 +328,25 @@ mod tests {
         assert_eq!(trainer.optimizer().download().0, before);
     }
 
+    /// The step reports the mean loss over its micro-batches and the parts of the last one.
+    #[test]
+    fn the_last_micro_batch_s_parts_are_logged() {
+        let mut trainer = linear_trainer();
+        let loss = |m: &Linear, x: &f32| {
+            let value = m.weight.val().sum().mul_scalar(0.0).add_scalar(*x);
+            (value.clone(), LossParts::default().one("x", value.clone()).each("twice", vec![value.mul_scalar(2.0)]))
+        };
+        let stats = trainer.step(0, 1e-2, &[1.0, 3.0], loss).unwrap();
+        assert_eq!(stats.loss, 2.0);
+        assert_eq!(Value::Object(stats.parts), serde_json::json!({ "x": 3.0, "twice": [6.0] }));
+    }
+
     /// A non-finite loss stops the step before the update: the weights are unchanged.
     #[test]
     fn a_non_finite_loss_is_refused_before_the_update() {
         let mut trainer = linear_trainer();
         let before = trainer.optimizer().download().0;
-        let nan = |m: &Linear, _: &()| (m.weight.val().sum().mul_scalar(f32::NAN), Map::new());
+        let nan = |m: &Linear, _: &()| (m.weight.val().sum().mul_scalar(f32::NAN), LossParts::default());
         let err = trainer.step(4, 1e-2, &[()], nan).unwrap_err().to_string();
         assert!(err.starts_with("step 4: non-finite loss NaN"), "{err}");
         assert_eq!(trainer.optimizer().download().0, before);

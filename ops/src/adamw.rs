@@ -20,8 +20,8 @@ pub struct AdamWStep {
     pub weight_decay: f64,
     /// The update's number, from 1 (for the bias corrections).
     pub t: u64,
-    /// What the gradient is multiplied by before use: the clipping factor of
-    /// [`clip_factor`] (1: the gradient as it is). Applied inside the update's own pass, so
+    /// What the gradient is multiplied by before use: the factor of [`clip_factor`] (1: the
+    /// gradient as it is). Applied inside the update's own pass, so
     /// clipping costs no pass over the buffer of its own.
     pub grad_factor: f64,
 }
@@ -125,28 +125,31 @@ pub fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay
     }
 }
 
-/// What [`clip_factor`] reads back: the clipping factor, the gradient's norm, and the
-/// riders' values in order.
+/// What [`clip_factor`] reads back: the factor for [`AdamWStep::grad_factor`], the scaled
+/// gradient's norm, and the riders' values in order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Clipping {
-    /// Scales the gradient to an L2 norm of at most `max_norm`, for [`AdamWStep::grad_factor`].
+    /// `scale` times the clipping factor: takes the buffer to the scaled gradient, clipped.
     pub factor: f64,
-    /// The gradient's L2 norm before clipping.
+    /// The L2 norm of `scale × grad`, before clipping.
     pub norm: f64,
     /// The riders' values.
     pub riders: Vec<f32>,
 }
 
-/// The factor that scales `grad` to an L2 norm of at most `max_norm` (torch's
-/// `clip_grad_norm_`: `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns clipping
-/// off), and the norm. The norm is summed in f64 on the host and in f32 on an accelerator.
+/// The factor that takes `grad` to `scale × grad` clipped to an L2 norm of at most `max_norm`
+/// (torch's `clip_grad_norm_`: `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns
+/// clipping off), and the norm of `scale × grad`. `scale` (a gradient sum's 1 / count, for
+/// its mean) is folded into the update's pass this way, rather than a pass of its own. The
+/// norm is summed in f64 on the host and in f32 on an accelerator.
 /// `riders` (one-dimensional f32 tensors on `grad`'s device, such as the loss) come back in
 /// the same transfer as the norm: on a GPU each read waits for all the work queued before
 /// it, so one read per step keeps the device's queue full.
-pub fn clip_factor(grad: &Tensor<1>, max_norm: f64, riders: Vec<Tensor<1>>) -> Clipping {
+pub fn clip_factor(grad: &Tensor<1>, scale: f64, max_norm: f64, riders: Vec<Tensor<1>>) -> Clipping {
     let (norm, riders) = norm_and_riders(grad, riders);
-    let factor = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
-    Clipping { factor, norm, riders }
+    let norm = norm * scale;
+    let clip = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
+    Clipping { factor: scale * clip, norm, riders }
 }
 
 fn norm_and_riders(grad: &Tensor<1>, riders: Vec<Tensor<1>>) -> (f64, Vec<f32>) {
@@ -188,18 +191,22 @@ mod tests {
     }
 
     /// Clipping by hand: a 3-4-5 gradient clipped to norm 1 (factor 1 / (5 + 1e-6)); below
-    /// the limit, and with clipping off, the factor is 1. Riders come back in order.
+    /// the limit, and with clipping off, the factor is 1; a scale of ½ halves the norm and
+    /// enters the factor. Riders come back in order.
     #[test]
     fn clipping_by_hand() {
         let device = Device::flex();
         let g = Tensor::<1>::from_data([3.0f32, 4.0], &device);
         let riders = vec![Tensor::<1>::from_data([0.5f32], &device), Tensor::<1>::from_data([-1.0f32, 2.0], &device)];
-        let clipping = clip_factor(&g, 1.0, riders);
+        let clipping = clip_factor(&g, 1.0, 1.0, riders);
         assert_eq!((clipping.factor, clipping.norm), (1.0 / (5.0 + 1e-6), 5.0));
         assert_eq!(clipping.riders, vec![0.5, -1.0, 2.0]);
         let unclipped = Clipping { factor: 1.0, norm: 5.0, riders: Vec::new() };
-        assert_eq!(clip_factor(&g, 10.0, Vec::new()), unclipped);
-        assert_eq!(clip_factor(&g, 0.0, Vec::new()), unclipped);
+        assert_eq!(clip_factor(&g, 1.0, 10.0, Vec::new()), unclipped);
+        assert_eq!(clip_factor(&g, 1.0, 0.0, Vec::new()), unclipped);
+        let halved = clip_factor(&g, 0.5, 1.0, Vec::new());
+        assert_eq!((halved.factor, halved.norm), (0.5 / (2.5 + 1e-6), 2.5));
+        assert_eq!(clip_factor(&g, 0.5, 10.0, Vec::new()).factor, 0.5);
     }
 
     /// The update with a gradient factor is the update of the gradient scaled beforehand,

@@ -712,7 +712,7 @@ mod tests {
         let on = |device: &Device| {
             let grad = Tensor::<1>::from_data(TensorData::new(values.clone(), [values.len()]), device);
             let riders = vec![Tensor::<1>::from_data([2.5f32], device), Tensor::<1>::from_data([-1.0f32, 0.125], device)];
-            crate::adamw::clip_factor(&grad, 1.0, riders)
+            crate::adamw::clip_factor(&grad, 1.0, 1.0, riders)
         };
         let want = on(&Device::flex());
         for device in devices() {

@@ -51,12 +51,12 @@ impl FlatAdamW {
         (download(&self.master), download(&self.m), download(&self.v))
     }
 
-    /// One update with the (already averaged) gradient `grad` times `clip` (the clipping
-    /// factor, 1 for none: applied inside the update's pass).
-    pub fn step(&mut self, grad: Tensor<1>, clip: f64, lr: f64) {
+    /// One update with the gradient `grad` times `grad_factor` (its mean's 1 / count and the
+    /// clipping factor, 1 for none: applied inside the update's pass).
+    pub fn step(&mut self, grad: Tensor<1>, grad_factor: f64, lr: f64) {
         self.t += 1;
         let c = &self.cfg;
-        let s = AdamWStep { lr, beta1: c.beta1, beta2: c.beta2, eps: c.eps, weight_decay: c.weight_decay, t: self.t, grad_factor: clip };
+        let s = AdamWStep { lr, beta1: c.beta1, beta2: c.beta2, eps: c.eps, weight_decay: c.weight_decay, t: self.t, grad_factor };
         // Moved out (0-element stand-ins meanwhile), so the update can write into the buffers
         // in place where no other tensor shares them.
         let device = self.master.device();

@@ -171,18 +171,17 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         clock.lap(None);
         let (grad, loss_sum) = all_reduce(grad, loss_sum, self.collective);
         phases.reduce_s = clock.lap(Some(&grad));
-        // The mean over micro-batches is the gradient of the global batch's mean loss.
+        // The mean over micro-batches is the gradient of the global batch's mean loss; the
+        // update's pass takes the sum to it, clipped.
         let micro_steps = n_local * self.collective.world_size();
-        // (One micro-step: the mean is the sum, and a pass over the buffer saved.)
-        let grad = if micro_steps > 1 { grad.mul_scalar(1.0 / micro_steps as f32) } else { grad };
         let riders = [vec![loss_sum], parts.tensors()].concat();
-        let Clipping { factor: clip, norm: grad_norm, riders } = clip_factor(&grad, self.settings.grad_clip, riders);
+        let Clipping { factor, norm: grad_norm, riders } = clip_factor(&grad, 1.0 / micro_steps as f64, self.settings.grad_clip, riders);
         let loss_value = riders[0] as f64 / micro_steps as f64;
         let parts = parts.fields(&riders[1..]);
         if !loss_value.is_finite() || !grad_norm.is_finite() {
             bail!("step {step}: non-finite loss {loss_value} or gradient norm {grad_norm}; stopping before the update");
         }
-        self.optimizer.step(grad, clip, lr);
+        self.optimizer.step(grad, factor, lr);
         self.write_back();
         phases.update_s = clock.lap(Some(&self.optimizer.master));
         Ok(StepStats { loss: loss_value, grad_norm, parts, phases })

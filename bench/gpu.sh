@@ -190,8 +190,9 @@ train)
     rm -rf "$out/run/checkpoints"
     # The benchmark's step at the run's shapes (tiny tokenizer, 8 frames, batch 16, bf16) and
     # with the run's dropout: the trainer's tokens/s should be the benchmark's, less what the
-    # run adds to each step (tokenizing the batch on the GPU, the loss parts read back, the
-    # loader). Beside it the same step without dropout, as the PyTorch comparison times it.
+    # run adds to each step (tokenizing the batch on the GPU, the loss parts riding back with
+    # the norm, the loader). Beside it the same step without dropout, as the PyTorch
+    # comparison times it.
     same=(--device cuda:0 --sizes S --precision bf16 --batch 16 --frames 8 --tokenizer configs/tokenizer/tiny.toml)
     bench/bin/bench-gpu "${same[@]}" --dropout config > "$out/bench_same_shapes.json"
     bench/bin/bench-gpu "${same[@]}" --dropout 0 > "$out/bench_same_shapes_no_dropout.json"

@@ -20,8 +20,8 @@ pub struct AdamWStep {
     pub weight_decay: f64,
     /// The update's number, from 1 (for the bias corrections).
     pub t: u64,
-    /// What the gradient is multiplied by before use: the factor of [`clip_factor`] (1: the
-    /// gradient as it is). Applied inside the update's own pass, so
+    /// What the gradient is multiplied by before use: the factor of [`clip_factor`], a
+    /// sum's 1 / count times the clipping factor (1: the gradient as it is). Applied inside the update's own pass, so
     /// clipping costs no pass over the buffer of its own.
     pub grad_factor: f64,
 }
@@ -125,31 +125,34 @@ pub fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay
     }
 }
 
-/// What [`clip_factor`] reads back: the factor for [`AdamWStep::grad_factor`], the scaled
-/// gradient's norm, and the riders' values in order.
+/// What [`clip_factor`] reads back: the factor for [`AdamWStep::grad_factor`], the norm of
+/// `multiplier × grad`, and the riders' values in order.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Clipping {
-    /// `scale` times the clipping factor: takes the buffer to the scaled gradient, clipped.
+    /// `multiplier` times the clipping factor: takes the buffer to `multiplier × grad`, clipped.
     pub factor: f64,
-    /// The L2 norm of `scale × grad`, before clipping.
+    /// The L2 norm of `multiplier × grad`, before clipping.
     pub norm: f64,
     /// The riders' values.
     pub riders: Vec<f32>,
 }
 
-/// The factor that takes `grad` to `scale × grad` clipped to an L2 norm of at most `max_norm`
-/// (torch's `clip_grad_norm_`: `max_norm / (norm + 1e-6)`, capped at 1; `max_norm` 0 turns
-/// clipping off), and the norm of `scale × grad`. `scale` (a gradient sum's 1 / count, for
-/// its mean) is folded into the update's pass this way, rather than a pass of its own. The
-/// norm is summed in f64 on the host and in f32 on an accelerator.
+/// The factor that takes `grad` to `multiplier × grad` clipped to an L2 norm of at most
+/// `max_norm` (torch's `clip_grad_norm_`: `max_norm / (norm + 1e-6)`, capped at 1; `max_norm`
+/// 0 turns clipping off), and the norm of `multiplier × grad`. The multiplier (a gradient
+/// sum's 1 / count, for its mean) is folded into the update's pass this way, rather than a
+/// pass of its own. The norm is summed in f64 on the host and in f32 on an accelerator.
 /// `riders` (one-dimensional f32 tensors on `grad`'s device, such as the loss) come back in
 /// the same transfer as the norm: on a GPU each read waits for all the work queued before
 /// it, so one read per step keeps the device's queue full.
-pub fn clip_factor(grad: &Tensor<1>, scale: f64, max_norm: f64, riders: Vec<Tensor<1>>) -> Clipping {
+pub fn clip_factor(grad: &Tensor<1>, multiplier: f64, max_norm: f64, riders: Vec<Tensor<1>>) -> Clipping {
+    for rider in &riders {
+        assert!(rider.dtype() == burn::tensor::DType::F32 && rider.device() == grad.device(), "a rider is {:?} on {:?}; the gradient f32 on {:?}", rider.dtype(), rider.device(), grad.device());
+    }
     let (norm, riders) = norm_and_riders(grad, riders);
-    let norm = norm * scale;
+    let norm = norm * multiplier;
     let clip = if max_norm > 0.0 { (max_norm / (norm + 1e-6)).min(1.0) } else { 1.0 };
-    Clipping { factor: scale * clip, norm, riders }
+    Clipping { factor: multiplier * clip, norm, riders }
 }
 
 fn norm_and_riders(grad: &Tensor<1>, riders: Vec<Tensor<1>>) -> (f64, Vec<f32>) {
@@ -191,8 +194,8 @@ mod tests {
     }
 
     /// Clipping by hand: a 3-4-5 gradient clipped to norm 1 (factor 1 / (5 + 1e-6)); below
-    /// the limit, and with clipping off, the factor is 1; a scale of ½ halves the norm and
-    /// enters the factor. Riders come back in order.
+    /// the limit, and with clipping off, the factor is 1; a multiplier of ½ halves the norm
+    /// and enters the factor. Riders come back in order.
     #[test]
     fn clipping_by_hand() {
         let device = Device::flex();
@@ -207,6 +210,15 @@ mod tests {
         let halved = clip_factor(&g, 0.5, 1.0, Vec::new());
         assert_eq!((halved.factor, halved.norm), (0.5 / (2.5 + 1e-6), 2.5));
         assert_eq!(clip_factor(&g, 0.5, 10.0, Vec::new()).factor, 0.5);
+    }
+
+    /// A rider that would not survive the shared read (another precision) is refused by name.
+    #[test]
+    #[should_panic(expected = "a rider is BF16")]
+    fn a_bf16_rider_is_refused() {
+        let device = Device::flex();
+        let rider = Tensor::<1>::from_data([1.0f32], &device).cast(burn::tensor::FloatDType::BF16);
+        clip_factor(&Tensor::<1>::from_data([3.0f32, 4.0], &device), 1.0, 1.0, vec![rider]);
     }
 
     /// The update with a gradient factor is the update of the gradient scaled beforehand,

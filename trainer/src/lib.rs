@@ -33,6 +33,6 @@ mod step;
 pub mod tensors;
 
 pub use collective::{Collective, SingleProcess};
-pub use run::{train, TrainOutcome};
 pub use parts::LossParts;
+pub use run::{train, TrainOutcome};
 pub use step::{Phases, StepSettings, StepStats, Trainer};

@@ -32,8 +32,10 @@ pub struct StepSettings {
 }
 
 /// Seconds spent in each phase of a step, summed over its micro-batches. Unless profiling,
-/// the kernels [`Trainer::step_overlapping`]'s `meanwhile` queues (the next batch's tokenizer)
-/// run on the GPU ahead of the all-reduce and the update, and their time lands in those.
+/// the host waits for a GPU only at the step's first read-back (the gradient norm, or the
+/// all-reduce where it goes through host memory): the forward and backward phases are then
+/// the time to queue them, the device's time lands in the phase that waits, and so does that
+/// of the kernels [`Trainer::step_overlapping`]'s `meanwhile` queues (the next batch's tokenizer).
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Phases {
     /// Forward and loss.
@@ -135,8 +137,9 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// phase (when profiling, the backward's lap has waited for the GPU, so nothing overlaps).
     /// An error from `meanwhile` ends the step before the update.
     ///
-    /// The step waits for the device once: the loss and its parts come back with the gradient
-    /// norm, after the all-reduce, and both are checked before the update.
+    /// The step waits for the device once (twice where the all-reduce goes through host
+    /// memory): the loss and its parts come back with the gradient norm, after the
+    /// all-reduce, and both are checked before the update.
     pub fn step_overlapping<B>(
         &mut self,
         step: u64,
@@ -175,6 +178,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         // update's pass takes the sum to it, clipped.
         let micro_steps = n_local * self.collective.world_size();
         let riders = [vec![loss_sum], parts.tensors()].concat();
+        // note: a host sync point, the step's one.
         let Clipping { factor, norm: grad_norm, riders } = clip_factor(&grad, 1.0 / micro_steps as f64, self.settings.grad_clip, riders);
         let loss_value = riders[0] as f64 / micro_steps as f64;
         let parts = parts.fields(&riders[1..]);

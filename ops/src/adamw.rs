@@ -21,8 +21,8 @@ pub struct AdamWStep {
     /// The update's number, from 1 (for the bias corrections).
     pub t: u64,
     /// What the gradient is multiplied by before use: the factor of [`clip_factor`], a
-    /// sum's 1 / count times the clipping factor (1: the gradient as it is). Applied inside the update's own pass, so
-    /// clipping costs no pass over the buffer of its own.
+    /// sum's 1 / count times the clipping factor (1: the gradient as it is). Applied inside
+    /// the update's own pass, so neither costs a pass over the buffer of its own.
     pub grad_factor: f64,
 }
 

@@ -29,14 +29,13 @@ impl LossParts {
         self
     }
 
-    /// Every value in order, as f32 outside the autodiff graph.
+    /// Every value in order, each [`readable`].
     pub(crate) fn tensors(&self) -> Vec<Tensor<1>> {
-        let plain = |t: &Tensor<1>| t.clone().inner().cast(FloatDType::F32).reshape([1]);
         self.0
             .iter()
             .flat_map(|(_, field)| match field {
-                Field::One(t) => vec![plain(t)],
-                Field::Each(ts) => ts.iter().map(plain).collect(),
+                Field::One(t) => vec![readable(t.clone())],
+                Field::Each(ts) => ts.iter().cloned().map(readable).collect(),
             })
             .collect()
     }
@@ -56,6 +55,11 @@ impl LossParts {
             })
             .collect()
     }
+}
+
+/// A one-element value as the step's read-back takes it: f32, outside the autodiff graph.
+pub(crate) fn readable(value: Tensor<1>) -> Tensor<1> {
+    value.inner().cast(FloatDType::F32).reshape([1])
 }
 
 #[cfg(test)]

@@ -18,7 +18,7 @@ use serde_json::{Map, Value};
 use crate::collective::Collective;
 use crate::flat::{self, ParamLayout};
 use crate::optim::FlatAdamW;
-use crate::parts::LossParts;
+use crate::parts::{readable, LossParts};
 
 /// How the step treats its gradients and randomness.
 #[derive(Debug, Clone, Copy)]
@@ -157,7 +157,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
             // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
             self.device.seed(step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
             let (value, batch_parts) = loss(model, batch);
-            let loss_now = value.clone().inner().cast(FloatDType::F32).reshape([1]);
+            let loss_now = readable(value.clone());
             phases.forward_s += clock.lap(Some(&loss_now));
             loss_sum = Some(add(loss_sum, loss_now));
             let grads = GradientsParams::from_grads(value.backward(), model);

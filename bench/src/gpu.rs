@@ -85,7 +85,8 @@ fn main() -> anyhow::Result<()> {
         // gradient norm and the loss read back together for the finiteness check); a
         // second, profiled pass ends each phase on a one-element read-back, so its time is
         // the GPU's, not the launch queue's: forward (to the loss), backward (to the flat
-        // gradient), all-reduce (with `--reduce`), clipping and AdamW. torch_step.py times its steps the same two ways.
+        // gradient), all-reduce (with `--reduce`), clipping and AdamW. torch_step.py times
+        // its steps the same two ways.
         let loss = |model: &sampo_model::transformer::SampoTransformer, b: &TransformerBatch| (model.loss(b).total(), LossParts::default());
         let batches = [b];
         let mut step = 0u64;

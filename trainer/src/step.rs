@@ -178,7 +178,8 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         // update's pass takes the sum to it, clipped.
         let micro_steps = n_local * self.collective.world_size();
         let riders = [vec![loss_sum], parts.tensors()].concat();
-        // note: a host sync point, the step's one.
+        // note: a host sync point, the step's only one unless the all-reduce went through
+        // host memory.
         let Clipping { factor, norm: grad_norm, riders } = clip_factor(&grad, 1.0 / micro_steps as f64, self.settings.grad_clip, riders);
         let loss_value = riders[0] as f64 / micro_steps as f64;
         let parts = parts.fields(&riders[1..]);

@@ -200,8 +200,8 @@ train)
 import json, statistics, sys
 d = sys.argv[1]
 lines = [json.loads(l) for l in open(f"{d}/metrics.jsonl")]
-# Training windows only; the first holds start-up and the windows ending at a validation step
-# include its batches.
+# Training windows only, less the first (it holds start-up); the trainer leaves validation's
+# time out of its windows.
 windows = [l for l in lines if l.get("split") == "train" and "tokens_per_s" in l][1:]
 bench, no_dropout = (json.load(open(f"{d}/{f}.json")) for f in ("bench_same_shapes", "bench_same_shapes_no_dropout"))
 train = statistics.median(l["tokens_per_s"] for l in windows)

@@ -138,7 +138,7 @@ fn run_loop<O: Objective>(
         .map(|i| read_step(&index, &stream(cfg, Split::Test, 0..global_batch as u64, shape), i))
         .collect::<Result<_, _>>()?;
     let mut log = Logger::open(cfg, rank, index.clone())?;
-    let mut final_eval = if start == 0 { log.validation(0, objective.evaluate(trainer.model(), &eval_batches))? } else { Map::new() };
+    let mut final_eval = if start == 0 { log.validation(0, || objective.evaluate(trainer.model(), &eval_batches))? } else { Map::new() };
     let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, loader_threads(cfg));
     let mut checkpoints = Checkpointer::new(cfg, collective, mirror);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
@@ -170,7 +170,7 @@ fn run_loop<O: Objective>(
         let last = done == steps || stop;
         log.train(done, lr, &stats, data_wait, last)?;
         if done % cfg.train.eval_every == 0 || last {
-            final_eval = log.validation(done, objective.evaluate(trainer.model(), &eval_batches))?;
+            final_eval = log.validation(done, || objective.evaluate(trainer.model(), &eval_batches))?;
         }
         if last || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0) {
             checkpoints.save::<O>(&trainer, done)?;
@@ -237,7 +237,7 @@ struct Logger {
     window: Window,
 }
 
-/// Time spent since the last train line.
+/// Time spent training since the last train line (validation's time is left out).
 struct Window {
     start: Instant,
     data_wait_s: f64,
@@ -306,8 +306,12 @@ impl Logger {
         self.write(line, stats.parts.clone())
     }
 
-    /// Writes a val line; returns its fields.
-    fn validation(&mut self, step: u64, fields: Map<String, Value>) -> anyhow::Result<Map<String, Value>> {
+    /// Evaluates, writes a val line and returns its fields. The evaluation's time is left out
+    /// of the open window, so a train line's tokens/s and shares are the training step's alone.
+    fn validation(&mut self, step: u64, evaluate: impl FnOnce() -> Map<String, Value>) -> anyhow::Result<Map<String, Value>> {
+        let started = Instant::now();
+        let fields = evaluate();
+        self.window.start += started.elapsed();
         if self.metrics.is_some() {
             tracing::info!("step {step} validation {}", serde_json::Value::Object(fields.clone()));
         }

@@ -35,33 +35,28 @@ use sampo_trainer::{Collective, LossParts, Phases, SingleProcess, StepSettings, 
 const USAGE: &str = "bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20] [--reduce nccl] \
 [--attention-chunk-frames N|all] [--tokenizer configs/tokenizer/64px.toml] [--dropout 0|RATE|config]";
 
-/// Every flag takes a value.
-const FLAGS: [&str; 10] =
-    ["--device", "--sizes", "--precision", "--batch", "--frames", "--steps", "--reduce", "--attention-chunk-frames", "--tokenizer", "--dropout"];
-
 fn arg(name: &str, default: &str) -> String {
     let args: Vec<String> = std::env::args().collect();
     args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
 }
 
-/// `--help` prints the usage; a flag not in it (a typo would otherwise time the defaults, on
-/// cuda:0) is an error.
-fn check_flags() -> anyhow::Result<bool> {
+/// `--help` prints the usage and exits; a flag the usage does not name, or one without its
+/// value, is an error (a typo would otherwise time the defaults, on cuda:0).
+fn check_flags() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if args.iter().any(|a| a == "--help" || a == "-h") {
         println!("{USAGE}");
-        return Ok(false);
+        std::process::exit(0);
     }
     for pair in args.chunks(2) {
-        anyhow::ensure!(FLAGS.contains(&pair[0].as_str()) && pair.len() == 2, "bench-gpu: {:?} is not one of its flags followed by a value; usage: {USAGE}", pair[0]);
+        let known = USAGE.contains(&format!("[{} ", pair[0]));
+        anyhow::ensure!(known && pair.len() == 2, "bench-gpu: {:?} is not one of its flags followed by a value; usage: {USAGE}", pair[0]);
     }
-    Ok(true)
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
-    if !check_flags()? {
-        return Ok(());
-    }
+    check_flags()?;
     let gpu_spec: DeviceSpec = arg("--device", "cuda:0").parse().map_err(anyhow::Error::msg)?;
     let reduction = reduction(&arg("--reduce", "none"), gpu_spec)?;
     let collective: &dyn Collective = reduction.as_deref().unwrap_or(&SingleProcess);

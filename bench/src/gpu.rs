@@ -32,45 +32,28 @@ use sampo_config::{load_toml, DeviceSpec, OptimConfig, TokenizerConfig, Transfor
 use sampo_model::transformer::{transformer, TransformerBatch};
 use sampo_trainer::{Collective, LossParts, Phases, SingleProcess, StepSettings, Trainer};
 
+mod flags;
+use flags::Flags;
+
 const USAGE: &str = "bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20] [--reduce nccl] \
 [--attention-chunk-frames N|all] [--tokenizer configs/tokenizer/64px.toml] [--dropout 0|RATE|config]";
 
-fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
-}
-
-/// `--help` prints the usage and exits; a flag the usage does not name, or one without its
-/// value, is an error (a typo would otherwise time the defaults, on cuda:0).
-fn check_flags() -> anyhow::Result<()> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.iter().any(|a| a == "--help" || a == "-h") {
-        println!("{USAGE}");
-        std::process::exit(0);
-    }
-    for pair in args.chunks(2) {
-        let known = USAGE.contains(&format!("[{} ", pair[0]));
-        anyhow::ensure!(known && pair.len() == 2, "bench-gpu: {:?} is not one of its flags followed by a value; usage: {USAGE}", pair[0]);
-    }
-    Ok(())
-}
-
 fn main() -> anyhow::Result<()> {
-    check_flags()?;
-    let gpu_spec: DeviceSpec = arg("--device", "cuda:0").parse().map_err(anyhow::Error::msg)?;
-    let reduction = reduction(&arg("--reduce", "none"), gpu_spec)?;
+    let flags = Flags::parse(USAGE)?;
+    let gpu_spec: DeviceSpec = flags.value("--device", "cuda:0")?;
+    let reduction = reduction(&flags.value::<String>("--reduce", "none")?, gpu_spec)?;
     let collective: &dyn Collective = reduction.as_deref().unwrap_or(&SingleProcess);
     let local_rank = sampo_trainer::device::local_rank();
     let base = sampo_trainer::device::select(gpu_spec, local_rank)?;
     let device = base.clone().autodiff();
-    let batch: usize = arg("--batch", "16").parse()?;
-    let frames: usize = arg("--frames", "16").parse()?;
-    let steps: usize = arg("--steps", "20").parse()?;
-    let tok: TokenizerConfig = load_toml(Path::new(&arg("--tokenizer", "configs/tokenizer/64px.toml")))?;
+    let batch: usize = flags.value("--batch", "16")?;
+    let frames: usize = flags.value("--frames", "16")?;
+    let steps: usize = flags.value("--steps", "20")?;
+    let tok: TokenizerConfig = load_toml(Path::new(&flags.value::<String>("--tokenizer", "configs/tokenizer/64px.toml")?))?;
     let optim: OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
-    let dropout = arg("--dropout", "0");
-    let sizes = arg("--sizes", "S,B");
-    let precisions = arg("--precision", "f32,bf16");
+    let dropout = flags.value::<String>("--dropout", "0")?;
+    let sizes = flags.value::<String>("--sizes", "S,B")?;
+    let precisions = flags.value::<String>("--precision", "f32,bf16")?;
     let runs = sizes.split(',').flat_map(|s| precisions.split(',').map(move |p| (s.to_string(), p.to_string())));
     for (size, precision) in runs {
         let dtype = sampo_ops::device::float_dtype(precision.parse().map_err(anyhow::Error::msg)?);
@@ -79,7 +62,7 @@ fn main() -> anyhow::Result<()> {
             let rate = dropout.parse().ok().filter(|r| (0.0..1.0).contains(r));
             cfg.dropout = Some(rate.with_context(|| format!("--dropout {dropout:?}: a rate in [0, 1), or `config`"))?);
         }
-        match arg("--attention-chunk-frames", "").as_str() {
+        match flags.optional("--attention-chunk-frames").unwrap_or_default() {
             "" => {}
             "all" => cfg.attention_chunk_frames = None,
             n => cfg.attention_chunk_frames = Some(n.parse()?),

@@ -2,22 +2,23 @@
 //! for the same steps, from the same seed and tokenizer, and its validation CE (total and
 //! per scale) compared in one run.
 //!
-//! `target/release/bench-prompt [--tokenizer runs/tiny_tokenizer] [--data runs/data/synthetic]
-//! [--steps 200] [--work runs/bench_prompt]` (the demo leaves the tokenizer and the data).
+//! `target/release/bench-prompt --help` gives the flags and their defaults (the demo leaves
+//! the tokenizer and the data).
 
 use std::path::Path;
 
 use sampo_config::RunConfig;
 use sampo_trainer::SingleProcess;
 
-fn arg(name: &str, default: &str) -> String {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| default.to_string())
-}
+mod flags;
+use flags::Flags;
+
+const USAGE: &str = "bench-prompt [--tokenizer runs/tiny_tokenizer] [--data runs/data/synthetic] [--steps 200] [--work runs/bench_prompt]";
 
 fn main() -> anyhow::Result<()> {
-    let (tok, data, steps, work) =
-        (arg("--tokenizer", "runs/tiny_tokenizer"), arg("--data", "runs/data/synthetic"), arg("--steps", "200"), arg("--work", "runs/bench_prompt"));
+    let flags = Flags::parse(USAGE)?;
+    let text = |name: &str, default: &str| flags.value::<String>(name, default);
+    let (tok, data, steps, work) = (text("--tokenizer", "runs/tiny_tokenizer")?, text("--data", "runs/data/synthetic")?, flags.value::<usize>("--steps", "200")?, text("--work", "runs/bench_prompt")?);
     let mut rows = Vec::new();
     for (name, extra) in [("without prompts", vec![]), ("with prompts (dropout 0.5)", vec!["model.motion_prompt=true".to_string(), "data.motion_prompt={ dropout = 0.5 }".to_string()])] {
         let run_dir = Path::new(&work).join(if extra.is_empty() { "plain" } else { "prompt" });

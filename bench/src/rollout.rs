@@ -21,15 +21,11 @@ use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::{transformer, SampoTransformer};
 use sampo_ops::sample::SamplingConfig;
 
-fn arg(name: &str, default: usize) -> usize {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1)).map_or(default, |v| v.parse().expect("a number"))
-}
+mod flags;
+use flags::Flags;
 
-fn flag(name: &str) -> Option<String> {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter().position(|a| a == name).map(|i| args.get(i + 1).cloned().unwrap_or_default())
-}
+const USAGE: &str = "bench-rollout [--device flex|cuda:0] [--batch 16] [--horizon 10 on the CPU, 15 on a GPU] \
+[--s-batch 2] [--s-horizon 2] (the CPU's S row) [--context 1] [--repeats 3] [--precision bf16|f32] (a GPU's)";
 
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> anyhow::Result<T> {
     Ok(sampo_config::load_toml(std::path::Path::new(path))?)
@@ -72,10 +68,11 @@ fn time_tokenizer(tok: &AsymmetricTokenizer, t: &TokenizerConfig, batch: usize, 
 /// SAMPO-S with the KV cache on a GPU: the best of `--repeats` after one warm-up, as JSON.
 /// The transformer's and the tokenizer decoders' weights are bf16 (as under PyTorch's
 /// autocast) unless `--precision f32`.
-fn gpu(spec: &str) -> anyhow::Result<()> {
+fn gpu(spec: &str, flags: &Flags) -> anyhow::Result<()> {
     let device = sampo_ops::device::select(spec.parse().map_err(anyhow::Error::msg)?, 0)?;
-    let (batch, context, horizon, repeats) = (arg("--batch", 16), arg("--context", 1), arg("--horizon", 15), arg("--repeats", 3));
-    let precision = flag("--precision").unwrap_or_else(|| "bf16".into());
+    let count = |name: &str, default: &str| flags.value::<usize>(name, default);
+    let (batch, context, horizon, repeats) = (count("--batch", "16")?, count("--context", "1")?, count("--horizon", "15")?, count("--repeats", "3")?);
+    let precision = flags.value::<String>("--precision", "bf16")?;
     let dtype = if precision == "f32" { FloatDType::F32 } else { FloatDType::BF16 };
     let (m, t, tok, model) = models("configs/model/S.toml", "configs/tokenizer/64px.toml", &device)?;
     let (tok, model) = (tok.cast_decoders(dtype), model.cast_weights(dtype));
@@ -95,13 +92,15 @@ fn gpu(spec: &str) -> anyhow::Result<()> {
 
 fn main() -> anyhow::Result<()> {
     // The CPU table compares the two attention paths on flex, the backend they were written for.
-    if let Some(spec) = flag("--device").filter(|d| d != "cpu" && d != "flex") {
-        return gpu(&spec);
+    let flags = Flags::parse(USAGE)?;
+    if let Some(spec) = flags.optional("--device").filter(|d| *d != "cpu" && *d != "flex") {
+        return gpu(spec, &flags);
     }
     let device = Device::flex();
+    let count = |name: &str, default: &str| flags.value::<usize>(name, default);
     let runs = [
-        ("tiny", "configs/model/tiny.toml", "configs/tokenizer/tiny.toml", arg("--batch", 16), arg("--horizon", 10)),
-        ("S", "configs/model/S.toml", "configs/tokenizer/64px.toml", arg("--s-batch", 2), arg("--s-horizon", 2)),
+        ("tiny", "configs/model/tiny.toml", "configs/tokenizer/tiny.toml", count("--batch", "16")?, count("--horizon", "10")?),
+        ("S", "configs/model/S.toml", "configs/tokenizer/64px.toml", count("--s-batch", "2")?, count("--s-horizon", "2")?),
     ];
     println!("| model | batch | context + predicted | s/video, KV cache | s/video, recomputed | speed-up |");
     println!("|---|---|---|---|---|---|");

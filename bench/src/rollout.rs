@@ -91,8 +91,8 @@ fn gpu(spec: &str, flags: &Flags) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    // The CPU table compares the two attention paths on flex, the backend they were written for.
     let flags = Flags::parse(USAGE)?;
+    // The CPU table compares the two attention paths on flex, the backend they were written for.
     if let Some(spec) = flags.optional("--device").filter(|d| *d != "cpu" && *d != "flex") {
         return gpu(spec, &flags);
     }

@@ -185,6 +185,10 @@ train)
     # 86 M-parameter model memorises 32 episodes within 100 steps.
     data=runs/data/synthetic_512
     [ -d "$data/synth_push" ] || bench/bin/sampo-data synth --out "$data" --mixture configs/mixtures/synthetic.toml --episodes 512 --test-episodes 8 > /dev/null
+    # The run tokenizes over the demo's tiny tokenizer; on a fresh checkout it is trained here,
+    # on the GPU (its 200 steps take seconds there, minutes on the CPU).
+    [ -e runs/tiny_tokenizer/checkpoints/latest ] ||
+        bench/bin/sampo-train --config configs/runs/tiny_tokenizer.toml --set device=cuda --set "data.root=$data" 2>&1 | tail -3
     bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" --set "data.root=$data" 2>&1 | tail -20
     cp "$out/run/metrics.jsonl" "$out/metrics.jsonl"
     rm -rf "$out/run/checkpoints"

@@ -1,7 +1,8 @@
 //! Clips/s of 16-frame 64×64 clips read from local `.npz` on one core, against the rate at
 //! which the tiny model consumes them in training, measured in the same run; and the same
 //! episodes read from RLDS shards (JPEG frames, as Open X-Embodiment ships them) beside the
-//! `.npz` reader.
+//! `.npz` reader; and a fresh index of the mixture (every episode read once) on one thread
+//! against all of the machine's.
 //!
 //! `target/release/bench-data [work_dir]` (writes a synthetic mixture and two short runs
 //! there; needs `sampo-data` built beside it).
@@ -37,6 +38,9 @@ fn main() -> anyhow::Result<()> {
     let plain = clips_per_s(&reader(None)?)?;
     let augmented = clips_per_s(&reader(tok.data.augment.clone())?)?;
     println!("data, one core: {plain:.1} clips/s plain, {augmented:.1} clips/s with crop + jitter ({FRAMES} frames, {SIZE} px, from .npz)");
+    let (one, all) = (index_s(&data, &tok.data.mixture, 1)?, index_s(&data, &tok.data.mixture, 0)?);
+    let threads = rayon::current_num_threads();
+    println!("indexing the mixture afresh: {one:.3} s on one thread, {all:.3} s on {threads}: {:.2}x", one / all);
     let rlds_root = work.join("rlds");
     let rlds_mixture = write_rlds_copy(&data, &rlds_root, &tok.data.mixture)?;
     let rlds = clips_per_s(&MixtureIndex::build(rlds_root.to_str().unwrap(), &rlds_mixture)?)?;
@@ -118,6 +122,19 @@ fn write_rlds_copy(npz_root: &Path, rlds_root: &Path, mixture: &MixtureConfig) -
         d.rlds = Some(RldsSpec { version: "1.0.0".into(), image: "observation/image".into(), action: vec!["action".into()], reward: None, test_split: "test".into() });
     }
     Ok(rlds_mixture)
+}
+
+/// Seconds to index `mixture` under `root` with no cache, on a pool of `threads` (0: one per
+/// core); the best of three, the first of which also warms the page cache.
+fn index_s(root: &Path, mixture: &MixtureConfig, threads: usize) -> anyhow::Result<f64> {
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    let mut best = f64::INFINITY;
+    for _ in 0..3 {
+        let start = Instant::now();
+        pool.install(|| MixtureIndex::build(root.to_str().unwrap(), mixture))?;
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    Ok(best)
 }
 
 /// Single-thread clip reads for about three seconds.

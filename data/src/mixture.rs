@@ -231,22 +231,32 @@ fn list_split(
     cache: &mut IndexCache,
     skip_corrupt: bool,
 ) -> Result<Listing, DataError> {
+    use rayon::prelude::*;
     let prefix = format!("{}_eps_", split.prefix());
-    let mut listing = Listing::default();
-    for (key, size) in files.iter().map(|(k, s)| (k.as_str(), *s)) {
-        let Some(file) = key.rsplit('/').next().filter(|n| n.starts_with(&prefix) && n.ends_with(".npz")) else {
-            continue;
-        };
-        let file = file.to_string();
-        let key = format!("{dataset}/{file}");
-        let cached = cache.episodes.get(&key).filter(|c| c.size == size && c.action_dim > 0).copied();
-        let shape = match cached {
-            Some(c) => Ok((c.len, c.action_dim)),
-            None => {
-                listing.read += 1;
-                store.get(&key).map_err(DataError::from).and_then(|b| Episode::from_npz(&b, &episode_name(store, &key))).map(|ep| (ep.len, ep.action_dim))
+    let episodes: Vec<(String, u64)> = files
+        .iter()
+        .filter_map(|(key, size)| {
+            let file = key.rsplit('/').next().filter(|n| n.starts_with(&prefix) && n.ends_with(".npz"))?;
+            Some((file.to_string(), *size))
+        })
+        .collect();
+    // An episode the cache does not know is read whole, checked as training will read it: on
+    // a fresh run that is the start-up, so the reads run in parallel (the folding below keeps
+    // the listing's order, and with it every clip the run draws).
+    let shapes: Vec<_> = episodes
+        .par_iter()
+        .map(|(file, size)| {
+            let key = format!("{dataset}/{file}");
+            match cache.episodes.get(&key).filter(|c| c.size == *size && c.action_dim > 0) {
+                Some(c) => (false, Ok((c.len, c.action_dim))),
+                None => (true, read_shape(store, &key)),
             }
-        };
+        })
+        .collect();
+    let mut listing = Listing::default();
+    for ((file, size), (read, shape)) in episodes.into_iter().zip(shapes) {
+        let key = format!("{dataset}/{file}");
+        listing.read += usize::from(read);
         match shape {
             Ok((len, action_dim)) => {
                 cache.episodes.insert(key.clone(), CachedEpisode { size, len, action_dim });
@@ -266,6 +276,12 @@ fn list_split(
         }
     }
     Ok(listing)
+}
+
+/// An `.npz` episode's length and action width, from reading it whole.
+fn read_shape(store: &Store, key: &str) -> Result<(usize, usize), DataError> {
+    let episode = Episode::from_npz(&store.get(key)?, &episode_name(store, key))?;
+    Ok((episode.len, episode.action_dim))
 }
 
 /// An RLDS dataset's layout and the episodes of its two splits: every shard of

@@ -229,6 +229,34 @@ fn skip_corrupt_counts_and_redraws() {
     assert!(strict.unwrap_err().to_string().contains("a/train_eps_00000001.npz"));
 }
 
+/// Episodes are read in parallel at indexing; the index is the one a single thread builds,
+/// and of two broken episodes the error names the first in the listing, on any thread count.
+#[test]
+fn parallel_indexing_is_the_single_thread_index() {
+    let dir = tempfile::tempdir().unwrap();
+    write_data(dir.path());
+    let on = |threads, options| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| build(dir.path(), options))
+    };
+    let one = on(1, IndexOptions::default()).unwrap();
+    let many = on(8, IndexOptions::default()).unwrap();
+    assert_eq!(many.datasets, one.datasets);
+
+    for e in [1, 2] {
+        let bad = dir.path().join(format!("b/train_eps_0000000{e}.npz"));
+        let bytes = std::fs::read(&bad).unwrap();
+        std::fs::write(&bad, &bytes[..100]).unwrap();
+    }
+    let skip = IndexOptions { skip_corrupt: true, ..Default::default() };
+    let (one, many) = (on(1, skip.clone()).unwrap(), on(8, skip).unwrap());
+    assert_eq!((many.skipped(), &many.datasets), (2, &one.datasets));
+    for threads in [1, 8] {
+        let err = on(threads, IndexOptions::default()).unwrap_err().to_string();
+        assert!(err.contains("b/train_eps_00000001.npz"), "{threads} threads: {err}");
+    }
+}
+
 /// Augmented training clips are the crop of the episode's frames, resized, with the drawn
 /// colour factors — the same crop on every frame; validation clips are not augmented.
 #[test]

@@ -233,11 +233,12 @@ fn list_split(
 ) -> Result<Listing, DataError> {
     use rayon::prelude::*;
     let prefix = format!("{}_eps_", split.prefix());
-    let episodes: Vec<(String, u64)> = files
+    // (file, its key under the store's root, size)
+    let episodes: Vec<(String, String, u64)> = files
         .iter()
         .filter_map(|(key, size)| {
             let file = key.rsplit('/').next().filter(|n| n.starts_with(&prefix) && n.ends_with(".npz"))?;
-            Some((file.to_string(), *size))
+            Some((file.to_string(), format!("{dataset}/{file}"), *size))
         })
         .collect();
     // An episode the cache does not know is read whole, checked as training will read it: on
@@ -245,17 +246,13 @@ fn list_split(
     // the listing's order, and with it every clip the run draws).
     let shapes: Vec<_> = episodes
         .par_iter()
-        .map(|(file, size)| {
-            let key = format!("{dataset}/{file}");
-            match cache.episodes.get(&key).filter(|c| c.size == *size && c.action_dim > 0) {
-                Some(c) => (false, Ok((c.len, c.action_dim))),
-                None => (true, read_shape(store, &key)),
-            }
+        .map(|(_, key, size)| match cache.episodes.get(key).filter(|c| c.size == *size && c.action_dim > 0) {
+            Some(c) => (false, Ok((c.len, c.action_dim))),
+            None => (true, read_shape(store, key)),
         })
         .collect();
     let mut listing = Listing::default();
-    for ((file, size), (read, shape)) in episodes.into_iter().zip(shapes) {
-        let key = format!("{dataset}/{file}");
+    for ((file, key, size), (read, shape)) in episodes.into_iter().zip(shapes) {
         listing.read += usize::from(read);
         match shape {
             Ok((len, action_dim)) => {

@@ -231,7 +231,6 @@ fn list_split(
     cache: &mut IndexCache,
     skip_corrupt: bool,
 ) -> Result<Listing, DataError> {
-    use rayon::prelude::*;
     let prefix = format!("{}_eps_", split.prefix());
     // (file, its key under the store's root, size)
     let episodes: Vec<(String, String, u64)> = files
@@ -244,15 +243,18 @@ fn list_split(
     // An episode the cache does not know is read whole, checked as training will read it: on
     // a fresh run that is the start-up, so the reads run in parallel (the folding below keeps
     // the listing's order, and with it every clip the run draws).
-    let shapes: Vec<_> = episodes
-        .par_iter()
-        .map(|(_, key, size)| match cache.episodes.get(key).filter(|c| c.size == *size && c.action_dim > 0) {
+    let fatal = |(_, shape): &(bool, Result<(usize, usize), DataError>)| shape.as_ref().is_err_and(|e| !(skip_corrupt && e.is_bad_episode()));
+    let shapes = read_until_fatal(
+        &episodes,
+        |(_, key, size)| match cache.episodes.get(key).filter(|c| c.size == *size && c.action_dim > 0) {
             Some(c) => (false, Ok((c.len, c.action_dim))),
             None => (true, read_shape(store, key)),
-        })
-        .collect();
+        },
+        fatal,
+    );
     let mut listing = Listing::default();
-    for ((file, key, size), (read, shape)) in episodes.into_iter().zip(shapes) {
+    for ((file, key, size), shape) in episodes.into_iter().zip(shapes) {
+        let (read, shape) = shape.expect("only episodes after a fatal error go unread, and the fold stops at it");
         listing.read += usize::from(read);
         match shape {
             Ok((len, action_dim)) => {
@@ -273,6 +275,31 @@ fn list_split(
         }
     }
     Ok(listing)
+}
+
+/// `read` of every item, in parallel and in the items' order, except that once an item's
+/// result is `fatal`, items after it are left unread (`None`): a run that will stop at the
+/// first fatal error does not read the rest of the listing first. Every item before the
+/// first fatal one is read whatever the thread count, so which error comes first never
+/// depends on scheduling.
+fn read_until_fatal<T: Sync, R: Send>(items: &[T], read: impl Fn(&T) -> R + Sync, fatal: impl Fn(&R) -> bool + Sync) -> Vec<Option<R>> {
+    use rayon::prelude::*;
+    use std::sync::atomic::AtomicUsize;
+    let first_fatal = AtomicUsize::new(usize::MAX);
+    items
+        .par_iter()
+        .enumerate()
+        .map(|(i, item)| {
+            if i > first_fatal.load(Ordering::Relaxed) {
+                return None;
+            }
+            let result = read(item);
+            if fatal(&result) {
+                first_fatal.fetch_min(i, Ordering::Relaxed);
+            }
+            Some(result)
+        })
+        .collect()
 }
 
 /// An `.npz` episode's length and action width, from reading it whole.
@@ -649,4 +676,38 @@ pub fn clip_from_episode(ep: &Episode, r: &ClipRef, image_size: usize, action_di
     let prompt = prompt.and_then(|spec| motion_prompt(ep, frames, rect, &out[..spec.context_frames * 3 * n], image_size, spec));
     let rewards = ep.rewards.as_ref().map(|r| frames.iter().map(|&t| r[t]).collect());
     Clip { frames: out, actions, rewards, prompt }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::read_until_fatal;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// Items up to the first fatal one are all read, on any thread count; on one thread,
+    /// nothing after it is.
+    #[test]
+    fn reading_stops_after_the_first_fatal_item() {
+        let items: Vec<usize> = (0..200).collect();
+        for threads in [1, 2, 8] {
+            let reads = AtomicUsize::new(0);
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let got = pool.install(|| {
+                read_until_fatal(
+                    &items,
+                    |&i| {
+                        reads.fetch_add(1, Ordering::Relaxed);
+                        i
+                    },
+                    |&i| i == 37 || i == 150,
+                )
+            });
+            assert_eq!(got.len(), 200);
+            assert!(got[..=37].iter().enumerate().all(|(i, r)| *r == Some(i)), "{threads} threads: {got:?}");
+            let read = reads.load(Ordering::Relaxed);
+            assert_eq!(read, got.iter().flatten().count());
+            if threads == 1 {
+                assert_eq!(read, 38, "one thread reads nothing past the fatal item");
+            }
+        }
+    }
 }

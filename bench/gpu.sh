@@ -32,7 +32,7 @@ torch_libs() {
     py="${PYTHON:-python3}"
     local site nccl
     site=$("$py" -c 'import torch, os; print(os.path.dirname(os.path.dirname(torch.__file__)))')
-    export LD_LIBRARY_PATH="$site/torch/lib:${LD_LIBRARY_PATH:-}"
+    export LD_LIBRARY_PATH="$site/torch/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
     nccl=$(find "$site/nvidia" -name 'libnccl.so*' 2>/dev/null | head -1)
     if [ -n "$nccl" ]; then
         mkdir -p runs/nccl_lib && ln -sf "$nccl" runs/nccl_lib/libnccl.so

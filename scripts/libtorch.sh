@@ -56,6 +56,11 @@ PY
         echo "" | cc -shared -fPIC -x c - -o "$dir/lib/libtorch.so" -Wl,-soname,libtorch.so
     fi
     export LIBTORCH="$PWD/$dir" LIBTORCH_BYPASS_VERSION_CHECK=1
-    export LD_LIBRARY_PATH="$PWD/$dir/lib:$PWD/$dir/cuda:${LD_LIBRARY_PATH:-}"
+    # Once per shell: a second call (demo then tests, or a script sourcing another) would
+    # otherwise lengthen the path each time.
+    case ":${LD_LIBRARY_PATH:-}:" in
+    *":$PWD/$dir/lib:"*) ;;
+    *) export LD_LIBRARY_PATH="$PWD/$dir/lib:$PWD/$dir/cuda${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" ;;
+    esac
 }
 

@@ -3,11 +3,11 @@
 //! optional point tracks `tracks` float `[T, N, 2]` (pixel `x, y`) with `track_conf` `[T, N]`
 //! (e.g. from CoTracker3 run offline).
 
-use std::io::Cursor;
+use std::io::{Cursor, Read};
 use std::path::Path;
 
 use npyz::npz::{NpzArchive, NpzWriter};
-use npyz::WriterBuilder;
+use npyz::{Order, WriterBuilder};
 
 use crate::DataError;
 
@@ -52,6 +52,14 @@ impl Episode {
 
     /// Decodes an episode; `path` only names the file in errors.
     pub fn from_npz(bytes: &[u8], path: &Path) -> Result<Self, DataError> {
+        Self::from_npz_prefix(bytes, path, usize::MAX)
+    }
+
+    /// Decodes the episode's first `frames` frames (all of them where it has fewer): the
+    /// episode cut after them, every array with it. A clip needs the frames up to its last
+    /// only, and inflation stops there. Only a whole read reaches the end of the image array,
+    /// where its checksum is checked; indexing reads every episode it has not seen whole.
+    pub fn from_npz_prefix(bytes: &[u8], path: &Path, frames: usize) -> Result<Self, DataError> {
         let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
         let mut npz = NpzArchive::new(Cursor::new(bytes)).map_err(corrupt)?;
         let bad = |key: &str, expected: &str, found: String| DataError::BadArray {
@@ -67,25 +75,29 @@ impl Episode {
         if dtype != "|u1" || shape.len() != 4 || shape[3] != 3 || shape[0] == 0 {
             return Err(bad("image", "uint8 [T,H,W,3] with T >= 1", format!("{dtype} {shape:?}")));
         }
-        let (len, height, width) = (shape[0], shape[1], shape[2]);
-        let frames = image.into_vec::<u8>().map_err(corrupt)?;
+        let (full_len, height, width) = (shape[0], shape[1], shape[2]);
+        let len = frames.clamp(1, full_len);
+        let frames = read_image(image, len, path)?;
 
         let action = npz.by_name("action").map_err(corrupt)?.ok_or_else(|| bad("action", "float [T,A]", "no such key".into()))?;
         let a_shape: Vec<usize> = action.shape().iter().map(|&d| d as usize).collect();
-        if a_shape.len() != 2 || a_shape[0] != len {
-            return Err(bad("action", &format!("float [{len},A]"), format!("{a_shape:?}")));
+        if a_shape.len() != 2 || a_shape[0] != full_len {
+            return Err(bad("action", &format!("float [{full_len},A]"), format!("{a_shape:?}")));
         }
         let action_dim = a_shape[1];
-        let actions = finite(read_floats(action, "action", path)?, "action", action_dim, path)?;
+        let mut actions = finite(read_floats(action, "action", path)?, "action", action_dim, path)?;
+        actions.truncate(len * action_dim);
 
         let rewards = match npz.by_name("reward").map_err(corrupt)? {
             None => None,
             Some(reward) => {
                 let r_shape: Vec<usize> = reward.shape().iter().map(|&d| d as usize).collect();
-                if r_shape != [len] {
-                    return Err(bad("reward", &format!("float [{len}]"), format!("{r_shape:?}")));
+                if r_shape != [full_len] {
+                    return Err(bad("reward", &format!("float [{full_len}]"), format!("{r_shape:?}")));
                 }
-                Some(finite(read_floats(reward, "reward", path)?, "reward", 1, path)?)
+                let mut rewards = finite(read_floats(reward, "reward", path)?, "reward", 1, path)?;
+                rewards.truncate(len);
+                Some(rewards)
             }
         };
         // Proprioceptive states are not trained on, but a NaN there marks a broken recording.
@@ -97,10 +109,13 @@ impl Episode {
             None => None,
             Some(tracks) => {
                 let t_shape: Vec<usize> = tracks.shape().iter().map(|&d| d as usize).collect();
-                if t_shape.len() != 3 || t_shape[0] != len || t_shape[2] != 2 {
-                    return Err(bad("tracks", &format!("float [{len},N,2]"), format!("{t_shape:?}")));
+                if t_shape.len() != 3 || t_shape[0] != full_len || t_shape[2] != 2 {
+                    return Err(bad("tracks", &format!("float [{full_len},N,2]"), format!("{t_shape:?}")));
                 }
-                Some((t_shape[1], finite(read_floats(tracks, "tracks", path)?, "tracks", 2 * t_shape[1], path)?))
+                let n = t_shape[1];
+                let mut points = finite(read_floats(tracks, "tracks", path)?, "tracks", 2 * n, path)?;
+                points.truncate(len * n * 2);
+                Some((n, points))
             }
         };
         let tracks = match points {
@@ -110,10 +125,12 @@ impl Episode {
                     None => vec![1.0; len * n],
                     Some(c) => {
                         let c_shape: Vec<usize> = c.shape().iter().map(|&d| d as usize).collect();
-                        if c_shape != [len, n] {
-                            return Err(bad("track_conf", &format!("float [{len},{n}]"), format!("{c_shape:?}")));
+                        if c_shape != [full_len, n] {
+                            return Err(bad("track_conf", &format!("float [{full_len},{n}]"), format!("{c_shape:?}")));
                         }
-                        finite(read_floats(c, "track_conf", path)?, "track_conf", n, path)?
+                        let mut conf = finite(read_floats(c, "track_conf", path)?, "track_conf", n, path)?;
+                        conf.truncate(len * n);
+                        conf
                     }
                 };
                 Some(StoredTracks { n, points, conf })
@@ -149,6 +166,43 @@ impl Episode {
         }
         Ok(npz.zip_writer().finish()?.into_inner())
     }
+}
+
+/// The first `frames` frames of a `[T, H, W, 3]` uint8 image array in C order: one read of
+/// their bytes (element by element, the inflater would run once per byte). A whole read then
+/// asks for one more byte, which must not come: at the end the zip reader checks the entry's
+/// checksum. An array numpy stored in Fortran order (as it saves a transposed array) is read
+/// whole and reordered.
+fn read_image<R: Read>(image: npyz::NpyFile<R>, frames: usize, path: &Path) -> Result<Vec<u8>, DataError> {
+    let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: format!("image: {e}") };
+    let shape: Vec<usize> = image.shape().iter().map(|&d| d as usize).collect();
+    let (len, frame) = (shape[0], shape[1] * shape[2] * 3);
+    let order = image.order();
+    let whole = frames == len || order == Order::Fortran;
+    let mut reader = image.into_inner();
+    let mut bytes = vec![0u8; if whole { len * frame } else { frames * frame }];
+    reader.read_exact(&mut bytes).map_err(corrupt)?;
+    if whole && reader.read(&mut [0u8]).map_err(corrupt)? != 0 {
+        return Err(corrupt(std::io::Error::other("more bytes than its shape holds")));
+    }
+    if order == Order::Fortran {
+        bytes = fortran_to_c(&bytes, [len, shape[1], shape[2], 3]);
+        bytes.truncate(frames * frame);
+    }
+    Ok(bytes)
+}
+
+/// A 4-d array's elements from Fortran order (first index fastest) to C order (last fastest).
+fn fortran_to_c(values: &[u8], [t, h, w, c]: [usize; 4]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(values.len());
+    for it in 0..t {
+        for ih in 0..h {
+            for iw in 0..w {
+                out.extend((0..c).map(|ic| values[it + t * (ih + h * (iw + w * ic))]));
+            }
+        }
+    }
+    out
 }
 
 /// numpy's dtype string without quotes, e.g. `<f4`.

@@ -633,6 +633,12 @@ impl MixtureIndex {
     /// Reads a whole episode: its `.npz` file, or its record of an RLDS shard by one ranged
     /// read (checksums checked, every step's image decoded).
     pub fn load_episode(&self, dataset: usize, split: Split, episode: usize) -> Result<Episode, DataError> {
+        self.load_episode_prefix(dataset, split, episode, usize::MAX)
+    }
+
+    /// [`Self::load_episode`] where only its first `frames` frames are needed: an `.npz`
+    /// episode is inflated that far and cut there; an RLDS record still comes whole.
+    fn load_episode_prefix(&self, dataset: usize, split: Split, episode: usize, frames: usize) -> Result<Episode, DataError> {
         let key = self.episode_key(dataset, split, episode);
         let name = episode_name(&self.store, &key);
         match (&self.layouts[dataset], self.episodes(dataset, split)[episode].record) {
@@ -642,13 +648,14 @@ impl MixtureIndex {
                 let (data, _) = read_record(&bytes, span.offset).map_err(|e| bad(e.to_string()))?;
                 layout.episode(&parse_example(data).map_err(|e| bad(e.to_string()))?).map_err(bad)
             }
-            _ => Episode::from_npz(&self.store.get(&key)?, &name),
+            _ => Episode::from_npz_prefix(&self.store.get(&key)?, &name, frames),
         }
     }
 
     /// Reads a clip: frames resized to `image_size`, actions padded to `action_dim`.
     pub fn load_clip(&self, split: Split, r: &ClipRef, image_size: usize, action_dim: usize) -> Result<Clip, DataError> {
-        let ep = self.load_episode(r.dataset, split, r.episode)?;
+        let last = r.frames.iter().max().map_or(0, |&t| t + 1);
+        let ep = self.load_episode_prefix(r.dataset, split, r.episode, last)?;
         let prompt = self.options.motion_prompt.as_ref().filter(|_| r.prompt);
         Ok(clip_from_episode(&ep, r, image_size, action_dim, prompt))
     }

@@ -636,8 +636,8 @@ impl MixtureIndex {
         self.load_episode_prefix(dataset, split, episode, usize::MAX)
     }
 
-    /// [`Self::load_episode`] where only its first `frames` frames are needed: an `.npz`
-    /// episode is inflated that far and cut there; an RLDS record still comes whole.
+    /// [`Self::load_episode`] where only its first `frames` frames are needed: the episode
+    /// is decoded that far (an `.npz` image inflated, an RLDS record's JPEGs) and cut there.
     fn load_episode_prefix(&self, dataset: usize, split: Split, episode: usize, frames: usize) -> Result<Episode, DataError> {
         let key = self.episode_key(dataset, split, episode);
         let name = episode_name(&self.store, &key);
@@ -646,7 +646,7 @@ impl MixtureIndex {
                 let bytes = self.store.get_range(&key, span.offset, span.len)?;
                 let bad = |message: String| DataError::BadRecord { path: name.clone(), record: span.number, message };
                 let (data, _) = read_record(&bytes, span.offset).map_err(|e| bad(e.to_string()))?;
-                layout.episode(&parse_example(data).map_err(|e| bad(e.to_string()))?).map_err(bad)
+                layout.episode(&parse_example(data).map_err(|e| bad(e.to_string()))?, frames).map_err(bad)
             }
             _ => Episode::from_npz_prefix(&self.store.get(&key)?, &name, frames),
         }

@@ -119,7 +119,8 @@ fn a_layout_naming_a_missing_feature_lists_the_ones_there() {
 }
 
 /// `sampo-data import-rlds` writes each episode as an `.npz` that reads back to the same
-/// episode the RLDS path loads.
+/// episode the RLDS path loads; and each clip reads the same from both, though both stop
+/// decoding at the clip's last frame.
 #[test]
 fn import_rlds_writes_the_same_episodes_as_npz() {
     let dir = tempfile::tempdir().unwrap();
@@ -144,6 +145,15 @@ fn import_rlds_writes_the_same_episodes_as_npz() {
             }
         }
     }
+    let mut cut_short = 0;
+    for slot in 0..24 {
+        let r = rlds.clip_ref(Split::Train, 3, 1, slot, 2);
+        assert_eq!(npz.clip_ref(Split::Train, 3, 1, slot, 2), r);
+        let len = rlds.load_episode(r.dataset, Split::Train, r.episode).unwrap().len;
+        cut_short += usize::from(r.frames.iter().max().unwrap() + 1 < len);
+        assert_eq!(rlds.load_clip(Split::Train, &r, 32, 7).unwrap(), npz.load_clip(Split::Train, &r, 32, 7).unwrap(), "slot {slot}");
+    }
+    assert!(cut_short > 0, "some clips end before their episode");
 }
 
 /// A shard indexed with `skip_corrupt` and cached is read again by a strict run, which then

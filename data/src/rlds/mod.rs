@@ -162,13 +162,16 @@ impl RldsLayout {
         }
     }
 
-    /// The episode a record holds: every step's frame decoded, actions assembled.
-    pub fn episode(&self, features: &Features) -> Result<Episode, String> {
-        let len = self.steps(features)?;
+    /// The episode a record holds, its first `frames` steps (all where it has fewer): their
+    /// frames decoded, actions assembled. A clip needs the steps up to its last only, and the
+    /// JPEGs after it are left encoded (the record's checksums cover them).
+    pub fn episode(&self, features: &Features, frames: usize) -> Result<Episode, String> {
+        let steps = self.steps(features)?;
+        let len = frames.clamp(1, steps);
         let Some(FeatureValues::Bytes(images)) = features.get(&self.image) else { unreachable!("checked by steps") };
         let mut frames = Vec::new();
         let (mut height, mut width) = (0, 0);
-        for (t, encoded) in images.iter().enumerate() {
+        for (t, encoded) in images.iter().take(len).enumerate() {
             let rgb = decode_rgb(encoded).map_err(|e| format!("`{}` step {t}: {e}", self.image))?;
             if t == 0 {
                 (height, width) = (rgb.height, rgb.width);
@@ -178,7 +181,7 @@ impl RldsLayout {
             }
             frames.extend_from_slice(&rgb.bytes);
         }
-        let parts: Vec<Vec<f32>> = self.action.iter().map(|p| numbers(features, &p.key, len * p.width)).collect::<Result<_, _>>()?;
+        let parts: Vec<Vec<f32>> = self.action.iter().map(|p| numbers(features, &p.key, steps * p.width)).collect::<Result<_, _>>()?;
         let action_dim = self.action_dim();
         let mut actions = Vec::with_capacity(len * action_dim);
         for t in 0..len {
@@ -186,7 +189,10 @@ impl RldsLayout {
                 actions.extend_from_slice(&values[t * p.width..][p.columns.clone()]);
             }
         }
-        let rewards = self.reward.as_ref().map(|key| numbers(features, key, len)).transpose()?;
+        let rewards = self.reward.as_ref().map(|key| numbers(features, key, steps)).transpose()?.map(|mut r| {
+            r.truncate(len);
+            r
+        });
         Ok(Episode { frames, len, height, width, actions, action_dim, rewards, tracks: None })
     }
 }

@@ -55,11 +55,12 @@ impl Episode {
         Self::from_npz_prefix(bytes, path, usize::MAX)
     }
 
-    /// Decodes the episode's first `frames` frames (all of them where it has fewer): the
-    /// episode cut after them, every array with it. A clip needs the frames up to its last
-    /// only, and inflation stops there. Only a whole read reaches the end of the image array,
-    /// where its checksum is checked; indexing reads every episode it has not seen whole.
-    pub fn from_npz_prefix(bytes: &[u8], path: &Path, frames: usize) -> Result<Self, DataError> {
+    /// Decodes the episode's first `max_len` frames (at least one, all of them where it has
+    /// fewer): the episode cut after them, every array with it. A clip needs the frames up to
+    /// its last only, so a C-order image is inflated that far (the small float arrays, and a
+    /// Fortran-order image, are read whole). The image's checksum is checked where its read
+    /// reaches the end of the array; indexing reads every episode it has not seen whole.
+    pub fn from_npz_prefix(bytes: &[u8], path: &Path, max_len: usize) -> Result<Self, DataError> {
         let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
         let mut npz = NpzArchive::new(Cursor::new(bytes)).map_err(corrupt)?;
         let bad = |key: &str, expected: &str, found: String| DataError::BadArray {
@@ -76,7 +77,7 @@ impl Episode {
             return Err(bad("image", "uint8 [T,H,W,3] with T >= 1", format!("{dtype} {shape:?}")));
         }
         let (full_len, height, width) = (shape[0], shape[1], shape[2]);
-        let len = frames.clamp(1, full_len);
+        let len = max_len.clamp(1, full_len);
         let frames = read_image(image, len, path)?;
 
         let action = npz.by_name("action").map_err(corrupt)?.ok_or_else(|| bad("action", "float [T,A]", "no such key".into()))?;
@@ -168,26 +169,31 @@ impl Episode {
     }
 }
 
-/// The first `frames` frames of a `[T, H, W, 3]` uint8 image array in C order: one read of
+/// The first `len` frames of a `[T, H, W, 3]` uint8 image array in C order: one read of
 /// their bytes (element by element, the inflater would run once per byte). A whole read then
 /// asks for one more byte, which must not come: at the end the zip reader checks the entry's
 /// checksum. An array numpy stored in Fortran order (as it saves a transposed array) is read
-/// whole and reordered.
-fn read_image<R: Read>(image: npyz::NpyFile<R>, frames: usize, path: &Path) -> Result<Vec<u8>, DataError> {
-    let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: format!("image: {e}") };
+/// whole and reordered. The buffer grows with what the file holds, not with what its header
+/// claims, so a corrupt shape is an error rather than a huge allocation.
+fn read_image<R: Read>(image: npyz::NpyFile<R>, len: usize, path: &Path) -> Result<Vec<u8>, DataError> {
+    let corrupt = |message: String| DataError::Corrupt { path: path.to_path_buf(), message: format!("image: {message}") };
     let shape: Vec<usize> = image.shape().iter().map(|&d| d as usize).collect();
-    let (len, frame) = (shape[0], shape[1] * shape[2] * 3);
     let order = image.order();
-    let whole = frames == len || order == Order::Fortran;
+    let whole = len == shape[0] || order == Order::Fortran;
+    let frame = shape[1].checked_mul(shape[2]).and_then(|n| n.checked_mul(3));
+    let want = frame.and_then(|f| f.checked_mul(if whole { shape[0] } else { len })).ok_or_else(|| corrupt(format!("shape {shape:?} overflows")))?;
     let mut reader = image.into_inner();
-    let mut bytes = vec![0u8; if whole { len * frame } else { frames * frame }];
-    reader.read_exact(&mut bytes).map_err(corrupt)?;
-    if whole && reader.read(&mut [0u8]).map_err(corrupt)? != 0 {
-        return Err(corrupt(std::io::Error::other("more bytes than its shape holds")));
+    let mut bytes = Vec::new();
+    reader.by_ref().take(want as u64).read_to_end(&mut bytes).map_err(|e| corrupt(e.to_string()))?;
+    if bytes.len() < want {
+        return Err(corrupt(format!("{} of the {want} bytes its shape {shape:?} holds", bytes.len())));
+    }
+    if whole && reader.read(&mut [0u8]).map_err(|e| corrupt(e.to_string()))? != 0 {
+        return Err(corrupt(format!("more bytes than its shape {shape:?} holds")));
     }
     if order == Order::Fortran {
-        bytes = fortran_to_c(&bytes, [len, shape[1], shape[2], 3]);
-        bytes.truncate(frames * frame);
+        bytes = fortran_to_c(&bytes, [shape[0], shape[1], shape[2], 3]);
+        bytes.truncate(want / shape[0] * len);
     }
     Ok(bytes)
 }

@@ -243,7 +243,7 @@ fn list_split(
     // An episode the cache does not know is read whole, checked as training will read it: on
     // a fresh run that is the start-up, so the reads run in parallel (the folding below keeps
     // the listing's order, and with it every clip the run draws).
-    let fatal = |(_, shape): &(bool, Result<(usize, usize), DataError>)| shape.as_ref().is_err_and(|e| !(skip_corrupt && e.is_bad_episode()));
+    let fatal = |(_, shape): &(bool, Result<(usize, usize), DataError>)| shape.as_ref().is_err_and(|e| stops_indexing(e, skip_corrupt));
     let shapes = read_until_fatal(
         &episodes,
         |(_, key, size)| match cache.episodes.get(key).filter(|c| c.size == *size && c.action_dim > 0) {
@@ -267,7 +267,7 @@ fn list_split(
                     None => listing.entries.push((EpisodeEntry { file, len, record: None }, action_dim)),
                 }
             }
-            Err(e) if skip_corrupt && e.is_bad_episode() => {
+            Err(e) if !stops_indexing(&e, skip_corrupt) => {
                 tracing::warn!("skipping unreadable episode: {e}");
                 listing.skipped += 1;
             }
@@ -275,6 +275,12 @@ fn list_split(
         }
     }
     Ok(listing)
+}
+
+/// Whether an episode's read error ends indexing: any error, unless `skip_corrupt` and the
+/// episode itself is bad (a storage failure always does).
+fn stops_indexing(e: &DataError, skip_corrupt: bool) -> bool {
+    !(skip_corrupt && e.is_bad_episode())
 }
 
 /// `read` of every item, in parallel and in the items' order, except that once an item's
@@ -636,9 +642,9 @@ impl MixtureIndex {
         self.load_episode_prefix(dataset, split, episode, usize::MAX)
     }
 
-    /// [`Self::load_episode`] where only its first `frames` frames are needed: the episode
+    /// [`Self::load_episode`] where only its first `max_len` frames are needed: the episode
     /// is decoded that far (an `.npz` image inflated, an RLDS record's JPEGs) and cut there.
-    fn load_episode_prefix(&self, dataset: usize, split: Split, episode: usize, frames: usize) -> Result<Episode, DataError> {
+    fn load_episode_prefix(&self, dataset: usize, split: Split, episode: usize, max_len: usize) -> Result<Episode, DataError> {
         let key = self.episode_key(dataset, split, episode);
         let name = episode_name(&self.store, &key);
         match (&self.layouts[dataset], self.episodes(dataset, split)[episode].record) {
@@ -646,9 +652,9 @@ impl MixtureIndex {
                 let bytes = self.store.get_range(&key, span.offset, span.len)?;
                 let bad = |message: String| DataError::BadRecord { path: name.clone(), record: span.number, message };
                 let (data, _) = read_record(&bytes, span.offset).map_err(|e| bad(e.to_string()))?;
-                layout.episode(&parse_example(data).map_err(|e| bad(e.to_string()))?, frames).map_err(bad)
+                layout.episode(&parse_example(data).map_err(|e| bad(e.to_string()))?, max_len).map_err(bad)
             }
-            _ => Episode::from_npz_prefix(&self.store.get(&key)?, &name, frames),
+            _ => Episode::from_npz_prefix(&self.store.get(&key)?, &name, max_len),
         }
     }
 

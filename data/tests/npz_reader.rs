@@ -68,6 +68,18 @@ fn a_flipped_pixel_in_a_stored_npz_fails_its_checksum() {
     assert_eq!(prefix.frames[..], c.frames[..prefix.frames.len()]);
 }
 
+/// An image header claiming far more frames than the file holds (or more bytes than memory
+/// can address) is a named error, not an allocation of what it claims.
+#[test]
+fn an_image_shape_beyond_its_bytes_is_corrupt() {
+    let c = Episode::from_npz(&fixture("c_order_episode.npz"), "c.npz".as_ref()).unwrap();
+    for len in [1 << 40, usize::MAX / 8] {
+        let claimed = Episode { len, ..c.clone() };
+        let err = Episode::from_npz(&stored_npz(&claimed), "huge.npz".as_ref()).unwrap_err();
+        assert!(matches!(err, sampo_data::DataError::Corrupt { .. }) && err.to_string().starts_with("huge.npz: "), "{err}");
+    }
+}
+
 /// `ep`'s image and action as `np.savez` writes them: `.npy` entries, stored, not deflated.
 fn stored_npz(ep: &Episode) -> Vec<u8> {
     let mut zip = zip::ZipWriter::new(Cursor::new(Vec::new()));

@@ -119,8 +119,8 @@ fn a_layout_naming_a_missing_feature_lists_the_ones_there() {
 }
 
 /// `sampo-data import-rlds` writes each episode as an `.npz` that reads back to the same
-/// episode the RLDS path loads; and each clip reads the same from both, though both stop
-/// decoding at the clip's last frame.
+/// episode the RLDS path loads; and each clip, though both stop decoding at its last frame,
+/// is the clip cut from the whole episode.
 #[test]
 fn import_rlds_writes_the_same_episodes_as_npz() {
     let dir = tempfile::tempdir().unwrap();
@@ -151,7 +151,9 @@ fn import_rlds_writes_the_same_episodes_as_npz() {
         assert_eq!(npz.clip_ref(Split::Train, 3, 1, slot, 2), r);
         let len = rlds.load_episode(r.dataset, Split::Train, r.episode).unwrap().len;
         cut_short += usize::from(r.frames.iter().max().unwrap() + 1 < len);
-        assert_eq!(rlds.load_clip(Split::Train, &r, 32, 7).unwrap(), npz.load_clip(Split::Train, &r, 32, 7).unwrap(), "slot {slot}");
+        let from_whole = sampo_data::clip_from_episode(&rlds.load_episode(r.dataset, Split::Train, r.episode).unwrap(), &r, 32, 7, None);
+        assert_eq!(rlds.load_clip(Split::Train, &r, 32, 7).unwrap(), from_whole, "slot {slot}");
+        assert_eq!(npz.load_clip(Split::Train, &r, 32, 7).unwrap(), from_whole, "slot {slot}");
     }
     assert!(cut_short > 0, "some clips end before their episode");
 }

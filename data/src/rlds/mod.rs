@@ -162,12 +162,14 @@ impl RldsLayout {
         }
     }
 
-    /// The episode a record holds, its first `frames` steps (all where it has fewer): their
-    /// frames decoded, actions assembled. A clip needs the steps up to its last only, and the
-    /// JPEGs after it are left encoded (the record's checksums cover them).
-    pub fn episode(&self, features: &Features, frames: usize) -> Result<Episode, String> {
+    /// The episode a record holds, its first `max_len` steps (at least one, all where it has
+    /// fewer): their frames decoded, actions assembled. A clip needs the steps up to its last
+    /// only; the frames after it stay encoded, so a step whose image does not decode fails
+    /// only the clips that reach it (the record's checksums cover its bytes, not whether they
+    /// decode; indexing decodes nothing).
+    pub fn episode(&self, features: &Features, max_len: usize) -> Result<Episode, String> {
         let steps = self.steps(features)?;
-        let len = frames.clamp(1, steps);
+        let len = max_len.clamp(1, steps);
         let Some(FeatureValues::Bytes(images)) = features.get(&self.image) else { unreachable!("checked by steps") };
         let mut frames = Vec::new();
         let (mut height, mut width) = (0, 0);

@@ -39,6 +39,22 @@ fn a_prefix_is_the_episode_cut_after_its_frames() {
     assert_eq!(Episode::from_npz_prefix(&bytes, name, 1000).unwrap(), whole, "a prefix longer than the episode is all of it");
 }
 
+/// Stored point tracks and their confidences are cut with the frames.
+#[test]
+fn a_prefix_cuts_the_tracks_too() {
+    use sampo_data::synth::{synth_episode, SynthSpec};
+    let mut ep = synth_episode(5, &SynthSpec { frames: 6, size: 16, action_dim: 2, blocks: 1 });
+    let points: Vec<f32> = (0..6 * 3 * 2).map(|i| i as f32).collect();
+    let conf: Vec<f32> = (0..6 * 3).map(|i| i as f32 / 18.0).collect();
+    ep.tracks = Some(sampo_data::StoredTracks { n: 3, points: points.clone(), conf: conf.clone() });
+    let bytes = ep.to_npz().unwrap();
+    let prefix = Episode::from_npz_prefix(&bytes, "tracked.npz".as_ref(), 4).unwrap();
+    let tracks = prefix.tracks.unwrap();
+    assert_eq!((prefix.len, tracks.n), (4, 3));
+    assert_eq!((&tracks.points[..], &tracks.conf[..]), (&points[..4 * 3 * 2], &conf[..4 * 3]));
+    assert_eq!(prefix.actions[..], ep.actions[..4 * 2]);
+}
+
 /// numpy saves an F-contiguous array (a transposed one, say) in Fortran order; its frames
 /// come out as from the same image saved in C order.
 #[test]

@@ -78,7 +78,7 @@ impl Episode {
         }
         let (full_len, height, width) = (shape[0], shape[1], shape[2]);
         let len = max_len.clamp(1, full_len);
-        let frames = read_image(image, len, path)?;
+        let frames = read_image(image, [full_len, height, width], len, path)?;
 
         let action = npz.by_name("action").map_err(corrupt)?.ok_or_else(|| bad("action", "float [T,A]", "no such key".into()))?;
         let a_shape: Vec<usize> = action.shape().iter().map(|&d| d as usize).collect();
@@ -86,8 +86,7 @@ impl Episode {
             return Err(bad("action", &format!("float [{full_len},A]"), format!("{a_shape:?}")));
         }
         let action_dim = a_shape[1];
-        let mut actions = finite(read_floats(action, "action", path)?, "action", action_dim, path)?;
-        actions.truncate(len * action_dim);
+        let actions = first_rows(action, "action", action_dim, len, path)?;
 
         let rewards = match npz.by_name("reward").map_err(corrupt)? {
             None => None,
@@ -96,9 +95,7 @@ impl Episode {
                 if r_shape != [full_len] {
                     return Err(bad("reward", &format!("float [{full_len}]"), format!("{r_shape:?}")));
                 }
-                let mut rewards = finite(read_floats(reward, "reward", path)?, "reward", 1, path)?;
-                rewards.truncate(len);
-                Some(rewards)
+                Some(first_rows(reward, "reward", 1, len, path)?)
             }
         };
         // Proprioceptive states are not trained on, but a NaN there marks a broken recording.
@@ -113,10 +110,7 @@ impl Episode {
                 if t_shape.len() != 3 || t_shape[0] != full_len || t_shape[2] != 2 {
                     return Err(bad("tracks", &format!("float [{full_len},N,2]"), format!("{t_shape:?}")));
                 }
-                let n = t_shape[1];
-                let mut points = finite(read_floats(tracks, "tracks", path)?, "tracks", 2 * n, path)?;
-                points.truncate(len * n * 2);
-                Some((n, points))
+                Some((t_shape[1], first_rows(tracks, "tracks", 2 * t_shape[1], len, path)?))
             }
         };
         let tracks = match points {
@@ -129,9 +123,7 @@ impl Episode {
                         if c_shape != [full_len, n] {
                             return Err(bad("track_conf", &format!("float [{full_len},{n}]"), format!("{c_shape:?}")));
                         }
-                        let mut conf = finite(read_floats(c, "track_conf", path)?, "track_conf", n, path)?;
-                        conf.truncate(len * n);
-                        conf
+                        first_rows(c, "track_conf", n, len, path)?
                     }
                 };
                 Some(StoredTracks { n, points, conf })
@@ -175,13 +167,13 @@ impl Episode {
 /// checksum. An array numpy stored in Fortran order (as it saves a transposed array) is read
 /// whole and reordered. The buffer grows with what the file holds, not with what its header
 /// claims, so a corrupt shape is an error rather than a huge allocation.
-fn read_image<R: Read>(image: npyz::NpyFile<R>, len: usize, path: &Path) -> Result<Vec<u8>, DataError> {
+fn read_image<R: Read>(image: npyz::NpyFile<R>, [full_len, height, width]: [usize; 3], len: usize, path: &Path) -> Result<Vec<u8>, DataError> {
+    let shape = [full_len, height, width, 3];
     let corrupt = |message: String| DataError::Corrupt { path: path.to_path_buf(), message: format!("image: {message}") };
-    let shape: Vec<usize> = image.shape().iter().map(|&d| d as usize).collect();
     let order = image.order();
-    let whole = len == shape[0] || order == Order::Fortran;
-    let frame = shape[1].checked_mul(shape[2]).and_then(|n| n.checked_mul(3));
-    let want = frame.and_then(|f| f.checked_mul(if whole { shape[0] } else { len })).ok_or_else(|| corrupt(format!("shape {shape:?} overflows")))?;
+    let whole = len == full_len || order == Order::Fortran;
+    let frame = height.checked_mul(width).and_then(|n| n.checked_mul(3));
+    let want = frame.and_then(|f| f.checked_mul(if whole { full_len } else { len })).ok_or_else(|| corrupt(format!("shape {shape:?} overflows")))?;
     let mut reader = image.into_inner();
     let mut bytes = Vec::new();
     reader.by_ref().take(want as u64).read_to_end(&mut bytes).map_err(|e| corrupt(e.to_string()))?;
@@ -192,8 +184,8 @@ fn read_image<R: Read>(image: npyz::NpyFile<R>, len: usize, path: &Path) -> Resu
         return Err(corrupt(format!("more bytes than its shape {shape:?} holds")));
     }
     if order == Order::Fortran {
-        bytes = fortran_to_c(&bytes, [shape[0], shape[1], shape[2], 3]);
-        bytes.truncate(want / shape[0] * len);
+        bytes = fortran_to_c(&bytes, shape);
+        bytes.truncate(want / full_len * len);
     }
     Ok(bytes)
 }
@@ -229,6 +221,14 @@ fn read_floats<R: std::io::Read>(file: npyz::NpyFile<R>, key: &str, path: &Path)
             found: other.to_string(),
         }),
     }
+}
+
+/// The first `rows` rows (of `width` values) of a float array, every value of which is
+/// checked finite: a prefix of an episode keeps its arrays' first rows.
+fn first_rows<R: Read>(file: npyz::NpyFile<R>, key: &str, width: usize, rows: usize, path: &Path) -> Result<Vec<f32>, DataError> {
+    let mut values = finite(read_floats(file, key, path)?, key, width, path)?;
+    values.truncate(rows.saturating_mul(width));
+    Ok(values)
 }
 
 /// `values` if every one is finite, else the first offender by `[row, column]` (rows of `width`).

@@ -58,8 +58,8 @@ impl Episode {
     /// Decodes the episode's first `max_len` frames (at least one, all of them where it has
     /// fewer): the episode cut after them, every array with it. A clip needs the frames up to
     /// its last only, so a C-order image is inflated that far (the small float arrays, and a
-    /// Fortran-order image, are read whole). The image's checksum is checked where its read
-    /// reaches the end of the array; indexing reads every episode it has not seen whole.
+    /// Fortran-order image, are read whole). An array's checksum is checked where its read
+    /// reaches the array's end; indexing reads every episode it has not seen whole.
     pub fn from_npz_prefix(bytes: &[u8], path: &Path, max_len: usize) -> Result<Self, DataError> {
         let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: e.to_string() };
         let mut npz = NpzArchive::new(Cursor::new(bytes)).map_err(corrupt)?;
@@ -162,11 +162,8 @@ impl Episode {
 }
 
 /// The first `len` frames of a `[T, H, W, 3]` uint8 image array in C order: one read of
-/// their bytes (element by element, the inflater would run once per byte). A whole read then
-/// asks for one more byte, which must not come: at the end the zip reader checks the entry's
-/// checksum. An array numpy stored in Fortran order (as it saves a transposed array) is read
-/// whole and reordered. The buffer grows with what the file holds, not with what its header
-/// claims, so a corrupt shape is an error rather than a huge allocation.
+/// their bytes (element by element, the inflater would run once per byte). An array numpy
+/// stored in Fortran order (as it saves a transposed array) is read whole and reordered.
 fn read_image<R: Read>(image: npyz::NpyFile<R>, [full_len, height, width]: [usize; 3], len: usize, path: &Path) -> Result<Vec<u8>, DataError> {
     let shape = [full_len, height, width, 3];
     let corrupt = |message: String| DataError::Corrupt { path: path.to_path_buf(), message: format!("image: {message}") };
@@ -174,30 +171,54 @@ fn read_image<R: Read>(image: npyz::NpyFile<R>, [full_len, height, width]: [usiz
     let whole = len == full_len || order == Order::Fortran;
     let frame = height.checked_mul(width).and_then(|n| n.checked_mul(3));
     let want = frame.and_then(|f| f.checked_mul(if whole { full_len } else { len })).ok_or_else(|| corrupt(format!("shape {shape:?} overflows")))?;
-    let mut reader = image.into_inner();
-    let mut bytes = Vec::new();
-    reader.by_ref().take(want as u64).read_to_end(&mut bytes).map_err(|e| corrupt(e.to_string()))?;
-    if bytes.len() < want {
-        return Err(corrupt(format!("{} of the {want} bytes its shape {shape:?} holds", bytes.len())));
-    }
-    if whole && reader.read(&mut [0u8]).map_err(|e| corrupt(e.to_string()))? != 0 {
-        return Err(corrupt(format!("more bytes than its shape {shape:?} holds")));
-    }
+    let mut bytes = read_bytes(&mut image.into_inner(), want, whole, &shape).map_err(corrupt)?;
     if order == Order::Fortran {
-        bytes = fortran_to_c(&bytes, shape);
+        bytes = fortran_to_c(&bytes, &shape);
         bytes.truncate(want / full_len * len);
     }
     Ok(bytes)
 }
 
-/// A 4-d array's elements from Fortran order (first index fastest) to C order (last fastest).
-fn fortran_to_c(values: &[u8], [t, h, w, c]: [usize; 4]) -> Vec<u8> {
+/// The first `want` bytes of an array entry's data, in one read. A whole read (`to_end`) then
+/// asks for one more byte, which must not come: reaching the entry's end is what makes the
+/// zip reader check its CRC-32, and `np.savez` stores arrays uncompressed, so nothing else
+/// would notice a flipped byte. The buffer grows with what the file holds, not with what its
+/// header claims, so a corrupt shape is an error rather than a huge allocation.
+fn read_bytes(reader: &mut impl Read, want: usize, to_end: bool, shape: &[usize]) -> Result<Vec<u8>, String> {
+    let mut bytes = Vec::new();
+    reader.by_ref().take(want as u64).read_to_end(&mut bytes).map_err(|e| e.to_string())?;
+    if bytes.len() < want {
+        return Err(format!("{} of the {want} bytes its shape {shape:?} holds", bytes.len()));
+    }
+    if to_end && reader.read(&mut [0u8]).map_err(|e| e.to_string())? != 0 {
+        return Err(format!("more bytes than its shape {shape:?} holds"));
+    }
+    Ok(bytes)
+}
+
+/// An array's elements from Fortran order (first index fastest) to C order (last fastest).
+fn fortran_to_c<T: Copy>(values: &[T], shape: &[usize]) -> Vec<T> {
+    let strides: Vec<usize> = shape
+        .iter()
+        .scan(1, |stride, &d| {
+            let this = *stride;
+            *stride *= d;
+            Some(this)
+        })
+        .collect();
+    let (mut index, mut offset) = (vec![0; shape.len()], 0);
     let mut out = Vec::with_capacity(values.len());
-    for it in 0..t {
-        for ih in 0..h {
-            for iw in 0..w {
-                out.extend((0..c).map(|ic| values[it + t * (ih + h * (iw + w * ic))]));
+    for _ in 0..values.len() {
+        out.push(values[offset]);
+        // Step the C-order index, last axis first; an axis that wraps carries into the one before.
+        for axis in (0..shape.len()).rev() {
+            index[axis] += 1;
+            offset += strides[axis];
+            if index[axis] < shape[axis] {
+                break;
             }
+            index[axis] = 0;
+            offset -= strides[axis] * shape[axis];
         }
     }
     out
@@ -208,19 +229,30 @@ fn descr(dtype: &npyz::DType) -> String {
     dtype.descr().trim_matches('\'').to_string()
 }
 
-/// Reads a float32 or float64 array as f32 (converters write either).
-fn read_floats<R: std::io::Read>(file: npyz::NpyFile<R>, key: &str, path: &Path) -> Result<Vec<f32>, DataError> {
-    let corrupt = |e: std::io::Error| DataError::Corrupt { path: path.to_path_buf(), message: format!("{key}: {e}") };
-    match descr(&file.dtype()).as_str() {
-        "<f4" => file.into_vec::<f32>().map_err(corrupt),
-        "<f8" => Ok(file.into_vec::<f64>().map_err(corrupt)?.into_iter().map(|v| v as f32).collect()),
-        other => Err(DataError::BadArray {
-            path: path.to_path_buf(),
-            key: key.to_string(),
-            expected: "float32 or float64".into(),
-            found: other.to_string(),
-        }),
-    }
+/// Reads a float32 or float64 array (converters write either) whole, as f32 in C order.
+fn read_floats<R: Read>(file: npyz::NpyFile<R>, key: &str, path: &Path) -> Result<Vec<f32>, DataError> {
+    let corrupt = |message: String| DataError::Corrupt { path: path.to_path_buf(), message: format!("{key}: {message}") };
+    let size: usize = match descr(&file.dtype()).as_str() {
+        "<f4" => 4,
+        "<f8" => 8,
+        other => {
+            return Err(DataError::BadArray {
+                path: path.to_path_buf(),
+                key: key.to_string(),
+                expected: "float32 or float64".into(),
+                found: other.to_string(),
+            })
+        }
+    };
+    let shape: Vec<usize> = file.shape().iter().map(|&d| d as usize).collect();
+    let want = shape.iter().try_fold(size, |n, &d| n.checked_mul(d)).ok_or_else(|| corrupt(format!("shape {shape:?} overflows")))?;
+    let order = file.order();
+    let bytes = read_bytes(&mut file.into_inner(), want, true, &shape).map_err(corrupt)?;
+    let values: Vec<f32> = match size {
+        4 => bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap())).collect(),
+        _ => bytes.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().unwrap()) as f32).collect(),
+    };
+    Ok(if order == Order::Fortran { fortran_to_c(&values, &shape) } else { values })
 }
 
 /// The first `rows` rows (of `width` values) of a float array, every value of which is

@@ -1,5 +1,5 @@
-//! The `.npz` episode reader on files numpy wrote: a prefix of a real episode, an image stored
-//! in Fortran order, and a flipped byte that only the zip entry's checksum can reveal.
+//! The `.npz` episode reader on files numpy wrote: a prefix of a real episode, arrays stored
+//! in Fortran order, and flipped bytes that only the zip entries' checksums can reveal.
 //! Expected numbers were computed offline with numpy (`fixtures/npz/make_fixture.py` and
 //! `np.load(f)['image'][:10].astype(np.int64).sum()` on the Meta-World episode).
 
@@ -56,15 +56,16 @@ fn a_prefix_cuts_the_tracks_too() {
 }
 
 /// numpy saves an F-contiguous array (a transposed one, say) in Fortran order; its frames
-/// come out as from the same image saved in C order.
+/// and actions come out as from the same arrays saved in C order.
 #[test]
-fn a_fortran_order_image_reads_as_its_c_order_twin() {
+fn fortran_order_arrays_read_as_their_c_order_twins() {
     let fortran = Episode::from_npz(&fixture("fortran_order_episode.npz"), "f.npz".as_ref()).unwrap();
     let c = Episode::from_npz(&fixture("c_order_episode.npz"), "c.npz".as_ref()).unwrap();
     assert_eq!(fortran, c);
     assert_eq!((c.len, c.height, c.width), (5, 6, 7));
     assert_eq!(sum(&c.frames), 78_258);
     assert_eq!(c.frame(3)[(2 * 7 + 4) * 3..][..3], [50, 32, 44]);
+    assert_eq!(c.actions[3 * 2..][..2], [-0.19728422, -1.1140672]);
     let prefix = Episode::from_npz_prefix(&fixture("fortran_order_episode.npz"), "f.npz".as_ref(), 2).unwrap();
     assert_eq!((prefix.len, sum(&prefix.frames)), (2, 31_034));
 }
@@ -82,6 +83,19 @@ fn a_flipped_pixel_in_a_stored_npz_fails_its_checksum() {
     assert!(err.starts_with("flipped.npz: ") && err.contains("checksum"), "{err}");
     let prefix = Episode::from_npz_prefix(&stored, "flipped.npz".as_ref(), 4).unwrap();
     assert_eq!(prefix.frames[..], c.frames[..prefix.frames.len()]);
+}
+
+/// The same for a float array: a flipped low mantissa bit of the last action keeps every value
+/// finite, and only the checksum tells.
+#[test]
+fn a_flipped_action_byte_in_a_stored_npz_fails_its_checksum() {
+    let c = Episode::from_npz(&fixture("c_order_episode.npz"), "c.npz".as_ref()).unwrap();
+    let actions: Vec<u8> = c.actions.iter().flat_map(|a| a.to_le_bytes()).collect();
+    let mut stored = stored_npz(&c);
+    let last_mantissa = find(&stored, &actions).unwrap() + actions.len() - 4;
+    stored[last_mantissa] ^= 0x01;
+    let err = Episode::from_npz(&stored, "flipped.npz".as_ref()).unwrap_err().to_string();
+    assert!(err.starts_with("flipped.npz: ") && err.contains("action: ") && err.contains("checksum"), "{err}");
 }
 
 /// An image header claiming far more frames than the file holds (or more bytes than memory

@@ -62,17 +62,23 @@ impl Augmentation {
         Rect { x0, y0, w: cw, h: ch }
     }
 
-    /// Brightness, contrast and saturation on one frame of interleaved RGB in `[0, 255]`.
+    /// Brightness, contrast and saturation on one frame of interleaved RGB in `[0, 255]`, in
+    /// that order. Contrast needs the whole frame's mean after brightness, so there are two
+    /// passes: brightness and the mean, then contrast and saturation pixel by pixel.
     pub fn jitter(&self, rgb: &mut [f32]) {
         let grey = |p: &[f32]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
-        for v in rgb.iter_mut() {
-            *v = (*v * self.brightness).clamp(0.0, 255.0);
-        }
-        let mean = rgb.chunks_exact(3).map(grey).sum::<f32>() / (rgb.len() / 3) as f32;
-        for v in rgb.iter_mut() {
-            *v = ((*v - mean) * self.contrast + mean).clamp(0.0, 255.0);
-        }
+        let mut total = 0.0;
         for p in rgb.chunks_exact_mut(3) {
+            for v in p.iter_mut() {
+                *v = (*v * self.brightness).clamp(0.0, 255.0);
+            }
+            total += grey(p);
+        }
+        let mean = total / (rgb.len() / 3) as f32;
+        for p in rgb.chunks_exact_mut(3) {
+            for v in p.iter_mut() {
+                *v = ((*v - mean) * self.contrast + mean).clamp(0.0, 255.0);
+            }
             let g = grey(p);
             for v in p.iter_mut() {
                 *v = ((*v - g) * self.saturation + g).clamp(0.0, 255.0);
@@ -108,24 +114,31 @@ pub fn resize_rgb(src: &[u8], width: usize, rect: Rect, size: usize) -> Vec<f32>
     if rect.x0 == 0 && rect.y0 == 0 && rect.w == size && rect.h == size && width == size {
         return src.iter().map(|&v| v as f32).collect();
     }
-    let mut out = vec![0f32; size * size * 3];
-    let cell = |i: usize, n: usize| {
-        let lo = i * n / size;
-        (lo, ((i + 1) * n).div_ceil(size).max(lo + 1))
+    // Each output row and column covers the same source cell in every frame and channel:
+    // place the cells once, then sum the three channels of a cell's pixels together.
+    let cells = |n: usize| -> Vec<(usize, usize)> {
+        (0..size)
+            .map(|i| {
+                let lo = i * n / size;
+                (lo, ((i + 1) * n).div_ceil(size).max(lo + 1))
+            })
+            .collect()
     };
-    for y in 0..size {
-        let (y0, y1) = cell(y, rect.h);
-        for x in 0..size {
-            let (x0, x1) = cell(x, rect.w);
-            for c in 0..3 {
-                let mut acc = 0u32;
-                for sy in rect.y0 + y0..rect.y0 + y1 {
-                    for sx in rect.x0 + x0..rect.x0 + x1 {
-                        acc += src[(sy * width + sx) * 3 + c] as u32;
+    let (rows, cols) = (cells(rect.h), cells(rect.w));
+    let mut out = Vec::with_capacity(size * size * 3);
+    for &(y0, y1) in &rows {
+        for &(x0, x1) in &cols {
+            let mut sum = [0u32; 3];
+            for sy in rect.y0 + y0..rect.y0 + y1 {
+                let row = &src[(sy * width + rect.x0 + x0) * 3..(sy * width + rect.x0 + x1) * 3];
+                for pixel in row.chunks_exact(3) {
+                    for c in 0..3 {
+                        sum[c] += pixel[c] as u32;
                     }
                 }
-                out[(y * size + x) * 3 + c] = (acc as f32 / ((y1 - y0) * (x1 - x0)) as f32).round();
             }
+            let count = ((y1 - y0) * (x1 - x0)) as f32;
+            out.extend(sum.map(|s| (s as f32 / count).round()));
         }
     }
     out
@@ -159,6 +172,51 @@ mod tests {
         // Enlarging repeats pixels.
         let up = resize_rgb(&src, 4, Rect { x0: 3, y0: 0, w: 1, h: 1 }, 2);
         assert_eq!(up, vec![3.0; 12]);
+    }
+
+    /// Against the definition, one output value at a time: the rounded mean of the source
+    /// pixels (of that channel) whose cell the output pixel covers, on crops that shrink,
+    /// enlarge and keep the size.
+    #[test]
+    fn resize_is_the_mean_of_each_covered_cell() {
+        let (width, height) = (23, 17);
+        let src: Vec<u8> = (0..width * height * 3).map(|i| (i * 37 % 251) as u8).collect();
+        let rects = [Rect { x0: 2, y0: 1, w: 19, h: 13 }, Rect { x0: 5, y0: 3, w: 4, h: 7 }, Rect::full(height, width), Rect { x0: 0, y0: 0, w: 9, h: 9 }];
+        for rect in rects {
+            for size in [1, 5, 9, 16, 31] {
+                let out = resize_rgb(&src, width, rect, size);
+                assert_eq!(out.len(), size * size * 3);
+                for (i, &got) in out.iter().enumerate() {
+                    let (y, x, c) = (i / 3 / size, i / 3 % size, i % 3);
+                    let span = |i: usize, n: usize| (i * n / size, ((i + 1) * n).div_ceil(size).max(i * n / size + 1));
+                    let ((ya, yb), (xa, xb)) = (span(y, rect.h), span(x, rect.w));
+                    let values: Vec<f64> = (ya..yb).flat_map(|sy| (xa..xb).map(move |sx| (sy, sx))).map(|(sy, sx)| src[((rect.y0 + sy) * width + rect.x0 + sx) * 3 + c] as f64).collect();
+                    let mean = values.iter().sum::<f64>() / values.len() as f64;
+                    assert_eq!(got as f64, mean.round(), "{rect:?} to {size}: pixel ({y}, {x}) channel {c}");
+                }
+            }
+        }
+    }
+
+    /// Bitwise the three adjustments applied one after the other to the whole frame.
+    #[test]
+    fn jitter_is_brightness_then_contrast_then_saturation() {
+        let grey = |p: &[f32]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+        let frame: Vec<f32> = (0..40 * 3).map(|i| (i * 97 % 256) as f32).collect();
+        for (brightness, contrast, saturation) in [(1.3, 0.7, 1.4), (0.6, 1.5, 0.2), (1.0, 1.0, 1.0)] {
+            let a = Augmentation { brightness, contrast, saturation, ..aug(1.0, 1.0, [0.0, 0.0]) };
+            let mut want = frame.clone();
+            want.iter_mut().for_each(|v| *v = (*v * brightness).clamp(0.0, 255.0));
+            let mean = want.chunks_exact(3).map(grey).sum::<f32>() / 40.0;
+            want.iter_mut().for_each(|v| *v = ((*v - mean) * contrast + mean).clamp(0.0, 255.0));
+            for p in want.chunks_exact_mut(3) {
+                let g = grey(p);
+                p.iter_mut().for_each(|v| *v = ((*v - g) * saturation + g).clamp(0.0, 255.0));
+            }
+            let mut got = frame.clone();
+            a.jitter(&mut got);
+            assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), want.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        }
     }
 
     #[test]

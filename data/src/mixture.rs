@@ -680,8 +680,13 @@ pub fn clip_from_episode(ep: &Episode, r: &ClipRef, image_size: usize, action_di
         if let Some(a) = augment {
             a.jitter(&mut rgb);
         }
-        for c in 0..3 {
-            out.extend((0..n).map(|i| rgb[i * 3 + c] / 127.5 - 1.0));
+        // Interleaved RGB in [0, 255] to channel planes in [-1, 1].
+        let start = out.len();
+        out.resize(start + 3 * n, 0.0);
+        let (red, rest) = out[start..].split_at_mut(n);
+        let (green, blue) = rest.split_at_mut(n);
+        for (i, p) in rgb.chunks_exact(3).enumerate() {
+            (red[i], green[i], blue[i]) = (p[0] / 127.5 - 1.0, p[1] / 127.5 - 1.0, p[2] / 127.5 - 1.0);
         }
         let a = &ep.actions[t * ep.action_dim..(t + 1) * ep.action_dim];
         actions.extend((0..action_dim).map(|i| a.get(i).copied().unwrap_or(0.0)));

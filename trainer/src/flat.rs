@@ -160,6 +160,7 @@ mod tests {
     /// values back where the gather of values reads them.
     #[test]
     fn gather_and_scatter_by_hand() {
+        let _rng = crate::lock_backend_rng();
         let device = Device::flex().autodiff();
         let model: Linear = LinearConfig::new(3, 2).init(&device);
         let x = Tensor::<2>::from_data([[1.0f32, -2.0, 0.5], [0.3, 0.1, -1.0]], &device);

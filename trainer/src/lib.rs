@@ -36,3 +36,14 @@ pub use collective::{Collective, SingleProcess};
 pub use parts::LossParts;
 pub use run::{train, TrainOutcome};
 pub use step::{Phases, StepSettings, StepStats, Trainer};
+
+/// The backend's random generator is one per process, and [`Trainer::step`] reseeds it for
+/// dropout. Tests that draw weights from it or step a trainer hold this lock, so no test
+/// reseeds or draws in the middle of another's seeded initialisation, and each stays
+/// deterministic however the harness schedules them.
+#[cfg(test)]
+fn lock_backend_rng() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    // A test that failed while holding the lock leaves nothing behind that needs undoing.
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}

@@ -55,6 +55,7 @@ fn step(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, 
 
 #[test]
 fn fused_step_matches_the_composed_one() {
+    let _rng = crate::lock_backend_rng();
     let tok: TokenizerConfig = load("tokenizer/tiny.toml");
     let mut cfg: TransformerConfig = load("model/tiny.toml");
     cfg.dropout = Some(0.0);

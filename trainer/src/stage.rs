@@ -317,6 +317,7 @@ mod tests {
         let model_cfg: TransformerConfig =
             toml::from_str("depth = 1\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 2\nreward_head = true\n").unwrap();
         let optim: OptimConfig = toml::from_str("lr = 1e-2\nweight_decay = 0.0\n").unwrap();
+        let _rng = crate::lock_backend_rng();
         let device = Device::flex();
         device.seed(7);
         let objective = TransformerObjective { tokenizer: tokenizer(&tok_cfg, &device), shape: SHAPE, device: device.clone(), dtype: FloatDType::F32 };

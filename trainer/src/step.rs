@@ -279,6 +279,7 @@ mod tests {
     /// of the micro-gradients is the batch gradient (within rounding), so is the loss.
     #[test]
     fn micro_batches_average_to_the_whole_batch() {
+        let _rng = crate::lock_backend_rng();
         let device = Device::flex();
         let optim: OptimConfig = toml::from_str("lr = 1e-2\nweight_decay = 0.1\n").unwrap();
         let settings = StepSettings { grad_clip: 1.0, dtype: FloatDType::F32, seed: 0 };
@@ -313,6 +314,7 @@ mod tests {
     /// ends the step with the weights unchanged.
     #[test]
     fn meanwhile_runs_after_the_backward_and_before_the_update() {
+        let _rng = crate::lock_backend_rng();
         let mut trainer = linear_trainer();
         let losses = std::cell::Cell::new(0);
         let loss = |m: &Linear, _: &()| {
@@ -335,6 +337,7 @@ mod tests {
     /// The step reports the mean loss over its micro-batches and the parts of the last one.
     #[test]
     fn the_last_micro_batch_s_parts_are_logged() {
+        let _rng = crate::lock_backend_rng();
         let mut trainer = linear_trainer();
         let loss = |m: &Linear, x: &f32| {
             let value = m.weight.val().sum().mul_scalar(0.0).add_scalar(*x);
@@ -348,6 +351,7 @@ mod tests {
     /// A non-finite loss stops the step before the update: the weights are unchanged.
     #[test]
     fn a_non_finite_loss_is_refused_before_the_update() {
+        let _rng = crate::lock_backend_rng();
         let mut trainer = linear_trainer();
         let before = trainer.optimizer().download().0;
         let nan = |m: &Linear, _: &()| (m.weight.val().sum().mul_scalar(f32::NAN), LossParts::default());

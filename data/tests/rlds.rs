@@ -149,9 +149,9 @@ fn import_rlds_writes_the_same_episodes_as_npz() {
     for slot in 0..24 {
         let r = rlds.clip_ref(Split::Train, 3, 1, slot, 2);
         assert_eq!(npz.clip_ref(Split::Train, 3, 1, slot, 2), r);
-        let len = rlds.load_episode(r.dataset, Split::Train, r.episode).unwrap().len;
-        cut_short += usize::from(r.frames.iter().max().unwrap() + 1 < len);
-        let from_whole = sampo_data::clip_from_episode(&rlds.load_episode(r.dataset, Split::Train, r.episode).unwrap(), &r, 32, 7, None);
+        let whole = rlds.load_episode(r.dataset, Split::Train, r.episode).unwrap();
+        cut_short += usize::from(r.frames.iter().max().unwrap() + 1 < whole.len);
+        let from_whole = sampo_data::clip_from_episode(&whole, &r, 32, 7, None);
         assert_eq!(rlds.load_clip(Split::Train, &r, 32, 7).unwrap(), from_whole, "slot {slot}");
         assert_eq!(npz.load_clip(Split::Train, &r, 32, 7).unwrap(), from_whole, "slot {slot}");
     }

@@ -93,6 +93,9 @@ fn time_limit_stops_with_a_checkpoint_and_resume_finishes_bitwise() {
     resume.push("--resume".into());
     ok(run_args("sampo-train", &resume, dir.path()), "resume");
     assert_bitwise(&step(&straight, 8), &step(&limited, 8));
+    // The resumed run's one window holds steps 2 to 8: its rates are per those 7 steps.
+    let windows: Vec<_> = sampo_tests::metrics(&limited, "train").iter().map(|m| (m["step"].as_u64().unwrap(), m["window_steps"].as_u64().unwrap())).collect();
+    assert_eq!(windows, [(1, 1), (8, 7)]);
 }
 
 /// A flipped byte is caught by the manifest and the previous checkpoint used;

@@ -240,13 +240,16 @@ struct Logger {
 /// Time spent training since the last train line (validation's time is left out).
 struct Window {
     start: Instant,
+    /// Steps recorded since `start`: fewer than `log_every` in the first window after a
+    /// resume from a step that is not a multiple of it (a time-limit stop saves at any step).
+    steps: u64,
     data_wait_s: f64,
     phases: Phases,
 }
 
 impl Window {
     fn new() -> Self {
-        Window { start: Instant::now(), data_wait_s: 0.0, phases: Phases::default() }
+        Window { start: Instant::now(), steps: 0, data_wait_s: 0.0, phases: Phases::default() }
     }
 }
 
@@ -283,6 +286,7 @@ impl Logger {
     fn train(&mut self, done: u64, lr: f64, stats: &StepStats, data_wait_s: f64, last: bool) -> anyhow::Result<()> {
         self.progress.set_position(done);
         self.progress.set_message(format!("loss {:.4}", stats.loss));
+        self.window.steps += 1;
         self.window.data_wait_s += data_wait_s;
         self.window.phases += stats.phases;
         if done % self.log_every != 0 && !last {
@@ -290,13 +294,14 @@ impl Logger {
         }
         let w = std::mem::replace(&mut self.window, Window::new());
         let elapsed = w.start.elapsed().as_secs_f64();
-        let n = ((done - 1) % self.log_every + 1) as f64;
+        let n = w.steps as f64;
         let line = json!({
             "step": done,
             "split": "train",
             "loss": stats.loss,
             "grad_norm": stats.grad_norm,
             "lr": lr,
+            "window_steps": w.steps,
             "tokens_per_s": self.tokens_per_step as f64 * n / elapsed,
             "step_s": elapsed / n,
             "data_wait_share": w.data_wait_s / elapsed,
@@ -389,8 +394,9 @@ struct Heartbeat {
 impl Heartbeat {
     fn new(run_dir: &Path, rank: usize) -> anyhow::Result<Self> {
         let dir = run_dir.join("progress");
-        std::fs::create_dir_all(&dir)?;
-        std::fs::write(dir.join(format!("rank_{rank}.pid")), std::process::id().to_string())?;
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        let pid = dir.join(format!("rank_{rank}.pid"));
+        std::fs::write(&pid, std::process::id().to_string()).with_context(|| format!("writing {}", pid.display()))?;
         Ok(Heartbeat { path: dir.join(format!("rank_{rank}")) })
     }
     fn beat(&self, step: u64) -> anyhow::Result<()> {

@@ -82,6 +82,28 @@ fn two_worker_smoke_run_through_a_hostfile() {
     assert!(last < first, "loss {first} → {last}");
 }
 
+/// A worker whose MPI world is not the size `sampo-launch` asked for (`mpirun -np 1` under a
+/// `SAMPO_WORLD_SIZE` of 2, as an `srun --mpi` plugin that MPI does not speak leaves each task
+/// a world of its own) stops before it trains, saying why.
+#[test]
+fn an_mpi_world_of_another_size_than_launched_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let out = std::process::Command::new("mpirun")
+        .args(["--oversubscribe", "-np", "1", "-x", "SAMPO_WORLD_SIZE"])
+        .arg(sampo_tests::bin("sampo-train"))
+        .args(short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("data"), &["train.steps=2"]))
+        .env("SAMPO_WORLD_SIZE", "2")
+        .envs([("OMPI_ALLOW_RUN_AS_ROOT", "1"), ("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{stderr}");
+    assert!(stderr.contains("sampo-launch started 2 workers, but MPI joined 1"), "{stderr}");
+    assert!(!run.join("checkpoints").exists(), "nothing may be trained");
+}
+
 fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
     sampo_tests::command("sampo-launch")
         .args(args)

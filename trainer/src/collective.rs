@@ -37,20 +37,44 @@ pub fn all_reduce_through_host(collective: &(impl Collective + ?Sized), buf: Ten
     Tensor::from_data(TensorData::new(host, [n]), &device)
 }
 
+/// The names launchers give this process's rank: mpirun's, PMI's, PMIx's (`srun --mpi=pmix`)
+/// and Slurm's own.
+const RANK_VARS: [&str; 4] = ["OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID"];
+/// The variables whose presence means an MPI launcher started this process.
+#[cfg(feature = "mpi")]
+const MPI_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"];
+/// The world size `sampo-launch` exports to every worker, whichever launcher it drives.
+const LAUNCH_WORLD_VAR: &str = "SAMPO_WORLD_SIZE";
+
+fn env_number(vars: &[&str]) -> Option<usize> {
+    vars.iter().find_map(|v| std::env::var(v).ok()?.parse().ok())
+}
+
+/// This process's rank as its launcher exported it, 0 when started alone.
+pub fn launcher_rank() -> usize {
+    env_number(&RANK_VARS).unwrap_or(0)
+}
+
 /// The collective this process was launched into: MPI under `mpirun`/`srun` (they export the
 /// world size), else one process. Several ranks in a build without MPI is an error, not N
-/// separate one-rank runs.
+/// separate one-rank runs writing one run dir; so is an MPI world of another size than the
+/// `sampo-launch` that started it asked for.
 pub fn launched() -> anyhow::Result<Box<dyn Collective>> {
     #[cfg(feature = "mpi")]
-    if ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"].iter().any(|v| std::env::var_os(v).is_some()) {
+    if MPI_VARS.iter().any(|v| std::env::var_os(v).is_some()) {
         let mpi = crate::mpi_collective::MpiCollective::init().ok_or_else(|| anyhow::anyhow!("MPI was already initialised"))?;
+        if let Some(asked) = env_number(&[LAUNCH_WORLD_VAR]) {
+            anyhow::ensure!(
+                mpi.world_size() == asked,
+                "sampo-launch started {asked} workers, but MPI joined {} into this one's world: the launcher and the MPI library disagree (srun's --mpi plugin?)",
+                mpi.world_size()
+            );
+        }
         return Ok(Box::new(mpi));
     }
-    let ranks: usize = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE"]
-        .iter()
-        .find_map(|v| std::env::var(v).ok()?.parse().ok())
-        .unwrap_or(1);
-    anyhow::ensure!(ranks == 1, "launched as one of {ranks} ranks, but this build has no MPI (feature mpi)");
+    let ranks = env_number(&["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", LAUNCH_WORLD_VAR]).unwrap_or(1);
+    let rank = launcher_rank();
+    anyhow::ensure!(ranks == 1 && rank == 0, "launched as rank {rank} of {ranks}, but this build has no MPI (feature mpi): every rank would train alone into one run dir");
     Ok(Box::new(SingleProcess))
 }
 

@@ -15,7 +15,6 @@ pub const BUCKET_ELEMS: usize = 25 * 1024 * 1024 / 4;
 pub struct MpiCollective {
     _universe: mpi::environment::Universe,
     world: SimpleCommunicator,
-    bucket: usize,
 }
 
 impl MpiCollective {
@@ -23,13 +22,7 @@ impl MpiCollective {
     pub fn init() -> Option<Self> {
         let universe = mpi::initialize()?;
         let world = universe.world();
-        Some(MpiCollective { _universe: universe, world, bucket: BUCKET_ELEMS })
-    }
-
-    /// Uses buckets of `elems` elements (for benchmarks and tests).
-    pub fn with_bucket(mut self, elems: usize) -> Self {
-        self.bucket = elems.max(1);
-        self
+        Some(MpiCollective { _universe: universe, world })
     }
 
     /// Sums `buf` over ranks with one blocking `MPI_Allreduce` (the benchmark's baseline).
@@ -41,8 +34,8 @@ impl MpiCollective {
     /// Sums `buf` over ranks in buckets, all in flight at once.
     pub fn bucketed_all_reduce_sum(&self, buf: &mut [f32]) {
         let send = buf.to_vec();
-        mpi::request::multiple_scope(send.len().div_ceil(self.bucket), |scope, requests| {
-            for (src, dst) in send.chunks(self.bucket).zip(buf.chunks_mut(self.bucket)) {
+        mpi::request::multiple_scope(send.len().div_ceil(BUCKET_ELEMS), |scope, requests| {
+            for (src, dst) in send.chunks(BUCKET_ELEMS).zip(buf.chunks_mut(BUCKET_ELEMS)) {
                 requests.add(self.world.immediate_all_reduce_into(scope, src, dst, SystemOperation::sum()));
             }
             let mut finished = Vec::new();

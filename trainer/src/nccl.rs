@@ -74,6 +74,9 @@ impl Collective for NcclCollective {
     fn broadcast(&self, buf: &mut [f32]) {
         self.host.broadcast(buf)
     }
+    fn barrier(&self) {
+        self.host.barrier()
+    }
 
     fn all_reduce_sum_device(&self, buf: Tensor<1>) -> Tensor<1> {
         let buf = buf.cast(FloatDType::F32).into_dispatch();

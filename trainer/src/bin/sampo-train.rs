@@ -40,20 +40,12 @@ fn nccl(host: Box<dyn Collective>, _: usize) -> anyhow::Result<Box<dyn Collectiv
     Ok(host)
 }
 
-/// This process's rank as the MPI or Slurm launcher exported it.
-fn launcher_rank() -> usize {
-    ["OMPI_COMM_WORLD_RANK", "PMI_RANK", "SLURM_PROCID"]
-        .iter()
-        .find_map(|v| std::env::var(v).ok()?.parse().ok())
-        .unwrap_or(0)
-}
-
 /// Logs to stderr, and with `SAMPO_LOG_DIR` set (by `sampo-launch`) to `rank_K.log` there;
 /// only rank 0 keeps the console.
 fn init_logging() {
     use tracing_subscriber::fmt::writer::{BoxMakeWriter, MakeWriterExt};
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
-    let rank = launcher_rank();
+    let rank = sampo_trainer::collective::launcher_rank();
     let file = std::env::var_os("SAMPO_LOG_DIR").and_then(|dir| {
         let path = std::path::Path::new(&dir).join(format!("rank_{rank}.log"));
         std::fs::OpenOptions::new().create(true).append(true).open(path).ok()

@@ -107,7 +107,7 @@ fn host(t: Tensor<1>) -> Vec<f32> {
 }
 
 /// [`update`] on host buffers, in place.
-pub fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay: &[f32], s: AdamWStep) {
+fn update_host(p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32], decay: &[f32], s: AdamWStep) {
     assert!(p.len() == g.len() && m.len() == g.len() && v.len() == g.len() && decay.len() == g.len());
     let (bc1, bc2_sqrt) = s.bias_corrections();
     let step_size = (s.lr / bc1) as f32;

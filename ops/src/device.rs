@@ -7,12 +7,12 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 pub use sampo_config::{DeviceSpec, Precision};
 
-/// A GPU asked of a CPU-only build.
+/// A device this build cannot compute on.
 #[derive(Debug, thiserror::Error)]
 pub enum DeviceError {
     /// The build has no LibTorch backend.
     #[error("device `{0}`: this build has no LibTorch; `bash scripts/test.sh` builds it for the CPU, `bash bench/gpu.sh build` for the GPU (feature tch)")]
-    NoGpuSupport(DeviceSpec),
+    NoLibTorch(DeviceSpec),
 }
 
 /// The local rank of this process on its host (Open MPI's or Slurm's), 0 when alone.
@@ -134,10 +134,10 @@ fn gpu_memory_peak(_: usize) -> Option<u64> {
 
 #[cfg(not(feature = "tch"))]
 fn cuda(spec: DeviceSpec, _: usize) -> Result<Device, DeviceError> {
-    Err(DeviceError::NoGpuSupport(spec))
+    Err(DeviceError::NoLibTorch(spec))
 }
 
 #[cfg(not(feature = "tch"))]
 fn libtorch_cpu(spec: DeviceSpec) -> Result<Device, DeviceError> {
-    Err(DeviceError::NoGpuSupport(spec))
+    Err(DeviceError::NoLibTorch(spec))
 }

@@ -29,7 +29,7 @@ pub fn token_levels(prefix: usize, scales: &[usize], future_frames: usize) -> Ve
 }
 
 /// `[L, L]` mask, `true` where query `i` must not attend to key `j` (`level[i] < level[j]`).
-pub fn block_causal_mask(levels: &[i64], device: &Device) -> Tensor<2, Bool> {
+pub(crate) fn block_causal_mask(levels: &[i64], device: &Device) -> Tensor<2, Bool> {
     let n = levels.len();
     // As floats (levels are small integers, exact in f32): the upload then queues behind the
     // GPU's work instead of waiting for it (`device::upload`).

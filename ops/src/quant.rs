@@ -215,7 +215,7 @@ impl MultiScaleQuantizer {
 /// exactly as VAR's `PhiPartiallyShared` picks it (`argmin |ticks − at|` in float64), so a
 /// checkpoint written by the PyTorch code reconstructs identically. The ticks decide exact ties
 /// (10 scales: `[0,0,1,1,1,2,2,3,3,3]`), so their last bit matters: see [`phi_ticks`].
-pub fn phi_index(si: usize, sn: usize, k: usize) -> usize {
+pub(crate) fn phi_index(si: usize, sn: usize, k: usize) -> usize {
     let at = if sn > 1 { si as f64 / (sn - 1) as f64 } else { 0.0 };
     let ticks = phi_ticks(k);
     // `min_by` keeps the first of equal minima, as numpy's argmin does.
@@ -224,7 +224,7 @@ pub fn phi_index(si: usize, sn: usize, k: usize) -> usize {
 
 /// VAR's Phi ticks: `np.linspace(1/3/K, 1 − 1/3/K, K)` for `K = 4`, else
 /// `np.linspace(1/2/K, 1 − 1/2/K, K)`.
-pub fn phi_ticks(k: usize) -> Vec<f64> {
+pub(crate) fn phi_ticks(k: usize) -> Vec<f64> {
     let kf = k as f64;
     let start = if k == 4 { 1.0 / 3.0 / kf } else { 1.0 / 2.0 / kf };
     linspace(start, 1.0 - start, k)
@@ -232,7 +232,7 @@ pub fn phi_ticks(k: usize) -> Vec<f64> {
 
 /// numpy's `linspace(start, stop, num)` to the bit: `start + i·step` with
 /// `step = (stop − start)/(num − 1)`, and the last value set to `stop`.
-pub fn linspace(start: f64, stop: f64, num: usize) -> Vec<f64> {
+pub(crate) fn linspace(start: f64, stop: f64, num: usize) -> Vec<f64> {
     if num == 1 {
         return vec![start];
     }
@@ -249,7 +249,7 @@ pub fn linspace(start: f64, stop: f64, num: usize) -> Vec<f64> {
 ///
 /// # Shapes
 /// `z: [n, C]`, `codebook: [V, C]` → `[n]`
-pub fn nearest_code(z: Tensor<2>, codebook: Tensor<2>) -> Tensor<1, Int> {
+pub(crate) fn nearest_code(z: Tensor<2>, codebook: Tensor<2>) -> Tensor<1, Int> {
     let z_sq = z.clone().square().sum_dim(1); // [n, 1]
     let e_sq = codebook.clone().square().sum_dim(1).reshape([1, -1]); // [1, V]
     let dist = z_sq + e_sq - z.matmul(codebook.transpose()).mul_scalar(2.0); // [n, V]

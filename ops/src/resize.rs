@@ -8,7 +8,7 @@ use burn::prelude::*;
 
 /// Row-major `[out, in]` weights of adaptive average pooling from `n_in` to `n_out` cells:
 /// output `i` averages inputs `floor(i·in/out) .. ceil((i+1)·in/out)`.
-pub fn area_weights(n_in: usize, n_out: usize) -> Vec<f32> {
+pub(crate) fn area_weights(n_in: usize, n_out: usize) -> Vec<f32> {
     let mut w = vec![0.0f32; n_out * n_in];
     for i in 0..n_out {
         let start = (i * n_in) / n_out;
@@ -22,7 +22,7 @@ pub fn area_weights(n_in: usize, n_out: usize) -> Vec<f32> {
 }
 
 /// Row-major `[out, in]` weights of bicubic interpolation, `align_corners=False`.
-pub fn bicubic_weights(n_in: usize, n_out: usize) -> Vec<f32> {
+pub(crate) fn bicubic_weights(n_in: usize, n_out: usize) -> Vec<f32> {
     const A: f64 = -0.75;
     // Keys' cubic convolution kernel for |x| <= 1 and 1 < |x| < 2.
     let near = |x: f64| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;

@@ -181,7 +181,7 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s
     // torch's kernel divides the gradient by `grad_scale` and writes the quotient back, so it
     // gets one only where the gradient's buffer is ours alone; a shared one is scaled into a
     // new buffer instead.
-    let (g, grad_scale) = match (s.grad_factor as f32) < 1.0 {
+    let (g, grad_scale) = match s.grad_factor as f32 != 1.0 {
         false => (g.tensor, None),
         true if g.can_mut() => (g.tensor, Some(scalar(1.0 / s.grad_factor))),
         true => (tch::no_grad(|| &g.tensor * s.grad_factor), None),
@@ -548,8 +548,14 @@ mod tests {
     #[test]
     fn torch_adamw_matches_the_host_update() {
         // The second step's gradient clipped (torch's kernel unscales it), the third's clipped
-        // while another tensor shares its buffer (scaled into a new one first).
-        let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1, t, grad_factor: if t == 1 { 1.0 } else { 0.3 } };
+        // while another tensor shares its buffer (scaled into a new one first), the fourth's
+        // scaled up (a factor above 1 is applied too, not taken for "no factor").
+        let factor = |t| match t {
+            1 => 1.0,
+            4 => 2.0,
+            _ => 0.3,
+        };
+        let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1, t, grad_factor: factor(t) };
         let on_flex = |t: &Tensor<1>| Tensor::<1>::from_data(t.to_data(), &Device::flex());
         for device in devices() {
             let buffer = |seed, scale| random([1, 1, 4, 25], scale, seed, &device, DType::F32).reshape([100]);
@@ -560,7 +566,7 @@ mod tests {
             let zeros = Tensor::<1>::zeros([100], &device);
             let mut fused = [buffer(0, 1.0), zeros.clone(), zeros];
             let mut host = fused.each_ref().map(on_flex);
-            for t in 1..=3 {
+            for t in 1..=4 {
                 let g = buffer(t, 0.5);
                 let on_host = on_flex(&g);
                 let sharer = (t == 3).then(|| g.clone());

@@ -65,8 +65,9 @@ impl FlatAdamW {
     }
 }
 
-/// Learning rate at `step` (0-based) of `total`: linear warm-up to `lr`, then cosine decay to
-/// `lr · min_lr_ratio` at the last step.
+/// Learning rate at `step` (0-based) of `total`: linear warm-up to `lr`, then cosine decay
+/// that would reach `lr · min_lr_ratio` at step `total`, one past the last; the last step
+/// runs one step's decay above the floor.
 pub fn lr_at(cfg: &OptimConfig, step: u64, total: u64) -> f64 {
     let warmup = cfg.warmup_steps;
     if step < warmup {
@@ -93,7 +94,9 @@ mod tests {
         assert!((lr_at(&c, 0, 10) - 0.005).abs() < 1e-12, "warm-up step 1 of 2");
         assert!((lr_at(&c, 2, 10) - 0.01).abs() < 1e-12, "peak after warm-up");
         assert!((lr_at(&c, 6, 10) - 0.005).abs() < 1e-12, "cosine midpoint");
-        assert!(lr_at(&c, 10, 10).abs() < 1e-12, "decays to 0");
+        // The last step, 7 of the 8 decay steps in: 0.005 (1 + cos 7π/8).
+        assert!((lr_at(&c, 9, 10) - 3.806023374436e-04).abs() < 1e-15, "last step");
+        assert!(lr_at(&c, 10, 10).abs() < 1e-12, "decays to 0 one past the last step");
     }
 
     /// The decay mask follows the layout: torch.optim.AdamW([p, q], weight_decay=0.1 on p

@@ -98,6 +98,30 @@ fn time_limit_stops_with_a_checkpoint_and_resume_finishes_bitwise() {
     assert_eq!(windows, [(1, 1), (8, 7)]);
 }
 
+/// `train.profile` only waits for the device at each phase's end: the weights are bitwise
+/// those of the unprofiled run, and each train line's phases are parts of its step's time.
+#[test]
+fn a_profiled_run_trains_the_same_weights_and_splits_its_steps_into_phases() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let straight = straight_run(dir.path(), &data);
+    let profiled = dir.path().join("profiled");
+    let mut cfg = CFG.to_vec();
+    cfg.extend(["train.profile=true", "train.log_every=4"]);
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &profiled, &data, &cfg), dir.path()), "profiled");
+    assert_bitwise(&step(&straight, 8), &step(&profiled, 8));
+    let train = sampo_tests::metrics(&profiled, "train");
+    assert_eq!(train.len(), 2);
+    for line in &train {
+        let phase = |k: &str| line["phase_s"][k].as_f64().unwrap_or_else(|| panic!("no phase {k}: {line:?}"));
+        let phases = ["forward", "backward", "prepare", "reduce", "update"].map(phase);
+        assert!(phases.iter().all(|&s| s >= 0.0) && phase("forward") > 0.0 && phase("backward") > 0.0, "{line:?}");
+        let step_s = line["step_s"].as_f64().unwrap();
+        assert!(phases.iter().sum::<f64>() <= step_s, "the phases add up to more than the step: {line:?}");
+    }
+    assert!(sampo_tests::metrics(&straight, "train").iter().all(|l| !l.contains_key("phase_s")), "phases are written only when profiled");
+}
+
 /// A flipped byte is caught by the manifest and the previous checkpoint used;
 /// a torn folder (no manifest) is ignored.
 #[test]

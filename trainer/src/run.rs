@@ -109,6 +109,7 @@ fn run_loop<O: Objective>(
     let (rank, world) = (collective.rank(), collective.world_size());
     let settings = StepSettings { grad_clip: cfg.optim.grad_clip, dtype: float_dtype(cfg.train.precision), seed: cfg.seed };
     let mut trainer = Trainer::new(model, &cfg.optim, settings, collective, base);
+    trainer.profile = cfg.train.profile;
     let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
     let start = match resume.then(|| resume_state(cfg, collective, mirror.as_ref(), trainer.layout())).transpose()?.flatten() {
         Some(state) => {
@@ -234,6 +235,8 @@ struct Logger {
     index: Arc<MixtureIndex>,
     log_every: u64,
     tokens_per_step: usize,
+    /// Whether the steps' phases are the device's times (`train.profile`), worth a line each.
+    profile: bool,
     window: Window,
 }
 
@@ -262,6 +265,7 @@ impl Logger {
             index,
             log_every: cfg.train.log_every,
             tokens_per_step: cfg.train.batch_size * cfg.tokens_per_clip(),
+            profile: cfg.train.profile,
             window: Window::new(),
         })
     }
@@ -308,7 +312,14 @@ impl Logger {
             "allreduce_share": w.phases.reduce_s / elapsed,
             "skipped_episodes": self.index.skipped(),
         });
-        self.write(line, stats.parts.clone())
+        let mut fields = stats.parts.clone();
+        if self.profile {
+            let p = w.phases;
+            let per_step = |s: f64| json!(s / n);
+            let phases = [("forward", p.forward_s), ("backward", p.backward_s), ("prepare", p.prepare_s), ("reduce", p.reduce_s), ("update", p.update_s)];
+            fields.insert("phase_s".into(), Value::Object(phases.into_iter().map(|(k, s)| (k.to_string(), per_step(s))).collect()));
+        }
+        self.write(line, fields)
     }
 
     /// Evaluates, writes a val line and returns its fields. The evaluation's time is left out

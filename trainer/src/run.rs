@@ -316,7 +316,7 @@ impl Logger {
         if self.profile {
             let p = w.phases;
             let per_step = |s: f64| json!(s / n);
-            let phases = [("forward", p.forward_s), ("backward", p.backward_s), ("prepare", p.prepare_s), ("reduce", p.reduce_s), ("update", p.update_s)];
+            let phases = [("forward", p.forward_s), ("backward", p.backward_s), ("prepare", p.prepare_s), ("prepare_wait", p.prepare_wait_s), ("reduce", p.reduce_s), ("update", p.update_s)];
             fields.insert("phase_s".into(), Value::Object(phases.into_iter().map(|(k, s)| (k.to_string(), per_step(s))).collect()));
         }
         self.write(line, fields)

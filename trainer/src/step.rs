@@ -42,9 +42,11 @@ pub struct Phases {
     pub forward_s: f64,
     /// Backward, to the flat gradient summed over micro-batches.
     pub backward_s: f64,
-    /// What [`Trainer::step_overlapping`]'s `meanwhile` took on the host, and when profiling
-    /// until the device has run the kernels it queued (the next batch's tokenizer).
+    /// What [`Trainer::step_overlapping`]'s `meanwhile` took on the host.
     pub prepare_s: f64,
+    /// When profiling, the wait after `meanwhile` until the device has run the kernels it
+    /// queued (the next batch's tokenizer): the device's time beyond the host's.
+    pub prepare_wait_s: f64,
     /// The all-reduce over ranks.
     pub reduce_s: f64,
     /// Clipping, AdamW and the weights written back into the model.
@@ -56,6 +58,7 @@ impl std::ops::AddAssign for Phases {
         self.forward_s += o.forward_s;
         self.backward_s += o.backward_s;
         self.prepare_s += o.prepare_s;
+        self.prepare_wait_s += o.prepare_wait_s;
         self.reduce_s += o.reduce_s;
         self.update_s += o.update_s;
     }
@@ -175,8 +178,9 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         // The GPU is still on the backward: the host is free until the all-reduce or the
         // gradient norm waits for it.
         meanwhile()?;
+        phases.prepare_s = clock.lap(None);
         // The flat gradient's read-back queues behind what `meanwhile` queued.
-        phases.prepare_s = clock.lap(Some(&grad));
+        phases.prepare_wait_s = clock.lap(Some(&grad));
         let (grad, loss_sum) = all_reduce(grad, loss_sum, self.collective);
         phases.reduce_s = clock.lap(Some(&grad));
         // The mean over micro-batches is the gradient of the global batch's mean loss; the

@@ -13,6 +13,7 @@
 #include <torch/csrc/autograd/edge.h>
 #include <torch/csrc/autograd/engine.h>
 #include <torch/csrc/autograd/variable.h>
+#include <c10/core/impl/VirtualGuardImpl.h>
 
 #include <cstdlib>
 #include <cstring>
@@ -103,6 +104,22 @@ extern "C" char *sampo_shim_upload_pinned(const float *data, const int64_t *size
         auto device = at::Device(at::kCUDA, static_cast<c10::DeviceIndex>(index));
         *out = new at::Tensor(host.pin_memory().to(device, /*non_blocking=*/true));
     });
+}
+
+// Makes a stream of torch's pool the calling thread's current one on GPU `index`: what this
+// thread queues from here on runs beside the kernels other threads queue on theirs.
+extern "C" char *sampo_shim_use_side_stream(int index) {
+    return guarded([&] {
+        c10::impl::VirtualGuardImpl cuda(c10::DeviceType::CUDA);
+        auto device = c10::Device(c10::DeviceType::CUDA, static_cast<c10::DeviceIndex>(index));
+        at::accelerator::setCurrentStream(cuda.getStreamFromGlobalPool(device));
+    });
+}
+
+// Waits until the calling thread's current stream on GPU `index` has run everything queued on
+// it (and nothing else: other streams keep running).
+extern "C" char *sampo_shim_sync_current_stream(int index) {
+    return guarded([&] { at::accelerator::getCurrentStream(static_cast<c10::DeviceIndex>(index)).synchronize(); });
 }
 
 static std::vector<at::Tensor> list(tensor *ts, int n) {

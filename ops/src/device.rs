@@ -90,6 +90,27 @@ pub fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device
     Tensor::from_data(TensorData::new(values.to_vec(), shape), device)
 }
 
+/// Moves what this thread queues on `device` from here on to a stream of its own, so it runs
+/// beside what other threads queue on theirs (batches tokenized while the step before trains)
+/// instead of after it. On a LibTorch GPU; elsewhere a no-op, since every CPU backend computes
+/// an op as it is called. Tensors made here that another thread reads must first be waited
+/// for with [`sync_queued`].
+pub fn use_side_stream(device: &Device) {
+    #[cfg(feature = "tch")]
+    crate::torch::use_side_stream(device);
+    #[cfg(not(feature = "tch"))]
+    let _ = device;
+}
+
+/// Waits until `device` has run everything this thread queued on it: on a LibTorch GPU the
+/// thread's current stream (other streams keep running); elsewhere a no-op.
+pub fn sync_queued(device: &Device) {
+    #[cfg(feature = "tch")]
+    crate::torch::sync_queued(device);
+    #[cfg(not(feature = "tch"))]
+    let _ = device;
+}
+
 /// The peak of the bytes torch's caching allocator has handed out on the GPU `spec` names
 /// since the last call (`torch.cuda.max_memory_allocated`'s measure after
 /// `reset_peak_memory_stats`: tensors only, not the CUDA context or the allocator's cache);

@@ -229,6 +229,28 @@ pub(crate) fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: 
     Some(Tensor::from_dispatch(from_plain(shim::upload_pinned(values, &sizes, *index))))
 }
 
+/// The index of the LibTorch GPU `device` is (autodiff or not), `None` for any other device.
+fn cuda_index(device: &Device) -> Option<usize> {
+    match device.clone().inner().as_dispatch() {
+        DispatchDevice::LibTorch(LibTorchDevice::Cuda(index)) => Some(*index),
+        _ => None,
+    }
+}
+
+/// [`crate::device::use_side_stream`] on a LibTorch GPU; nothing elsewhere.
+pub(crate) fn use_side_stream(device: &Device) {
+    if let Some(index) = cuda_index(device) {
+        shim::use_side_stream(index);
+    }
+}
+
+/// [`crate::device::sync_queued`] on a LibTorch GPU; nothing elsewhere.
+pub(crate) fn sync_queued(device: &Device) {
+    if let Some(index) = cuda_index(device) {
+        shim::sync_current_stream(index);
+    }
+}
+
 /// The torch tensor behind a LibTorch bool or int tensor (tracked graphs leave these
 /// untracked, so they are the same in both kinds of graph).
 fn torch_untracked(t: DispatchTensor) -> Option<tch::Tensor> {
@@ -686,6 +708,31 @@ mod tests {
             let got = cat_f32(&parts).expect("plain LibTorch tensors");
             assert_eq!(got.dtype(), DType::F32);
             assert_eq!(got.to_data().try_to_vec::<f32>().unwrap(), want.to_data().try_to_vec::<f32>().unwrap());
+        }
+    }
+
+    /// What another thread queues on its side stream, uploads included, and waits for there
+    /// is whole when this thread reads it, while this thread's stream is still busy; and it
+    /// is what the same ops make on this thread's stream.
+    #[test]
+    fn side_stream_work_is_whole_once_waited_for() {
+        for device in devices() {
+            let values: Vec<f32> = (0..1 << 20).map(|i| (i % 977) as f32 * 1e-3).collect();
+            let ops = |x: Tensor<1>| (x.clone().exp() * x.clone().sin() + x.sqrt()).cumsum(0);
+            let want = ops(crate::device::upload(&values, [values.len()], &device)).to_data();
+            let busy = random([8, 8, 512, 64], 1.0, 0, &device, DType::F32);
+            let busy = busy.clone().matmul(busy.swap_dims(2, 3));
+            let side = device.clone();
+            let got = std::thread::spawn(move || {
+                crate::device::use_side_stream(&side);
+                let y = ops(crate::device::upload(&values, [values.len()], &side));
+                crate::device::sync_queued(&side);
+                y
+            })
+            .join()
+            .unwrap();
+            assert_eq!(got.to_data(), want, "{device:?}");
+            assert!(busy.slice([0..1, 0..1, 0..1, 0..1]).into_scalar::<f32>().is_finite());
         }
     }
 

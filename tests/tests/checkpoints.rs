@@ -114,7 +114,7 @@ fn a_profiled_run_trains_the_same_weights_and_splits_its_steps_into_phases() {
     assert_eq!(train.len(), 2);
     for line in &train {
         let phase = |k: &str| line["phase_s"][k].as_f64().unwrap_or_else(|| panic!("no phase {k}: {line:?}"));
-        let phases = ["forward", "backward", "prepare", "prepare_wait", "reduce", "update"].map(phase);
+        let phases = ["forward", "backward", "reduce", "update"].map(phase);
         assert!(phases.iter().all(|&s| s >= 0.0) && phase("forward") > 0.0 && phase("backward") > 0.0, "{line:?}");
         let step_s = line["step_s"].as_f64().unwrap();
         assert!(phases.iter().sum::<f64>() <= step_s, "the phases add up to more than the step: {line:?}");

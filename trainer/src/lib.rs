@@ -7,8 +7,9 @@
 //!   writes `run_dir/checkpoints/` off the training thread.
 //! - [`Trainer::step`]: forward, loss and backward per micro-batch, the gradient sum
 //!   all-reduced over ranks ([`Collective`]: MPI, or NCCL on GPUs), averaged, clipped,
-//!   checked, and one AdamW update; the tests and `bench-gpu` call it, `sampo-train` its
-//!   [`Trainer::step_overlapping`], which prepares the next batch while the GPU runs the backward.
+//!   checked, and one AdamW update; `sampo-train`, `bench-gpu` and the tests call it.
+//! - [`batches`]: the steps' micro-batches, prepared a step ahead on a thread (and on a GPU a
+//!   stream) of their own, so tokenizing the next batch runs beside the current step.
 //! - [`flat`]: parameters and gradients as one flat buffer in module visit order.
 //! - [`optim`]: AdamW over the flat buffers on the training device; warm-up + cosine schedule.
 //! - [`parts`]: a loss's logged parts, left on the device until the step's one read-back.
@@ -16,6 +17,7 @@
 //! - [`tensors`]: the loader's host batches as tensors.
 #![deny(missing_docs)]
 
+pub mod batches;
 pub mod collective;
 pub mod device;
 pub mod flat;

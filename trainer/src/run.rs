@@ -20,6 +20,7 @@ use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::transformer;
 use serde_json::{json, Map, Value};
 
+use crate::batches::BatchStream;
 use crate::collective::Collective;
 use crate::optim::lr_at;
 use crate::stage::{ClipShape, Objective, TokenizerObjective, TransformerObjective};
@@ -141,30 +142,17 @@ fn run_loop<O: Objective>(
     let mut log = Logger::open(cfg, rank, index.clone())?;
     let mut final_eval = if start == 0 { log.validation(0, || objective.evaluate(trainer.model(), &eval_batches))? } else { Map::new() };
     let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, loader_threads(cfg));
+    let mut batches = BatchStream::spawn(objective.clone(), loader, micro, start..steps, base.clone());
     let mut checkpoints = Checkpointer::new(cfg, collective, mirror);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     log.start(start);
     let started = Instant::now();
-    // Each step's micro-batches are read and prepared while the GPU runs the step before (with
-    // the seconds the loop waited for the loader). A batch that fails to load fails the step
-    // that needs it, once the step before is logged and checkpointed.
-    let fetch = || -> anyhow::Result<(Vec<O::Batch>, f64)> {
-        let wait = Instant::now();
-        let clips = loader.next()?;
-        let data_wait = wait.elapsed().as_secs_f64();
-        Ok((clips.chunks(micro).map(|c| objective.prepare(c)).collect(), data_wait))
-    };
-    let mut next = if start < steps { Some(fetch()) } else { None };
     for step in start..steps {
-        let (micro_batches, data_wait) = next.take().expect("a batch prepared for every step")?;
+        // A batch that fails to load fails the step that needs it, once the step before is
+        // logged and checkpointed.
+        let (micro_batches, data_wait) = batches.next()?;
         let lr = lr_at(&cfg.optim, step, steps);
-        let prepare_next = || {
-            if step + 1 < steps {
-                next = Some(fetch());
-            }
-            Ok(())
-        };
-        let stats = trainer.step_overlapping(step, lr, &micro_batches, |model, b| objective.loss(model, b), prepare_next)?;
+        let stats = trainer.step(step, lr, &micro_batches, |model, b| objective.loss(model, b))?;
         heartbeat.beat(step + 1)?;
         let done = step + 1;
         let stop = time_is_up(cfg.train.time_limit_s, started, collective);
@@ -316,7 +304,7 @@ impl Logger {
         if self.profile {
             let p = w.phases;
             let per_step = |s: f64| json!(s / n);
-            let phases = [("forward", p.forward_s), ("backward", p.backward_s), ("prepare", p.prepare_s), ("prepare_wait", p.prepare_wait_s), ("reduce", p.reduce_s), ("update", p.update_s)];
+            let phases = [("forward", p.forward_s), ("backward", p.backward_s), ("reduce", p.reduce_s), ("update", p.update_s)];
             fields.insert("phase_s".into(), Value::Object(phases.into_iter().map(|(k, s)| (k.to_string(), per_step(s))).collect()));
         }
         self.write(line, fields)

@@ -17,17 +17,18 @@ use crate::tensors::{leading_actions, leading_rewards, ClipTensors};
 use sampo_data::loader::ClipBatch;
 
 /// A stage: its model, how it prepares a batch, its training loss, its validation metrics.
-pub trait Objective {
+/// The trainer prepares batches on a thread of their own, with a clone of the objective.
+pub trait Objective: Clone + Send + 'static {
     /// The trained module.
     type Model: Module + Clone + Send + 'static;
     /// A micro-batch made ready for the loss on the training device: everything about it that
     /// does not depend on the weights under training.
-    type Batch;
+    type Batch: Send + 'static;
     /// The stage it trains.
     const STAGE: Stage;
-    /// Uploads `clips` (and tokenizes them, for the transformer). The trainer calls it for the
-    /// next step while the GPU still runs the current one's backward, so it reads nothing back
-    /// from the device: a read would wait for all the work queued so far.
+    /// Uploads `clips` (and tokenizes them, for the transformer). The trainer calls it a step
+    /// or two ahead, beside the step that trains (on a GPU on a stream of its own), so it
+    /// reads nothing back from the device: a read would stall the preparation until then.
     fn prepare(&self, clips: &[Clip]) -> Self::Batch;
     /// Training loss on the autodiff device, plus named parts to log (read back by the step).
     fn loss(&self, model: &Self::Model, batch: &Self::Batch) -> (Tensor<1>, LossParts);
@@ -72,6 +73,7 @@ impl ClipShape {
 
 /// Stage `tokenizer`: L1 reconstruction + both VQ losses (+ the weighted LPIPS of every
 /// reconstructed frame); validated by PSNR and code usage.
+#[derive(Clone)]
 pub struct TokenizerObjective {
     /// Clip layout.
     pub shape: ClipShape,
@@ -177,6 +179,7 @@ impl Objective for TokenizerObjective {
 }
 
 /// Stage `transformer`: scale-weighted CE on a frozen tokenizer's codes.
+#[derive(Clone)]
 pub struct TransformerObjective {
     /// The frozen tokenizer (inner backend, no gradients).
     pub tokenizer: AsymmetricTokenizer,

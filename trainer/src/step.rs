@@ -34,19 +34,13 @@ pub struct StepSettings {
 /// Seconds spent in each phase of a step, summed over its micro-batches. Unless profiling,
 /// the host waits for a GPU only at the step's first read-back (the gradient norm, or the
 /// all-reduce where it goes through host memory): the forward and backward phases are then
-/// the time to queue them, the device's time lands in the phase that waits, and so does that
-/// of the kernels [`Trainer::step_overlapping`]'s `meanwhile` queues (the next batch's tokenizer).
+/// the time to queue them, and the device's time lands in the phase that waits.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Phases {
     /// Forward and loss.
     pub forward_s: f64,
     /// Backward, to the flat gradient summed over micro-batches.
     pub backward_s: f64,
-    /// What [`Trainer::step_overlapping`]'s `meanwhile` took on the host.
-    pub prepare_s: f64,
-    /// When profiling, the wait after `meanwhile` until the device has run the kernels it
-    /// queued (the next batch's tokenizer): the device's time beyond the host's.
-    pub prepare_wait_s: f64,
     /// The all-reduce over ranks.
     pub reduce_s: f64,
     /// Clipping, AdamW and the weights written back into the model.
@@ -57,8 +51,6 @@ impl std::ops::AddAssign for Phases {
     fn add_assign(&mut self, o: Phases) {
         self.forward_s += o.forward_s;
         self.backward_s += o.backward_s;
-        self.prepare_s += o.prepare_s;
-        self.prepare_wait_s += o.prepare_wait_s;
         self.reduce_s += o.reduce_s;
         self.update_s += o.update_s;
     }
@@ -134,27 +126,12 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// rank's `micro_batches`, gradients summed in order, then summed over ranks (every rank
     /// holds as many micro-batches) and averaged, clipped, checked for non-finite values, and
     /// applied. The loss is averaged the same way.
-    pub fn step<B>(&mut self, step: u64, lr: f64, micro_batches: &[B], loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts)) -> anyhow::Result<StepStats> {
-        self.step_overlapping(step, lr, micro_batches, loss, || Ok(()))
-    }
-
-    /// [`step`](Self::step), running `meanwhile` on the host once the last backward is queued
-    /// on the device and before the step first waits for it: the GPU's backward covers what
-    /// `meanwhile` does, such as preparing the next step's batches. Its host time is in no
-    /// phase (when profiling, the backward's lap has waited for the GPU, so nothing overlaps).
-    /// An error from `meanwhile` ends the step before the update.
     ///
     /// The step waits for the device once (twice where the all-reduce goes through host
     /// memory): the loss and its parts come back with the gradient norm, after the
-    /// all-reduce, and both are checked before the update.
-    pub fn step_overlapping<B>(
-        &mut self,
-        step: u64,
-        lr: f64,
-        micro_batches: &[B],
-        loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts),
-        meanwhile: impl FnOnce() -> anyhow::Result<()>,
-    ) -> anyhow::Result<StepStats> {
+    /// all-reduce, and both are checked before the update. Everything that reads the
+    /// micro-batches has run by then, so the caller may drop them once the step returns.
+    pub fn step<B>(&mut self, step: u64, lr: f64, micro_batches: &[B], loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts)) -> anyhow::Result<StepStats> {
         let mut phases = Phases::default();
         let mut clock = Clock::new(self.profile);
         let n_local = micro_batches.len();
@@ -175,12 +152,6 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
             parts = batch_parts;
         }
         let (Some(grad), Some(loss_sum)) = (grad_sum, loss_sum) else { bail!("step {step}: no micro-batch on rank {}", self.collective.rank()) };
-        // The GPU is still on the backward: the host is free until the all-reduce or the
-        // gradient norm waits for it.
-        meanwhile()?;
-        phases.prepare_s = clock.lap(None);
-        // The flat gradient's read-back queues behind what `meanwhile` queued.
-        phases.prepare_wait_s = clock.lap(Some(&grad));
         let (grad, loss_sum) = all_reduce(grad, loss_sum, self.collective);
         phases.reduce_s = clock.lap(Some(&grad));
         // The mean over micro-batches is the gradient of the global batch's mean loss; the
@@ -317,30 +288,6 @@ mod tests {
         let settings = StepSettings { grad_clip: 1.0, dtype: FloatDType::F32, seed: 0 };
         let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
         Trainer::new(model, &optim, settings, &crate::SingleProcess, &device)
-    }
-
-    /// `meanwhile` runs once, after every micro-batch's loss and before the update; its error
-    /// ends the step with the weights unchanged.
-    #[test]
-    fn meanwhile_runs_after_the_backward_and_before_the_update() {
-        let _rng = crate::lock_backend_rng();
-        let mut trainer = linear_trainer();
-        let losses = std::cell::Cell::new(0);
-        let loss = |m: &Linear, _: &()| {
-            losses.set(losses.get() + 1);
-            (m.weight.val().sum(), LossParts::default())
-        };
-        let mut seen = Vec::new();
-        trainer.step_overlapping(0, 1e-2, &[(), ()], loss, || {
-            seen.push(losses.get());
-            Ok(())
-        })
-        .unwrap();
-        assert_eq!(seen, vec![2]);
-        let before = trainer.optimizer().download().0;
-        let err = trainer.step_overlapping(1, 1e-2, &[()], loss, || bail!("the next batch is unreadable")).unwrap_err();
-        assert_eq!(err.to_string(), "the next batch is unreadable");
-        assert_eq!(trainer.optimizer().download().0, before);
     }
 
     /// The step reports the mean loss over its micro-batches and the parts of the last one.

@@ -14,7 +14,8 @@ use super::weights::{Weights, WeightsError};
 /// AlexNet's five convolutions: (kernel, stride, padding).
 const CONVS: [(usize, usize, usize); 5] = [(11, 4, 2), (5, 1, 2), (3, 1, 1), (3, 1, 1), (3, 1, 1)];
 
-/// The network, loaded.
+/// The network, loaded (a clone shares its weights).
+#[derive(Clone)]
 pub struct Lpips {
     convs: Vec<(Tensor<4>, Tensor<1>)>,
     heads: Vec<Tensor<4>>,

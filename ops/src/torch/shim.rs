@@ -21,6 +21,8 @@ extern "C" {
         results: *mut Handle,
     ) -> *mut c_char;
     fn sampo_shim_take_memory_peak(index: c_int, peak: *mut i64) -> *mut c_char;
+    fn sampo_shim_use_side_stream(index: c_int) -> *mut c_char;
+    fn sampo_shim_sync_current_stream(index: c_int) -> *mut c_char;
     fn sampo_shim_upload_pinned(data: *const f32, sizes: *const i64, ndim: c_int, index: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_chunked_attention(q: Handle, k: Handle, v: Handle, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
     #[allow(clippy::too_many_arguments)]
@@ -109,6 +111,18 @@ pub(crate) fn take_memory_peak(index: usize) -> u64 {
     // SAFETY: `peak` outlives the call, which writes it on success.
     check(unsafe { sampo_shim_take_memory_peak(index as c_int, &mut peak) }, "memory peak");
     peak as u64
+}
+
+/// Moves the calling thread's work on GPU `index` to a stream of its own (torch's pool).
+pub(crate) fn use_side_stream(index: usize) {
+    // SAFETY: plain values in, an error message or null out.
+    check(unsafe { sampo_shim_use_side_stream(index as c_int) }, "side stream");
+}
+
+/// Waits for what the calling thread queued on its current stream of GPU `index`.
+pub(crate) fn sync_current_stream(index: usize) {
+    // SAFETY: plain values in, an error message or null out.
+    check(unsafe { sampo_shim_sync_current_stream(index as c_int) }, "stream sync");
 }
 
 /// `values` as an f32 tensor of `sizes` on GPU `index`, staged in pinned host memory and

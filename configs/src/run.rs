@@ -49,6 +49,12 @@ pub struct DataConfig {
     /// when the model trains on the CPU, all but two when it trains on a GPU.
     #[serde(default)]
     pub loader_threads: usize,
+    /// Prepare each step's batches (upload, and for the transformer tokenize) on a thread of
+    /// their own, up to two steps ahead, instead of on the training thread as the step asks
+    /// for them. Default: on a GPU, where the preparation's kernels then run on a stream of
+    /// their own beside the step; not on the CPU, where that thread would take the step's cores.
+    #[serde(default)]
+    pub prepare_ahead: Option<bool>,
     /// Trajectory-aware motion prompts built from each clip's observed frames (the model
     /// needs `motion_prompt = true`); absent means none.
     #[serde(default)]

@@ -98,16 +98,18 @@ fn time_limit_stops_with_a_checkpoint_and_resume_finishes_bitwise() {
     assert_eq!(windows, [(1, 1), (8, 7)]);
 }
 
-/// `train.profile` only waits for the device at each phase's end: the weights are bitwise
-/// those of the unprofiled run, and each train line's phases are parts of its step's time.
+/// Neither `train.profile` (a wait for the device at each phase's end) nor
+/// `data.prepare_ahead` (batches prepared on a thread of their own) changes what is trained:
+/// the weights are bitwise those of the plain run, for the tokenizer and for the transformer,
+/// which tokenizes its batches. A profiled run's train lines split each step into phases.
 #[test]
-fn a_profiled_run_trains_the_same_weights_and_splits_its_steps_into_phases() {
+fn profiling_and_preparing_ahead_leave_the_weights_bitwise_unchanged() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
     let straight = straight_run(dir.path(), &data);
     let profiled = dir.path().join("profiled");
     let mut cfg = CFG.to_vec();
-    cfg.extend(["train.profile=true", "train.log_every=4"]);
+    cfg.extend(["train.profile=true", "train.log_every=4", "data.prepare_ahead=true"]);
     ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &profiled, &data, &cfg), dir.path()), "profiled");
     assert_bitwise(&step(&straight, 8), &step(&profiled, 8));
     let train = sampo_tests::metrics(&profiled, "train");
@@ -120,6 +122,15 @@ fn a_profiled_run_trains_the_same_weights_and_splits_its_steps_into_phases() {
         assert!(phases.iter().sum::<f64>() <= step_s, "the phases add up to more than the step: {line:?}");
     }
     assert!(sampo_tests::metrics(&straight, "train").iter().all(|l| !l.contains_key("phase_s")), "phases are written only when profiled");
+
+    let tok = format!("tokenizer_checkpoint={}", straight.display());
+    let transformer = |name: &str, ahead: &str| {
+        let run = dir.path().join(name);
+        let set = ["train.steps=3", "train.batch_size=4", "train.micro_batch=2", "train.eval_batches=1", &tok, ahead];
+        ok(run_args("sampo-train", &short_run_args("tiny_transformer.toml", &run, &data, &set), dir.path()), name);
+        step(&run, 3)
+    };
+    assert_bitwise(&transformer("on_demand", "data.prepare_ahead=false"), &transformer("ahead", "data.prepare_ahead=true"));
 }
 
 /// A flipped byte is caught by the manifest and the previous checkpoint used;

@@ -142,7 +142,8 @@ fn run_loop<O: Objective>(
     let mut log = Logger::open(cfg, rank, index.clone())?;
     let mut final_eval = if start == 0 { log.validation(0, || objective.evaluate(trainer.model(), &eval_batches))? } else { Map::new() };
     let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, loader_threads(cfg));
-    let mut batches = BatchStream::spawn(objective.clone(), loader, micro, start..steps, base.clone());
+    let ahead = cfg.data.prepare_ahead.unwrap_or(cfg.device.gpu_index(0).is_some());
+    let mut batches = BatchStream::new(objective.clone(), loader, micro, start..steps, base.clone(), ahead);
     let mut checkpoints = Checkpointer::new(cfg, collective, mirror);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     log.start(start);

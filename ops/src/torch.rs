@@ -718,7 +718,8 @@ mod tests {
     fn side_stream_work_is_whole_once_waited_for() {
         for device in devices() {
             let values: Vec<f32> = (0..1 << 20).map(|i| (i % 977) as f32 * 1e-3).collect();
-            let ops = |x: Tensor<1>| (x.clone().exp() * x.clone().sin() + x.sqrt()).cumsum(0);
+            // Elementwise only: a scan or a matmul may round differently from run to run.
+            let ops = |x: Tensor<1>| x.clone().exp() * x.clone().sin() + x.sqrt();
             let want = ops(crate::device::upload(&values, [values.len()], &device)).to_data();
             let busy = random([8, 8, 512, 64], 1.0, 0, &device, DType::F32);
             let busy = busy.clone().matmul(busy.swap_dims(2, 3));

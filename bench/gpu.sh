@@ -189,15 +189,16 @@ train)
     # on the GPU (its 200 steps take seconds there, minutes on the CPU).
     [ -e runs/tiny_tokenizer/checkpoints/latest ] ||
         bench/bin/sampo-train --config configs/runs/tiny_tokenizer.toml --set device=cuda --set "data.root=$data" 2>&1 | tail -3
+    # The benchmark's step at the run's shapes (tiny tokenizer, 8 frames, batch 16, bf16) and
+    # with the run's dropout, before the run and after it (a shared card's speed drifts): the
+    # trainer's tokens/s should be the benchmark's, less what the run adds to each step (the
+    # loss parts riding back with the norm, the batches prepared beside it). After the run,
+    # the same step without dropout, as the PyTorch comparison times it.
+    same=(--device cuda:0 --sizes S --precision bf16 --batch 16 --frames 8 --steps 50 --tokenizer configs/tokenizer/tiny.toml)
+    bench/bin/bench-gpu "${same[@]}" --dropout config > "$out/bench_same_shapes_before.json"
     bench/bin/sampo-train --config configs/runs/gpu_S_transformer.toml --set "run_dir=$out/run" --set "data.root=$data" 2>&1 | tail -20
     cp "$out/run/metrics.jsonl" "$out/metrics.jsonl"
     rm -rf "$out/run/checkpoints"
-    # The benchmark's step at the run's shapes (tiny tokenizer, 8 frames, batch 16, bf16) and
-    # with the run's dropout: the trainer's tokens/s should be the benchmark's, less what the
-    # run adds to each step (tokenizing the batch on the GPU, the loss parts riding back with
-    # the norm, the loader). Beside it the same step without dropout, as the PyTorch
-    # comparison times it.
-    same=(--device cuda:0 --sizes S --precision bf16 --batch 16 --frames 8 --tokenizer configs/tokenizer/tiny.toml)
     bench/bin/bench-gpu "${same[@]}" --dropout config > "$out/bench_same_shapes.json"
     bench/bin/bench-gpu "${same[@]}" --dropout 0 > "$out/bench_same_shapes_no_dropout.json"
     "$py" - "$out" <<'PY'
@@ -207,12 +208,13 @@ lines = [json.loads(l) for l in open(f"{d}/metrics.jsonl")]
 # Training windows only, less the first (it holds start-up); the trainer leaves validation's
 # time out of its windows.
 windows = [l for l in lines if l.get("split") == "train" and "tokens_per_s" in l][1:]
-bench, no_dropout = (json.load(open(f"{d}/{f}.json")) for f in ("bench_same_shapes", "bench_same_shapes_no_dropout"))
+before, after, no_dropout = (json.load(open(f"{d}/{f}.json")) for f in ("bench_same_shapes_before", "bench_same_shapes", "bench_same_shapes_no_dropout"))
+bench = (before["tokens_per_s"] + after["tokens_per_s"]) / 2
 train = statistics.median(l["tokens_per_s"] for l in windows)
 wait = statistics.median(l["data_wait_share"] for l in windows)
 print(f"sampo-train median window tokens/s {train:.0f} ({len(windows)} windows, median data-wait share {wait:.3f}), "
-      f"bench-gpu {bench['tokens_per_s']:.0f} (dropout {bench['dropout']}): train / bench = {train / bench['tokens_per_s']:.3f}; "
-      f"bench-gpu without dropout {no_dropout['tokens_per_s']:.0f}")
+      f"bench-gpu {before['tokens_per_s']:.0f} before and {after['tokens_per_s']:.0f} after (dropout {after['dropout']}): "
+      f"train / bench = {train / bench:.3f}; bench-gpu without dropout {no_dropout['tokens_per_s']:.0f}")
 PY
     ;;
 chunks)

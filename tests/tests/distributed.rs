@@ -82,6 +82,20 @@ fn two_worker_smoke_run_through_a_hostfile() {
     assert!(last < first, "loss {first} → {last}");
 }
 
+/// `sampo-train` as `mpirun -np N` starts it, in `dir`, computing on [`THREADS`] threads.
+fn mpirun_train(dir: &Path, ranks: &str, args: Vec<String>, env: &[(&str, &str)]) -> (bool, String) {
+    let out = std::process::Command::new("mpirun")
+        .args(["--oversubscribe", "-np", ranks, "-x", "SAMPO_WORLD_SIZE", "-x", "RAYON_NUM_THREADS"])
+        .arg(sampo_tests::bin("sampo-train"))
+        .args(args)
+        .envs([("OMPI_ALLOW_RUN_AS_ROOT", "1"), ("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1"), ("RAYON_NUM_THREADS", THREADS)])
+        .envs(env.iter().copied())
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    (out.status.success(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
 /// A worker whose MPI world is not the size `sampo-launch` asked for (`mpirun -np 1` under a
 /// `SAMPO_WORLD_SIZE` of 2, as an `srun --mpi` plugin that MPI does not speak leaves each task
 /// a world of its own) stops before it trains, saying why.
@@ -89,19 +103,24 @@ fn two_worker_smoke_run_through_a_hostfile() {
 fn an_mpi_world_of_another_size_than_launched_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let out = std::process::Command::new("mpirun")
-        .args(["--oversubscribe", "-np", "1", "-x", "SAMPO_WORLD_SIZE"])
-        .arg(sampo_tests::bin("sampo-train"))
-        .args(short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("data"), &["train.steps=2"]))
-        .env("SAMPO_WORLD_SIZE", "2")
-        .envs([("OMPI_ALLOW_RUN_AS_ROOT", "1"), ("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")])
-        .current_dir(dir.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{stderr}");
+    let args = short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("data"), &["train.steps=2"]);
+    let (ok, stderr) = mpirun_train(dir.path(), "1", args, &[("SAMPO_WORLD_SIZE", "2")]);
+    assert!(!ok, "{stderr}");
     assert!(stderr.contains("sampo-launch started 2 workers, but MPI joined 1"), "{stderr}");
     assert!(!run.join("checkpoints").exists(), "nothing may be trained");
+}
+
+/// A micro-batch that divides the global batch but not each worker's share of it is refused
+/// on every rank before any data is read or anything written (here there is no data at all).
+#[test]
+fn a_micro_batch_larger_than_a_worker_s_share_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let args = short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("no-data"), &["train.batch_size=4", "train.micro_batch=4"]);
+    let (ok, stderr) = mpirun_train(dir.path(), "2", args, &[]);
+    assert!(!ok, "{stderr}");
+    assert!(stderr.contains("train.micro_batch 4 does not divide the 2 clips of each of the 2 workers"), "{stderr}");
+    assert!(!run.exists(), "nothing may be written");
 }
 
 fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {

@@ -43,6 +43,7 @@ pub struct TrainOutcome {
 pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyhow::Result<TrainOutcome> {
     let world = collective.world_size();
     ensure!(cfg.train.batch_size % world == 0, "train.batch_size {} is not divisible by the {world} workers", cfg.train.batch_size);
+    micro_batch(cfg, world)?;
     let base = crate::device::select(cfg.device, crate::device::local_rank())?;
     let device = base.clone().autodiff();
     device.seed(cfg.seed);
@@ -120,21 +121,10 @@ fn run_loop<O: Objective>(
         None => 0,
     };
     let (global_batch, steps) = (cfg.train.batch_size, cfg.train.steps);
-    let local = global_batch / world;
-    let micro = cfg.train.micro_batch.unwrap_or(local);
-    ensure!(local % micro == 0, "train.micro_batch {micro} does not divide the {local} clips of each of the {world} workers");
+    let micro = micro_batch(cfg, world)?;
     let shape = ClipShape::of(cfg);
     if rank == 0 {
-        let (decayed, plain) = trainer.layout().decay_counts();
-        let threads = crate::device::compute_threads(cfg.device).map_or(String::new(), |n| format!(", {n} thread{}", if n == 1 { "" } else { "s" }));
-        tracing::info!(
-            "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {local} clips ({micro} per micro-step); {} tokens per step; device {} ({}{threads})",
-            O::STAGE.name(),
-            trainer.layout().total,
-            global_batch * cfg.tokens_per_clip(),
-            cfg.device,
-            crate::device::backend_name(cfg.device),
-        );
+        log_run_summary(cfg, O::STAGE, trainer.layout(), world, micro);
     }
     let eval_batches: Vec<Vec<Clip>> = (0..cfg.train.eval_batches as u64)
         .map(|i| read_step(&index, &stream(cfg, Split::Test, 0..global_batch as u64, shape), i))
@@ -162,9 +152,7 @@ fn run_loop<O: Objective>(
         if done % cfg.train.eval_every == 0 || last {
             final_eval = log.validation(done, || objective.evaluate(trainer.model(), &eval_batches))?;
         }
-        if last || (cfg.train.checkpoint_every > 0 && done % cfg.train.checkpoint_every == 0) {
-            checkpoints.save::<O>(&trainer, done)?;
-        }
+        checkpoints.save_if_due::<O>(&trainer, done, last)?;
         if stop {
             if rank == 0 {
                 tracing::info!("train.time_limit_s reached after step {done} of {steps}: stopping (--resume continues)");
@@ -175,6 +163,31 @@ fn run_loop<O: Objective>(
     log.finish();
     let checkpoint = checkpoints.finish()?.or_else(|| ckpt::newest_valid(&cfg.run_dir)).unwrap_or_default();
     Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+/// Clips per micro-step: `train.micro_batch`, or each of the `world` workers' whole share of
+/// the global batch; an error unless it divides that share.
+fn micro_batch(cfg: &RunConfig, world: usize) -> anyhow::Result<usize> {
+    let local = cfg.train.batch_size / world;
+    let micro = cfg.train.micro_batch.unwrap_or(local);
+    ensure!(micro > 0 && local % micro == 0, "train.micro_batch {micro} does not divide the {local} clips of each of the {world} workers");
+    Ok(micro)
+}
+
+/// Rank 0's opening line: the model, the batch's split over workers and micro-steps, the device.
+fn log_run_summary(cfg: &RunConfig, stage: Stage, layout: &ckpt::ParamLayout, world: usize, micro: usize) {
+    let (decayed, plain) = layout.decay_counts();
+    let global_batch = cfg.train.batch_size;
+    let threads = crate::device::compute_threads(cfg.device).map_or(String::new(), |n| format!(", {n} thread{}", if n == 1 { "" } else { "s" }));
+    tracing::info!(
+        "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {} clips ({micro} per micro-step); {} tokens per step; device {} ({}{threads})",
+        stage.name(),
+        layout.total,
+        global_batch / world,
+        global_batch * cfg.tokens_per_clip(),
+        cfg.device,
+        crate::device::backend_name(cfg.device),
+    );
 }
 
 /// The config's loader threads; for 0, the default for where the model computes.
@@ -352,6 +365,15 @@ impl<'a> Checkpointer<'a> {
     fn new(cfg: &'a RunConfig, collective: &dyn Collective, mirror: Option<sampo_store::Store>) -> Self {
         let writer = (collective.rank() == 0).then(|| ckpt::BackgroundWriter::default().with_mirror(mirror));
         Checkpointer { cfg, writer, world: collective.world_size() }
+    }
+
+    /// Saves after step `done` when it is the run's `last` or falls on `train.checkpoint_every`.
+    fn save_if_due<O: Objective>(&mut self, trainer: &Trainer<'_, O::Model>, done: u64, last: bool) -> anyhow::Result<()> {
+        let every = self.cfg.train.checkpoint_every;
+        if last || (every > 0 && done % every == 0) {
+            self.save::<O>(trainer, done)?;
+        }
+        Ok(())
     }
 
     fn save<O: Objective>(&mut self, trainer: &Trainer<'_, O::Model>, step: u64) -> anyhow::Result<()> {

@@ -232,9 +232,9 @@ pub struct TrainConfig {
     /// `--resume` continues it. The learning-rate schedule still spans `steps`.
     #[serde(default)]
     pub time_limit_s: Option<f64>,
-    /// End every phase of a step (forward, backward, preparing the next batch, all-reduce,
-    /// update) on a read-back from the device, so each train line can say where the step's
-    /// time went (`phase_s`): slower, for finding what holds a run back.
+    /// End every phase of a step (forward, backward, all-reduce, update) on a read-back from
+    /// the device, so each train line can say where the step's time went (`phase_s`, beside
+    /// the data-wait share): slower, for finding what holds a run back.
     #[serde(default)]
     pub profile: bool,
 }

@@ -94,7 +94,9 @@ pub fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device
 /// beside what other threads queue on theirs (batches tokenized while the step before trains)
 /// instead of after it. On a LibTorch GPU; elsewhere a no-op, since every CPU backend computes
 /// an op as it is called. Tensors made here that another thread reads must first be waited
-/// for with [`sync_queued`].
+/// for with [`sync_queued`], and what this thread reads that another stream wrote must be
+/// finished before; a tensor made here and read on another stream must live until those reads
+/// have run (torch's allocator hands its memory out again as soon as it is dropped).
 pub fn use_side_stream(device: &Device) {
     #[cfg(feature = "tch")]
     crate::torch::use_side_stream(device);

@@ -711,9 +711,10 @@ mod tests {
         }
     }
 
-    /// What another thread queues on its side stream, uploads included, and waits for there
-    /// is whole when this thread reads it, while this thread's stream is still busy; and it
-    /// is what the same ops make on this thread's stream.
+    /// What another thread queues on its side stream, uploads included, behind a long matmul
+    /// there, and waits for there, is whole when this thread reads it on its own idle stream
+    /// (without the wait the read would race the side stream); and it is what the same ops
+    /// make on this thread's stream.
     #[test]
     fn side_stream_work_is_whole_once_waited_for() {
         for device in devices() {
@@ -721,19 +722,21 @@ mod tests {
             // Elementwise only: a scan or a matmul may round differently from run to run.
             let ops = |x: Tensor<1>| x.clone().exp() * x.clone().sin() + x.sqrt();
             let want = ops(crate::device::upload(&values, [values.len()], &device)).to_data();
-            let busy = random([8, 8, 512, 64], 1.0, 0, &device, DType::F32);
-            let busy = busy.clone().matmul(busy.swap_dims(2, 3));
             let side = device.clone();
-            let got = std::thread::spawn(move || {
+            // About a millisecond of the GPU's time; little on the CPU, where nothing races.
+            let len = if device == Device::libtorch() { 64 } else { 1024 };
+            let (got, busy) = std::thread::spawn(move || {
                 crate::device::use_side_stream(&side);
-                let y = ops(crate::device::upload(&values, [values.len()], &side));
+                let busy = random([16, 8, len, 64], 1.0, 0, &side, DType::F32);
+                let busy = busy.clone().matmul(busy.swap_dims(2, 3)).sum();
+                let got = ops(crate::device::upload(&values, [values.len()], &side));
                 crate::device::sync_queued(&side);
-                y
+                (got, busy)
             })
             .join()
             .unwrap();
             assert_eq!(got.to_data(), want, "{device:?}");
-            assert!(busy.slice([0..1, 0..1, 0..1, 0..1]).into_scalar::<f32>().is_finite());
+            assert!(busy.into_scalar::<f32>().is_finite());
         }
     }
 

@@ -45,6 +45,8 @@ const RANK_VARS: [&str; 4] = ["OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "
 const MPI_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"];
 /// The world size `sampo-launch` exports to every worker, whichever launcher it drives.
 const LAUNCH_WORLD_VAR: &str = "SAMPO_WORLD_SIZE";
+/// The names launchers give the world size: mpirun's, PMI's and `sampo-launch`'s.
+const WORLD_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", LAUNCH_WORLD_VAR];
 
 fn env_number(vars: &[&str]) -> Option<usize> {
     vars.iter().find_map(|v| std::env::var(v).ok()?.parse().ok())
@@ -72,9 +74,14 @@ pub fn launched() -> anyhow::Result<Box<dyn Collective>> {
         }
         return Ok(Box::new(mpi));
     }
-    let ranks = env_number(&["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", LAUNCH_WORLD_VAR]).unwrap_or(1);
+    let ranks = env_number(&WORLD_VARS).unwrap_or(1);
     let rank = launcher_rank();
-    anyhow::ensure!(ranks == 1 && rank == 0, "launched as rank {rank} of {ranks}, but this build has no MPI (feature mpi): every rank would train alone into one run dir");
+    let why = if cfg!(feature = "mpi") {
+        "no MPI launcher started it (mpirun, or srun with an --mpi plugin the MPI library speaks, such as pmix)"
+    } else {
+        "this build has no MPI (feature mpi)"
+    };
+    anyhow::ensure!(ranks == 1 && rank == 0, "launched as rank {rank} of {ranks}, but {why}: every rank would train alone into one run dir");
     Ok(Box::new(SingleProcess))
 }
 

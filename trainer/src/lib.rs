@@ -8,8 +8,8 @@
 //! - [`Trainer::step`]: forward, loss and backward per micro-batch, the gradient sum
 //!   all-reduced over ranks ([`Collective`]: MPI, or NCCL on GPUs), averaged, clipped,
 //!   checked, and one AdamW update; `sampo-train`, `bench-gpu` and the tests call it.
-//! - [`batches`]: the steps' micro-batches, prepared a step ahead on a thread (and on a GPU a
-//!   stream) of their own, so tokenizing the next batch runs beside the current step.
+//! - [`batches`]: the steps' micro-batches; on a GPU prepared up to two steps ahead on a
+//!   thread and stream of their own, so tokenizing the next batches runs beside the step.
 //! - [`flat`]: parameters and gradients as one flat buffer in module visit order.
 //! - [`optim`]: AdamW over the flat buffers on the training device; warm-up + cosine schedule.
 //! - [`parts`]: a loss's logged parts, left on the device until the step's one read-back.

@@ -11,7 +11,7 @@ use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use sampo_checkpoint::metrics::{MetricsWriter, METRICS_FILE};
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainMeta, TrainState};
-use sampo_config::{RunConfig, Stage};
+use sampo_config::{DeviceSpec, RunConfig, Stage};
 use sampo_ops::device::float_dtype;
 use sampo_data::loader::{default_loader_threads, rank_slots, read_step, Prefetcher, StreamSpec};
 use sampo_data::prompt::PromptSpec;
@@ -132,7 +132,7 @@ fn run_loop<O: Objective>(
     let mut log = Logger::open(cfg, rank, index.clone())?;
     let mut final_eval = if start == 0 { log.validation(0, || objective.evaluate(trainer.model(), &eval_batches))? } else { Map::new() };
     let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, loader_threads(cfg));
-    let ahead = cfg.data.prepare_ahead.unwrap_or(cfg.device.gpu_index(0).is_some());
+    let ahead = cfg.data.prepare_ahead.unwrap_or(matches!(cfg.device, DeviceSpec::Cuda(_)));
     let mut batches = BatchStream::new(objective.clone(), loader, micro, start..steps, base.clone(), ahead);
     let mut checkpoints = Checkpointer::new(cfg, collective, mirror);
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;

@@ -26,9 +26,10 @@ pub trait Objective: Clone + Send + 'static {
     type Batch: Send + 'static;
     /// The stage it trains.
     const STAGE: Stage;
-    /// Uploads `clips` (and tokenizes them, for the transformer). The trainer calls it a step
-    /// or two ahead, beside the step that trains (on a GPU on a stream of its own), so it
-    /// reads nothing back from the device: a read would stall the preparation until then.
+    /// Uploads `clips` (and tokenizes them, for the transformer). On a GPU the trainer calls
+    /// it up to two steps ahead on a stream of its own, elsewhere as the step asks for the
+    /// batch; either way it reads nothing back from the device, since a read waits for all
+    /// the work queued on its stream (the preparation's, or the steps' before it).
     fn prepare(&self, clips: &[Clip]) -> Self::Batch;
     /// Training loss on the autodiff device, plus named parts to log (read back by the step).
     fn loss(&self, model: &Self::Model, batch: &Self::Batch) -> (Tensor<1>, LossParts);

@@ -11,6 +11,7 @@
 #   bash bench/gpu.sh chunks [OUT_DIR] # on the GPU machine: our step at each attention_chunk_frames
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml, and bench-gpu at its shapes
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
+#   bash bench/gpu.sh all [OUT_DIR]    # on the GPU machine: test, train and run in one go, OUT_DIR.tar.gz
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
 #   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all)
 #   bash bench/gpu.sh rollout          # on the GPU machine: BAIR-protocol rollouts, ours against PyTorch
@@ -139,6 +140,25 @@ dry-run)
 test)
     torch_libs
     bench/bin/ops-tests torch::
+    ;;
+all)
+    # The step's whole record in one call, most telling first (each part goes on when one
+    # before it fails), packed into one file as it grows: a call cut short still leaves
+    # what it measured.
+    out="${2:-runs/gpu_all}"
+    mkdir -p "$out"
+    pack() { tar -czf "$out.tar.gz" -C "$(dirname "$out")" "$(basename "$out")"; }
+    nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/gpu.txt"
+    { bash "$0" test > "$out/test.txt" 2>&1; echo "test rc $?" >> "$out/test.txt"; } || true
+    grep -E "test result|FAILED|rc " "$out/test.txt" || true
+    pack
+    bash "$0" train "$out/train" > "$out/train.txt" 2>&1 || echo "train failed" >> "$out/train.txt"
+    rm -rf "$out/train/run/checkpoints"
+    tail -1 "$out/train.txt"
+    pack
+    bash "$0" run "$out/run" > "$out/run.txt" 2>&1 || echo "run failed" >> "$out/run.txt"
+    tail -14 "$out/run.txt"
+    pack
     ;;
 nccl)
     torch_libs

@@ -1,6 +1,6 @@
 //! The steps' micro-batches, prepared ahead of the step that trains on them.
 //!
-//! Preparing a transformer batch means tokenizing its clips, a few hundred small kernels on
+//! Preparing a transformer batch means tokenizing its clips, a long run of small kernels on
 //! the GPU. Queued on the training thread's stream they would run after the step before, and
 //! their host time would add to the step's; prepared ahead, a thread of their own queues them
 //! on a stream of its own, so they run beside the step. A batch is finished on the device

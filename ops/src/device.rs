@@ -99,7 +99,7 @@ pub fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device
 /// have run (torch's allocator hands its memory out again as soon as it is dropped).
 pub fn use_side_stream(device: &Device) {
     #[cfg(feature = "tch")]
-    crate::torch::use_side_stream(device);
+    crate::torch::use_side_stream(&device.clone().inner());
     #[cfg(not(feature = "tch"))]
     let _ = device;
 }
@@ -108,7 +108,7 @@ pub fn use_side_stream(device: &Device) {
 /// thread's current stream (other streams keep running); elsewhere a no-op.
 pub fn sync_queued(device: &Device) {
     #[cfg(feature = "tch")]
-    crate::torch::sync_queued(device);
+    crate::torch::sync_queued(&device.clone().inner());
     #[cfg(not(feature = "tch"))]
     let _ = device;
 }

@@ -224,27 +224,27 @@ pub(crate) fn cat_f32(parts: &[Tensor<1>]) -> Option<Tensor<1>> {
 /// autodiff, staged in pinned memory and copied without waiting for the GPU's queue; `None`
 /// for any other device.
 pub(crate) fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device) -> Option<Tensor<D>> {
-    let DispatchDevice::LibTorch(LibTorchDevice::Cuda(index)) = device.as_dispatch() else { return None };
+    let index = cuda_index(device)?;
     let sizes = shape.map(|d| d as i64);
-    Some(Tensor::from_dispatch(from_plain(shim::upload_pinned(values, &sizes, *index))))
+    Some(Tensor::from_dispatch(from_plain(shim::upload_pinned(values, &sizes, index))))
 }
 
-/// The index of the LibTorch GPU `device` is (autodiff or not), `None` for any other device.
+/// The index of `device` when it is a LibTorch GPU without autodiff, `None` for any other.
 fn cuda_index(device: &Device) -> Option<usize> {
-    match device.clone().inner().as_dispatch() {
+    match device.as_dispatch() {
         DispatchDevice::LibTorch(LibTorchDevice::Cuda(index)) => Some(*index),
         _ => None,
     }
 }
 
-/// [`crate::device::use_side_stream`] on a LibTorch GPU; nothing elsewhere.
+/// [`crate::device::use_side_stream`] on a LibTorch GPU without autodiff; nothing elsewhere.
 pub(crate) fn use_side_stream(device: &Device) {
     if let Some(index) = cuda_index(device) {
         shim::use_side_stream(index);
     }
 }
 
-/// [`crate::device::sync_queued`] on a LibTorch GPU; nothing elsewhere.
+/// [`crate::device::sync_queued`] on a LibTorch GPU without autodiff; nothing elsewhere.
 pub(crate) fn sync_queued(device: &Device) {
     if let Some(index) = cuda_index(device) {
         shim::sync_current_stream(index);

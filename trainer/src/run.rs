@@ -43,7 +43,7 @@ pub struct TrainOutcome {
 pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyhow::Result<TrainOutcome> {
     let world = collective.world_size();
     ensure!(cfg.train.batch_size % world == 0, "train.batch_size {} is not divisible by the {world} workers", cfg.train.batch_size);
-    micro_batch(cfg, world)?;
+    let micro = micro_batch(cfg, world)?;
     let base = crate::device::select(cfg.device, crate::device::local_rank())?;
     let device = base.clone().autodiff();
     device.seed(cfg.seed);
@@ -59,13 +59,13 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         Stage::Tokenizer => {
             let model = tokenizer(&cfg.tokenizer, &device);
             let objective = TokenizerObjective { shape, device: base.clone(), perceptual: TokenizerObjective::perceptual(cfg, &device) };
-            run_loop(cfg, &objective, model, index, collective, resume, &base)
+            run_loop(cfg, &objective, model, index, collective, resume, &base, micro)
         }
         Stage::Transformer => {
             let tok = load_tokenizer(cfg, &base)?;
             let model = transformer(cfg.transformer(), &cfg.tokenizer, &device);
             let objective = TransformerObjective { tokenizer: tok, shape, device: base.clone(), dtype: float_dtype(cfg.train.precision) };
-            run_loop(cfg, &objective, model, index, collective, resume, &base)
+            run_loop(cfg, &objective, model, index, collective, resume, &base, micro)
         }
     }
 }
@@ -99,6 +99,8 @@ fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: Cli
     StreamSpec { split, seed: cfg.seed, slots, seq_len: shape.frames, image_size: shape.size, action_dim: shape.action_dim }
 }
 
+/// The run on this rank: the model trained by `objective` from step 0 or, with `resume`, the
+/// newest checkpoint, `micro` clips (see [`micro_batch`]) to a micro-step.
 fn run_loop<O: Objective>(
     cfg: &RunConfig,
     objective: &O,
@@ -107,6 +109,7 @@ fn run_loop<O: Objective>(
     collective: &dyn Collective,
     resume: bool,
     base: &Device,
+    micro: usize,
 ) -> anyhow::Result<TrainOutcome> {
     let (rank, world) = (collective.rank(), collective.world_size());
     let settings = StepSettings { grad_clip: cfg.optim.grad_clip, dtype: float_dtype(cfg.train.precision), seed: cfg.seed };
@@ -121,7 +124,6 @@ fn run_loop<O: Objective>(
         None => 0,
     };
     let (global_batch, steps) = (cfg.train.batch_size, cfg.train.steps);
-    let micro = micro_batch(cfg, world)?;
     let shape = ClipShape::of(cfg);
     if rank == 0 {
         log_run_summary(cfg, O::STAGE, trainer.layout(), world, micro);

@@ -45,8 +45,11 @@ const RANK_VARS: [&str; 4] = ["OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "
 const MPI_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"];
 /// The world size `sampo-launch` exports to every worker, whichever launcher it drives.
 const LAUNCH_WORLD_VAR: &str = "SAMPO_WORLD_SIZE";
-/// The names launchers give the world size: mpirun's, PMI's and `sampo-launch`'s.
-const WORLD_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", LAUNCH_WORLD_VAR];
+/// The names launchers give the world size: mpirun's, PMI's, `sampo-launch`'s and srun's. srun
+/// sets its step's task count even without an `--mpi` plugin, so `srun -n 2` of a build that
+/// cannot join them is refused on both tasks instead of task 0 training alone. (Not
+/// `SLURM_NTASKS`: a batch script's one process sees the allocation's count there.)
+const WORLD_VARS: [&str; 4] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", LAUNCH_WORLD_VAR, "SLURM_STEP_NUM_TASKS"];
 
 fn env_number(vars: &[&str]) -> Option<usize> {
     vars.iter().find_map(|v| std::env::var(v).ok()?.parse().ok())

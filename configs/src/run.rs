@@ -194,7 +194,8 @@ pub struct TrainConfig {
     /// Evaluate on held-out clips every this many steps (and at step 0 and the end).
     #[serde(default = "default_eval_every")]
     pub eval_every: u64,
-    /// Held-out batches per evaluation.
+    /// Held-out global batches per evaluation, shared among the workers as training batches
+    /// are and evaluated in micro-batches.
     #[serde(default = "default_eval_batches")]
     pub eval_batches: usize,
     /// Write a metrics line every this many steps.

@@ -33,6 +33,7 @@ fn two_workers_equal_one_worker_bitwise() {
         launch_workers(dir.path(), name, workers, THREADS, "tiny_tokenizer.toml", &data, &tok);
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tok1")), &last_checkpoint(&dir.path().join("tok2")));
+    assert_same_validation(&dir.path().join("tok1"), &dir.path().join("tok2"));
     let log = std::fs::read_to_string(dir.path().join("tok2/logs/rank_0.log")).unwrap();
     assert!(log.contains(&format!(", {THREADS} thread")), "a worker computed on another thread count: {log}");
 
@@ -42,7 +43,24 @@ fn two_workers_equal_one_worker_bitwise() {
         launch_workers(dir.path(), name, workers, THREADS, "tiny_transformer.toml", &data, &tr);
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tr1")), &last_checkpoint(&dir.path().join("tr2")));
+    assert_same_validation(&dir.path().join("tr1"), &dir.path().join("tr2"));
     assert!(dir.path().join("tr2/logs/rank_1.log").exists(), "per-rank logs");
+}
+
+/// Each rank validates its share of the held-out clips and the sums are reduced, so both runs
+/// report the same metrics, up to the order of their f32 sums.
+fn assert_same_validation(one: &Path, two: &Path) {
+    let (one, two) = (metrics(one, "val"), metrics(two, "val"));
+    assert_eq!(one.len(), two.len(), "validation steps");
+    for (a, b) in one.iter().zip(&two) {
+        assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+        for (key, x) in a.iter().filter(|(key, _)| *key != "split") {
+            let numbers = |v: &serde_json::Value| v.as_array().cloned().unwrap_or_else(|| vec![v.clone()]).iter().map(|n| n.as_f64().unwrap()).collect::<Vec<_>>();
+            for (x, y) in numbers(x).into_iter().zip(numbers(&b[key])) {
+                assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "{key} at step {}: {x} vs {y}", a["step"]);
+            }
+        }
+    }
 }
 
 /// On flex, the embedded fallback of a build without LibTorch, the same holds at any thread

@@ -111,9 +111,9 @@ mod tests {
     use sampo_data::loader::{read_step, StreamSpec};
     use sampo_data::synth::{synth_episode, SynthSpec};
     use sampo_data::{Clip, MixtureIndex, Split};
-    use serde_json::{Map, Value};
 
     use super::*;
+    use crate::tally::Tally;
     use crate::LossParts;
 
     /// Prepares a clip as the sum of its pixels (so batches compare by value); panics on its
@@ -136,7 +136,7 @@ mod tests {
         fn loss(&self, _: &Linear, _: &Vec<f32>) -> (Tensor<1>, LossParts) {
             unreachable!("only prepared here")
         }
-        fn evaluate(&self, _: &Linear, _: &[Vec<Clip>]) -> Map<String, Value> {
+        fn evaluate(&self, _: &Linear, _: &[Vec<Clip>]) -> Tally {
             unreachable!("only prepared here")
         }
     }

@@ -14,6 +14,8 @@
 //! - [`optim`]: AdamW over the flat buffers on the training device; warm-up + cosine schedule.
 //! - [`parts`]: a loss's logged parts, left on the device until the step's one read-back.
 //! - [`stage`]: each stage's batch preparation (upload, tokenization), loss and validation metrics.
+//! - [`tally`]: validation metrics as sums over each rank's share of the held-out clips,
+//!   summed over ranks.
 //! - [`tensors`]: the loader's host batches as tensors.
 #![deny(missing_docs)]
 
@@ -32,6 +34,7 @@ pub mod parts;
 mod run;
 pub mod stage;
 mod step;
+pub mod tally;
 pub mod tensors;
 
 pub use collective::{Collective, SingleProcess};

@@ -128,11 +128,10 @@ fn run_loop<O: Objective>(
     if rank == 0 {
         log_run_summary(cfg, O::STAGE, trainer.layout(), world, micro);
     }
-    let eval_batches: Vec<Vec<Clip>> = (0..cfg.train.eval_batches as u64)
-        .map(|i| read_step(&index, &stream(cfg, Split::Test, 0..global_batch as u64, shape), i))
-        .collect::<Result<_, _>>()?;
+    let held_out = held_out(cfg, &index, collective, micro)?;
+    let validate = |trainer: &Trainer<'_, O::Model>| objective.evaluate(trainer.model(), &held_out).reduce(collective);
     let mut log = Logger::open(cfg, rank, index.clone())?;
-    let mut final_eval = if start == 0 { log.validation(0, || objective.evaluate(trainer.model(), &eval_batches))? } else { Map::new() };
+    let mut final_eval = if start == 0 { log.validation(0, || validate(&trainer))? } else { Map::new() };
     let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, loader_threads(cfg));
     let ahead = cfg.data.prepare_ahead.unwrap_or(matches!(cfg.device, DeviceSpec::Cuda(_)));
     let mut batches = BatchStream::new(objective.clone(), loader, micro, start..steps, base.clone(), ahead);
@@ -152,7 +151,7 @@ fn run_loop<O: Objective>(
         let last = done == steps || stop;
         log.train(done, lr, &stats, data_wait, last)?;
         if done % cfg.train.eval_every == 0 || last {
-            final_eval = log.validation(done, || objective.evaluate(trainer.model(), &eval_batches))?;
+            final_eval = log.validation(done, || validate(&trainer))?;
         }
         checkpoints.save_if_due::<O>(&trainer, done, last)?;
         if stop {
@@ -165,6 +164,19 @@ fn run_loop<O: Objective>(
     log.finish();
     let checkpoint = checkpoints.finish()?.or_else(|| ckpt::newest_valid(&cfg.run_dir)).unwrap_or_default();
     Ok(TrainOutcome { run_dir: cfg.run_dir.clone(), checkpoint, final_eval })
+}
+
+/// This rank's share of the `train.eval_batches` held-out global batches, in micro-batches:
+/// every clip is validated once over the ranks, on each at most the memory a training
+/// micro-batch takes.
+fn held_out(cfg: &RunConfig, index: &MixtureIndex, collective: &dyn Collective, micro: usize) -> anyhow::Result<Vec<Vec<Clip>>> {
+    let slots = rank_slots(cfg.train.batch_size, collective.rank(), collective.world_size());
+    let spec = stream(cfg, Split::Test, slots, ClipShape::of(cfg));
+    let mut batches = Vec::new();
+    for i in 0..cfg.train.eval_batches as u64 {
+        batches.extend(read_step(index, &spec, i)?.chunks(micro).map(<[Clip]>::to_vec));
+    }
+    Ok(batches)
 }
 
 /// Clips per micro-step: `train.micro_batch`, or each of the `world` workers' whole share of

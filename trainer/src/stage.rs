@@ -1,7 +1,5 @@
 //! What each training stage minimises and how it is validated.
 
-use std::collections::BTreeSet;
-
 use burn::module::Module;
 use burn::prelude::*;
 use burn::tensor::FloatDType;
@@ -10,9 +8,9 @@ use sampo_data::Clip;
 use sampo_model::pretrained::lpips::Lpips;
 use sampo_model::tokenizer::AsymmetricTokenizer;
 use sampo_model::transformer::{PromptBatch, SampoTransformer, TransformerBatch};
-use serde_json::{json, Map, Value};
 
 use crate::parts::LossParts;
+use crate::tally::Tally;
 use crate::tensors::{leading_actions, leading_rewards, ClipTensors};
 use sampo_data::loader::ClipBatch;
 
@@ -33,8 +31,9 @@ pub trait Objective: Clone + Send + 'static {
     fn prepare(&self, clips: &[Clip]) -> Self::Batch;
     /// Training loss on the autodiff device, plus named parts to log (read back by the step).
     fn loss(&self, model: &Self::Model, batch: &Self::Batch) -> (Tensor<1>, LossParts);
-    /// Validation metrics over held-out batches (no dropout, no autodiff).
-    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value>;
+    /// Validation sums over this rank's held-out clips, in micro-batches (no dropout, no
+    /// autodiff); [`Tally::reduce`] makes them the metrics over every rank's clips.
+    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Tally;
 }
 
 fn scalar(t: Tensor<1>) -> f64 {
@@ -103,19 +102,15 @@ impl TokenizerObjective {
     }
 }
 
-/// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2).
+/// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2), summed, and the frame count.
 ///
 /// # Shapes
-/// `recon, target: [batch, T, 3, H, W]` → one value per frame
-fn psnr_per_frame(recon: Tensor<5>, target: Tensor<5>) -> Vec<f64> {
+/// `recon, target: [batch, T, 3, H, W]`
+fn psnr_sum(recon: Tensor<5>, target: Tensor<5>) -> (f64, usize) {
     let [b, t, c, h, w] = target.dims();
     let mse = (recon.clamp(-1.0, 1.0) - target).square().reshape([b * t, c * h * w]).mean_dim(1);
     let mse: Vec<f32> = mse.into_data().convert::<f32>().try_into_vec().expect("f32");
-    mse.iter().map(|&m| 10.0 * (4.0 / (m as f64).max(1e-10)).log10()).collect()
-}
-
-fn mean(v: &[f64]) -> f64 {
-    v.iter().sum::<f64>() / v.len().max(1) as f64
+    (mse.iter().map(|&m| 10.0 * (4.0 / (m as f64).max(1e-10)).log10()).sum(), b * t)
 }
 
 impl Objective for TokenizerObjective {
@@ -141,41 +136,28 @@ impl Objective for TokenizerObjective {
         (loss, parts)
     }
 
-    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value> {
+    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Tally {
         let s = self.shape;
         let model = model.valid();
-        let device = self.device.clone();
-        let (mut ctx_psnr, mut fut_psnr) = (Vec::new(), Vec::new());
-        let (mut ctx_codes, mut fut_codes) = (BTreeSet::new(), BTreeSet::new());
-        let mut loss = Vec::new();
+        let mut tally = Tally::default();
         for clips in batches {
-            let batch = ClipTensors::of(&s.collate(clips), &device);
+            let batch = ClipTensors::of(&s.collate(clips), &self.device);
             let b = clips.len();
             let out = model.forward(batch.frames.clone(), s.context);
-            loss.push(scalar(out.loss()));
-            let ctx = batch.frames.clone().slice([0..b, 0..s.context]);
-            let fut = batch.frames.slice([0..b, s.context..s.frames]);
-            ctx_psnr.extend(psnr_per_frame(out.recon_context, ctx));
-            fut_psnr.extend(psnr_per_frame(out.recon_future, fut));
-            for (set, indices) in [(&mut ctx_codes, &out.context_indices), (&mut fut_codes, &out.future_indices)] {
+            tally.add("loss", scalar(out.loss()) * b as f64, b);
+            let (ctx, ctx_frames) = psnr_sum(out.recon_context, batch.frames.clone().slice([0..b, 0..s.context]));
+            let (fut, fut_frames) = psnr_sum(out.recon_future, batch.frames.slice([0..b, s.context..s.frames]));
+            tally.add("psnr", ctx + fut, ctx_frames + fut_frames);
+            tally.add("psnr_context", ctx, ctx_frames);
+            tally.add("psnr_future", fut, fut_frames);
+            let branches = [("codebook_usage_context", &model.context, &out.context_indices), ("codebook_usage_future", &model.future, &out.future_indices)];
+            for (name, branch, indices) in branches {
                 for idx in indices {
-                    set.extend(idx.to_data().convert::<i64>().try_into_vec::<i64>().expect("i64"));
+                    tally.mark(name, branch.quantize.codebook_size(), idx.to_data().convert::<i64>().try_into_vec::<i64>().expect("i64"));
                 }
             }
         }
-        let v = model.context.quantize.codebook_size() as f64;
-        let all: Vec<f64> = ctx_psnr.iter().chain(&fut_psnr).copied().collect();
-        json!({
-            "loss": mean(&loss),
-            "psnr": mean(&all),
-            "psnr_context": mean(&ctx_psnr),
-            "psnr_future": mean(&fut_psnr),
-            "codebook_usage_context": ctx_codes.len() as f64 / v,
-            "codebook_usage_future": fut_codes.len() as f64 / v,
-        })
-        .as_object()
-        .cloned()
-        .unwrap()
+        tally
     }
 }
 
@@ -206,14 +188,6 @@ impl TransformerObjective {
             prompt: b.prompt.map(|p| PromptBatch { f_hat: p.f_hat.cast(d), keep: p.keep }),
         }
     }
-}
-
-fn ce_fields(total: f64, per_scale: Vec<f64>, reward: Option<f64>) -> Map<String, Value> {
-    let mut m = json!({ "ce": total, "ce_scale": per_scale }).as_object().cloned().unwrap();
-    if let Some(r) = reward {
-        m.insert("reward_mse".into(), json!(r));
-    }
-    m
 }
 
 impl Objective for TransformerObjective {
@@ -259,22 +233,20 @@ impl Objective for TransformerObjective {
         (loss.total(), parts)
     }
 
-    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Map<String, Value> {
+    fn evaluate(&self, model: &Self::Model, batches: &[Vec<Clip>]) -> Tally {
         let model = model.valid();
-        let k = model.scales().len();
-        let (mut total, mut per_scale, mut reward) = (0.0, vec![0.0; k], None::<f64>);
+        let mut tally = Tally::default();
         for clips in batches {
+            let b = clips.len();
             let loss = model.loss(&self.prepare(clips));
-            total += scalar(loss.ce.total);
-            for (acc, ce) in per_scale.iter_mut().zip(loss.ce.per_scale) {
-                *acc += scalar(ce);
-            }
+            tally.add("ce", scalar(loss.ce.total) * b as f64, b);
+            let per_scale: Vec<f64> = loss.ce.per_scale.into_iter().map(|ce| scalar(ce) * b as f64).collect();
+            tally.add_list("ce_scale", &per_scale, b);
             if let Some(r) = loss.reward_mse {
-                *reward.get_or_insert(0.0) += scalar(r);
+                tally.add("reward_mse", scalar(r) * b as f64, b);
             }
         }
-        let n = batches.len().max(1) as f64;
-        ce_fields(total / n, per_scale.into_iter().map(|c| c / n).collect(), reward.map(|r| r / n))
+        tally
     }
 }
 
@@ -333,7 +305,7 @@ mod tests {
             let batch = std::slice::from_ref(&train[step % train.len()]);
             trainer.step(step as u64, optim.lr, batch, |m, b| objective.loss(m, b)).unwrap();
         }
-        let held_out = objective.evaluate(trainer.model(), &[clips(64, 99)]);
+        let held_out = objective.evaluate(trainer.model(), &[clips(64, 99)]).reduce(&crate::SingleProcess);
         let mse = held_out["reward_mse"].as_f64().unwrap();
         // reward = a·w with a uniform in [−1, 1]²: variance |w|²/3 = 1/3.
         // Off by one frame the targets answer an unseen action: the MSE stays near 0.33 or above.

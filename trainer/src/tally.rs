@@ -1,0 +1,158 @@
+//! Validation metrics as sums: each rank tallies its share of the held-out clips, the tallies
+//! are summed over ranks, and the metrics come out as one rank validating every clip would
+//! report them, each clip validated once.
+
+use std::collections::BTreeMap;
+
+use serde_json::{Map, Value};
+
+use crate::Collective;
+
+/// One rank's validation sums. A mean travels as its sum and count; a share of codebook
+/// entries used travels as a mark per entry, since sets of codes merge by summing marks, not
+/// counts.
+#[derive(Debug, Default)]
+pub struct Tally {
+    means: BTreeMap<&'static str, Mean>,
+    usage: BTreeMap<&'static str, Vec<f64>>,
+}
+
+#[derive(Debug)]
+struct Mean {
+    sums: Vec<f64>,
+    count: f64,
+    /// Reported as a list of means (one per element of `sums`), not a number.
+    list: bool,
+}
+
+impl Tally {
+    /// Adds `sum` over `count` items to the mean `name`.
+    pub fn add(&mut self, name: &'static str, sum: f64, count: usize) {
+        self.add_sums(name, &[sum], count, false);
+    }
+
+    /// Adds element-wise `sums` over `count` items to the list of means `name`.
+    pub fn add_list(&mut self, name: &'static str, sums: &[f64], count: usize) {
+        self.add_sums(name, sums, count, true);
+    }
+
+    fn add_sums(&mut self, name: &'static str, sums: &[f64], count: usize, list: bool) {
+        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; sums.len()], count: 0.0, list });
+        assert_eq!(mean.sums.len(), sums.len(), "metric {name} changed length");
+        for (acc, s) in mean.sums.iter_mut().zip(sums) {
+            *acc += s;
+        }
+        mean.count += count as f64;
+    }
+
+    /// Marks the `used` codes of a codebook of `size` entries in `name`, reported as the share
+    /// of its entries used.
+    pub fn mark(&mut self, name: &'static str, size: usize, used: impl IntoIterator<Item = i64>) {
+        let marks = self.usage.entry(name).or_insert_with(|| vec![0.0; size]);
+        for code in used {
+            marks[code as usize] = 1.0;
+        }
+    }
+
+    /// The metrics over every rank's clips. Every rank tallies the same names (one buffer in
+    /// name order is summed), which holds as long as each has clips: a rank's share of a
+    /// global batch never is empty. The sums travel as f32, which is also all the precision a
+    /// reported metric carries.
+    pub fn reduce(self, collective: &dyn Collective) -> Map<String, Value> {
+        let mut buf: Vec<f32> = Vec::new();
+        for mean in self.means.values() {
+            buf.extend(mean.sums.iter().map(|&s| s as f32));
+            buf.push(mean.count as f32);
+        }
+        for marks in self.usage.values() {
+            buf.extend(marks.iter().map(|&m| m as f32));
+        }
+        collective.all_reduce_sum(&mut buf);
+        let mut summed = buf.into_iter().map(f64::from);
+        let mut metrics = Map::new();
+        for (name, mean) in self.means {
+            let sums: Vec<f64> = summed.by_ref().take(mean.sums.len()).collect();
+            let count = summed.next().expect("a count per mean").max(1.0);
+            let means: Vec<Value> = sums.iter().map(|s| Value::from(s / count)).collect();
+            let value = if mean.list { Value::Array(means) } else { means.into_iter().next().expect("one sum") };
+            metrics.insert(name.into(), value);
+        }
+        for (name, marks) in self.usage {
+            let used = summed.by_ref().take(marks.len()).filter(|&m| m > 0.0).count();
+            metrics.insert(name.into(), Value::from(used as f64 / marks.len() as f64));
+        }
+        metrics
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::SingleProcess;
+    use std::cell::RefCell;
+
+    /// Rank 0 of two, whose partner's buffer is `other`: a sum is the element-wise addition.
+    struct WithPartner(RefCell<Vec<f32>>);
+
+    impl Collective for WithPartner {
+        fn rank(&self) -> usize {
+            0
+        }
+        fn world_size(&self) -> usize {
+            2
+        }
+        fn all_reduce_sum(&self, buf: &mut [f32]) {
+            let other = self.0.borrow();
+            assert_eq!(other.len(), buf.len(), "ranks tallied different metrics");
+            for (b, o) in buf.iter_mut().zip(other.iter()) {
+                *b += o;
+            }
+        }
+        fn broadcast(&self, _: &mut [f32]) {}
+    }
+
+    /// What rank 1 would pass to the sum: its tally's buffer, captured by a collective that
+    /// records instead of summing.
+    struct Recorder(RefCell<Vec<f32>>);
+
+    impl Collective for Recorder {
+        fn rank(&self) -> usize {
+            1
+        }
+        fn world_size(&self) -> usize {
+            2
+        }
+        fn all_reduce_sum(&self, buf: &mut [f32]) {
+            *self.0.borrow_mut() = buf.to_vec();
+        }
+        fn broadcast(&self, _: &mut [f32]) {}
+    }
+
+    fn rank_tally(loss: f64, clips: usize, ce: [f64; 2], codes: &[i64]) -> Tally {
+        let mut tally = Tally::default();
+        tally.add("loss", loss, clips);
+        tally.add_list("ce_scale", &ce, clips);
+        tally.mark("usage", 8, codes.iter().copied());
+        tally
+    }
+
+    /// Two ranks' tallies give the means over all their items, and code usage counts a code
+    /// both ranks used once (a sum of per-rank shares would give 5/8 here, not 4/8).
+    #[test]
+    fn tallies_of_two_ranks_give_the_metrics_of_their_union() {
+        let recorder = Recorder(RefCell::new(Vec::new()));
+        rank_tally(6.0, 2, [2.0, 4.0], &[3, 5]).reduce(&recorder);
+        let metrics = rank_tally(3.0, 1, [1.0, 5.0], &[0, 5, 7, 7]).reduce(&WithPartner(recorder.0));
+        assert_eq!(metrics["loss"], Value::from(3.0));
+        assert_eq!(metrics["ce_scale"], serde_json::json!([1.0, 3.0]));
+        assert_eq!(metrics["usage"], Value::from(0.5));
+    }
+
+    #[test]
+    fn one_rank_reports_its_own_means() {
+        let metrics = rank_tally(6.0, 4, [2.0, 4.0], &[1]).reduce(&SingleProcess);
+        assert_eq!(metrics["loss"], Value::from(1.5));
+        assert_eq!(metrics["ce_scale"], serde_json::json!([0.5, 1.0]));
+        assert_eq!(metrics["usage"], Value::from(0.125));
+    }
+}

@@ -55,11 +55,18 @@ fn assert_same_validation(one: &Path, two: &Path) {
     for (a, b) in one.iter().zip(&two) {
         assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
         for (key, x) in a.iter().filter(|(key, _)| *key != "split") {
-            let numbers = |v: &serde_json::Value| v.as_array().cloned().unwrap_or_else(|| vec![v.clone()]).iter().map(|n| n.as_f64().unwrap()).collect::<Vec<_>>();
             for (x, y) in numbers(x).into_iter().zip(numbers(&b[key])) {
                 assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "{key} at step {}: {x} vs {y}", a["step"]);
             }
         }
+    }
+}
+
+/// A metric's value: a number, or a list of them.
+fn numbers(value: &serde_json::Value) -> Vec<f64> {
+    match value.as_array() {
+        Some(list) => list.iter().map(|n| n.as_f64().unwrap()).collect(),
+        None => vec![value.as_f64().unwrap()],
     }
 }
 

@@ -395,6 +395,7 @@ impl RunConfig {
         }
         c.require(self.train.log_every >= 1, "train.log_every", "must be >= 1");
         c.require(self.train.eval_every >= 1, "train.eval_every", "must be >= 1");
+        c.require(self.train.eval_batches >= 1, "train.eval_batches", "must be >= 1");
         if self.stage == Stage::Transformer {
             c.require(self.model.is_some(), "model", "stage `transformer` needs a [model] table or file");
             c.require(

@@ -257,6 +257,11 @@ impl SampoTransformer {
         &self.scales
     }
 
+    /// Whether it has the reward head (whose MSE its loss adds where a batch has rewards).
+    pub fn predicts_rewards(&self) -> bool {
+        self.reward_head.is_some()
+    }
+
     /// Tokens per future frame, `N = Σ pn²`.
     pub fn tokens_per_frame(&self) -> usize {
         self.scales.tokens()

@@ -42,6 +42,13 @@ fn context_not_shorter_than_sequence() {
     assert_refused(&["data.context_frames=5"], "data.context_frames: must be in [1, sequence_length = 4)");
 }
 
+/// A run that validated nothing would log metric-less validation lines and hand a sweep no
+/// validation CE.
+#[test]
+fn no_held_out_batches() {
+    assert_refused(&["train.eval_batches=0"], "train.eval_batches: must be >= 1");
+}
+
 #[test]
 fn missing_config_file() {
     let dir = tempfile::tempdir().unwrap();

@@ -36,6 +36,7 @@ fn two_workers_equal_one_worker_bitwise() {
     assert_same_validation(&dir.path().join("tok1"), &dir.path().join("tok2"));
     let log = std::fs::read_to_string(dir.path().join("tok2/logs/rank_0.log")).unwrap();
     assert!(log.contains(&format!(", {THREADS} thread")), "a worker computed on another thread count: {log}");
+    assert!(log.contains("validation on 2 held-out clips per worker"), "each worker validates half the batch: {log}");
 
     let tok_ckpt = format!("tokenizer_checkpoint={}", dir.path().join("tok1").display());
     let tr = [steps, "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5", tok_ckpt.as_str()];
@@ -51,11 +52,14 @@ fn two_workers_equal_one_worker_bitwise() {
 /// report the same metrics, up to the order of their f32 sums.
 fn assert_same_validation(one: &Path, two: &Path) {
     let (one, two) = (metrics(one, "val"), metrics(two, "val"));
+    assert!(!one.is_empty(), "no validation lines");
     assert_eq!(one.len(), two.len(), "validation steps");
     for (a, b) in one.iter().zip(&two) {
         assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
         for (key, x) in a.iter().filter(|(key, _)| *key != "split") {
-            for (x, y) in numbers(x).into_iter().zip(numbers(&b[key])) {
+            let (xs, ys) = (numbers(x), numbers(&b[key]));
+            assert_eq!(xs.len(), ys.len(), "{key}");
+            for (x, y) in xs.into_iter().zip(ys) {
                 assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "{key} at step {}: {x} vs {y}", a["step"]);
             }
         }
@@ -136,7 +140,7 @@ fn an_mpi_world_of_another_size_than_launched_is_refused() {
 }
 
 /// Task 0 of `srun -n 2` without an MPI plugin (srun's variables, none of MPI's) is refused
-/// before it trains alone into the run dir its sibling shares.
+/// before it writes anything into the run dir its sibling shares.
 #[test]
 fn an_srun_task_that_mpi_did_not_join_is_refused() {
     let dir = tempfile::tempdir().unwrap();
@@ -145,13 +149,14 @@ fn an_srun_task_that_mpi_did_not_join_is_refused() {
     let out = sampo_tests::command("sampo-train")
         .args(args)
         .envs([("SLURM_PROCID", "0"), ("SLURM_STEP_NUM_TASKS", "2"), ("SLURM_NTASKS", "2")])
+        .env_remove("SAMPO_WORLD_SIZE")
         .current_dir(dir.path())
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success(), "{stderr}");
     assert!(stderr.contains("launched as rank 0 of 2"), "{stderr}");
-    assert!(!run.join("checkpoints").exists(), "nothing may be trained");
+    assert!(!run.exists(), "nothing may be written");
 }
 
 /// A micro-batch that divides the global batch but not each worker's share of it is refused

@@ -128,7 +128,8 @@ fn run_loop<O: Objective>(
     if rank == 0 {
         log_run_summary(cfg, O::STAGE, trainer.layout(), world, micro);
     }
-    let held_out = held_out(cfg, &index, collective, micro)?;
+    let held_out = read_held_out(cfg, &index, collective, shape, micro)?;
+    // An all-reduce: every rank validates at the same steps (0, each eval_every, the last).
     let validate = |trainer: &Trainer<'_, O::Model>| objective.evaluate(trainer.model(), &held_out).reduce(collective);
     let mut log = Logger::open(cfg, rank, index.clone())?;
     let mut final_eval = if start == 0 { log.validation(0, || validate(&trainer))? } else { Map::new() };
@@ -168,10 +169,11 @@ fn run_loop<O: Objective>(
 
 /// This rank's share of the `train.eval_batches` held-out global batches, in micro-batches:
 /// every clip is validated once over the ranks, on each at most the memory a training
-/// micro-batch takes.
-fn held_out(cfg: &RunConfig, index: &MixtureIndex, collective: &dyn Collective, micro: usize) -> anyhow::Result<Vec<Vec<Clip>>> {
+/// micro-batch takes. A clip that fails to read fails its rank alone; the others wait in the
+/// first validation's all-reduce until the launcher stops them.
+fn read_held_out(cfg: &RunConfig, index: &MixtureIndex, collective: &dyn Collective, shape: ClipShape, micro: usize) -> anyhow::Result<Vec<Vec<Clip>>> {
     let slots = rank_slots(cfg.train.batch_size, collective.rank(), collective.world_size());
-    let spec = stream(cfg, Split::Test, slots, ClipShape::of(cfg));
+    let spec = stream(cfg, Split::Test, slots, shape);
     let mut batches = Vec::new();
     for i in 0..cfg.train.eval_batches as u64 {
         batches.extend(read_step(index, &spec, i)?.chunks(micro).map(<[Clip]>::to_vec));
@@ -194,11 +196,12 @@ fn log_run_summary(cfg: &RunConfig, stage: Stage, layout: &ckpt::ParamLayout, wo
     let global_batch = cfg.train.batch_size;
     let threads = crate::device::compute_threads(cfg.device).map_or(String::new(), |n| format!(", {n} thread{}", if n == 1 { "" } else { "s" }));
     tracing::info!(
-        "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {} clips ({micro} per micro-step); {} tokens per step; device {} ({}{threads})",
+        "{}: {} parameters ({decayed} with weight decay, {plain} without); global batch {global_batch} = {world} workers × {} clips ({micro} per micro-step); {} tokens per step; validation on {} held-out clips per worker; device {} ({}{threads})",
         stage.name(),
         layout.total,
         global_batch / world,
         global_batch * cfg.tokens_per_clip(),
+        cfg.train.eval_batches * global_batch / world,
         cfg.device,
         crate::device::backend_name(cfg.device),
     );

@@ -105,7 +105,7 @@ impl TokenizerObjective {
 /// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2), summed, and the frame count.
 ///
 /// # Shapes
-/// `recon, target: [batch, T, 3, H, W]`
+/// `recon, target: [batch, T, 3, H, W]` → the sum over `batch · T` frames
 fn psnr_sum(recon: Tensor<5>, target: Tensor<5>) -> (f64, usize) {
     let [b, t, c, h, w] = target.dims();
     let mse = (recon.clamp(-1.0, 1.0) - target).square().reshape([b * t, c * h * w]).mean_dim(1);
@@ -242,8 +242,11 @@ impl Objective for TransformerObjective {
             tally.add("ce", scalar(loss.ce.total) * b as f64, b);
             let per_scale: Vec<f64> = loss.ce.per_scale.into_iter().map(|ce| scalar(ce) * b as f64).collect();
             tally.add_list("ce_scale", &per_scale, b);
-            if let Some(r) = loss.reward_mse {
-                tally.add("reward_mse", scalar(r) * b as f64, b);
+            // Tallied by every rank with the head, so the ranks' sums line up, whether or
+            // not its clips have rewards (a micro-batch with any clip without one has none).
+            if model.predicts_rewards() {
+                let (sum, clips) = loss.reward_mse.map_or((0.0, 0), |r| (scalar(r) * b as f64, b));
+                tally.add("reward_mse", sum, clips);
             }
         }
         tally

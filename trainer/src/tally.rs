@@ -10,8 +10,9 @@ use crate::Collective;
 
 /// One rank's validation sums. A mean travels as its sum and count; a share of codebook
 /// entries used travels as a mark per entry, since sets of codes merge by summing marks, not
-/// counts.
+/// counts. Every rank must [`reduce`](Tally::reduce) its tally, or the others wait for it.
 #[derive(Debug, Default)]
+#[must_use = "the other ranks wait for this one's sums in `reduce`"]
 pub struct Tally {
     means: BTreeMap<&'static str, Mean>,
     usage: BTreeMap<&'static str, Vec<f64>>,
@@ -26,7 +27,8 @@ struct Mean {
 }
 
 impl Tally {
-    /// Adds `sum` over `count` items to the mean `name`.
+    /// Adds `sum` over `count` items to the mean `name` (a count of 0 keeps the name in the
+    /// tally; a mean no rank counted anything for is left out of the metrics).
     pub fn add(&mut self, name: &'static str, sum: f64, count: usize) {
         self.add_sums(name, &[sum], count, false);
     }
@@ -49,15 +51,17 @@ impl Tally {
     /// of its entries used.
     pub fn mark(&mut self, name: &'static str, size: usize, used: impl IntoIterator<Item = i64>) {
         let marks = self.usage.entry(name).or_insert_with(|| vec![0.0; size]);
+        assert_eq!(marks.len(), size, "codebook {name} changed size");
         for code in used {
-            marks[code as usize] = 1.0;
+            let entry = usize::try_from(code).ok().filter(|&i| i < size);
+            marks[entry.unwrap_or_else(|| panic!("{name}: code {code} outside a codebook of {size}"))] = 1.0;
         }
     }
 
-    /// The metrics over every rank's clips. Every rank tallies the same names (one buffer in
-    /// name order is summed), which holds as long as each has clips: a rank's share of a
-    /// global batch never is empty. The sums travel as f32, which is also all the precision a
-    /// reported metric carries.
+    /// The metrics over every rank's clips, in one all-reduce: every rank calls it at the same
+    /// steps with the same names (one buffer in name order is summed), which the objectives
+    /// keep by tallying what the model computes, not what a rank's clips happen to hold. The
+    /// sums travel as f32, so a metric keeps about 7 significant digits.
     pub fn reduce(self, collective: &dyn Collective) -> Map<String, Value> {
         let mut buf: Vec<f32> = Vec::new();
         for mean in self.means.values() {
@@ -72,7 +76,10 @@ impl Tally {
         let mut metrics = Map::new();
         for (name, mean) in self.means {
             let sums: Vec<f64> = summed.by_ref().take(mean.sums.len()).collect();
-            let count = summed.next().expect("a count per mean").max(1.0);
+            let count = summed.next().expect("a count per mean");
+            if count == 0.0 {
+                continue;
+            }
             let means: Vec<Value> = sums.iter().map(|s| Value::from(s / count)).collect();
             let value = if mean.list { Value::Array(means) } else { means.into_iter().next().expect("one sum") };
             metrics.insert(name.into(), value);
@@ -91,7 +98,7 @@ mod tests {
     use crate::SingleProcess;
     use std::cell::RefCell;
 
-    /// Rank 0 of two, whose partner's buffer is `other`: a sum is the element-wise addition.
+    /// Rank 0 of two, holding its partner's buffer: a sum is the element-wise addition.
     struct WithPartner(RefCell<Vec<f32>>);
 
     impl Collective for WithPartner {
@@ -146,6 +153,26 @@ mod tests {
         assert_eq!(metrics["loss"], Value::from(3.0));
         assert_eq!(metrics["ce_scale"], serde_json::json!([1.0, 3.0]));
         assert_eq!(metrics["usage"], Value::from(0.5));
+    }
+
+    /// A mean no rank had anything for (reward MSE over clips without rewards) is left out,
+    /// not reported as 0; one a single rank had counts that rank's items alone.
+    #[test]
+    fn a_mean_without_items_is_left_out() {
+        let mut none = Tally::default();
+        none.add("reward_mse", 0.0, 0);
+        let recorder = Recorder(RefCell::new(Vec::new()));
+        let mut one = Tally::default();
+        one.add("reward_mse", 0.0, 0);
+        one.add("ce", 2.0, 1);
+        let mut other = Tally::default();
+        other.add("reward_mse", 0.5, 2);
+        other.add("ce", 4.0, 1);
+        other.reduce(&recorder);
+        let metrics = one.reduce(&WithPartner(recorder.0));
+        assert_eq!(metrics["reward_mse"], Value::from(0.25));
+        assert_eq!(metrics["ce"], Value::from(3.0));
+        assert!(!none.reduce(&SingleProcess).contains_key("reward_mse"));
     }
 
     #[test]

@@ -139,26 +139,6 @@ fn an_mpi_world_of_another_size_than_launched_is_refused() {
     assert!(!run.join("checkpoints").exists(), "nothing may be trained");
 }
 
-/// Task 0 of `srun -n 2` without an MPI plugin (srun's variables, none of MPI's) is refused
-/// before it writes anything into the run dir its sibling shares.
-#[test]
-fn an_srun_task_that_mpi_did_not_join_is_refused() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let args = short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("data"), &["train.steps=2"]);
-    let out = sampo_tests::command("sampo-train")
-        .args(args)
-        .envs([("SLURM_PROCID", "0"), ("SLURM_STEP_NUM_TASKS", "2"), ("SLURM_NTASKS", "2")])
-        .env_remove("SAMPO_WORLD_SIZE")
-        .current_dir(dir.path())
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success(), "{stderr}");
-    assert!(stderr.contains("launched as rank 0 of 2"), "{stderr}");
-    assert!(!run.exists(), "nothing may be written");
-}
-
 /// A micro-batch that divides the global batch but not each worker's share of it is refused
 /// on every rank before any data is read or anything written (here there is no data at all).
 #[test]

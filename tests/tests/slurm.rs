@@ -51,6 +51,30 @@ impl Drop for Cluster {
     }
 }
 
+/// `srun -n 2 sampo-train` with no PMI plugin starts two tasks that MPI never joins: both are
+/// refused, by srun's task count, before either writes anything (task 0 used to train alone
+/// into the run dir the two share).
+#[test]
+fn srun_tasks_that_mpi_did_not_join_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cluster = Cluster::start(&dir.path().join("cluster"));
+    let run = dir.path().join("run");
+    let out = Command::new("salloc")
+        .args(["-n", "2", "--quiet", "srun", "--mpi=none"])
+        .arg(bin("sampo-train"))
+        .args(short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("data"), TOKENIZER))
+        .env("SLURM_CONF", cluster.conf())
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let said = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{said}");
+    for rank in 0..2 {
+        assert!(said.contains(&format!("launched as rank {rank} of 2")), "task {rank} was not refused:\n{said}");
+    }
+    assert!(!run.exists(), "nothing may be written");
+}
+
 /// `salloc -n 2 sampo-launch …` ends with the parameters of `sampo-launch --workers 2 …` under
 /// mpirun, bitwise, and leaves a log per rank.
 #[test]

@@ -43,7 +43,7 @@ fn main() -> anyhow::Result<()> {
     let gpu_spec: DeviceSpec = flags.value("--device", "cuda:0")?;
     let reduction = reduction(&flags.value::<String>("--reduce", "none")?, gpu_spec)?;
     let collective: &dyn Collective = reduction.as_deref().unwrap_or(&SingleProcess);
-    let local_rank = sampo_trainer::device::local_rank();
+    let local_rank = collective.local_rank();
     let base = sampo_trainer::device::select(gpu_spec, local_rank)?;
     let device = base.clone().autodiff();
     let batch: usize = flags.value("--batch", "16")?;
@@ -153,7 +153,7 @@ fn reduction(kind: &str, gpu_spec: DeviceSpec) -> anyhow::Result<Option<Box<dyn 
         #[cfg(feature = "nccl")]
         "nccl" => {
             let host = sampo_trainer::collective::launched()?;
-            let gpu = gpu_spec.gpu_index(sampo_trainer::device::local_rank()).ok_or_else(|| anyhow::anyhow!("--reduce nccl needs a cuda device"))?;
+            let gpu = gpu_spec.gpu_index(host.local_rank()).ok_or_else(|| anyhow::anyhow!("--reduce nccl needs a cuda device"))?;
             Ok(Some(Box::new(sampo_trainer::nccl::NcclCollective::init(host, gpu)?)))
         }
         other => anyhow::bail!("--reduce {other}: expected none or nccl (nccl needs a build with the nccl feature)"),

@@ -113,8 +113,14 @@ fn two_worker_smoke_run_through_a_hostfile() {
 
 /// `sampo-train` as `mpirun -np N` starts it, in `dir`, computing on [`THREADS`] threads.
 fn mpirun_train(dir: &Path, ranks: &str, args: Vec<String>, env: &[(&str, &str)]) -> (bool, String) {
+    mpirun_wrapped(dir, ranks, &[], args, env)
+}
+
+/// [`mpirun_train`] with each rank's `sampo-train` started through the command `wrapper`.
+fn mpirun_wrapped(dir: &Path, ranks: &str, wrapper: &[&str], args: Vec<String>, env: &[(&str, &str)]) -> (bool, String) {
     let out = std::process::Command::new("mpirun")
         .args(["--oversubscribe", "-np", ranks, "-x", "SAMPO_WORLD_SIZE", "-x", "RAYON_NUM_THREADS"])
+        .args(wrapper)
         .arg(sampo_tests::bin("sampo-train"))
         .args(args)
         .envs([("OMPI_ALLOW_RUN_AS_ROOT", "1"), ("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1"), ("RAYON_NUM_THREADS", THREADS)])
@@ -137,6 +143,21 @@ fn an_mpi_world_of_another_size_than_launched_is_refused() {
     assert!(!ok, "{stderr}");
     assert!(stderr.contains("sampo-launch started 2 workers, but MPI joined 1"), "{stderr}");
     assert!(!run.join("checkpoints").exists(), "nothing may be trained");
+}
+
+/// Each rank's local rank (the GPU a bare `cuda` takes) is MPI's count of the ranks on its
+/// host, not a launcher's variable: with Open MPI's hidden, as MPICH's mpiexec never sets it,
+/// two ranks here are still local ranks 0 and 1 (by the variables both would be 0, one GPU).
+#[test]
+fn local_ranks_are_counted_by_mpi() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let args = short_run_args("tiny_tokenizer.toml", &dir.path().join("run"), &data, &["train.steps=1", "train.batch_size=2", "train.eval_batches=1"]);
+    let (ok, stderr) = mpirun_wrapped(dir.path(), "2", &["env", "-u", "OMPI_COMM_WORLD_LOCAL_RANK"], args, &[]);
+    assert!(ok, "{stderr}");
+    for rank in 0..2 {
+        assert!(stderr.contains(&format!("rank {rank} of 2, local rank {rank}:")), "rank {rank}:\n{stderr}");
+    }
 }
 
 /// A micro-batch that divides the global batch but not each worker's share of it is refused

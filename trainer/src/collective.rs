@@ -9,6 +9,12 @@ pub trait Collective {
     fn rank(&self) -> usize;
     /// Number of ranks.
     fn world_size(&self) -> usize;
+    /// This process's rank among the ranks on its host: the GPU a bare `cuda` takes. By
+    /// default the launcher's ([`crate::device::local_rank`]); MPI counts the ranks that share
+    /// this host's memory, whichever launcher started them.
+    fn local_rank(&self) -> usize {
+        crate::device::local_rank()
+    }
     /// Element-wise sum over ranks, in place (every rank gets the result).
     fn all_reduce_sum(&self, buf: &mut [f32]);
     /// Rank 0's buffer copied to every rank, in place.

@@ -15,6 +15,7 @@ pub const BUCKET_ELEMS: usize = 25 * 1024 * 1024 / 4;
 pub struct MpiCollective {
     _universe: mpi::environment::Universe,
     world: SimpleCommunicator,
+    local_rank: usize,
 }
 
 impl MpiCollective {
@@ -22,7 +23,10 @@ impl MpiCollective {
     pub fn init() -> Option<Self> {
         let universe = mpi::initialize()?;
         let world = universe.world();
-        Some(MpiCollective { _universe: universe, world })
+        // The ranks that share this host's memory, in world order: a local rank no launcher
+        // variable has to name (MPICH's mpiexec names none of the ones Open MPI and Slurm set).
+        let local_rank = world.split_shared(world.rank()).rank() as usize;
+        Some(MpiCollective { _universe: universe, world, local_rank })
     }
 
     /// Sums `buf` over ranks with one blocking `MPI_Allreduce` (the benchmark's baseline).
@@ -53,6 +57,9 @@ impl Collective for MpiCollective {
     }
     fn world_size(&self) -> usize {
         self.world.size() as usize
+    }
+    fn local_rank(&self) -> usize {
+        self.local_rank
     }
     fn all_reduce_sum(&self, buf: &mut [f32]) {
         if self.world_size() > 1 {

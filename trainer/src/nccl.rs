@@ -68,6 +68,9 @@ impl Collective for NcclCollective {
     fn world_size(&self) -> usize {
         self.host.world_size()
     }
+    fn local_rank(&self) -> usize {
+        self.host.local_rank()
+    }
     fn all_reduce_sum(&self, buf: &mut [f32]) {
         self.host.all_reduce_sum(buf)
     }

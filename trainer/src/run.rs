@@ -44,7 +44,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     let world = collective.world_size();
     ensure!(cfg.train.batch_size % world == 0, "train.batch_size {} is not divisible by the {world} workers", cfg.train.batch_size);
     let micro = micro_batch(cfg, world)?;
-    let base = crate::device::select(cfg.device, crate::device::local_rank())?;
+    let base = crate::device::select(cfg.device, collective.local_rank())?;
+    tracing::info!("rank {} of {world}, local rank {}: device {}", collective.rank(), collective.local_rank(), cfg.device);
     let device = base.clone().autodiff();
     device.seed(cfg.seed);
     // The data is checked before anything is written: a bad episode leaves no run dir behind.

@@ -23,7 +23,7 @@ struct Cli {
 /// NCCL for the device gradients when several ranks train on GPUs and `train.gpu_reduce` is
 /// `nccl` (the default); the host collective otherwise.
 fn with_gpu_reduce(host: Box<dyn Collective>, cfg: &RunConfig) -> anyhow::Result<Box<dyn Collective>> {
-    match cfg.device.gpu_index(sampo_trainer::device::local_rank()) {
+    match cfg.device.gpu_index(host.local_rank()) {
         Some(gpu) if host.world_size() > 1 && cfg.train.gpu_reduce == sampo_config::GpuReduce::Nccl => nccl(host, gpu),
         _ => Ok(host),
     }

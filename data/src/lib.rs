@@ -39,6 +39,7 @@ pub mod prompt;
 pub mod rlds;
 mod error;
 mod mixture;
+mod progress;
 pub mod synth;
 pub mod track;
 

@@ -19,6 +19,7 @@ use serde::{Deserialize, Serialize};
 use sampo_store::Store;
 
 use crate::augment::{resize_rgb, Augmentation, Rect};
+use crate::progress::Progress;
 use crate::prompt::{motion_prompt, PromptSpec};
 use crate::rlds::{parse_example, read_record, records, shard_split, step_features, RecordError, RecordSpan, RldsLayout};
 use crate::{DataError, Episode};
@@ -244,11 +245,16 @@ fn list_split(
     // a fresh run that is the start-up, so the reads run in parallel (the folding below keeps
     // the listing's order, and with it every clip the run draws).
     let fatal = |(_, shape): &(bool, Result<(usize, usize), DataError>)| shape.as_ref().is_err_and(|e| stops_indexing(e, skip_corrupt));
+    let progress = Progress::new(format!("{dataset} {} episodes", split.prefix()), episodes.len());
     let shapes = read_until_fatal(
         &episodes,
-        |(_, key, size)| match cache.episodes.get(key).filter(|c| c.size == *size && c.action_dim > 0) {
-            Some(c) => (false, Ok((c.len, c.action_dim))),
-            None => (true, read_shape(store, key)),
+        |(_, key, size)| {
+            let shape = match cache.episodes.get(key).filter(|c| c.size == *size && c.action_dim > 0) {
+                Some(c) => (false, Ok((c.len, c.action_dim))),
+                None => (true, read_shape(store, key)),
+            };
+            progress.tick();
+            shape
         },
         fatal,
     );
@@ -334,13 +340,15 @@ fn list_rlds(
     let features = step_features(&String::from_utf8_lossy(&json)).map_err(bad_layout)?;
     let layout = RldsLayout::new(rlds, &features).map_err(|e| bad_layout(format!("features.json: {e}")))?;
     let mut listings = [Listing::default(), Listing::default()];
-    for (key, size) in store.list_sized(&folder)? {
-        let file = key.rsplit('/').next().unwrap_or_default();
-        let listing = match shard_split(file) {
-            Some("train") => &mut listings[0],
-            Some(split) if split == rlds.test_split => &mut listings[1],
-            _ => continue,
-        };
+    let split_of = |key: &str| match shard_split(key.rsplit('/').next().unwrap_or_default()) {
+        Some("train") => Some(0),
+        Some(split) if split == rlds.test_split => Some(1),
+        _ => None,
+    };
+    let shards: Vec<(String, u64, usize)> = store.list_sized(&folder)?.into_iter().filter_map(|(key, size)| Some((key.clone(), size, split_of(&key)?))).collect();
+    let progress = Progress::new(format!("{folder} shards"), shards.len());
+    for (key, size, split) in shards {
+        let listing = &mut listings[split];
         // A shard cached with bad records is read again by a run that does not skip them,
         // so it meets the error the first run skipped.
         let reusable = |c: &&CachedShard| c.size == size && c.camera == layout.camera() && (c.bad == 0 || skip_corrupt);
@@ -364,6 +372,7 @@ fn list_rlds(
             }
         }
         cache.shards.insert(key, shard);
+        progress.tick();
     }
     Ok((layout, listings))
 }

@@ -21,7 +21,7 @@ use burn::tensor::{DType, FloatDType};
 use sampo_config::{Scales, TokenizerConfig, TransformerConfig};
 use sampo_ops::attention::{masked, merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
-use sampo_ops::linear;
+use sampo_ops::{dropout, linear};
 use sampo_ops::mask::{token_levels, SequenceMask};
 use sampo_ops::norm::layer_norm;
 
@@ -115,18 +115,18 @@ impl Block {
     }
 
     fn forward(&self, x: Tensor<3>, mask: &SequenceMask) -> Tensor<3> {
-        let x = x.clone() + self.drop.forward(self.attn.forward(layer_norm(&self.ln1, x), mask));
+        let x = x.clone() + dropout::forward(&self.drop, self.attn.forward(layer_norm(&self.ln1, x), mask));
         self.mlp(x)
     }
 
     fn forward_cached(&self, x: Tensor<3>, cache: &mut Option<(Tensor<4>, Tensor<4>)>) -> Tensor<3> {
-        let x = x.clone() + self.drop.forward(self.attn.forward_cached(layer_norm(&self.ln1, x), cache));
+        let x = x.clone() + dropout::forward(&self.drop, self.attn.forward_cached(layer_norm(&self.ln1, x), cache));
         self.mlp(x)
     }
 
     fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
         let h = linear::forward(&self.fc2, gelu(linear::forward(&self.fc1, layer_norm(&self.ln2, x.clone()))));
-        x + self.drop.forward(h)
+        x + dropout::forward(&self.drop, h)
     }
 }
 

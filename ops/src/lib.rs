@@ -12,6 +12,7 @@
 //!   query chunks.
 //! - [`norm`]: layer normalisation.
 //! - [`linear`]: linear layers.
+//! - [`dropout`]: dropout.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
 //! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's fused AdamW on
@@ -19,7 +20,7 @@
 //! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`),
 //!   and host data uploaded to it without draining a GPU's queue.
 //!
-//! With the `tch` feature, attention, layer norm and linear layers run as torch's fused
+//! With the `tch` feature, attention, layer norm, linear layers and dropout run as torch's fused
 //! kernels on the LibTorch backend (`torch`: each one node of burn's graph, differentiated by
 //! torch's engine), the cross-entropy as torch's log-softmax with a backward of its own, and
 //! the AdamW update as torch's fused optimiser kernel, and uploads to a GPU go through torch's
@@ -34,6 +35,7 @@
 pub mod adamw;
 pub mod attention;
 pub mod device;
+pub mod dropout;
 pub mod linear;
 pub mod loss;
 pub mod mask;

@@ -102,6 +102,13 @@ pub(crate) fn linear<const D: usize>(x: &Tensor<D>, weight: &Tensor<2>, bias: Op
     Some(Tensor::from_dispatch(out))
 }
 
+/// Torch's dropout of `x` at probability `prob` (the training kind: kept values scaled by
+/// `1 / (1 − prob)`), drawn from torch's generator as burn's Bernoulli mask is.
+pub(crate) fn dropout<const D: usize>(x: &Tensor<D>, prob: f64) -> Option<Tensor<D>> {
+    let out = island([x.clone().into_dispatch()], Output::NotSaved, |[x]| x.dropout(prob, true))?;
+    Some(Tensor::from_dispatch(out))
+}
+
 /// `−log softmax(logits)[target]` per token by torch's log-softmax and gather:
 /// `logits: [batch, len, vocab]`, `targets: [batch, len]` → `[batch, len]`, f32 whatever the
 /// logits' precision.
@@ -609,6 +616,51 @@ mod tests {
 
     /// torch's `linear` against burn's `Linear::forward`: output and the gradients of input,
     /// weight and bias, with and without a bias, f32 and bf16.
+    /// Torch's dropout as an island: each output is 0 or `x / (1 − p)`, about `p` of them 0;
+    /// the gradient of `Σ w·y` is `w / (1 − p)` where `x` was kept and 0 where it was dropped;
+    /// a seed draws one mask. Through the layer, a plain tensor or a frozen layer pass `x` on
+    /// unchanged.
+    #[test]
+    fn torch_dropout_keeps_scales_and_drops_as_defined() {
+        let p = 0.25;
+        let scale = 1.0 / (1.0 - p as f32);
+        for device in devices() {
+            for (dtype, tol) in [(DType::F32, 1e-6), (DType::BF16, 1e-2)] {
+                let x = random([4, 8, 32, 64], 2.0, 0, &device, dtype);
+                let w = random([4, 8, 32, 64], 1.0, 1, &device, dtype);
+                let run = |seed| {
+                    device.seed(seed);
+                    let x = x.clone().autodiff().require_grad();
+                    let y = dropout(&x, p).expect("LibTorch tensors take the island");
+                    let grads = (y.clone() * w.clone()).sum().backward();
+                    (y.detach(), x.grad(&grads).unwrap())
+                };
+                let ((y, dx), (again, _)) = (run(3), run(3));
+                let values = |t: Tensor<4>| t.cast(DType::F32).to_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+                assert_eq!(values(y.clone()), values(again), "{dtype:?}: one seed, two masks");
+                let (xs, ws, ys, dxs) = (values(x.clone()), values(w), values(y), values(dx));
+                let mut dropped = 0;
+                for (((x, w), y), dx) in xs.iter().zip(&ws).zip(&ys).zip(&dxs) {
+                    if *y == 0.0 && *x != 0.0 {
+                        dropped += 1;
+                        assert_eq!(*dx, 0.0, "{dtype:?}: a dropped value passed a gradient");
+                    } else {
+                        assert!((y - x * scale).abs() <= tol * (x * scale).abs(), "{dtype:?}: kept {x} became {y}");
+                        assert!((dx - w * scale).abs() <= tol * (w * scale).abs().max(1e-3), "{dtype:?}: gradient {dx} for weight {w}");
+                    }
+                }
+                let share = dropped as f64 / xs.len() as f64;
+                // 65 536 draws: the share's standard deviation is 0.0017.
+                assert!((share - p).abs() < 0.01, "{dtype:?}: dropped {share}");
+
+                let layer = burn::nn::DropoutConfig::new(p).init();
+                let untouched = |out: Tensor<4>| assert_eq!(values(out), xs, "{dtype:?}: dropout outside training");
+                untouched(crate::dropout::forward(&layer, x.clone()));
+                untouched(crate::dropout::forward(&burn::module::Module::freeze(layer.clone()), x.clone().autodiff()).inner());
+            }
+        }
+    }
+
     #[test]
     fn torch_linear_matches_burns() {
         for device in devices() {

@@ -1,8 +1,9 @@
 //! Clips/s of 16-frame 64×64 clips read from local `.npz` on one core, against the rate at
 //! which the tiny model consumes them in training, measured in the same run; and the same
 //! episodes read from RLDS shards (JPEG frames, as Open X-Embodiment ships them) beside the
-//! `.npz` reader; and a fresh index of the mixture (every episode read once) on one thread
-//! against all of the machine's.
+//! `.npz` reader; both again on long episodes (where a clip read stops at the clip's last
+//! frame, well before the episode's); and a fresh index of the mixture (every episode read
+//! once) on one thread against all of the machine's.
 //!
 //! `target/release/bench-data [work_dir]` (writes a synthetic mixture and two short runs
 //! there; needs `sampo-data` built beside it).
@@ -17,18 +18,16 @@ use sampo_trainer::collective::SingleProcess;
 
 const FRAMES: usize = 16;
 const SIZE: usize = 64;
+/// Frames of a short episode, and of a long one (as many Open X-Embodiment episodes are).
+const SHORT_EPISODE: usize = 32;
+const LONG_EPISODE: usize = 256;
 
 fn main() -> anyhow::Result<()> {
     let work = std::env::args().nth(1).unwrap_or_else(|| "runs/bench_data".into());
     let work = Path::new(&work);
     let _ = std::fs::remove_dir_all(work);
     let data = work.join("data");
-    let exe = std::env::current_exe()?.with_file_name("sampo-data");
-    let status = std::process::Command::new(&exe)
-        .args(["synth", "--out", data.to_str().unwrap(), "--mixture", "configs/mixtures/synthetic.toml"])
-        .args(["--episodes", "16", "--test-episodes", "2", "--frames", "32", "--size", "64"])
-        .status()?;
-    anyhow::ensure!(status.success(), "{} synth failed", exe.display());
+    synth(&data, 16, SHORT_EPISODE)?;
 
     let tok = RunConfig::load(Path::new("configs/runs/tiny_tokenizer.toml"), &overrides(work, "tok"))?;
     let reader = |augment| {
@@ -45,6 +44,18 @@ fn main() -> anyhow::Result<()> {
     let rlds_mixture = write_rlds_copy(&data, &rlds_root, &tok.data.mixture)?;
     let rlds = clips_per_s(&MixtureIndex::build(rlds_root.to_str().unwrap(), &rlds_mixture)?)?;
     println!("the same episodes as RLDS shards (JPEG q95), one core: {rlds:.1} clips/s plain; RLDS / .npz: {:.2}", rlds / plain);
+    let long = work.join("long");
+    synth(&long, 4, LONG_EPISODE)?;
+    let long_npz = clips_per_s(&MixtureIndex::build(long.to_str().unwrap(), &tok.data.mixture)?)?;
+    let long_rlds_root = work.join("long_rlds");
+    let long_rlds_mixture = write_rlds_copy(&long, &long_rlds_root, &tok.data.mixture)?;
+    let long_rlds = clips_per_s(&MixtureIndex::build(long_rlds_root.to_str().unwrap(), &long_rlds_mixture)?)?;
+    println!(
+        "{LONG_EPISODE}-frame episodes, one core: .npz {long_npz:.1} clips/s ({:.2} of {SHORT_EPISODE}-frame), RLDS {long_rlds:.1} clips/s ({:.2} of {SHORT_EPISODE}-frame); RLDS / .npz: {:.2}",
+        long_npz / plain,
+        long_rlds / rlds,
+        long_rlds / long_npz
+    );
 
     // The tiny models on the same 16-frame clips, one worker: clips consumed per second.
     let tokenizer = consumption(&tok)?;
@@ -54,6 +65,18 @@ fn main() -> anyhow::Result<()> {
     println!("tiny tokenizer step: {tokenizer:.2} clips/s; tiny transformer step: {transformer:.2} clips/s");
     let fastest = tokenizer.max(transformer);
     println!("ratio data / fastest consumer: {:.1}x (target >= 10x)", augmented / fastest);
+    Ok(())
+}
+
+/// `sampo-data synth` of the synthetic mixture into `out`: `episodes` training episodes (and 2
+/// test ones) per dataset of `frames` frames at 64 px.
+fn synth(out: &Path, episodes: usize, frames: usize) -> anyhow::Result<()> {
+    let exe = std::env::current_exe()?.with_file_name("sampo-data");
+    let status = std::process::Command::new(&exe)
+        .args(["synth", "--out", out.to_str().unwrap(), "--mixture", "configs/mixtures/synthetic.toml"])
+        .args(["--episodes", &episodes.to_string(), "--test-episodes", "2", "--frames", &frames.to_string(), "--size", &SIZE.to_string()])
+        .status()?;
+    anyhow::ensure!(status.success(), "{} synth failed", exe.display());
     Ok(())
 }
 

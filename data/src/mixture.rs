@@ -21,7 +21,7 @@ use sampo_store::Store;
 use crate::augment::{resize_rgb, Augmentation, Rect};
 use crate::progress::Progress;
 use crate::prompt::{motion_prompt, PromptSpec};
-use crate::rlds::{parse_example, read_record, records, shard_split, step_features, RecordError, RecordSpan, RldsLayout};
+use crate::rlds::{parse_example, read_record, records, shard_split, step_features, Features, RecordError, RecordSpan, RldsLayout};
 use crate::{DataError, Episode};
 
 /// How a [`MixtureIndex`] is built and what its clips get.
@@ -654,25 +654,56 @@ impl MixtureIndex {
     /// [`Self::load_episode`] where only its first `max_len` frames are needed: the episode
     /// is decoded that far (an `.npz` image inflated, an RLDS record's JPEGs) and cut there.
     fn load_episode_prefix(&self, dataset: usize, split: Split, episode: usize, max_len: usize) -> Result<Episode, DataError> {
-        let key = self.episode_key(dataset, split, episode);
-        let name = episode_name(&self.store, &key);
-        match (&self.layouts[dataset], self.episodes(dataset, split)[episode].record) {
-            (Some(layout), Some(span)) => {
-                let bytes = self.store.get_range(&key, span.offset, span.len)?;
-                let bad = |message: String| DataError::BadRecord { path: name.clone(), record: span.number, message };
-                let (data, _) = read_record(&bytes, span.offset).map_err(|e| bad(e.to_string()))?;
-                layout.episode(&parse_example(data).map_err(|e| bad(e.to_string()))?, max_len).map_err(bad)
+        match self.rlds_record(dataset, split, episode)? {
+            Some(record) => record.layout.episode(&record.features, max_len).map_err(|m| record.bad(m)),
+            None => {
+                let key = self.episode_key(dataset, split, episode);
+                Episode::from_npz_prefix(&self.store.get(&key)?, &episode_name(&self.store, &key), max_len)
             }
-            _ => Episode::from_npz_prefix(&self.store.get(&key)?, &name, max_len),
         }
     }
 
-    /// Reads a clip: frames resized to `image_size`, actions padded to `action_dim`.
+    /// An RLDS episode's record, by one ranged read, its checksums checked and its features
+    /// parsed; `None` for an `.npz` episode.
+    fn rlds_record(&self, dataset: usize, split: Split, episode: usize) -> Result<Option<Record<'_>>, DataError> {
+        let (Some(layout), Some(span)) = (&self.layouts[dataset], self.episodes(dataset, split)[episode].record) else {
+            return Ok(None);
+        };
+        let key = self.episode_key(dataset, split, episode);
+        let bytes = self.store.get_range(&key, span.offset, span.len)?;
+        let mut record = Record { layout, features: Features::new(), path: episode_name(&self.store, &key), number: span.number };
+        let (data, _) = read_record(&bytes, span.offset).map_err(|e| record.bad(e.to_string()))?;
+        record.features = parse_example(data).map_err(|e| record.bad(e.to_string()))?;
+        Ok(Some(record))
+    }
+
+    /// Reads a clip: frames resized to `image_size`, actions padded to `action_dim`. An
+    /// `.npz` image is inflated up to the clip's last frame (a deflate stream cannot skip);
+    /// of an RLDS record only the clip's own frames are decoded.
     pub fn load_clip(&self, split: Split, r: &ClipRef, image_size: usize, action_dim: usize) -> Result<Clip, DataError> {
+        let prompt = self.options.motion_prompt.as_ref().filter(|_| r.prompt);
+        if let Some(record) = self.rlds_record(r.dataset, split, r.episode)? {
+            let ep = record.layout.episode_of_steps(&record.features, &r.frames).map_err(|m| record.bad(m))?;
+            let own_frames = ClipRef { frames: (0..r.frames.len()).collect(), ..r.clone() };
+            return Ok(clip_from_episode(&ep, &own_frames, image_size, action_dim, prompt));
+        }
         let last = r.frames.iter().max().map_or(0, |&t| t + 1);
         let ep = self.load_episode_prefix(r.dataset, split, r.episode, last)?;
-        let prompt = self.options.motion_prompt.as_ref().filter(|_| r.prompt);
         Ok(clip_from_episode(&ep, r, image_size, action_dim, prompt))
+    }
+}
+
+/// An RLDS episode's parsed record and what names it in errors.
+struct Record<'a> {
+    layout: &'a RldsLayout,
+    features: Features,
+    path: PathBuf,
+    number: u64,
+}
+
+impl Record<'_> {
+    fn bad(&self, message: String) -> DataError {
+        DataError::BadRecord { path: self.path.clone(), record: self.number, message }
     }
 }
 

@@ -119,8 +119,8 @@ fn a_layout_naming_a_missing_feature_lists_the_ones_there() {
 }
 
 /// `sampo-data import-rlds` writes each episode as an `.npz` that reads back to the same
-/// episode the RLDS path loads; and each clip, though both stop decoding at its last frame,
-/// is the clip cut from the whole episode.
+/// episode the RLDS path loads; and each clip, though `.npz` stops inflating at its last frame
+/// and RLDS decodes its frames alone, is the clip cut from the whole episode.
 #[test]
 fn import_rlds_writes_the_same_episodes_as_npz() {
     let dir = tempfile::tempdir().unwrap();
@@ -145,17 +145,18 @@ fn import_rlds_writes_the_same_episodes_as_npz() {
             }
         }
     }
-    let mut cut_short = 0;
+    let (mut cut_short, mut started_late) = (0, 0);
     for slot in 0..24 {
         let r = rlds.clip_ref(Split::Train, 3, 1, slot, 2);
         assert_eq!(npz.clip_ref(Split::Train, 3, 1, slot, 2), r);
         let whole = rlds.load_episode(r.dataset, Split::Train, r.episode).unwrap();
         cut_short += usize::from(r.frames.iter().max().unwrap() + 1 < whole.len);
+        started_late += usize::from(r.frames[0] > 0);
         let from_whole = sampo_data::clip_from_episode(&whole, &r, 32, 7, None);
         assert_eq!(rlds.load_clip(Split::Train, &r, 32, 7).unwrap(), from_whole, "slot {slot}");
         assert_eq!(npz.load_clip(Split::Train, &r, 32, 7).unwrap(), from_whole, "slot {slot}");
     }
-    assert!(cut_short > 0, "some clips end before their episode");
+    assert!(cut_short > 0 && started_late > 0, "some clips end before their episode, some start after its first frame");
 }
 
 /// A shard indexed with `skip_corrupt` and cached is read again by a strict run, which then

@@ -163,39 +163,51 @@ impl RldsLayout {
     }
 
     /// The episode a record holds, its first `max_len` steps (at least one, all where it has
-    /// fewer): their frames decoded, actions assembled. A clip needs the steps up to its last
-    /// only; the frames after it stay encoded, so a step whose image does not decode fails
-    /// only the clips that reach it (the record's checksums cover its bytes, not whether they
-    /// decode; indexing decodes nothing).
+    /// fewer): their frames decoded, actions assembled.
     pub fn episode(&self, features: &Features, max_len: usize) -> Result<Episode, String> {
-        let steps = self.steps(features)?;
-        let len = max_len.clamp(1, steps);
+        let len = max_len.clamp(1, self.steps(features)?);
+        self.episode_of_steps(features, &(0..len).collect::<Vec<_>>())
+    }
+
+    /// The record's `steps`, in the order given, as an episode of their own: its frame `i`,
+    /// action and reward are those of step `steps[i]`. Each step's image is a JPEG of its own,
+    /// so only these are decoded: a clip costs its own frames, not every frame up to its last,
+    /// and a step whose image does not decode fails only the clips that hold it (the record's
+    /// checksums cover its bytes, not whether they decode; indexing decodes nothing).
+    pub fn episode_of_steps(&self, features: &Features, steps: &[usize]) -> Result<Episode, String> {
+        let total = self.steps(features)?;
+        if let Some(t) = steps.iter().find(|&&t| t >= total) {
+            return Err(format!("step {t} asked of a record of {total} steps"));
+        }
         let Some(FeatureValues::Bytes(images)) = features.get(&self.image) else { unreachable!("checked by steps") };
-        let mut frames = Vec::new();
+        let mut frames: Vec<u8> = Vec::new();
         let (mut height, mut width) = (0, 0);
-        for (t, encoded) in images.iter().take(len).enumerate() {
-            let rgb = decode_rgb(encoded).map_err(|e| format!("`{}` step {t}: {e}", self.image))?;
-            if t == 0 {
+        for (i, &t) in steps.iter().enumerate() {
+            // A clip past its episode's end repeats the last step: decoded once.
+            if i > 0 && steps[i - 1] == t {
+                let frame = frames.len() - height * width * 3;
+                frames.extend_from_within(frame..);
+                continue;
+            }
+            let rgb = decode_rgb(&images[t]).map_err(|e| format!("`{}` step {t}: {e}", self.image))?;
+            if i == 0 {
                 (height, width) = (rgb.height, rgb.width);
-                frames.reserve(len * height * width * 3);
+                frames.reserve(steps.len() * height * width * 3);
             } else if (rgb.height, rgb.width) != (height, width) {
-                return Err(format!("`{}` step {t}: {}×{}, step 0 was {height}×{width}", self.image, rgb.height, rgb.width));
+                return Err(format!("`{}` step {t}: {}×{}, step {} was {height}×{width}", self.image, rgb.height, rgb.width, steps[0]));
             }
             frames.extend_from_slice(&rgb.bytes);
         }
-        let parts: Vec<Vec<f32>> = self.action.iter().map(|p| numbers(features, &p.key, steps * p.width)).collect::<Result<_, _>>()?;
+        let parts: Vec<Vec<f32>> = self.action.iter().map(|p| numbers(features, &p.key, total * p.width)).collect::<Result<_, _>>()?;
         let action_dim = self.action_dim();
-        let mut actions = Vec::with_capacity(len * action_dim);
-        for t in 0..len {
+        let mut actions = Vec::with_capacity(steps.len() * action_dim);
+        for &t in steps {
             for (values, p) in parts.iter().zip(&self.action) {
                 actions.extend_from_slice(&values[t * p.width..][p.columns.clone()]);
             }
         }
-        let rewards = self.reward.as_ref().map(|key| numbers(features, key, steps)).transpose()?.map(|mut r| {
-            r.truncate(len);
-            r
-        });
-        Ok(Episode { frames, len, height, width, actions, action_dim, rewards, tracks: None })
+        let rewards = self.reward.as_ref().map(|key| numbers(features, key, total)).transpose()?.map(|r| steps.iter().map(|&t| r[t]).collect());
+        Ok(Episode { frames, len: steps.len(), height, width, actions, action_dim, rewards, tracks: None })
     }
 }
 
@@ -237,6 +249,41 @@ mod tests {
         assert!(parse_part("action[3:3]", 7).is_err());
         assert!(parse_part("action[a:]", 7).is_err());
         assert!(parse_part("action[:3", 7).is_err(), "an unclosed slice is refused, not read as the whole feature");
+    }
+
+    /// A 2×1 PNG whose every byte is `v`.
+    fn png_of(v: u8) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut encoder = png::Encoder::new(&mut out, 2, 1);
+        encoder.set_color(png::ColorType::Rgb);
+        encoder.set_depth(png::BitDepth::Eight);
+        encoder.write_header().unwrap().write_image_data(&[v; 6]).unwrap();
+        out
+    }
+
+    /// Only the steps asked for are decoded, in the order asked, with their actions and
+    /// rewards: a step whose image does not decode fails an episode holding it and no other,
+    /// and a step repeated (a clip past its episode's end) is the same frame again.
+    #[test]
+    fn an_episode_of_steps_decodes_those_steps_alone() {
+        let layout = RldsLayout {
+            image: "steps/observation/image".into(),
+            action: vec![ActionPart { key: "steps/action".into(), width: 2, columns: 0..2 }],
+            reward: Some("steps/reward".into()),
+        };
+        let mut features = Features::new();
+        features.insert("steps/observation/image".into(), FeatureValues::Bytes(vec![b"not an image".to_vec(), png_of(10), png_of(20), png_of(30)]));
+        features.insert("steps/action".into(), FeatureValues::Floats(vec![0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 3.5]));
+        features.insert("steps/reward".into(), FeatureValues::Floats(vec![0.0, 1.0, 2.0, 3.0]));
+        let ep = layout.episode_of_steps(&features, &[1, 3, 3]).unwrap();
+        assert_eq!((ep.len, ep.height, ep.width), (3, 1, 2));
+        assert_eq!(ep.frames, [[10u8; 6], [30; 6], [30; 6]].concat());
+        assert_eq!(ep.actions, [1.0, 1.5, 3.0, 3.5, 3.0, 3.5]);
+        assert_eq!(ep.rewards, Some(vec![1.0, 3.0, 3.0]));
+        let err = layout.episode_of_steps(&features, &[0, 1]).unwrap_err();
+        assert!(err.contains("step 0") && err.contains("neither a JPEG nor a PNG"), "{err}");
+        assert!(layout.episode_of_steps(&features, &[4]).unwrap_err().contains("step 4"));
+        assert!(layout.episode(&features, 2).is_err(), "a prefix holds the undecodable step 0");
     }
 
     #[test]

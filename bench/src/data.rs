@@ -1,8 +1,8 @@
 //! Clips/s of 16-frame 64×64 clips read from local `.npz` on one core, against the rate at
 //! which the tiny model consumes them in training, measured in the same run; and the same
 //! episodes read from RLDS shards (JPEG frames, as Open X-Embodiment ships them) beside the
-//! `.npz` reader; both again on long episodes (where a clip read stops at the clip's last
-//! frame, well before the episode's); and a fresh index of the mixture (every episode read
+//! `.npz` reader; both again on long episodes (where `.npz` inflates up to the clip's last
+//! frame, well before the episode's, and RLDS decodes the clip's frames alone); and a fresh index of the mixture (every episode read
 //! once) on one thread against all of the machine's.
 //!
 //! `target/release/bench-data [work_dir]` (writes a synthetic mixture and two short runs

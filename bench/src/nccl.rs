@@ -18,7 +18,7 @@ fn main() -> anyhow::Result<()> {
     let repeats: usize = args.next().map(|a| a.parse()).transpose()?.unwrap_or(10);
     let host = sampo_trainer::collective::launched()?;
     let (rank, world) = (host.rank(), host.world_size());
-    let gpu = sampo_trainer::device::local_rank();
+    let gpu = host.local_rank();
     let device = sampo_trainer::device::select(sampo_config::DeviceSpec::Cuda(Some(gpu)), gpu)?;
     let nccl = NcclCollective::init(host, gpu)?;
 

@@ -132,7 +132,8 @@ pub fn threads_per_rank(world: &World, cores: usize) -> usize {
 
 /// The env contract every rank receives, `threads` compute threads each (flex's pool and
 /// LibTorch's both read `RAYON_NUM_THREADS`). Rank and local rank come from the launcher itself
-/// (`OMPI_COMM_WORLD_RANK`/`_LOCAL_RANK` under mpirun, `SLURM_PROCID`/`SLURM_LOCALID` under srun).
+/// (`OMPI_COMM_WORLD_RANK`/`_LOCAL_RANK` under mpirun, `SLURM_PROCID`/`SLURM_LOCALID` under srun),
+/// and a worker built with MPI takes both from MPI's own world once it has joined it.
 pub fn env_contract(run_dir: &Path, world: &World, restart: usize, threads: usize) -> BTreeMap<String, String> {
     BTreeMap::from([
         ("SAMPO_RUN_DIR".into(), run_dir.display().to_string()),

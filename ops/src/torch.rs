@@ -104,9 +104,51 @@ pub(crate) fn linear<const D: usize>(x: &Tensor<D>, weight: &Tensor<2>, bias: Op
 
 /// Torch's dropout of `x` at probability `prob` (the training kind: kept values scaled by
 /// `1 / (1 − prob)`), drawn from torch's generator as burn's Bernoulli mask is.
+///
+/// Tracked, it is a node of its own, as the cross-entropy is: its backward needs only the
+/// mask (one byte an element), and an island would also hold its input until then.
 pub(crate) fn dropout<const D: usize>(x: &Tensor<D>, prob: f64) -> Option<Tensor<D>> {
-    let out = island([x.clone().into_dispatch()], Output::NotSaved, |[x]| x.dropout(prob, true))?;
-    Some(Tensor::from_dispatch(out))
+    let x = x.clone().into_dispatch();
+    let Some(BackendTensor::Float(node_input)) = tracked(x.clone()) else {
+        let out = tch::no_grad(|| plain_float(x).map(|x| x.tensor.dropout(prob, true)))?;
+        return Some(Tensor::from_dispatch(from_plain(out)));
+    };
+    let guards = [node_input.node()];
+    let input = node_input.into_primitive();
+    let out = match DropoutBackward.prepare::<NoCheckpointing>(guards).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let (out, mask) = tch::no_grad(|| input.tensor.native_dropout(prob, true));
+            let state = DropoutState { mask: TchTensor::new(mask), scale: 1.0 / (1.0 - prob), kind: input.tensor.kind() };
+            prep.finish(state, TchTensor::new(out))
+        }
+        OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(tch::no_grad(|| input.tensor.dropout(prob, true)))),
+    };
+    Some(Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(out))))
+}
+
+/// What [`dropout`]'s backward needs: the kept elements' mask (bool), the scale of the kept
+/// ones, and the input's kind.
+#[derive(Clone, Debug)]
+struct DropoutState {
+    mask: TchTensor,
+    scale: f64,
+    kind: tch::Kind,
+}
+
+#[derive(Debug)]
+struct DropoutBackward;
+
+impl Backward<LibTorch, 1> for DropoutBackward {
+    type State = DropoutState;
+
+    /// `∂/∂x = g · mask / (1 − p)`, in one pass.
+    fn backward(self, ops: Ops<DropoutState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = grads.consume::<LibTorch>(&ops.node);
+        let [Some(parent)] = ops.parents else { return };
+        let DropoutState { mask, scale, kind } = ops.state;
+        let grad = tch::no_grad(|| tch::Tensor::native_dropout_backward(&g.tensor.to_kind(kind), &mask.tensor, scale));
+        grads.register::<LibTorch>(parent.id, TchTensor::new(grad));
+    }
 }
 
 /// `−log softmax(logits)[target]` per token by torch's log-softmax and gather:
@@ -614,9 +656,7 @@ mod tests {
         assert!(adamw([flex.clone(), flex.clone(), flex.clone()], flex, &DecayMask::new(&[1.0; 3], &Device::flex()), step(1)).is_err());
     }
 
-    /// torch's `linear` against burn's `Linear::forward`: output and the gradients of input,
-    /// weight and bias, with and without a bias, f32 and bf16.
-    /// Torch's dropout as an island: each output is 0 or `x / (1 − p)`, about `p` of them 0;
+    /// Torch's dropout as a node: each output is 0 or `x / (1 − p)`, about `p` of them 0;
     /// the gradient of `Σ w·y` is `w / (1 − p)` where `x` was kept and 0 where it was dropped;
     /// a seed draws one mask. Through the layer, a plain tensor or a frozen layer pass `x` on
     /// unchanged.
@@ -661,6 +701,8 @@ mod tests {
         }
     }
 
+    /// torch's `linear` against burn's `Linear::forward`: output and the gradients of input,
+    /// weight and bias, with and without a bias, f32 and bf16.
     #[test]
     fn torch_linear_matches_burns() {
         for device in devices() {

@@ -1,6 +1,6 @@
 //! `sampo-launch` under a real one-node Slurm cluster (`scripts/slurm-local.sh`: munge,
-//! slurmctld and slurmd on this machine): ranks started by `srun` inside `salloc`, their rank
-//! and local rank from Slurm, train as the same workers under `mpirun` do.
+//! slurmctld and slurmd on this machine): ranks started by `srun` inside `salloc` (MPI joined
+//! through srun's PMIx plugin) train as the same workers under `mpirun` do.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

@@ -173,7 +173,10 @@ impl RldsLayout {
     /// action and reward are those of step `steps[i]`. Each step's image is a JPEG of its own,
     /// so only these are decoded: a clip costs its own frames, not every frame up to its last,
     /// and a step whose image does not decode fails only the clips that hold it (the record's
-    /// checksums cover its bytes, not whether they decode; indexing decodes nothing).
+    /// checksums cover its bytes, not whether they decode; indexing decodes nothing). Frame
+    /// sizes are checked among these steps only: they are resized to the model's anyway. The
+    /// episode carries no point tracks (RLDS has none); tracks would need the same renumbering
+    /// as the frames.
     pub fn episode_of_steps(&self, features: &Features, steps: &[usize]) -> Result<Episode, String> {
         let total = self.steps(features)?;
         if let Some(t) = steps.iter().find(|&&t| t >= total) {
@@ -183,7 +186,8 @@ impl RldsLayout {
         let mut frames: Vec<u8> = Vec::new();
         let (mut height, mut width) = (0, 0);
         for (i, &t) in steps.iter().enumerate() {
-            // A clip past its episode's end repeats the last step: decoded once.
+            // A step repeated (a clip past its episode's end, or a frame stride below 1) is
+            // decoded once.
             if i > 0 && steps[i - 1] == t {
                 let frame = frames.len() - height * width * 3;
                 frames.extend_from_within(frame..);

@@ -671,7 +671,7 @@ mod tests {
                 let run = |seed| {
                     device.seed(seed);
                     let x = x.clone().autodiff().require_grad();
-                    let y = dropout(&x, p).expect("LibTorch tensors take the island");
+                    let y = dropout(&x, p).expect("LibTorch tensors take the node");
                     let grads = (y.clone() * w.clone()).sum().backward();
                     (y.detach(), x.grad(&grads).unwrap())
                 };

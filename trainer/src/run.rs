@@ -45,8 +45,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     ensure!(cfg.train.batch_size % world == 0, "train.batch_size {} is not divisible by the {world} workers", cfg.train.batch_size);
     let micro = micro_batch(cfg, world)?;
     let local_rank = collective.local_rank();
-    let device_name = cfg.device.gpu_index(local_rank).map_or(cfg.device.to_string(), |gpu| format!("cuda:{gpu}"));
-    tracing::info!("rank {} of {world}, local rank {local_rank}: device {device_name}", collective.rank());
+    let chosen = cfg.device.gpu_index(local_rank).map_or(cfg.device, |gpu| DeviceSpec::Cuda(Some(gpu)));
+    tracing::info!("rank {} of {world}, local rank {local_rank}: device {chosen}", collective.rank());
     let base = crate::device::select(cfg.device, local_rank)?;
     let device = base.clone().autodiff();
     device.seed(cfg.seed);

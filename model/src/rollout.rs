@@ -31,6 +31,9 @@ pub struct Rollout {
     pub frames: Tensor<5>,
     /// Sampled codes, `codes[frame][scale]: [batch, pn²]`.
     pub codes: Vec<Vec<Tensor<2, Int>>>,
+    /// Predicted reward of each generated frame, `[batch, H]`, when the model has a reward
+    /// head: the head on the frame's last token, as in training.
+    pub rewards: Option<Tensor<2>>,
 }
 
 /// Predicts `actions.dims()[1]` frames after `context`, with the motion prompts `prompt`
@@ -69,14 +72,21 @@ pub fn rollout<R: Rng>(
     let mut runner = Runner::new(model, context_f_hat.cast(dtype), prompt.map(|p| p.cast(dtype)), attention);
     let mut frames = Vec::with_capacity(horizon);
     let mut codes = Vec::with_capacity(horizon);
+    let mut rewards = Vec::with_capacity(horizon);
+    let last_scale = model.scales().len() - 1;
     for k in 0..horizon {
         let action = actions.clone().slice([0..b, k..k + 1, 0..a]).reshape([b, a]);
         let mut f_hat = Tensor::<4>::zeros([b, e, latent, latent], &device);
         let mut frame_codes = Vec::with_capacity(model.scales().len());
-        for si in 0..model.scales().len() {
+        for si in 0..=last_scale {
             let inputs = (si > 0).then(|| quant.scale_input(f_hat.clone(), si).cast(dtype));
-            let logits = runner.scale_logits(action.clone(), inputs, k, si, tc);
-            let idx = sample_scale(logits, sampling, rng);
+            let hidden = runner.scale_hidden(action.clone(), inputs, k, si, tc); // [b, pn², width]
+            if si == last_scale {
+                let [_, n, w] = hidden.dims();
+                let last_token = hidden.clone().slice([0..b, n - 1..n, 0..w]).reshape([b, w]);
+                rewards.extend(model.frame_rewards(last_token).map(|r| r.cast(burn::tensor::FloatDType::F32).reshape([b, 1])));
+            }
+            let idx = sample_scale(model.logits(hidden), sampling, rng);
             f_hat = quant.add_scale(f_hat, idx.clone(), si);
             frame_codes.push(idx);
         }
@@ -84,7 +94,8 @@ pub fn rollout<R: Rng>(
         runner.finish_frame(action);
         codes.push(frame_codes);
     }
-    Rollout { frames: Tensor::cat(frames, 1), codes }
+    let rewards = (!rewards.is_empty()).then(|| Tensor::cat(rewards, 1));
+    Rollout { frames: Tensor::cat(frames, 1), codes, rewards }
 }
 
 /// One code per position of `logits: [batch, n, V]`, as `[batch, n]` on their device. The
@@ -138,16 +149,16 @@ impl<'a> Runner<'a> {
         }
     }
 
-    /// Logits `[batch, pn_si², V]` for scale `si` of future frame `k`.
-    fn scale_logits(&mut self, action: Tensor<2>, inputs: Option<Tensor<3>>, k: usize, si: usize, tc: usize) -> Tensor<3> {
+    /// Hidden states `[batch, pn_si², width]` of the tokens of scale `si` of future frame `k`.
+    fn scale_hidden(&mut self, action: Tensor<2>, inputs: Option<Tensor<3>>, k: usize, si: usize, tc: usize) -> Tensor<3> {
         match self {
             Runner::Cached { model, cache } => {
                 let x = model.embed_future_scale(action, inputs, si, tc + k);
-                model.logits(model.blocks_forward_cached(x, cache))
+                model.blocks_forward_cached(x, cache)
             }
             Runner::Recompute(r) => {
                 r.current.extend(inputs);
-                r.logits(action, si)
+                r.hidden(action, si)
             }
         }
     }
@@ -166,8 +177,9 @@ impl<'a> Runner<'a> {
 
 impl Recompute<'_> {
     /// The full masked forward over the finished frames and the current one (its inputs past
-    /// scale `si` zero: the mask hides them from scale `si`), sliced to scale `si`.
-    fn logits(&self, action: Tensor<2>, si: usize) -> Tensor<3> {
+    /// scale `si` zero: the mask hides them from scale `si`), its hidden states sliced to
+    /// scale `si`.
+    fn hidden(&self, action: Tensor<2>, si: usize) -> Tensor<3> {
         let m = self.model;
         let [b, a] = action.dims();
         let n = m.tokens_per_frame();
@@ -188,11 +200,11 @@ impl Recompute<'_> {
             rewards: None,
             prompt: self.prompt.clone().map(|f_hat| PromptBatch { f_hat, keep: vec![true; b] }),
         };
-        let (logits, _) = m.forward(&batch);
-        let v = logits.dims()[2];
+        let (_, hidden) = m.forward(&batch);
+        let w = hidden.dims()[2];
         let scale = m.scales().range(si);
         let frame = (frames - 1) * n;
-        logits.slice([0..b, frame + scale.start..frame + scale.end, 0..v])
+        hidden.slice([0..b, frame + scale.start..frame + scale.end, 0..w])
     }
 }
 
@@ -211,6 +223,9 @@ mod tests {
     fn models_with(device: &Device, sharpen: bool, motion_prompt: bool) -> (AsymmetricTokenizer, SampoTransformer) {
         let mut model: TransformerConfig = toml::from_str("depth = 2\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 3\n").unwrap();
         model.motion_prompt = motion_prompt;
+        // The reward head draws nothing from the sampling stream: every test's codes are the
+        // same with it.
+        model.reward_head = true;
         let tok: TokenizerConfig = toml::from_str(
             "image_size = 16\nchannels = [8, 8]\nnorm_groups = 8\nembed_dim = 4\ncodebook_size = 11\n\
              context_scales = [1, 2, 4, 8]\nfuture_scales = [1, 2, 3]\ncross_attn_heads = 2\n",
@@ -288,6 +303,37 @@ mod tests {
         // The greedy codes are not all one value (the test would be vacuous).
         let distinct: std::collections::BTreeSet<i64> = codes(&cached).into_iter().collect();
         assert!(distinct.len() >= 2, "{distinct:?}");
+    }
+
+    /// The rewards a rollout predicts are the reward head's on the teacher-forced forward of
+    /// the codes it sampled: the head sees each frame's last token as in training.
+    #[test]
+    fn rollout_rewards_equal_the_teacher_forced_reward_head() {
+        let device = Device::flex();
+        let (tok, model) = models(&device, true);
+        let context = uniform([2, 2, 3, 16, 16], 3, &device);
+        let actions = uniform([2, 3, 3], 4, &device);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let r = rollout(&tok, &model, context.clone(), actions.clone(), None, &SamplingConfig::default(), Attention::Cached, &mut rng);
+        let rolled: Vec<f32> = r.rewards.clone().expect("the model has a reward head").into_data().convert::<f32>().try_into_vec().unwrap();
+        assert_eq!(rolled.len(), 2 * 3);
+
+        let quant = &tok.future.quantize;
+        let inputs: Vec<Tensor<3>> = r.codes.iter().map(|frame| Tensor::cat(quant.teacher_forcing_inputs(frame, tok.latent()), 1)).collect();
+        let [b, n_tf, e] = inputs[0].dims();
+        let teacher_forcing = Tensor::stack::<4>(inputs, 1); // [b, 3, N − 1, e]
+        assert_eq!(teacher_forcing.dims(), [b, 3, n_tf, e]);
+        let targets = Tensor::cat(r.codes.iter().flatten().cloned().collect(), 1);
+        let batch = TransformerBatch { context_f_hat: tok.encode_context(context).0, teacher_forcing, actions, targets, rewards: None, prompt: None };
+        let (_, hidden) = model.forward(&batch);
+        let n = model.tokens_per_frame();
+        let w = hidden.dims()[2];
+        let last = hidden.reshape([b, 3, n, w]).slice([0..b, 0..3, n - 1..n]).reshape([b * 3, w]);
+        let forced: Vec<f32> = model.frame_rewards(last).unwrap().into_data().convert::<f32>().try_into_vec().unwrap();
+        for (a, f) in rolled.iter().zip(&forced) {
+            assert!((a - f).abs() < 1e-4, "rollout {rolled:?} vs teacher-forced {forced:?}");
+        }
+        assert!(rolled.iter().any(|&x| (x - rolled[0]).abs() > 1e-6), "rewards differ between frames: {rolled:?}");
     }
 
     /// The same with a motion prompt in the context prefix; and the prompt changes the codes.

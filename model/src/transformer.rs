@@ -453,18 +453,25 @@ impl SampoTransformer {
         // The softmax over the codebook in f32 whatever the weights' precision (as autocast does).
         let logits = logits.cast(burn::tensor::FloatDType::F32);
         let ce = scale_weighted_cross_entropy(logits, batch.targets.clone(), &self.scales, &scale_weights(&self.scales));
-        let reward_mse = match (&self.reward_head, &batch.rewards) {
-            (Some(head), Some(rewards)) => {
-                let [b, tf] = rewards.dims();
-                let n = self.tokens_per_frame();
-                // §3.4: a linear head on each frame's last-token hidden state.
-                let last = hidden.reshape([b, tf, n, self.width]).slice([0..b, 0..tf, n - 1..n]).reshape([b, tf, self.width]);
-                let pred = linear::forward(head, last).reshape([b, tf]);
-                Some((pred - rewards.clone()).square().mean())
-            }
-            _ => None,
-        };
+        let reward_mse = batch.rewards.as_ref().filter(|_| self.predicts_rewards()).map(|rewards| {
+            let [b, tf] = rewards.dims();
+            let n = self.tokens_per_frame();
+            let last = hidden.reshape([b, tf, n, self.width]).slice([0..b, 0..tf, n - 1..n]).reshape([b * tf, self.width]);
+            let pred = self.frame_rewards(last).expect("the reward head").reshape([b, tf]);
+            (pred - rewards.clone()).square().mean()
+        });
         TransformerLoss { ce, reward_mse }
+    }
+
+    /// The reward head's prediction for each frame from its last token's hidden state (§3.4:
+    /// a linear head there), when the model has the head.
+    ///
+    /// # Shapes
+    /// `last_hidden: [n, width]` → `[n]`
+    pub fn frame_rewards(&self, last_hidden: Tensor<2>) -> Option<Tensor<1>> {
+        let head = self.reward_head.as_ref()?;
+        let [n, _] = last_hidden.dims();
+        Some(linear::forward(head, last_hidden).reshape([n]))
     }
 }
 

@@ -50,6 +50,11 @@ impl Weights {
         Ok(Weights { path: path.to_path_buf(), arrays })
     }
 
+    /// Whether the file holds an array `name`.
+    pub fn has(&self, name: &str) -> bool {
+        self.arrays.contains_key(name)
+    }
+
     /// The array `name` as a `D`-dimensional tensor of the stored shape.
     pub fn tensor<const D: usize>(&self, name: &str, device: &Device) -> Result<Tensor<D>, WeightsError> {
         let (shape, values) = self

@@ -294,6 +294,9 @@ recipe)
     # The Meta-World recipe, each training stage resumable (train.time_limit_s stops it with a
     # checkpoint; the next call's --resume continues it):
     #   bash bench/gpu.sh recipe tokenizer|transformer [OUT_DIR] [SECONDS]   # trains for at most SECONDS
+    #   bash bench/gpu.sh recipe tokenizer-contiguous [OUT_DIR] [SECONDS]    # the tokenizer on 2 + 4 contiguous frames
+    #                                                                        # (the sampler before random selection), for comparison
+    # RECIPE_STEPS=N sets train.steps of a training stage (equal step budgets for a comparison).
     #   bash bench/gpu.sh recipe eval [OUT_DIR]                              # report.json, grid.png
     #   bash bench/gpu.sh recipe all [OUT_DIR] [TOKENIZER_S] [TRANSFORMER_S] # all three in one call
     # The data is ../shared/data/metaworld-expert, or $SAMPO_DATA where that does not travel.
@@ -304,19 +307,25 @@ recipe)
     nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
     data="${SAMPO_DATA:-../shared/data/metaworld-expert}"
     case "$stage" in
-    tokenizer | transformer)
+    tokenizer | tokenizer-contiguous | transformer)
         secs="${4:-540}"
+        config="configs/runs/metaworld_${stage%-contiguous}.toml"
+        extra=()
+        if [ "$stage" = tokenizer-contiguous ]; then
+            extra=(--set data.frame_selection=contiguous --set data.sequence_length=6 --set run_dir=runs/metaworld_tokenizer-contiguous)
+        fi
+        [ -z "${RECIPE_STEPS:-}" ] || extra+=(--set "train.steps=$RECIPE_STEPS")
         # timeout is the backstop should a step or the final checkpoint hang.
         rc=0
-        timeout --signal=KILL $((${secs%.*} + 120)) bench/bin/sampo-train --config "configs/runs/metaworld_$stage.toml" \
-            --set "data.root=$data" --set "train.time_limit_s=$secs" --resume > "$out/$stage.log" 2>&1 || rc=$?
+        timeout --signal=KILL $((${secs%.*} + 120)) bench/bin/sampo-train --config "$config" \
+            --set "data.root=$data" --set "train.time_limit_s=$secs" "${extra[@]}" --resume > "$out/$stage.log" 2>&1 || rc=$?
         tail -5 "$out/$stage.log"
         cp "runs/metaworld_$stage/metrics.jsonl" "$out/${stage}_metrics.jsonl"
         [ "$rc" = 0 ] || exit "$rc"
         ;;
     eval)
         bench/bin/sampo-eval --device cuda --checkpoint runs/metaworld_transformer --data "$data" \
-            --context 2 --horizon 10 --samples 8 --out runs/metaworld_eval 2>&1 | tee "$out/eval.log" | tail -5
+            --context 2 --horizon 10 --samples 8 --out runs/metaworld_eval 2>&1 | tee "$out/eval.log" | tail -12
         cp runs/metaworld_eval/report.json runs/metaworld_eval/grid.png "$out/"
         ;;
     all)

@@ -34,4 +34,4 @@ pub use error::ConfigError;
 pub use load::load_toml;
 pub use mixture::{DataFormat, DatasetSpec, MixtureConfig, RldsSpec};
 pub use model::{Scales, TokenizerConfig, TransformerConfig};
-pub use run::{AugmentConfig, DataConfig, MotionPromptConfig, OptimConfig, RunConfig, Stage, TrainConfig};
+pub use run::{AugmentConfig, DataConfig, FrameSelection, MotionPromptConfig, OptimConfig, RunConfig, Stage, TrainConfig};

@@ -59,6 +59,46 @@ pub struct DataConfig {
     /// needs `motion_prompt = true`); absent means none.
     #[serde(default)]
     pub motion_prompt: Option<MotionPromptConfig>,
+    /// Which frames make a training or validation clip: `contiguous` (default), or `random`
+    /// (tokenizer stage only): the context frames, then the future frames drawn sorted from the
+    /// `future_window` frames after them (the reference's `--rand_select`), so the future branch
+    /// learns the displacements a rollout asks of it.
+    #[serde(default)]
+    pub frame_selection: FrameSelection,
+    /// Frames after the context that `random` selection draws from (14 in the paper's
+    /// 16-frame sequences: 2 context + 6 of the next 14); the tokenizer's validation clips
+    /// draw from it too, whatever `frame_selection`, so its PSNR is reported at every offset
+    /// of the window. Default: `sequence_length − context_frames`, i.e. contiguous.
+    #[serde(default)]
+    pub future_window: Option<usize>,
+    /// Share of each dataset's training episodes held out for validation during training
+    /// (at least one where a dataset has two or more), unless the dataset has `val_eps_*`
+    /// files; the `test_eps_*` episodes are left for the final evaluation. Default 0.05.
+    #[serde(default = "default_val_fraction")]
+    pub val_fraction: f64,
+}
+
+/// How the frames of a clip are chosen.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameSelection {
+    /// `sequence_length` consecutive frames at the dataset's stride.
+    #[default]
+    Contiguous,
+    /// The context frames, then future frames drawn sorted from a window after them.
+    Random,
+}
+
+fn default_val_fraction() -> f64 {
+    0.05
+}
+
+impl DataConfig {
+    /// Frames after the context a clip's future frames come from: `future_window`, or the
+    /// future frames themselves.
+    pub fn future_span(&self) -> usize {
+        self.future_window.unwrap_or(self.sequence_length - self.context_frames)
+    }
 }
 
 /// How motion prompts are built (paper §3.3) and dropped in training.
@@ -355,6 +395,18 @@ impl RunConfig {
         );
         c.require(self.train.perceptual_weight >= 0.0, "train.perceptual_weight", "must be >= 0");
         c.require(self.train.time_limit_s.is_none_or(|s| s >= 0.0), "train.time_limit_s", "must be >= 0");
+        c.require((0.0..1.0).contains(&d.val_fraction), "data.val_fraction", format!("must be in [0, 1), found {}", d.val_fraction));
+        let future = d.sequence_length.saturating_sub(d.context_frames);
+        c.require(
+            d.future_span() >= future,
+            "data.future_window",
+            format!("{} frames cannot hold the {future} future frames of a clip", d.future_span()),
+        );
+        c.require(
+            d.frame_selection == FrameSelection::Contiguous || self.stage == Stage::Tokenizer,
+            "data.frame_selection",
+            "\"random\" is for the tokenizer stage: the transformer's actions lead from each frame to the next",
+        );
         if let Some(a) = &d.augment {
             let [s0, s1] = a.crop_scale;
             c.require(s0 > 0.0 && s0 <= s1 && s1 <= 1.0, "data.augment.crop_scale", "must satisfy 0 < lo <= hi <= 1");

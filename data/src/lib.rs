@@ -45,4 +45,4 @@ pub mod track;
 
 pub use episode::{read_episode, Episode, StoredTracks};
 pub use error::DataError;
-pub use mixture::{clip_from_episode, Clip, ClipRef, DatasetIndex, EpisodeEntry, IndexOptions, MixtureIndex, Split};
+pub use mixture::{clip_from_episode, Clip, ClipRef, DatasetIndex, EpisodeEntry, IndexOptions, MixtureIndex, RandomFrames, Split};

@@ -213,6 +213,7 @@ mod tests {
             actions: (0..6).map(|i| base + i as f32).collect(),
             rewards: Some(vec![base, base + 0.5, base + 0.75]),
             prompt,
+            steps: vec![0, 1, 2],
         };
         let a = clip(10.0, Some(vec![1.0; 12]));
         assert_eq!(a.leading_actions(1, 3, 2), &[10.0, 11.0, 12.0, 13.0]);

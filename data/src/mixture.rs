@@ -40,24 +40,49 @@ pub struct IndexOptions {
     /// skipped and counted, as the public converters skip them. `None` keeps every episode (the
     /// evaluator refuses a protocol longer than its episodes instead).
     pub clip_frames: Option<usize>,
+    /// Share of each dataset's training episodes held out as its validation split where it has
+    /// no `val_eps_*` files (0: none); at least one episode of a dataset with two or more.
+    pub val_fraction: f64,
+    /// Training clips pick their future frames at random from a window after the context;
+    /// `None`: contiguous clips.
+    pub random_train_frames: Option<RandomFrames>,
+    /// The same for validation clips (a tokenizer trained on contiguous clips can be
+    /// validated at every offset of the window it will be used at).
+    pub random_val_frames: Option<RandomFrames>,
+}
+
+/// Random frame selection (the reference tokenizer's `--rand_select`): a clip's first
+/// `context` frames are consecutive, its other frames are drawn without replacement from the
+/// `window` clip steps after the last of them, and kept in time order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RandomFrames {
+    /// Consecutive observed frames at the start.
+    pub context: usize,
+    /// Clip steps after the context the future frames come from.
+    pub window: usize,
 }
 
 /// Redraws allowed for a slot whose episode turns out unreadable (with `skip_corrupt`).
 const MAX_REDRAWS: u64 = 16;
 
-/// `train` or `test` episodes.
+/// `train`, `val` or `test` episodes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Split {
-    /// `train_eps_*.npz`.
+    /// `train_eps_*.npz`, less the episodes held out for validation.
     Train,
-    /// `test_eps_*.npz` (validation).
+    /// `val_eps_*.npz`, or a share of the training episodes ([`IndexOptions::val_fraction`]):
+    /// what training validates on.
+    Val,
+    /// `test_eps_*.npz`: seen by nothing before the final evaluation.
     Test,
 }
 
 impl Split {
-    fn prefix(self) -> &'static str {
+    /// The file-name prefix of its episodes, and its name in messages.
+    pub fn prefix(self) -> &'static str {
         match self {
             Split::Train => "train",
+            Split::Val => "val",
             Split::Test => "test",
         }
     }
@@ -88,7 +113,10 @@ pub struct DatasetIndex {
     pub action_dim: usize,
     /// Training episodes, by file name.
     pub train: Vec<EpisodeEntry>,
-    /// Validation episodes, by file name.
+    /// Validation episodes: `val_eps_*` files, or training episodes held out.
+    #[serde(default)]
+    pub val: Vec<EpisodeEntry>,
+    /// Test episodes, by file name.
     pub test: Vec<EpisodeEntry>,
 }
 
@@ -115,6 +143,9 @@ pub struct ClipRef {
     pub episode: usize,
     /// Frame indices into the episode (the last frame repeats past the end).
     pub frames: Vec<usize>,
+    /// Each frame's clip step, in strides from the first frame: `0..T` for a contiguous clip;
+    /// with random frames the future frames' steps skip.
+    pub steps: Vec<usize>,
     /// Crop and colour jitter (training clips of an augmenting index only).
     pub augment: Option<Augmentation>,
     /// Whether the clip carries a motion prompt (prompting index; training clips lose it
@@ -192,6 +223,8 @@ pub struct Clip {
     pub rewards: Option<Vec<f32>>,
     /// The motion prompt `[3, H, W]` in `[-1, 1]`, when the clip has one.
     pub prompt: Option<Vec<f32>>,
+    /// Each frame's clip step ([`ClipRef::steps`]).
+    pub steps: Vec<usize>,
 }
 
 fn splitmix64(mut z: u64) -> u64 {
@@ -205,6 +238,7 @@ fn splitmix64(mut z: u64) -> u64 {
 fn slot_key(seed: u64, split: Split, step: u64, slot: u64) -> u64 {
     let split_tag = match split {
         Split::Train => 0x7472_6169_6e00_0000,
+        Split::Val => 0x7661_6c00_0000_0000,
         Split::Test => 0x7465_7374_0000_0000,
     };
     splitmix64(splitmix64(splitmix64(seed ^ split_tag) ^ step) ^ slot)
@@ -408,7 +442,7 @@ fn record_steps(record: Result<(RecordSpan, &[u8]), RecordError>, layout: &RldsL
 /// A dataset's action width: the one most of its episodes have (the first listed on a tie).
 /// An episode of another width is an error naming it, or with `skip_corrupt` skipped and
 /// counted in `skipped`.
-fn settle_action_width(store: &Store, dataset: &str, splits: [&mut Listing; 2], skip_corrupt: bool, skipped: &mut usize) -> Result<usize, DataError> {
+fn settle_action_width(store: &Store, dataset: &str, splits: [&mut Listing; 3], skip_corrupt: bool, skipped: &mut usize) -> Result<usize, DataError> {
     // (width, episodes) in first-listed order: one pass, whatever the dataset's size.
     let mut counts: Vec<(usize, usize)> = Vec::new();
     for w in splits.iter().flat_map(|l| l.entries.iter().map(|(_, w)| *w)) {
@@ -441,6 +475,31 @@ fn settle_action_width(store: &Store, dataset: &str, splits: [&mut Listing; 2], 
         listing.entries.retain(|(_, w)| *w == want);
     }
     Ok(want)
+}
+
+/// Moves `fraction` of `train`'s episodes (rounded, at least one, never all) to `val`: those
+/// whose names hash lowest, so the choice depends on neither listing order nor world size.
+fn hold_out(train: &mut Listing, val: &mut Listing, fraction: f64) {
+    let n = train.entries.len();
+    if n < 2 {
+        return;
+    }
+    let k = ((n as f64 * fraction).round() as usize).clamp(1, n - 1);
+    let hash = |e: &EpisodeEntry| {
+        let name = format!("{}#{}", e.file, e.record.map_or(0, |r| r.number));
+        name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| splitmix64(h ^ b as u64))
+    };
+    let mut order: Vec<(u64, usize)> = train.entries.iter().enumerate().map(|(i, (e, _))| (hash(e), i)).collect();
+    order.sort_unstable();
+    let mut held = vec![false; n];
+    for &(_, i) in &order[..k] {
+        held[i] = true;
+    }
+    let entries = std::mem::take(&mut train.entries);
+    for (i, entry) in entries.into_iter().enumerate() {
+        let split = if held[i] { &mut val.entries } else { &mut train.entries };
+        split.push(entry);
+    }
 }
 
 /// Clip frame offsets `round(i·step)`, so fractional strides (66.6) keep their average rate.
@@ -477,10 +536,10 @@ impl MixtureIndex {
         let mut layouts = Vec::with_capacity(mixture.datasets.len());
         for (spec, weight) in mixture.datasets.iter().zip(mixture.normalised_weights()) {
             let min_len = options.clip_frames.map(|frames| span(spec.step, frames));
-            let (layout, [mut train, mut test]) = match (spec.format, &spec.rlds) {
+            let (layout, [mut train, mut val, mut test]) = match (spec.format, &spec.rlds) {
                 (DataFormat::Rlds, Some(rlds)) => {
-                    let (layout, listings) = list_rlds(&store, spec, rlds, min_len, &mut cache, options.skip_corrupt)?;
-                    (Some(layout), listings)
+                    let (layout, [train, test]) = list_rlds(&store, spec, rlds, min_len, &mut cache, options.skip_corrupt)?;
+                    (Some(layout), [train, Listing::default(), test])
                 }
                 (DataFormat::Rlds, None) => {
                     let message = "format = \"rlds\" needs an [datasets.rlds] table (version, image, action)".into();
@@ -490,12 +549,15 @@ impl MixtureIndex {
                     // One listing per dataset (a network round trip on an object store), both splits from it.
                     let files = store.list_sized(&spec.name)?;
                     let mut split = |s| list_split(&store, &spec.name, &files, s, min_len, &mut cache, options.skip_corrupt);
-                    (None, [split(Split::Train)?, split(Split::Test)?])
+                    (None, [split(Split::Train)?, split(Split::Val)?, split(Split::Test)?])
                 }
             };
             layouts.push(layout);
-            let action_dim = settle_action_width(&store, &spec.name, [&mut train, &mut test], options.skip_corrupt, &mut skipped)?;
-            for l in [&train, &test] {
+            let action_dim = settle_action_width(&store, &spec.name, [&mut train, &mut val, &mut test], options.skip_corrupt, &mut skipped)?;
+            if val.entries.is_empty() && options.val_fraction > 0.0 {
+                hold_out(&mut train, &mut val, options.val_fraction);
+            }
+            for l in [&train, &val, &test] {
                 (read, skipped, short, total) = (read + l.read, skipped + l.skipped, short + l.short, total + l.entries.len());
             }
             if train.entries.is_empty() {
@@ -506,7 +568,7 @@ impl MixtureIndex {
                 });
             }
             let entries = |l: Listing| l.entries.into_iter().map(|(e, _)| e).collect();
-            datasets.push(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, action_dim, train: entries(train), test: entries(test) });
+            datasets.push(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, action_dim, train: entries(train), val: entries(val), test: entries(test) });
         }
         if let Some(path) = options.cache.as_ref().filter(|_| read > 0) {
             cache.save(path)?;
@@ -534,8 +596,7 @@ impl MixtureIndex {
         let d = &self.datasets[dataset];
         match split {
             Split::Train => &d.train,
-            // A dataset without test episodes validates on its training episodes.
-            Split::Test if d.test.is_empty() => &d.train,
+            Split::Val => &d.val,
             Split::Test => &d.test,
         }
     }
@@ -551,13 +612,24 @@ impl MixtureIndex {
         self.draw(split, if n == 0 { key } else { splitmix64(key ^ n) }, seq_len)
     }
 
+    /// Datasets that have episodes in `split` with their weights (the others' 0); `None` when
+    /// none has any.
+    fn split_weights(&self, split: Split) -> Option<Vec<f64>> {
+        let weights: Vec<f64> = (0..self.datasets.len()).map(|d| if self.episodes(d, split).is_empty() { 0.0 } else { self.datasets[d].weight }).collect();
+        weights.iter().any(|&w| w > 0.0).then_some(weights)
+    }
+
     fn draw(&self, split: Split, key: u64, seq_len: usize) -> ClipRef {
         let mut rng = ChaCha8Rng::seed_from_u64(key);
+        let weights = self.split_weights(split).unwrap_or_else(|| panic!("no dataset has {} episodes", split.prefix()));
         let u: f64 = rng.random();
+        // Weights are normalised over the mixture; a split that some datasets lack draws
+        // among the others, in proportion.
+        let u = if weights.iter().all(|&w| w > 0.0) { u } else { u * weights.iter().sum::<f64>() };
         let mut acc = 0.0;
-        let mut dataset = self.datasets.len() - 1;
-        for (i, d) in self.datasets.iter().enumerate() {
-            acc += d.weight;
+        let mut dataset = weights.iter().rposition(|&w| w > 0.0).expect("a weighted dataset");
+        for (i, &w) in weights.iter().enumerate().filter(|&(_, &w)| w > 0.0) {
+            acc += w;
             if u < acc {
                 dataset = i;
                 break;
@@ -566,19 +638,50 @@ impl MixtureIndex {
         let episodes = self.episodes(dataset, split);
         let episode = rng.random_range(0..episodes.len());
         let len = episodes[episode].len;
-        let span = self.clip_span(dataset, seq_len);
-        let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
-        let frames = self.clip_frames(dataset, len, start, seq_len);
+        let random = match split {
+            Split::Train => self.options.random_train_frames,
+            Split::Val => self.options.random_val_frames,
+            Split::Test => None,
+        };
+        let (frames, steps) = match random {
+            Some(random) => self.random_frames(dataset, len, random, seq_len, &mut rng),
+            None => {
+                let span = self.clip_span(dataset, seq_len);
+                let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
+                (self.clip_frames(dataset, len, start, seq_len), (0..seq_len).collect())
+            }
+        };
         let augment = match (&self.options.augment, split) {
             (Some(cfg), Split::Train) => Some(Augmentation::draw(cfg, &mut rng)),
             _ => None,
         };
         let prompt = match (&self.options.motion_prompt, split) {
             (Some(spec), Split::Train) => rng.random::<f64>() >= spec.config.dropout,
-            (Some(_), Split::Test) => true,
+            (Some(_), Split::Val | Split::Test) => true,
             (None, _) => false,
         };
-        ClipRef { dataset, episode, frames, augment, prompt }
+        ClipRef { dataset, episode, frames, steps, augment, prompt }
+    }
+
+    /// The frames and clip steps of a randomly selected clip of `seq_len` frames: a start
+    /// uniform over the positions where context and window fit, the context's steps
+    /// `0..c`, then `seq_len − c` steps drawn without replacement from `c..c + window`, sorted.
+    fn random_frames(&self, dataset: usize, len: usize, random: RandomFrames, seq_len: usize, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
+        let RandomFrames { context, window } = random;
+        assert!(context < seq_len && seq_len - context <= window, "{} future frames do not fit a window of {window}", seq_len - context);
+        let span = self.clip_span(dataset, context + window);
+        let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
+        // A partial Fisher–Yates shuffle of the window's steps: the first `seq_len − c` drawn.
+        let mut window_steps: Vec<usize> = (context..context + window).collect();
+        for i in 0..seq_len - context {
+            let j = rng.random_range(i..window);
+            window_steps.swap(i, j);
+        }
+        let mut future = window_steps[..seq_len - context].to_vec();
+        future.sort_unstable();
+        let steps: Vec<usize> = (0..context).chain(future).collect();
+        let offsets = self.offsets(dataset, context + window);
+        (steps.iter().map(|&k| (start + offsets[k]).min(len - 1)).collect(), steps)
     }
 
     /// Source frames a clip of `seq_len` frames spans in `dataset` (its stride applied).
@@ -601,7 +704,12 @@ impl MixtureIndex {
         self.episodes(dataset, split)[episode].len
     }
 
-    /// Episodes of a split of `dataset` (the training ones for a dataset without test episodes).
+    /// Episodes of a split over every dataset.
+    pub fn split_len(&self, split: Split) -> usize {
+        (0..self.datasets.len()).map(|d| self.episode_count(d, split)).sum()
+    }
+
+    /// Episodes of a split of `dataset`.
     pub fn episode_count(&self, dataset: usize, split: Split) -> usize {
         self.episodes(dataset, split).len()
     }
@@ -610,7 +718,8 @@ impl MixtureIndex {
     /// never augmented.
     pub fn first_clip(&self, dataset: usize, split: Split, episode: usize, seq_len: usize) -> ClipRef {
         let len = self.episodes(dataset, split)[episode].len;
-        ClipRef { dataset, episode, frames: self.clip_frames(dataset, len, 0, seq_len), augment: None, prompt: self.options.motion_prompt.is_some() }
+        let frames = self.clip_frames(dataset, len, 0, seq_len);
+        ClipRef { dataset, episode, frames, steps: (0..seq_len).collect(), augment: None, prompt: self.options.motion_prompt.is_some() }
     }
 
     /// Draws and reads the clip of a slot. With `skip_corrupt`, an unreadable episode is
@@ -733,7 +842,7 @@ pub fn clip_from_episode(ep: &Episode, r: &ClipRef, image_size: usize, action_di
     }
     let prompt = prompt.and_then(|spec| motion_prompt(ep, frames, rect, &out[..spec.context_frames * 3 * n], image_size, spec));
     let rewards = ep.rewards.as_ref().map(|r| frames.iter().map(|&t| r[t]).collect());
-    Clip { frames: out, actions, rewards, prompt }
+    Clip { frames: out, actions, rewards, prompt, steps: r.steps.clone() }
 }
 
 #[cfg(test)]

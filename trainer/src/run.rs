@@ -11,11 +11,11 @@ use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use sampo_checkpoint::metrics::{MetricsWriter, METRICS_FILE};
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainMeta, TrainState};
-use sampo_config::{DeviceSpec, RunConfig, Stage};
+use sampo_config::{DeviceSpec, FrameSelection, RunConfig, Stage};
 use sampo_ops::device::float_dtype;
 use sampo_data::loader::{default_loader_threads, rank_slots, read_step, Prefetcher, StreamSpec};
 use sampo_data::prompt::PromptSpec;
-use sampo_data::{Clip, IndexOptions, MixtureIndex, Split};
+use sampo_data::{Clip, IndexOptions, MixtureIndex, RandomFrames, Split};
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::transformer;
 use serde_json::{json, Map, Value};
@@ -52,6 +52,11 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     device.seed(cfg.seed);
     // The data is checked before anything is written: a bad episode leaves no run dir behind.
     let index = Arc::new(MixtureIndex::build_with(&cfg.data.root, &cfg.data.mixture, index_options(cfg))?);
+    ensure!(
+        index.split_len(Split::Val) > 0,
+        "no validation episodes in {}: add val_eps_* files or set data.val_fraction > 0 (each dataset needs two training episodes to hold one out)",
+        cfg.data.root
+    );
     std::fs::create_dir_all(&cfg.run_dir).with_context(|| format!("creating {}", cfg.run_dir.display()))?;
     if collective.rank() == 0 {
         let config = serde_json::to_string_pretty(cfg)?;
@@ -74,6 +79,11 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
 }
 
 fn index_options(cfg: &RunConfig) -> IndexOptions {
+    let d = &cfg.data;
+    let random = RandomFrames { context: d.context_frames, window: d.future_span() };
+    let random_train = (d.frame_selection == FrameSelection::Random).then_some(random);
+    // The tokenizer validates at every offset of a wider window, however it trains.
+    let random_val = (cfg.stage == Stage::Tokenizer && d.future_span() > d.sequence_length - d.context_frames).then_some(random);
     IndexOptions {
         cache: Some(cfg.run_dir.join("data_index.json")),
         skip_corrupt: cfg.data.skip_corrupt,
@@ -84,7 +94,10 @@ fn index_options(cfg: &RunConfig) -> IndexOptions {
             .clone()
             .filter(|_| cfg.stage == Stage::Transformer)
             .map(|config| PromptSpec { config, context_frames: cfg.data.context_frames }),
-        clip_frames: Some(cfg.data.sequence_length),
+        clip_frames: Some(if random_val.is_some() || random_train.is_some() { cfg.data.context_frames + cfg.data.future_span() } else { cfg.data.sequence_length }),
+        val_fraction: cfg.data.val_fraction,
+        random_train_frames: random_train,
+        random_val_frames: random_val,
     }
 }
 
@@ -176,7 +189,7 @@ fn run_loop<O: Objective>(
 /// first validation's all-reduce until the launcher stops them.
 fn read_held_out(cfg: &RunConfig, index: &MixtureIndex, collective: &dyn Collective, shape: ClipShape, micro: usize) -> anyhow::Result<Vec<Vec<Clip>>> {
     let slots = rank_slots(cfg.train.batch_size, collective.rank(), collective.world_size());
-    let spec = stream(cfg, Split::Test, slots, shape);
+    let spec = stream(cfg, Split::Val, slots, shape);
     let mut batches = Vec::new();
     for i in 0..cfg.train.eval_batches as u64 {
         batches.extend(read_step(index, &spec, i)?.chunks(micro).map(<[Clip]>::to_vec));

@@ -52,6 +52,9 @@ pub struct ClipShape {
     pub size: usize,
     /// Action width.
     pub action_dim: usize,
+    /// Clip steps after the context that future frames come from (the future frames
+    /// themselves for contiguous clips): the bins of the per-offset validation PSNR.
+    pub future_window: usize,
 }
 
 impl ClipShape {
@@ -67,6 +70,7 @@ impl ClipShape {
             context: cfg.data.context_frames,
             size: cfg.data.image_size,
             action_dim: cfg.model.as_ref().map_or(1, |m| m.action_dim),
+            future_window: cfg.data.future_span(),
         }
     }
 }
@@ -102,15 +106,15 @@ impl TokenizerObjective {
     }
 }
 
-/// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2), summed, and the frame count.
+/// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2), clip-major.
 ///
 /// # Shapes
-/// `recon, target: [batch, T, 3, H, W]` → the sum over `batch · T` frames
-fn psnr_sum(recon: Tensor<5>, target: Tensor<5>) -> (f64, usize) {
+/// `recon, target: [batch, T, 3, H, W]` → `batch · T` values
+fn frame_psnr(recon: Tensor<5>, target: Tensor<5>) -> Vec<f64> {
     let [b, t, c, h, w] = target.dims();
     let mse = (recon.clamp(-1.0, 1.0) - target).square().reshape([b * t, c * h * w]).mean_dim(1);
     let mse: Vec<f32> = mse.into_data().convert::<f32>().try_into_vec().expect("f32");
-    (mse.iter().map(|&m| 10.0 * (4.0 / (m as f64).max(1e-10)).log10()).sum(), b * t)
+    mse.iter().map(|&m| 10.0 * (4.0 / (m as f64).max(1e-10)).log10()).collect()
 }
 
 impl Objective for TokenizerObjective {
@@ -145,11 +149,17 @@ impl Objective for TokenizerObjective {
             let b = clips.len();
             let out = model.forward(batch.frames.clone(), s.context);
             tally.add("loss", scalar(out.loss()) * b as f64, b);
-            let (ctx, ctx_frames) = psnr_sum(out.recon_context, batch.frames.clone().slice([0..b, 0..s.context]));
-            let (fut, fut_frames) = psnr_sum(out.recon_future, batch.frames.slice([0..b, s.context..s.frames]));
-            tally.add("psnr", ctx + fut, ctx_frames + fut_frames);
-            tally.add("psnr_context", ctx, ctx_frames);
-            tally.add("psnr_future", fut, fut_frames);
+            let ctx = frame_psnr(out.recon_context, batch.frames.clone().slice([0..b, 0..s.context]));
+            let fut = frame_psnr(out.recon_future, batch.frames.slice([0..b, s.context..s.frames]));
+            let (ctx_sum, fut_sum) = (ctx.iter().sum::<f64>(), fut.iter().sum::<f64>());
+            tally.add("psnr", ctx_sum + fut_sum, ctx.len() + fut.len());
+            tally.add("psnr_context", ctx_sum, ctx.len());
+            tally.add("psnr_future", fut_sum, fut.len());
+            // Each future frame's PSNR by its offset from the last observed frame, bin `i` for
+            // offset `i + 1` (clip step `context + i`): how far ahead the future branch
+            // reconstructs well.
+            let bins = clips.iter().flat_map(|c| c.steps[s.context..].iter().map(|&k| k - s.context));
+            tally.add_binned("psnr_future_offset", s.future_window, bins.zip(fut.iter().copied()));
             let branches = [("codebook_usage_context", &model.context, &out.context_indices), ("codebook_usage_future", &model.future, &out.future_indices)];
             for (name, branch, indices) in branches {
                 for idx in indices {
@@ -261,7 +271,7 @@ mod tests {
     use sampo_model::tokenizer::tokenizer;
     use sampo_model::transformer::transformer;
 
-    const SHAPE: ClipShape = ClipShape { frames: 4, context: 1, size: 8, action_dim: 2 };
+    const SHAPE: ClipShape = ClipShape { frames: 4, context: 1, size: 8, action_dim: 2, future_window: 3 };
     const W: [f32; 2] = [0.8, -0.6];
 
     fn lcg(state: &mut u64) -> f32 {
@@ -278,7 +288,7 @@ mod tests {
                 let frames = vec![0.25; s.frames * 3 * s.size * s.size];
                 let actions: Vec<f32> = (0..s.frames * s.action_dim).map(|_| lcg(&mut rng)).collect();
                 let rewards = actions.chunks(s.action_dim).map(|a| a[0] * W[0] + a[1] * W[1]).collect();
-                Clip { frames, actions, rewards: Some(rewards), prompt: None }
+                Clip { frames, actions, rewards: Some(rewards), prompt: None, steps: (0..s.frames).collect() }
             })
             .collect()
     }

@@ -21,7 +21,8 @@ pub struct Tally {
 #[derive(Debug)]
 struct Mean {
     sums: Vec<f64>,
-    count: f64,
+    /// One count for every element of `sums`, or one per element (a binned list).
+    counts: Vec<f64>,
     /// Reported as a list of means (one per element of `sums`), not a number.
     list: bool,
 }
@@ -39,12 +40,24 @@ impl Tally {
     }
 
     fn add_sums(&mut self, name: &'static str, sums: &[f64], count: usize, list: bool) {
-        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; sums.len()], count: 0.0, list });
-        assert_eq!(mean.sums.len(), sums.len(), "metric {name} changed length");
+        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; sums.len()], counts: vec![0.0], list });
+        assert!(mean.sums.len() == sums.len() && mean.counts.len() == 1, "metric {name} changed length or kind");
         for (acc, s) in mean.sums.iter_mut().zip(sums) {
             *acc += s;
         }
-        mean.count += count as f64;
+        mean.counts[0] += count as f64;
+    }
+
+    /// Adds `value` to bin `bin` of the list of `bins` means `name`, each bin with its own
+    /// count (a bin nobody counted anything for is reported as null). Every rank names the
+    /// list with the same `bins`, counted or not (`values` may be empty).
+    pub fn add_binned(&mut self, name: &'static str, bins: usize, values: impl IntoIterator<Item = (usize, f64)>) {
+        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; bins], counts: vec![0.0; bins], list: true });
+        assert!(mean.sums.len() == bins && mean.counts.len() == bins, "metric {name} changed length or kind");
+        for (bin, value) in values {
+            mean.sums[bin] += value;
+            mean.counts[bin] += 1.0;
+        }
     }
 
     /// Marks the `used` codes of a codebook of `size` entries in `name`, reported as the share
@@ -66,7 +79,7 @@ impl Tally {
         let mut buf: Vec<f32> = Vec::new();
         for mean in self.means.values() {
             buf.extend(mean.sums.iter().map(|&s| s as f32));
-            buf.push(mean.count as f32);
+            buf.extend(mean.counts.iter().map(|&c| c as f32));
         }
         for marks in self.usage.values() {
             buf.extend(marks.iter().map(|&m| m as f32));
@@ -76,11 +89,12 @@ impl Tally {
         let mut metrics = Map::new();
         for (name, mean) in self.means {
             let sums: Vec<f64> = summed.by_ref().take(mean.sums.len()).collect();
-            let count = summed.next().expect("a count per mean");
-            if count == 0.0 {
+            let counts: Vec<f64> = summed.by_ref().take(mean.counts.len()).collect();
+            if counts.iter().all(|&c| c == 0.0) {
                 continue;
             }
-            let means: Vec<Value> = sums.iter().map(|s| Value::from(s / count)).collect();
+            let count = |i: usize| counts[i.min(counts.len() - 1)];
+            let means: Vec<Value> = sums.iter().enumerate().map(|(i, s)| if count(i) > 0.0 { Value::from(s / count(i)) } else { Value::Null }).collect();
             let value = if mean.list { Value::Array(means) } else { means.into_iter().next().expect("one sum") };
             metrics.insert(name.into(), value);
         }
@@ -173,6 +187,23 @@ mod tests {
         assert_eq!(metrics["reward_mse"], Value::from(0.25));
         assert_eq!(metrics["ce"], Value::from(3.0));
         assert!(!none.reduce(&SingleProcess).contains_key("reward_mse"));
+    }
+
+    /// Binned means: each bin over its own count, summed over ranks; a bin nobody filled is
+    /// null, and a rank with nothing to add still sends its bins.
+    #[test]
+    fn binned_means_count_each_bin() {
+        let recorder = Recorder(RefCell::new(Vec::new()));
+        let mut other = Tally::default();
+        other.add_binned("psnr_offset", 3, [(0, 20.0), (0, 22.0), (2, 14.0)]);
+        other.reduce(&recorder);
+        let mut one = Tally::default();
+        one.add_binned("psnr_offset", 3, [(0, 24.0)]);
+        let metrics = one.reduce(&WithPartner(recorder.0));
+        assert_eq!(metrics["psnr_offset"], serde_json::json!([22.0, null, 14.0]));
+        let mut empty = Tally::default();
+        empty.add_binned("psnr_offset", 3, []);
+        assert!(!empty.reduce(&SingleProcess).contains_key("psnr_offset"));
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! The video-prediction protocol (iVideoGPT's, as the paper uses it): `N` sampled rollouts per
-//! test video from its first `C` frames and the actions, scored on the `H` predicted frames;
-//! PSNR, SSIM and LPIPS best-of-`N` per metric (each sample's score is its mean over frames),
-//! FVD over every sample against the ground-truth videos.
+//! test video from its first `C` frames and the actions, scored on the `H` predicted frames.
+//! Every sample's PSNR, SSIM and LPIPS (each a mean over its frames), predicted rewards and
+//! I3D features are kept; [`crate::scores`] reduces them (first sample, mean over samples,
+//! best of `N`; FVD of one sample per video and of all samples).
 //!
 //! Beside the model, on the same videos, frames and metrics, two deterministic baselines: the
 //! last observed frame repeated (what a world model must beat) and the tokenizer's
@@ -10,7 +11,7 @@
 use std::time::Instant;
 
 use burn::prelude::*;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use sampo_data::{Clip, ClipRef, MixtureIndex, Split};
 use sampo_model::rollout::{rollout, Attention};
@@ -18,11 +19,12 @@ use sampo_model::tokenizer::AsymmetricTokenizer;
 use sampo_model::transformer::SampoTransformer;
 use sampo_ops::resize::bicubic_resize;
 use sampo_ops::sample::SamplingConfig;
-use serde::Serialize;
 
+use crate::bootstrap::{Resamples, RESAMPLES};
 use crate::i3d::{self, I3d};
 use crate::image::{psnr, ssim};
 use crate::lpips::Lpips;
+use crate::scores::{PerSample, PredictorScores, Summary};
 
 /// How to evaluate.
 #[derive(Debug, Clone)]
@@ -37,7 +39,7 @@ pub struct Protocol {
     pub batch: usize,
     /// Code sampling.
     pub sampling: SamplingConfig,
-    /// Seeds the sampling and the choice of the random sample shown.
+    /// Seeds the sampling and the bootstrap's resampled test sets.
     pub seed: u64,
     /// With or without the KV cache.
     pub attention: Attention,
@@ -45,103 +47,111 @@ pub struct Protocol {
 
 /// The pretrained metric networks; `None` where their weights are missing.
 pub struct MetricNets {
-    /// LPIPS-alex.
+    /// LPIPS (VGG16 as the paper measures it, or AlexNet).
     pub lpips: Option<Lpips>,
     /// I3D for FVD.
     pub i3d: Option<I3d>,
 }
 
-/// Scores of one test video.
-#[derive(Debug, Clone, Serialize)]
-pub struct VideoScores {
-    /// Dataset folder.
-    pub dataset: String,
-    /// Test episode index.
-    pub episode: usize,
-    /// Best sample's PSNR (dB).
-    pub psnr: f64,
-    /// Best sample's SSIM.
-    pub ssim: f64,
-    /// Best sample's LPIPS (lowest), when the weights are there.
-    pub lpips: Option<f64>,
-    /// Index of the sample with the best PSNR.
-    pub best_sample: usize,
-}
-
-/// A deterministic predictor's scores (one prediction per video, so no best-of-`N`): means
-/// over videos of the per-video means over predicted frames, and FVD over its videos.
-#[derive(Debug, Clone, Serialize)]
-pub struct BaselineScores {
-    /// PSNR (dB).
-    pub psnr: f64,
-    /// SSIM.
-    pub ssim: f64,
-    /// LPIPS, when the weights are there.
-    pub lpips: Option<f64>,
-    /// FVD, when I3D is there.
-    pub fvd: Option<f64>,
-}
-
-/// Frames kept for the picture: ground truth, the best sample, a random sample, copy-last.
+/// Frames kept for the picture: ground truth, the first sample, the best sample, copy-last.
 pub struct Shown {
     /// `[T, 3, H, W]` in `[-1, 1]`, context included.
     pub truth: Vec<f32>,
+    /// Context + the first sample's frames (an unselected draw).
+    pub first: Vec<f32>,
     /// Context + the best (by PSNR) sample's frames.
     pub best: Vec<f32>,
-    /// Context + a sample drawn at random.
-    pub random: Vec<f32>,
     /// Context + the last observed frame repeated.
     pub copy_last: Vec<f32>,
 }
 
 /// What an evaluation found.
 pub struct Outcome {
-    /// Per video.
-    pub videos: Vec<VideoScores>,
-    /// FVD over all samples, when I3D is there.
-    pub fvd: Option<f64>,
+    /// The test videos, in order.
+    pub videos: Vec<(String, usize)>,
+    /// The model's scores, `N` samples per video.
+    pub model: PredictorScores,
     /// The last observed frame repeated over the horizon.
-    pub copy_last: BaselineScores,
+    pub copy_last: PredictorScores,
     /// The tokenizer's reconstruction of the true future frames.
-    pub tokenizer_ceiling: BaselineScores,
+    pub tokenizer_ceiling: PredictorScores,
+    /// I3D features of the real videos, `[video][400]`, when I3D is there.
+    pub real_features: Option<PerSample>,
     /// Wall seconds of rollouts (tokenize, generate, decode) per video, all samples.
     pub rollout_s_per_video: f64,
     /// The first few videos' frames for the grid.
     pub shown: Vec<Shown>,
 }
 
+/// Each predictor's summary, against one set of resampled test sets.
+pub struct Summaries {
+    /// The model.
+    pub model: Summary,
+    /// Copy-last.
+    pub copy_last: Summary,
+    /// The tokenizer's reconstruction.
+    pub tokenizer_ceiling: Summary,
+}
+
+impl Outcome {
+    /// Every predictor summarised over the same resampled test sets (seeded by `seed`).
+    pub fn summarise(&self, seed: u64) -> Summaries {
+        let r = Resamples::draw(self.videos.len(), RESAMPLES, seed);
+        let real = self.real_features.as_ref();
+        Summaries { model: self.model.summarise(real, &r), copy_last: self.copy_last.summarise(real, &r), tokenizer_ceiling: self.tokenizer_ceiling.summarise(real, &r) }
+    }
+
+    /// The sample with the best PSNR of each video (the earliest on a tie).
+    pub fn best_samples(&self) -> Vec<usize> {
+        self.model.psnr.iter().map(|s| best_index(s)).collect()
+    }
+}
+
+/// Index of the largest value, the earliest on a tie.
+fn best_index(s: &[f64]) -> usize {
+    (0..s.len()).max_by(|&a, &b| s[a].total_cmp(&s[b]).then(b.cmp(&a))).expect("samples >= 1")
+}
+
 /// Videos whose frames go into the picture.
 const SHOWN_VIDEOS: usize = 4;
 
-/// Per-sample scores, accumulated while a video's samples come in.
-struct Tally {
-    psnr: Vec<f64>,
-    ssim: Vec<f64>,
-    lpips: Vec<f64>,
-    best: Option<Vec<f32>>,
-    random: Option<Vec<f32>>,
+/// A batch of rows to score: which clip each row predicts, and its predicted frames
+/// `[rows, horizon, 3, H, W]` in `[-1, 1]`, with its predicted rewards `[rows, horizon]`.
+struct Predicted<'a> {
+    rows: &'a [usize],
+    frames: Vec<f32>,
+    rewards: Option<Vec<f32>>,
 }
 
-/// Runs the protocol on `videos` (each a clip of `context + horizon` frames).
+/// What evaluation reads: the clips and the protocol, with the metric networks.
+struct Scorer<'a> {
+    nets: &'a MetricNets,
+    clips: &'a [Clip],
+    p: &'a Protocol,
+    size: usize,
+    device: &'a Device,
+}
+
+/// Runs the protocol on `videos` (each a clip of `context + horizon` frames of an episode of
+/// its split).
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     tok: &AsymmetricTokenizer,
     model: &SampoTransformer,
     nets: &MetricNets,
     index: &MixtureIndex,
-    videos: &[ClipRef],
+    videos: &[(Split, ClipRef)],
     image_size: usize,
     action_dim: usize,
     p: &Protocol,
     device: &Device,
 ) -> anyhow::Result<Outcome> {
     let t = p.context + p.horizon;
-    let clips: Vec<Clip> = videos.iter().map(|r| index.load_clip(Split::Test, r, image_size, action_dim)).collect::<Result<_, _>>()?;
+    let clips: Vec<Clip> = videos.iter().map(|(split, r)| index.load_clip(*split, r, image_size, action_dim)).collect::<Result<_, _>>()?;
+    let scorer = Scorer { nets, clips: &clips, p, size: image_size, device };
     let jobs: Vec<(usize, usize)> = (0..videos.len()).flat_map(|v| (0..p.samples).map(move |s| (v, s))).collect();
-    let mut pick = ChaCha8Rng::seed_from_u64(p.seed ^ 0x5348_4f57);
-    let shown_sample: Vec<usize> = (0..videos.len()).map(|_| pick.random_range(0..p.samples)).collect();
-    let mut tallies: Vec<Tally> = (0..videos.len()).map(|_| Tally { psnr: vec![], ssim: vec![], lpips: vec![], best: None, random: None }).collect();
-    let mut fake_features: Vec<f64> = Vec::new();
+    let mut scores = PredictorScores::default();
+    let mut kept: Vec<Vec<Vec<f32>>> = vec![Vec::new(); videos.len().min(SHOWN_VIDEOS)];
     let frame_len = 3 * image_size * image_size;
     let mut rollout_s = 0.0;
     let progress = indicatif::ProgressBar::new(jobs.len() as u64);
@@ -149,47 +159,29 @@ pub fn evaluate(
 
     for (chunk_index, chunk) in jobs.chunks(p.batch).enumerate() {
         let b = chunk.len();
+        let rows: Vec<usize> = chunk.iter().map(|&(v, _)| v).collect();
         let stack = |f: &dyn Fn(&Clip) -> Vec<f32>, shape: [usize; 5]| {
-            Tensor::<5>::from_data(TensorData::new(chunk.iter().flat_map(|&(v, _)| f(&clips[v])).collect::<Vec<f32>>(), shape), device)
+            Tensor::<5>::from_data(TensorData::new(rows.iter().flat_map(|&v| f(&clips[v])).collect::<Vec<f32>>(), shape), device)
         };
         let context = stack(&|c| c.frames[..p.context * frame_len].to_vec(), [b, p.context, 3, image_size, image_size]);
         let actions = stack(&|c| c.leading_actions(p.context, t, action_dim).to_vec(), [b, p.horizon, action_dim, 1, 1])
             .reshape([b, p.horizon, action_dim]);
         // Motion prompts when every clip of the batch has one (the index makes them for a
         // prompted model; a single observed frame has none).
-        let prompts: Option<Vec<f32>> = chunk.iter().map(|&(v, _)| clips[v].prompt.clone()).collect::<Option<Vec<_>>>().map(|p| p.concat());
+        let prompts: Option<Vec<f32>> = rows.iter().map(|&v| clips[v].prompt.clone()).collect::<Option<Vec<_>>>().map(|p| p.concat());
         let prompt = prompts.map(|p| Tensor::<4>::from_data(TensorData::new(p, [b, 3, image_size, image_size]), device));
         let started = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(p.seed.wrapping_add(chunk_index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let out = rollout(tok, model, context, actions, prompt, &p.sampling, p.attention, &mut rng);
-        let pred: Vec<f32> = out.frames.clamp(-1.0, 1.0).into_data().convert::<f32>().try_into_vec().expect("f32 frames");
+        let frames: Vec<f32> = out.frames.clamp(-1.0, 1.0).into_data().convert::<f32>().try_into_vec().expect("f32 frames");
+        let rewards = out.rewards.map(|r| r.into_data().convert::<f32>().try_into_vec().expect("f32 rewards"));
         rollout_s += started.elapsed().as_secs_f64();
 
+        let predicted = Predicted { rows: &rows, frames, rewards };
+        scorer.add(&mut scores, &predicted, p.samples);
         let per_sample = p.horizon * frame_len;
-        let rows: Vec<usize> = chunk.iter().map(|&(v, _)| v).collect();
-        let scores = score_rows(nets, &rows, &clips, &pred, p, image_size, device);
-        for (row, (&(v, s), score)) in chunk.iter().zip(scores).enumerate() {
-            let sample = &pred[row * per_sample..(row + 1) * per_sample];
-            let tally = &mut tallies[v];
-            tally.psnr.push(score.psnr);
-            tally.ssim.push(score.ssim);
-            if let Some(l) = score.lpips {
-                tally.lpips.push(l);
-            }
-            if v < SHOWN_VIDEOS {
-                let full = with_context(&[v], &clips, sample, p, image_size);
-                // Strictly better only: ties keep the earliest sample, as `best_sample` does.
-                let score = tally.psnr[s];
-                if tally.psnr[..s].iter().all(|&x| score > x) {
-                    tally.best = Some(full.clone());
-                }
-                if shown_sample[v] == s {
-                    tally.random = Some(full);
-                }
-            }
-        }
-        if let Some(net) = &nets.i3d {
-            fake_features.extend(i3d_features(net, with_context(&rows, &clips, &pred, p, image_size), b, t, image_size, device));
+        for (row, &(v, _)) in chunk.iter().enumerate().filter(|(_, (v, _))| *v < SHOWN_VIDEOS) {
+            kept[v].push(predicted.frames[row * per_sample..(row + 1) * per_sample].to_vec());
         }
         progress.inc(b as u64);
     }
@@ -197,68 +189,107 @@ pub fn evaluate(
 
     let real_features = nets.i3d.as_ref().map(|net| {
         let real: Vec<f32> = clips.iter().flat_map(|c| c.frames.iter().copied()).collect();
-        i3d_features(net, real, clips.len(), t, image_size, device)
+        i3d_features(net, real, clips.len(), t, image_size, device).chunks(i3d::FEATURES).map(<[f64]>::to_vec).collect()
     });
-    let fvd = real_features.as_ref().map(|real| crate::frechet::feature_distance(&fake_features, real, i3d::FEATURES));
-    let baseline = |predict: &dyn Fn(&[usize]) -> Vec<f32>| score_baseline(nets, real_features.as_deref(), &clips, predict, p, image_size, device);
-    let copy_last = baseline(&|rows| copy_last_frame(rows, &clips, p, image_size));
-    let tokenizer_ceiling = baseline(&|rows| reconstruct_future(tok, rows, &clips, p, image_size, device));
-    tracing::info!(
-        "baselines: copy-last PSNR {:.2} SSIM {:.3}, tokenizer ceiling PSNR {:.2} SSIM {:.3}",
-        copy_last.psnr,
-        copy_last.ssim,
-        tokenizer_ceiling.psnr,
-        tokenizer_ceiling.ssim
-    );
-    let mut shown = Vec::new();
-    let mut scores = Vec::with_capacity(videos.len());
-    for (v, (tally, r)) in tallies.into_iter().zip(videos).enumerate() {
-        let best_sample = (0..tally.psnr.len()).max_by(|&a, &b| tally.psnr[a].total_cmp(&tally.psnr[b]).then(b.cmp(&a))).expect("samples >= 1");
-        scores.push(VideoScores {
-            dataset: index.datasets[r.dataset].name.clone(),
-            episode: r.episode,
-            psnr: tally.psnr[best_sample],
-            ssim: tally.ssim.iter().cloned().fold(f64::NEG_INFINITY, f64::max),
-            lpips: (!tally.lpips.is_empty()).then(|| tally.lpips.iter().cloned().fold(f64::INFINITY, f64::min)),
-            best_sample,
+    let copy_last = scorer.deterministic(&|rows| copy_last_frame(rows, &clips, p, image_size));
+    let tokenizer_ceiling = scorer.deterministic(&|rows| reconstruct_future(tok, rows, &clips, p, image_size, device));
+    let best = scores.psnr.iter().map(|s| best_index(s));
+    let shown = kept
+        .into_iter()
+        .zip(best)
+        .enumerate()
+        .map(|(v, (samples, best))| Shown {
+            truth: clips[v].frames[..t * frame_len].to_vec(),
+            first: with_context(&[v], &clips, &samples[0], p, image_size),
+            best: with_context(&[v], &clips, &samples[best], p, image_size),
+            copy_last: with_context(&[v], &clips, &copy_last_frame(&[v], &clips, p, image_size), p, image_size),
+        })
+        .collect();
+    let videos = videos.iter().map(|(_, r)| (index.datasets[r.dataset].name.clone(), r.episode)).collect();
+    let rollout_s_per_video = rollout_s / clips.len() as f64;
+    Ok(Outcome { videos, model: scores, copy_last, tokenizer_ceiling, real_features, rollout_s_per_video, shown })
+}
+
+impl Scorer<'_> {
+    /// Adds each predicted row's scores to its video in `scores` (rows come video by video,
+    /// samples in order, so a video's sample `s` lands at index `s`).
+    fn add(&self, scores: &mut PredictorScores, predicted: &Predicted, samples: usize) {
+        let videos = self.clips.len();
+        let fresh = || vec![Vec::with_capacity(samples); videos];
+        if scores.psnr.is_empty() {
+            (scores.psnr, scores.ssim) = (fresh(), fresh());
+        }
+        let lpips = self.lpips(predicted);
+        let features = self.nets.i3d.as_ref().map(|net| {
+            let full = with_context(predicted.rows, self.clips, &predicted.frames, self.p, self.size);
+            i3d_features(net, full, predicted.rows.len(), self.p.context + self.p.horizon, self.size, self.device)
         });
-        if let (Some(best), Some(random)) = (tally.best, tally.random) {
-            let copy_last = with_context(&[v], &clips, &copy_last_frame(&[v], &clips, p, image_size), p, image_size);
-            shown.push(Shown { truth: clips[v].frames[..t * frame_len].to_vec(), best, random, copy_last });
+        for (row, &v) in predicted.rows.iter().enumerate() {
+            let (psnr, ssim) = self.image_scores(v, &predicted.frames[row * self.per_row()..(row + 1) * self.per_row()]);
+            scores.psnr[v].push(psnr);
+            scores.ssim[v].push(ssim);
+            if let Some(l) = &lpips {
+                scores.lpips.get_or_insert_with(fresh)[v].push(l[row]);
+            }
+            if let Some(mse) = self.reward_mse(v, row, predicted) {
+                scores.reward_mse.get_or_insert_with(fresh)[v].push(mse);
+            }
+            if let Some(f) = &features {
+                scores.features.get_or_insert_with(|| vec![Vec::new(); videos])[v].extend_from_slice(&f[row * i3d::FEATURES..(row + 1) * i3d::FEATURES]);
+            }
         }
     }
-    let rollout_s_per_video = rollout_s / videos.len() as f64;
-    Ok(Outcome { videos: scores, fvd, copy_last, tokenizer_ceiling, rollout_s_per_video, shown })
-}
 
-/// One prediction's scores: PSNR and SSIM as means over its frames, LPIPS likewise.
-struct RowScore {
-    psnr: f64,
-    ssim: f64,
-    lpips: Option<f64>,
-}
+    /// Values of one predicted clip.
+    fn per_row(&self) -> usize {
+        self.p.horizon * 3 * self.size * self.size
+    }
 
-/// Scores each row of `pred` (`[rows, horizon, 3, H, W]` in `[-1, 1]`) against the true
-/// future frames of clip `rows[i]`.
-fn score_rows(nets: &MetricNets, rows: &[usize], clips: &[Clip], pred: &[f32], p: &Protocol, size: usize, device: &Device) -> Vec<RowScore> {
-    let frame_len = 3 * size * size;
-    let per_row = p.horizon * frame_len;
-    let lpips = score_lpips(nets, rows, clips, pred, p, size, device);
-    let unit = |x: &[f32]| x.iter().map(|v| (v + 1.0) / 2.0).collect::<Vec<f32>>();
-    rows.iter()
-        .enumerate()
-        .map(|(row, &v)| {
-            let sample = unit(&pred[row * per_row..(row + 1) * per_row]);
-            let truth = unit(&clips[v].frames[p.context * frame_len..(p.context + p.horizon) * frame_len]);
-            let (mut sp, mut ss) = (0.0, 0.0);
-            for (a, g) in sample.chunks(frame_len).zip(truth.chunks(frame_len)) {
-                sp += psnr(a, g);
-                ss += ssim(a, g, 3, size, size);
-            }
-            let h = p.horizon as f64;
-            RowScore { psnr: sp / h, ssim: ss / h, lpips: lpips.as_ref().map(|l| l[row]) }
-        })
-        .collect()
+    /// PSNR and SSIM of one prediction, each a mean over its frames.
+    fn image_scores(&self, v: usize, pred: &[f32]) -> (f64, f64) {
+        let frame_len = 3 * self.size * self.size;
+        let unit = |x: &[f32]| x.iter().map(|v| (v + 1.0) / 2.0).collect::<Vec<f32>>();
+        let truth = unit(&self.clips[v].frames[self.p.context * frame_len..(self.p.context + self.p.horizon) * frame_len]);
+        let (mut sp, mut ss) = (0.0, 0.0);
+        for (a, g) in unit(pred).chunks(frame_len).zip(truth.chunks(frame_len)) {
+            sp += psnr(a, g);
+            ss += ssim(a, g, 3, self.size, self.size);
+        }
+        let h = self.p.horizon as f64;
+        (sp / h, ss / h)
+    }
+
+    /// Mean squared error of a row's predicted rewards against its clip's, when both exist.
+    fn reward_mse(&self, v: usize, row: usize, predicted: &Predicted) -> Option<f64> {
+        let pred = &predicted.rewards.as_ref()?[row * self.p.horizon..(row + 1) * self.p.horizon];
+        let truth = self.clips[v].leading_rewards(self.p.context, self.p.context + self.p.horizon)?;
+        Some(pred.iter().zip(truth).map(|(a, b)| (*a as f64 - *b as f64).powi(2)).sum::<f64>() / self.p.horizon as f64)
+    }
+
+    /// Each row's LPIPS, averaged over its predicted frames.
+    fn lpips(&self, predicted: &Predicted) -> Option<Vec<f64>> {
+        let net = self.nets.lpips.as_ref()?;
+        let (p, size) = (self.p, self.size);
+        let frame_len = 3 * size * size;
+        let n = predicted.rows.len() * p.horizon;
+        let truth: Vec<f32> =
+            predicted.rows.iter().flat_map(|&v| self.clips[v].frames[p.context * frame_len..(p.context + p.horizon) * frame_len].iter().copied()).collect();
+        let a = Tensor::<4>::from_data(TensorData::new(predicted.frames.clone(), [n, 3, size, size]), self.device);
+        let b = Tensor::<4>::from_data(TensorData::new(truth, [n, 3, size, size]), self.device);
+        let d: Vec<f32> = net.distance(a, b).into_data().convert::<f32>().try_into_vec().expect("f32");
+        Some(d.chunks(p.horizon).map(|c| c.iter().map(|&x| x as f64).sum::<f64>() / p.horizon as f64).collect())
+    }
+
+    /// A deterministic predictor's scores over every video (one sample each), `p.batch`
+    /// videos at a time.
+    fn deterministic(&self, predict: &dyn Fn(&[usize]) -> Vec<f32>) -> PredictorScores {
+        let mut scores = PredictorScores::default();
+        let all: Vec<usize> = (0..self.clips.len()).collect();
+        for rows in all.chunks(self.p.batch) {
+            self.add(&mut scores, &Predicted { rows, frames: predict(rows), rewards: None }, 1);
+        }
+        scores
+    }
 }
 
 /// Rows of predicted frames with each clip's observed frames in front: `[rows, T, 3, H, W]`.
@@ -269,34 +300,6 @@ fn with_context(rows: &[usize], clips: &[Clip], pred: &[f32], p: &Protocol, size
         .enumerate()
         .flat_map(|(row, &v)| [&clips[v].frames[..p.context * frame_len], &pred[row * per_row..(row + 1) * per_row]].concat())
         .collect()
-}
-
-/// Scores a deterministic predictor over every video, `p.batch` videos at a time.
-fn score_baseline(
-    nets: &MetricNets,
-    real_features: Option<&[f64]>,
-    clips: &[Clip],
-    predict: &dyn Fn(&[usize]) -> Vec<f32>,
-    p: &Protocol,
-    size: usize,
-    device: &Device,
-) -> BaselineScores {
-    let (mut psnr, mut ssim, mut lpips, mut features) = (0.0, 0.0, Some(0.0), Vec::new());
-    let all: Vec<usize> = (0..clips.len()).collect();
-    for rows in all.chunks(p.batch) {
-        let pred = predict(rows);
-        for score in score_rows(nets, rows, clips, &pred, p, size, device) {
-            psnr += score.psnr;
-            ssim += score.ssim;
-            lpips = lpips.zip(score.lpips).map(|(a, b)| a + b);
-        }
-        if let Some(net) = &nets.i3d {
-            features.extend(i3d_features(net, with_context(rows, clips, &pred, p, size), rows.len(), p.context + p.horizon, size, device));
-        }
-    }
-    let n = clips.len() as f64;
-    let fvd = real_features.map(|real| crate::frechet::feature_distance(&features, real, i3d::FEATURES));
-    BaselineScores { psnr: psnr / n, ssim: ssim / n, lpips: lpips.map(|l| l / n), fvd }
 }
 
 /// The last observed frame of each clip, repeated over the horizon.
@@ -316,19 +319,6 @@ fn reconstruct_future(tok: &AsymmetricTokenizer, rows: &[usize], clips: &[Clip],
     let frames = Tensor::<5>::from_data(TensorData::new(frames, [rows.len(), t, 3, size, size]), device);
     let recon = tok.forward(frames, p.context).recon_future.clamp(-1.0, 1.0);
     recon.into_data().convert::<f32>().try_into_vec().expect("f32 frames")
-}
-
-/// Each row's LPIPS, averaged over its predicted frames.
-fn score_lpips(nets: &MetricNets, rows: &[usize], clips: &[Clip], pred: &[f32], p: &Protocol, size: usize, device: &Device) -> Option<Vec<f64>> {
-    let net = nets.lpips.as_ref()?;
-    let frame_len = 3 * size * size;
-    let n = rows.len() * p.horizon;
-    let truth: Vec<f32> =
-        rows.iter().flat_map(|&v| clips[v].frames[p.context * frame_len..(p.context + p.horizon) * frame_len].iter().copied()).collect();
-    let a = Tensor::<4>::from_data(TensorData::new(pred.to_vec(), [n, 3, size, size]), device);
-    let b = Tensor::<4>::from_data(TensorData::new(truth, [n, 3, size, size]), device);
-    let d: Vec<f32> = net.distance(a, b).into_data().convert::<f32>().try_into_vec().expect("f32");
-    Some(d.chunks(p.horizon).map(|c| c.iter().map(|&x| x as f64).sum::<f64>() / p.horizon as f64).collect())
 }
 
 /// I3D features of `n` clips of `t` frames (`[n, t, 3, size, size]` in `[-1, 1]`): frames
@@ -373,7 +363,7 @@ mod tests {
 
     /// 1×1 frames whose three channels all hold the frame index.
     fn clip(frames: usize, offset: f32) -> Clip {
-        Clip { frames: (0..frames).flat_map(|t| [t as f32 + offset; 3]).collect(), actions: vec![], rewards: None, prompt: None }
+        Clip { frames: (0..frames).flat_map(|t| [t as f32 + offset; 3]).collect(), actions: vec![], rewards: None, prompt: None, steps: (0..frames).collect() }
     }
 
     #[test]
@@ -383,5 +373,20 @@ mod tests {
         assert_eq!(pred, [[11.0; 9], [1.0; 9]].concat());
         let full = with_context(&[1], &clips, &pred[..9], &protocol(2, 3), 1);
         assert_eq!(full, [vec![10.0; 3], vec![11.0; 3], vec![11.0; 9]].concat());
+    }
+
+    /// A row's reward MSE is against the rewards leading into its predicted frames
+    /// (`reward[t − 1]` for frame `t`).
+    #[test]
+    fn reward_mse_against_the_leading_rewards() {
+        let mut c = clip(4, 0.0);
+        c.rewards = Some(vec![0.0, 1.0, 2.0, 3.0]);
+        let clips = [c];
+        let nets = MetricNets { lpips: None, i3d: None };
+        let p = protocol(2, 2);
+        let scorer = Scorer { nets: &nets, clips: &clips, p: &p, size: 1, device: &Device::flex() };
+        // Frames 2 and 3 are reached by rewards 1 and 2; predicted 1.5 and 4: (0.25 + 4) / 2.
+        let predicted = Predicted { rows: &[0], frames: vec![0.0; 6], rewards: Some(vec![1.5, 4.0]) };
+        assert_eq!(scorer.reward_mse(0, 0, &predicted), Some(2.125));
     }
 }

@@ -1,23 +1,55 @@
-//! `report.json` and the PNG grid a person looks at.
+//! `report.json`, the console table and the PNG grid a person looks at.
 
 use std::path::Path;
 
 use serde_json::{json, Value};
 
-use crate::protocol::{Outcome, Protocol, Shown};
+use crate::bootstrap::{Estimate, RESAMPLES};
+use crate::protocol::{Outcome, Protocol, Shown, Summaries};
+use crate::scores::{Reductions, Summary};
 
-/// Mean of `f` over videos, `None` when any video lacks the metric.
-fn mean(outcome: &Outcome, f: impl Fn(&crate::protocol::VideoScores) -> Option<f64>) -> Option<f64> {
-    let v: Option<Vec<f64>> = outcome.videos.iter().map(f).collect();
-    v.filter(|v| !v.is_empty()).map(|v| v.iter().sum::<f64>() / v.len() as f64)
+/// What the report names as the metrics' sources.
+pub struct Sources {
+    /// Checkpoints and data, as JSON.
+    pub files: Value,
+    /// The LPIPS network (`vgg16` or `alexnet`), when one is loaded.
+    pub lpips_net: Option<&'static str>,
 }
 
-/// The report: headline metrics (null with a reason where a metric's weights are missing),
-/// the protocol, speed, and per-video scores.
-pub fn report(outcome: &Outcome, p: &Protocol, sources: Value, missing: &[(String, String)]) -> Value {
+/// The report: every predictor's summary (the model, copy-last, the tokenizer's
+/// reconstruction), the protocol, speed, per-video scores, and the metrics reported missing
+/// with the reason.
+pub fn report(outcome: &Outcome, summaries: &Summaries, p: &Protocol, sources: &Sources, missing: &[(String, String)]) -> Value {
     let missing: serde_json::Map<String, Value> = missing.iter().map(|(k, why)| (k.clone(), json!(why))).collect();
+    let best = outcome.best_samples();
+    let per_video: Vec<Value> = outcome
+        .videos
+        .iter()
+        .enumerate()
+        .map(|(v, (dataset, episode))| {
+            let m = &outcome.model;
+            json!({
+                "dataset": dataset,
+                "episode": episode,
+                "psnr": m.psnr[v],
+                "ssim": m.ssim[v],
+                "lpips": m.lpips.as_ref().map(|l| &l[v]),
+                "reward_mse": m.reward_mse.as_ref().map(|r| &r[v]),
+                "best_sample": best[v],
+                "copy_last_psnr": outcome.copy_last.psnr[v][0],
+                "tokenizer_reconstruction_psnr": outcome.tokenizer_ceiling.psnr[v][0],
+            })
+        })
+        .collect();
     json!({
-        "sources": sources,
+        "sources": sources.files,
+        "metrics": {
+            "lpips_net": sources.lpips_net,
+            "fvd_features": "I3D Kinetics-400 logits (400), clips resized to 224 (bicubic), context frames included",
+            "interval": format!("bootstrap 90 % (percentiles 5 and 95) over test videos, {RESAMPLES} resampled test sets shared by every row"),
+            "reductions": "each sample is scored by its mean over predicted frames; first_sample: each video's first sample; mean_over_samples: each video's mean over its samples; best_of_n: each video's best sample per metric (the paper's protocol); then the mean over videos",
+            "fvd": "single_sample: the first sample of each test video against the real videos (equal counts, every row); all_samples: every sample (the paper's count, the model only)",
+        },
         "protocol": {
             "videos": outcome.videos.len(),
             "samples_per_video": p.samples,
@@ -29,28 +61,48 @@ pub fn report(outcome: &Outcome, p: &Protocol, sources: Value, missing: &[(Strin
             "temperature": p.sampling.temperature,
             "seed": p.seed,
             "kv_cache": p.attention == sampo_model::rollout::Attention::Cached,
-            "best_of_n": "per metric, each sample scored by its mean over predicted frames",
         },
-        "psnr": mean(outcome, |v| Some(v.psnr)),
-        "ssim": mean(outcome, |v| Some(v.ssim)),
-        "lpips": mean(outcome, |v| v.lpips),
-        "fvd": outcome.fvd,
+        "model": summaries.model,
         "baselines": {
-            "copy_last_frame": outcome.copy_last,
-            "tokenizer_reconstruction": outcome.tokenizer_ceiling,
+            "copy_last_frame": summaries.copy_last,
+            "tokenizer_reconstruction": summaries.tokenizer_ceiling,
             "about": "same videos, frames and metrics as the model; one deterministic prediction per video. copy_last_frame repeats the last observed frame; tokenizer_reconstruction is the tokenizer's reconstruction of the true future frames, the ceiling of a transformer over it",
         },
         "missing": missing,
         "seconds_per_video": outcome.rollout_s_per_video,
-        "per_video": outcome.videos,
+        "per_video": per_video,
     })
 }
 
-/// One row per shown video and kind (truth, best sample, random sample, copy-last), one
-/// column per frame; 2-pixel gaps, a wider gap between videos.
+/// The table the console prints: one line per predictor and reduction, each score with its
+/// 90 % interval.
+pub fn table(s: &Summaries) -> String {
+    let n = s.model.samples_per_video;
+    let mut lines = vec![format!("{:<28}{:<26}{:<26}{:<26}{}", "", "PSNR (dB) ↑", "SSIM ↑", "LPIPS ↓", "FVD ↓ (1 sample/video)")];
+    let row = |name: &str, summary: &Summary, pick: fn(&Reductions) -> Estimate, fvd: String| {
+        let metric = |r: Option<&Reductions>, d: usize| r.map_or("missing".into(), |r| pick(r).show(d));
+        format!("{name:<28}{:<26}{:<26}{:<26}{fvd}", metric(Some(&summary.psnr), 2), metric(Some(&summary.ssim), 3), metric(summary.lpips.as_ref(), 3))
+    };
+    let fvd = |summary: &Summary| summary.fvd.map_or("missing".into(), |f| f.single_sample.show(0));
+    lines.push(row("model, first sample", &s.model, |r| r.first_sample, fvd(&s.model)));
+    lines.push(row(&format!("model, mean of {n}"), &s.model, |r| r.mean_over_samples, String::new()));
+    lines.push(row(&format!("model, best of {n}"), &s.model, |r| r.best_of_n, String::new()));
+    lines.push(row("copy last frame", &s.copy_last, |r| r.first_sample, fvd(&s.copy_last)));
+    lines.push(row("tokenizer reconstruction", &s.tokenizer_ceiling, |r| r.first_sample, fvd(&s.tokenizer_ceiling)));
+    if let Some(all) = s.model.fvd.and_then(|f| f.all_samples) {
+        lines.push(format!("model FVD over all {n} samples per video (the paper's count): {}", all.show(0)));
+    }
+    if let Some(r) = &s.model.reward_mse {
+        lines.push(format!("model reward MSE: first sample {}, mean of {n} {}", r.first_sample.show(4), r.mean_over_samples.show(4)));
+    }
+    lines.join("\n")
+}
+
+/// One row per shown video and kind (truth, first sample, best sample, copy-last), one column
+/// per frame; 2-pixel gaps, a wider gap between videos.
 pub fn write_grid(path: &Path, shown: &[Shown], frames: usize, size: usize) -> anyhow::Result<()> {
     anyhow::ensure!(!shown.is_empty(), "no videos to draw");
-    let rows: Vec<&[f32]> = shown.iter().flat_map(|s| [s.truth.as_slice(), &s.best, &s.random, &s.copy_last]).collect();
+    let rows: Vec<&[f32]> = shown.iter().flat_map(|s| [s.truth.as_slice(), &s.first, &s.best, &s.copy_last]).collect();
     sampo_data::picture::write_frame_rows(path, &rows, frames, size, 4)?;
     Ok(())
 }

@@ -57,21 +57,47 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
     // Every metric present and in range; the grid is 4 rows per shown video × 4 frames.
     let out = cwd.join("eval");
     let rep = eval(cwd, tr_dir, &out, &repo().join("weights"), &["--samples", "2", "--videos", "3", "--batch", "6"]);
-    let num = |k: &str| rep[k].as_f64().unwrap_or_else(|| panic!("{k} in {rep}"));
-    assert!((5.0..60.0).contains(&num("psnr")) && (0.0..=1.0).contains(&num("ssim")), "{rep}");
-    assert!((0.0..2.0).contains(&num("lpips")) && num("fvd").is_finite() && num("fvd") >= 0.0, "{rep}");
+    // A score with its interval: the point inside, as the bootstrap's percentiles over
+    // resampled test sets put it for a mean.
+    let estimate = |e: &serde_json::Value, what: &str| {
+        let (v, lo, hi) = (e["value"].as_f64(), e["ci90"][0].as_f64(), e["ci90"][1].as_f64());
+        let (v, lo, hi) = (v.zip(lo).zip(hi)).map(|((v, lo), hi)| (v, lo, hi)).unwrap_or_else(|| panic!("{what}: {e}"));
+        assert!(lo <= hi && v.is_finite(), "{what}: {e}");
+        v
+    };
+    let m = &rep["model"];
+    for reduction in ["first_sample", "mean_over_samples", "best_of_n"] {
+        let num = |k: &str| estimate(&m[k][reduction], &format!("model.{k}.{reduction}"));
+        assert!((5.0..60.0).contains(&num("psnr")) && (0.0..=1.0).contains(&num("ssim")) && (0.0..2.0).contains(&num("lpips")), "{rep}");
+        let (lo, hi) = (m["psnr"][reduction]["ci90"][0].as_f64().unwrap(), m["psnr"][reduction]["ci90"][1].as_f64().unwrap());
+        assert!(lo <= num("psnr") && num("psnr") <= hi, "a mean lies in its percentile interval: {rep}");
+    }
+    // Best of 2 is at least the mean of 2, which is at least the worse sample.
+    let psnr = |r: &str| m["psnr"][r]["value"].as_f64().unwrap();
+    assert!(psnr("best_of_n") >= psnr("mean_over_samples") - 1e-9, "{rep}");
+    for fvd in ["single_sample", "all_samples"] {
+        assert!(estimate(&m["fvd"][fvd], fvd) >= 0.0, "{rep}");
+    }
+    assert_eq!(m["samples_per_video"], 2);
+    assert_eq!(rep["metrics"]["lpips_net"], "vgg16");
     assert_eq!(rep["per_video"].as_array().unwrap().len(), 3);
+    assert_eq!(rep["per_video"][0]["psnr"].as_array().unwrap().len(), 2, "every sample's score is kept");
     assert!(rep["missing"].as_object().unwrap().is_empty());
     let png = std::fs::read(out.join("grid.png")).unwrap();
     let dim = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
     assert_eq!(&png[1..4], b"PNG");
     assert_eq!((dim(16), dim(20)), (4 * 34 + 2, 12 * 34 + 2 + 2 * 6), "3 videos × (truth, best, random, copy-last) rows, 4 frames of 32 px");
     // Both baselines, on the same videos and metrics.
+    // Both baselines, on the same videos and metrics, one prediction each: their three
+    // reductions are one score, and FVD has one fake video per real one, as the model's
+    // single-sample FVD has.
     for name in ["copy_last_frame", "tokenizer_reconstruction"] {
         let b = &rep["baselines"][name];
-        let num = |k: &str| b[k].as_f64().unwrap_or_else(|| panic!("{name}.{k} in {rep}"));
+        let num = |k: &str| estimate(&b[k]["first_sample"], &format!("{name}.{k}"));
         assert!((5.0..99.0).contains(&num("psnr")) && (0.0..=1.0).contains(&num("ssim")), "{name}: {b}");
-        assert!((0.0..2.0).contains(&num("lpips")) && num("fvd").is_finite(), "{name}: {b}");
+        assert!((0.0..2.0).contains(&num("lpips")) && estimate(&b["fvd"]["single_sample"], name) >= 0.0, "{name}: {b}");
+        assert_eq!(b["psnr"]["first_sample"], b["psnr"]["best_of_n"], "{name}: {b}");
+        assert!(b["fvd"]["all_samples"].is_null() && b["samples_per_video"] == 1, "{name}: {b}");
     }
 
     // Greedy: the KV-cache rollout and the recomputed one give the same frames, hence the
@@ -81,7 +107,7 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
     let cached = eval(cwd, tr_dir, &cwd.join("g1"), none, &greedy);
     let recomputed = eval(cwd, tr_dir, &cwd.join("g2"), none, &[&greedy[..], &["--no-cache"]].concat());
     assert_eq!(cached["per_video"], recomputed["per_video"]);
-    assert!(cached["lpips"].is_null() && cached["fvd"].is_null());
+    assert!(cached["model"]["lpips"].is_null() && cached["model"]["fvd"].is_null());
     let why = cached["missing"]["fvd"].as_str().unwrap();
     assert!(why.contains("i3d_kinetics400.safetensors") && why.contains("setup.sh"), "{why}");
 
@@ -96,6 +122,29 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
         assert!(stderr.trim_end().lines().last().unwrap().contains(needle), "{stderr}");
         assert!(!refused.exists());
     }
+
+    // A dataset without test episodes is refused, naming it, unless --allow-train-split.
+    let no_test = cwd.join("no_test_data");
+    let data_root = cwd.join("data");
+    for dataset in std::fs::read_dir(&data_root).unwrap().map(|e| e.unwrap().path()) {
+        let copy = no_test.join(dataset.file_name().unwrap());
+        std::fs::create_dir_all(&copy).unwrap();
+        for file in std::fs::read_dir(&dataset).unwrap().map(|e| e.unwrap().path()) {
+            let name = file.file_name().unwrap().to_string_lossy().to_string();
+            if !(name.starts_with("test_") && dataset.ends_with("synth_push_wide")) {
+                std::os::unix::fs::symlink(&file, copy.join(&name)).unwrap();
+            }
+        }
+    }
+    let args = ["--checkpoint", tr_dir.to_str().unwrap(), "--data", no_test.to_str().unwrap(), "--context", "2", "--horizon", "2", "--out", refused.to_str().unwrap()];
+    let out = sampo_tests::run("sampo-eval", &args, cwd);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    let last = stderr.trim_end().lines().last().unwrap();
+    assert!(last.contains("synth_push_wide: no test episodes") && last.contains("--allow-train-split"), "{stderr}");
+    assert!(!refused.exists());
+    let allowed = eval(cwd, tr_dir, &cwd.join("allowed"), none, &[&greedy[..], &["--data", no_test.to_str().unwrap(), "--allow-train-split"]].concat());
+    assert_eq!(allowed["protocol"]["videos"], 2);
 
     // A checkpoint that is not there: one line, exit 2.
     let bad = sampo_tests::run("sampo-eval", &["--checkpoint", "/no/such/run", "--out", out.to_str().unwrap()], cwd);

@@ -15,7 +15,7 @@ use sampo_data::{ClipRef, IndexOptions, MixtureIndex, Split};
 use sampo_eval::i3d::I3d;
 use sampo_eval::lpips::Lpips;
 use sampo_eval::protocol::{evaluate, MetricNets, Protocol};
-use sampo_eval::report::{report, write_grid};
+use sampo_eval::report::{report, table, write_grid, Sources};
 use sampo_model::rollout::Attention;
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::{transformer, SampoTransformer};
@@ -86,9 +86,17 @@ struct Cli {
     /// quantisers and the metric networks run in f32.
     #[arg(long)]
     precision: Option<Precision>,
-    /// Folder with `lpips_alexnet.safetensors` and `i3d_kinetics400.safetensors`.
+    /// Folder with `lpips_vgg16.safetensors` (or `lpips_alexnet.safetensors`) and
+    /// `i3d_kinetics400.safetensors`.
     #[arg(long, default_value = "weights")]
     weights: PathBuf,
+    /// LPIPS network: `vgg16` (the paper's) or `alexnet`.
+    #[arg(long, default_value = "vgg16", value_parser = ["vgg16", "alexnet"])]
+    lpips_net: String,
+    /// Score a dataset that has no test episodes on its training episodes (it is refused
+    /// otherwise: a model is never scored on what it trained on without saying so).
+    #[arg(long)]
+    allow_train_split: bool,
     /// Output folder.
     #[arg(long)]
     out: PathBuf,
@@ -155,13 +163,35 @@ fn weight_dtype(cli: &Cli) -> FloatDType {
     sampo_ops::device::float_dtype(cli.precision.unwrap_or(default))
 }
 
-/// Refuses a protocol whose clips would run past the end of a test episode (the last frame
+/// The episodes to score: every dataset's test episodes. A dataset without any is refused,
+/// naming it, unless `--allow-train-split` scores its training episodes instead.
+fn scored_episodes(cli: &Cli, index: &MixtureIndex) -> anyhow::Result<Vec<(usize, Split, usize)>> {
+    let mut episodes = Vec::new();
+    for (d, dataset) in index.datasets.iter().enumerate() {
+        let split = match index.episode_count(d, Split::Test) {
+            0 if cli.allow_train_split => {
+                tracing::warn!("{}: no test episodes; scoring its training episodes (--allow-train-split)", dataset.name);
+                Split::Train
+            }
+            0 => anyhow::bail!(
+                "{}/{}: no test episodes (test_eps_*.npz); pass --allow-train-split to score its training episodes",
+                index.store.url(),
+                dataset.name
+            ),
+            _ => Split::Test,
+        };
+        episodes.extend((0..index.episode_count(d, split)).map(|e| (d, split, e)));
+    }
+    Ok(episodes)
+}
+
+/// Refuses a protocol whose clips would run past the end of a scored episode (the last frame
 /// would repeat and be scored as a prediction) or past the sequence the model was trained on.
-fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex) -> anyhow::Result<()> {
+fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: &[(usize, Split, usize)]) -> anyhow::Result<()> {
     let t = cli.context + cli.horizon;
-    let shortest = (0..index.datasets.len())
-        .flat_map(|d| (0..index.episode_count(d, Split::Test)).map(move |e| (d, e)))
-        .map(|(d, e)| (index.episode_len(d, Split::Test, e), index.clip_span(d, t), index.episode_key(d, Split::Test, e)))
+    let shortest = episodes
+        .iter()
+        .map(|&(d, split, e)| (index.episode_len(d, split, e), index.clip_span(d, t), index.episode_key(d, split, e)))
         .filter(|(len, span, _)| len < span)
         .min_by_key(|(len, _, _)| *len);
     if let Some((len, span, key)) = shortest {
@@ -214,8 +244,8 @@ fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
     Ok(MixtureIndex::build_with(&root, &mixture, options)?)
 }
 
-fn metric_nets(weights: &Path, device: &Device, missing: &mut Vec<(String, String)>) -> MetricNets {
-    let lpips = Lpips::load(&weights.join("lpips_alexnet.safetensors"), device)
+fn metric_nets(weights: &Path, lpips_net: &str, device: &Device, missing: &mut Vec<(String, String)>) -> MetricNets {
+    let lpips = Lpips::load(&weights.join(format!("lpips_{lpips_net}.safetensors")), device)
         .map_err(|e| missing.push(("lpips".into(), e.to_string())))
         .ok();
     let i3d = I3d::load(&weights.join("i3d_kinetics400.safetensors"), device).map_err(|e| missing.push(("fvd".into(), e.to_string()))).ok();
@@ -230,21 +260,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     ensure!(cli.context >= 1 && cli.horizon >= 1, "--context and --horizon must be >= 1");
     let located = locate(&cli)?;
     let index = test_index(&cli, &located)?;
-    check_protocol_fits(&cli, &located, &index)?;
+    let episodes = scored_episodes(&cli, &index)?;
+    check_protocol_fits(&cli, &located, &index, &episodes)?;
     let device = sampo_ops::device::select(cli.device, sampo_ops::device::local_rank())?;
     std::fs::create_dir_all(&cli.out).with_context(|| format!("creating {}", cli.out.display()))?;
     let m = load_models(&located, &device, weight_dtype(&cli))?;
     let t = cli.context + cli.horizon;
-    let mut videos: Vec<ClipRef> = (0..index.datasets.len())
-        .flat_map(|d| (0..index.episode_count(d, Split::Test)).map(move |e| (d, e)))
-        .map(|(d, e)| index.first_clip(d, Split::Test, e, t))
-        .collect();
+    let mut videos: Vec<(Split, ClipRef)> = episodes.iter().map(|&(d, split, e)| (split, index.first_clip(d, split, e, t))).collect();
     if let Some(n) = cli.videos {
         videos.truncate(n);
     }
-    ensure!(!videos.is_empty(), "no test videos");
+    ensure!(videos.len() >= 2, "{} test videos: FVD and intervals need at least 2", videos.len());
     let mut missing = Vec::new();
-    let nets = metric_nets(&cli.weights, &device, &mut missing);
+    let nets = metric_nets(&cli.weights, &cli.lpips_net, &device, &mut missing);
     let protocol = Protocol {
         samples: cli.samples,
         context: cli.context,
@@ -257,23 +285,22 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     tracing::info!("{} test videos × {} samples, {} + {} frames", videos.len(), cli.samples, cli.context, cli.horizon);
     let size = located.tok_cfg.image_size;
     let outcome = evaluate(&m.tok, &m.model, &nets, &index, &videos, size, located.model_cfg.action_dim, &protocol, &device)?;
-    let mut sources = json!({ "transformer": located.model_path, "tokenizer": located.tok_path });
-    sources["data"] = json!(index.store.url());
-    let rep = report(&outcome, &protocol, sources, &missing);
+    let summaries = outcome.summarise(cli.seed);
+    let files = json!({ "transformer": located.model_path, "tokenizer": located.tok_path, "data": index.store.url() });
+    let sources = Sources { files, lpips_net: nets.lpips.as_ref().map(|l| l.trunk().name()) };
+    let rep = report(&outcome, &summaries, &protocol, &sources, &missing);
     std::fs::write(cli.out.join("report.json"), serde_json::to_string_pretty(&rep)?)?;
     write_grid(&cli.out.join("grid.png"), &outcome.shown, t, size)?;
-    let metrics = |v: &Value| {
-        let show = |k: &str| v[k].as_f64().map_or("missing".to_string(), |x| format!("{x:.4}"));
-        format!("PSNR {} SSIM {} LPIPS {} FVD {}", show("psnr"), show("ssim"), show("lpips"), show("fvd"))
-    };
     println!(
-        "model:                    {} ({} videos × {} samples, {:.2} s/video)",
-        metrics(&rep),
+        "{} test videos × {} samples, {} + {} frames, {:.2} s/video; 90 % bootstrap intervals over videos; LPIPS {}",
         videos.len(),
         cli.samples,
-        outcome.rollout_s_per_video
+        cli.context,
+        cli.horizon,
+        outcome.rollout_s_per_video,
+        sources.lpips_net.unwrap_or("missing")
     );
-    println!("copy last frame:          {}", metrics(&rep["baselines"]["copy_last_frame"]));
-    println!("tokenizer reconstruction: {} → {}", metrics(&rep["baselines"]["tokenizer_reconstruction"]), cli.out.join("report.json").display());
+    println!("{}", table(&summaries));
+    println!("→ {}", cli.out.join("report.json").display());
     Ok(())
 }

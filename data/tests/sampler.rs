@@ -270,8 +270,9 @@ fn augmentation_crops_every_frame_alike_and_spares_validation() {
         contrast: 0.2,
         saturation: 0.2,
     };
-    let plain = build(dir.path(), IndexOptions::default()).unwrap();
-    let aug = build(dir.path(), IndexOptions { augment: Some(cfg), ..Default::default() }).unwrap();
+    // One episode of each dataset held out to validate on.
+    let plain = build(dir.path(), IndexOptions { val_fraction: 0.34, ..Default::default() }).unwrap();
+    let aug = build(dir.path(), IndexOptions { augment: Some(cfg), val_fraction: 0.34, ..Default::default() }).unwrap();
     let mut rects = std::collections::HashSet::new();
     for slot in 0..20 {
         let r = aug.clip_ref(Split::Train, 2, 7, slot, 4);
@@ -296,14 +297,15 @@ fn augmentation_crops_every_frame_alike_and_spares_validation() {
                 }
             }
         }
-        assert!(aug.clip_ref(Split::Test, 2, 7, slot, 4).augment.is_none());
+        assert!(aug.clip_ref(Split::Val, 2, 7, slot, 4).augment.is_none());
     }
     assert!(rects.len() > 10, "crops vary from clip to clip");
 }
 
 fn prompting(dropout: f64) -> IndexOptions {
     let config = sampo_config::MotionPromptConfig { dropout, ..Default::default() };
-    IndexOptions { motion_prompt: Some(sampo_data::prompt::PromptSpec { config, context_frames: 2 }), ..Default::default() }
+    let motion_prompt = Some(sampo_data::prompt::PromptSpec { config, context_frames: 2 });
+    IndexOptions { motion_prompt, val_fraction: 0.34, ..Default::default() }
 }
 
 /// Prompt dropout is drawn per slot: 1.0 withholds every training prompt, 0.0 none;
@@ -320,7 +322,7 @@ fn prompt_dropout_per_slot_and_never_on_validation() {
         assert!(a.prompt.is_some() && n.prompt.is_none());
         assert_eq!((a.frames.clone(), a.actions.clone()), (n.frames, n.actions), "same clip either way");
         kept += h.prompt.is_some() as usize;
-        assert!(none.load_slot(Split::Test, 1, 2, slot, 4, 64, 4).unwrap().prompt.is_some());
+        assert!(none.load_slot(Split::Val, 1, 2, slot, 4, 64, 4).unwrap().prompt.is_some());
     }
     assert!((10..=30).contains(&kept), "about half of 40 kept: {kept}");
 }
@@ -340,8 +342,8 @@ fn stored_tracks_are_used_when_present() {
     let mix = mixture("[[datasets]]\nname = \"tracked\"\nweight = 1\n");
     let index = MixtureIndex::build_with(dir.path().to_str().unwrap(), &mix, prompting(0.0)).unwrap();
     assert_eq!(sampo_data::read_episode(&ds.join("train_eps_00000000.npz")).unwrap().tracks, ep.tracks, "tracks round-trip");
-    let r = index.first_clip(0, Split::Test, 0, 4);
-    let clip = index.load_clip(Split::Test, &r, 64, 2).unwrap();
+    let r = index.first_clip(0, Split::Train, 0, 4);
+    let clip = index.load_clip(Split::Train, &r, 64, 2).unwrap();
     let prompt = clip.prompt.unwrap();
     let last = &clip.frames[3 * 4096..2 * 3 * 4096]; // observed frame 1
     let differs = |i: usize| (0..3).any(|c| prompt[c * 4096 + i] != last[c * 4096 + i]);

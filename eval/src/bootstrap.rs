@@ -4,7 +4,14 @@
 //!
 //! One set of [`Resamples`] (videos drawn with replacement, seeded) serves every predictor and
 //! metric of a report: the intervals are paired, the same resampled test sets throughout.
-//! Intervals are the percentile bootstrap's, `[q₅, q₉₅]` for 90 %.
+//!
+//! An interval is the bootstrap distribution's 5th to 95th percentiles re-centred on the
+//! estimate: `[θ̂ − (m* − q₅), θ̂ + (q₉₅ − m*)]`, `m*` the mean over resampled sets. For a
+//! mean over videos `m* ≈ θ̂` and this is the plain percentile interval; a distance such as
+//! FVD is raised by the repeated videos of a resampled set alone (paired fake and real
+//! features whose mean difference gains `tr Σ_d / n`), so its plain percentiles can lie wholly
+//! above the estimate. Re-centring keeps the spread, which is what the interval reports,
+//! without that resampling bias.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -18,7 +25,7 @@ pub const RESAMPLES: usize = 1000;
 pub struct Estimate {
     /// The score on the test set itself.
     pub value: f64,
-    /// The 5th and 95th percentiles of the score over resampled test sets.
+    /// The 90 % interval: the spread of the score over resampled test sets, re-centred on it.
     pub ci90: [f64; 2],
 }
 
@@ -46,7 +53,10 @@ impl Resamples {
         let all: Vec<usize> = (0..videos).collect();
         let mut draws: Vec<f64> = self.0.iter().map(|set| stat(set)).collect();
         draws.sort_by(f64::total_cmp);
-        Estimate { value: stat(&all), ci90: [quantile(&draws, 0.05), quantile(&draws, 0.95)] }
+        let value = stat(&all);
+        let centre = draws.iter().sum::<f64>() / draws.len() as f64;
+        let (lo, hi) = (quantile(&draws, 0.05), quantile(&draws, 0.95));
+        Estimate { value, ci90: [value - (centre - lo), value + (hi - centre)] }
     }
 
     /// The mean over videos of `per_video`, with its interval.

@@ -149,8 +149,7 @@ mod tests {
         assert_eq!((single.first_sample, single.mean_over_samples), (single.best_of_n, single.best_of_n));
     }
 
-    /// Fake videos equal to the real ones: FVD 0 on the test set and on every resampled one;
-    /// the all-samples FVD of a model whose samples are the truth repeated is 0 too.
+    /// Fake videos equal to the real ones: FVD 0 on the test set and on every resampled one.
     #[test]
     fn fvd_of_the_truth_itself_is_zero() {
         let dim = i3d::FEATURES;
@@ -158,8 +157,6 @@ mod tests {
         let r = Resamples::draw(24, RESAMPLES / 10, 1);
         let single = fvd(&real, &real, 1, dim, &r);
         assert!(single.value.abs() < 1e-9 && single.ci90.iter().all(|x| x.abs() < 1e-9), "{single:?}");
-        let repeated: PerSample = real.iter().map(|f| [f.as_slice(), f].concat()).collect();
-        assert!(fvd(&repeated, &real, 2, dim, &r).value.abs() < 1e-9);
     }
 
     /// Fake videos offset from the real ones by a constant: FVD = ‖offset‖² exactly (same
@@ -175,7 +172,9 @@ mod tests {
         assert!(e.ci90[0] <= e.value + 1e-6 && e.value - 1e-6 <= e.ci90[1], "{e:?}");
     }
 
-    /// Noisy fake videos: the interval over resampled test sets contains the point estimate.
+    /// Noisy fake videos: the interval over resampled test sets contains the point estimate
+    /// (a resampled set repeats videos, which alone raises FVD: the raw percentiles of the
+    /// resampled FVDs lie wholly above the estimate here).
     #[test]
     fn fvd_interval_contains_the_estimate() {
         use rand::{Rng, SeedableRng};

@@ -137,9 +137,9 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
         }
     }
     let args = ["--checkpoint", tr_dir.to_str().unwrap(), "--data", no_test.to_str().unwrap(), "--context", "2", "--horizon", "2", "--out", refused.to_str().unwrap()];
-    let out = sampo_tests::run("sampo-eval", &args, cwd);
-    let stderr = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    let refusal = sampo_tests::run("sampo-eval", &args, cwd);
+    let stderr = String::from_utf8_lossy(&refusal.stderr);
+    assert_eq!(refusal.status.code(), Some(2), "{stderr}");
     let last = stderr.trim_end().lines().last().unwrap();
     assert!(last.contains("synth_push_wide: no test episodes") && last.contains("--allow-train-split"), "{stderr}");
     assert!(!refused.exists());

@@ -296,7 +296,8 @@ recipe)
     #   bash bench/gpu.sh recipe tokenizer|transformer [OUT_DIR] [SECONDS]   # trains for at most SECONDS
     #   bash bench/gpu.sh recipe tokenizer-contiguous [OUT_DIR] [SECONDS]    # the tokenizer on 2 + 4 contiguous frames
     #                                                                        # (the sampler before random selection), for comparison
-    # RECIPE_STEPS=N sets train.steps of a training stage (equal step budgets for a comparison).
+    # RECIPE_SET="key=value …" adds --set overrides to a training stage (say equal step
+    # budgets for a comparison: RECIPE_SET="train.steps=300 optim.warmup_steps=50").
     #   bash bench/gpu.sh recipe eval [OUT_DIR]                              # report.json, grid.png
     #   bash bench/gpu.sh recipe all [OUT_DIR] [TOKENIZER_S] [TRANSFORMER_S] # all three in one call
     # The data is ../shared/data/metaworld-expert, or $SAMPO_DATA where that does not travel.
@@ -314,7 +315,7 @@ recipe)
         if [ "$stage" = tokenizer-contiguous ]; then
             extra=(--set data.frame_selection=contiguous --set data.sequence_length=6 --set run_dir=runs/metaworld_tokenizer-contiguous)
         fi
-        [ -z "${RECIPE_STEPS:-}" ] || extra+=(--set "train.steps=$RECIPE_STEPS")
+        for kv in ${RECIPE_SET:-}; do extra+=(--set "$kv"); done
         # timeout is the backstop should a step or the final checkpoint hang.
         rc=0
         timeout --signal=KILL $((${secs%.*} + 120)) bench/bin/sampo-train --config "$config" \

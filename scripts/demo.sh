@@ -36,6 +36,6 @@ echo "checkpoints: runs/tiny_tokenizer/checkpoints/latest, runs/tiny_transformer
 # Every test video of the mixture (4 per dataset), 4 sampled rollouts each, 2 observed + 2
 # predicted frames (the clip length the tiny configs train on).
 ./target/release/sampo-eval --checkpoint runs/tiny_transformer --samples 4 --context 2 --horizon 2 --out runs/tiny_eval
-echo "evaluation: runs/tiny_eval/report.json, runs/tiny_eval/grid.png (rows: truth, best sample, random sample, copy-last)"
+echo "evaluation: runs/tiny_eval/report.json, runs/tiny_eval/grid.png (rows: truth, first sample, best sample, copy-last)"
 
 ./target/release/sampo-data prompts --data "$data" --mixture configs/mixtures/synthetic.toml --context 4 --clips 6 --out runs/prompts.png

@@ -53,8 +53,9 @@ pub struct RldsSpec {
     /// The reward, a scalar feature; `None` reads `reward` when the dataset has one.
     #[serde(default)]
     pub reward: Option<String>,
-    /// The TFDS split that validates (`test` unless the dataset names it otherwise, e.g.
-    /// `val`); a dataset without it validates on its training episodes.
+    /// The TFDS split `sampo-eval` scores (`test` unless the dataset names it otherwise, e.g.
+    /// `val`); a dataset without it is refused there unless `--allow-train-split`. Training
+    /// validates on a held-out share of the `train` split.
     #[serde(default = "default_test_split")]
     pub test_split: String,
 }

@@ -97,7 +97,12 @@ impl DataConfig {
     /// Frames after the context a clip's future frames come from: `future_window`, or the
     /// future frames themselves.
     pub fn future_span(&self) -> usize {
-        self.future_window.unwrap_or(self.sequence_length - self.context_frames)
+        self.future_window.unwrap_or(self.future_frames())
+    }
+
+    /// Frames of a clip after its context (0 for a config whose context is refused).
+    pub fn future_frames(&self) -> usize {
+        self.sequence_length.saturating_sub(self.context_frames)
     }
 }
 
@@ -396,7 +401,7 @@ impl RunConfig {
         c.require(self.train.perceptual_weight >= 0.0, "train.perceptual_weight", "must be >= 0");
         c.require(self.train.time_limit_s.is_none_or(|s| s >= 0.0), "train.time_limit_s", "must be >= 0");
         c.require((0.0..1.0).contains(&d.val_fraction), "data.val_fraction", format!("must be in [0, 1), found {}", d.val_fraction));
-        let future = d.sequence_length.saturating_sub(d.context_frames);
+        let future = d.future_frames();
         c.require(
             d.future_span() >= future,
             "data.future_window",
@@ -479,6 +484,6 @@ impl RunConfig {
 
     /// Future frames per clip.
     pub fn future_frames(&self) -> usize {
-        self.data.sequence_length - self.data.context_frames
+        self.data.future_frames()
     }
 }

@@ -477,27 +477,31 @@ fn settle_action_width(store: &Store, dataset: &str, splits: [&mut Listing; 3], 
     Ok(want)
 }
 
-/// Moves `fraction` of `train`'s episodes (rounded, at least one, never all) to `val`: those
-/// whose names hash lowest, so the choice depends on neither listing order nor world size.
+/// Moves to `val` each of `train`'s episodes whose name hashes below `fraction` of the hash
+/// range (so whether an episode is held out depends on it alone: neither on the listing's
+/// order, nor on which other episodes a stage's clip length or a width check left out), at
+/// least one and never all of them (the lowest or highest hash decides).
 fn hold_out(train: &mut Listing, val: &mut Listing, fraction: f64) {
     let n = train.entries.len();
     if n < 2 {
         return;
     }
-    let k = ((n as f64 * fraction).round() as usize).clamp(1, n - 1);
     let hash = |e: &EpisodeEntry| {
         let name = format!("{}#{}", e.file, e.record.map_or(0, |r| r.number));
         name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| splitmix64(h ^ b as u64))
     };
-    let mut order: Vec<(u64, usize)> = train.entries.iter().enumerate().map(|(i, (e, _))| (hash(e), i)).collect();
-    order.sort_unstable();
-    let mut held = vec![false; n];
-    for &(_, i) in &order[..k] {
-        held[i] = true;
+    let hashes: Vec<u64> = train.entries.iter().map(|(e, _)| hash(e)).collect();
+    let threshold = (fraction * u64::MAX as f64) as u64;
+    let mut held: Vec<bool> = hashes.iter().map(|&h| h < threshold).collect();
+    if !held.contains(&true) {
+        held[(0..n).min_by_key(|&i| hashes[i]).expect("n >= 2")] = true;
+    }
+    if !held.contains(&false) {
+        held[(0..n).max_by_key(|&i| hashes[i]).expect("n >= 2")] = false;
     }
     let entries = std::mem::take(&mut train.entries);
-    for (i, entry) in entries.into_iter().enumerate() {
-        let split = if held[i] { &mut val.entries } else { &mut train.entries };
+    for (entry, held) in entries.into_iter().zip(held) {
+        let split = if held { &mut val.entries } else { &mut train.entries };
         split.push(entry);
     }
 }
@@ -668,7 +672,7 @@ impl MixtureIndex {
     /// `0..c`, then `seq_len − c` steps drawn without replacement from `c..c + window`, sorted.
     fn random_frames(&self, dataset: usize, len: usize, random: RandomFrames, seq_len: usize, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
         let RandomFrames { context, window } = random;
-        assert!(context < seq_len && seq_len - context <= window, "{} future frames do not fit a window of {window}", seq_len - context);
+        assert!(context < seq_len && seq_len - context <= window, "{seq_len} frames after {context} context frames do not fit a window of {window}");
         let span = self.clip_span(dataset, context + window);
         let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
         // A partial Fisher–Yates shuffle of the window's steps: the first `seq_len − c` drawn.
@@ -847,8 +851,34 @@ pub fn clip_from_episode(ep: &Episode, r: &ClipRef, image_size: usize, action_di
 
 #[cfg(test)]
 mod tests {
-    use super::read_until_fatal;
+    use super::{hold_out, read_until_fatal, EpisodeEntry, Listing};
     use std::sync::atomic::{AtomicUsize, Ordering};
+
+    fn listing(files: impl Iterator<Item = usize>) -> Listing {
+        let entries = files.map(|i| (EpisodeEntry { file: format!("train_eps_{i:08}.npz"), len: 32, record: None }, 4)).collect();
+        Listing { entries, ..Listing::default() }
+    }
+
+    fn held(train: Listing, fraction: f64) -> Vec<String> {
+        let (mut train, mut val) = (train, Listing::default());
+        hold_out(&mut train, &mut val, fraction);
+        val.entries.into_iter().map(|(e, _)| e.file).collect()
+    }
+
+    /// About `fraction` of 2000 episodes are held out (within 4 standard deviations), each by
+    /// its own name: dropping other episodes (a stage's longer clips, a width check) changes
+    /// nothing for those left; at least one is held out and one trains.
+    #[test]
+    fn hold_out_decides_each_episode_by_its_name() {
+        let all = held(listing(0..2000), 0.05);
+        let sd = (2000.0 * 0.05 * 0.95f64).sqrt();
+        assert!((all.len() as f64 - 100.0).abs() < 4.0 * sd, "{} of 2000", all.len());
+        let odd = held(listing((0..2000).filter(|i| i % 2 == 1)), 0.05);
+        assert_eq!(odd, all.iter().filter(|f| f[10..18].parse::<usize>().unwrap() % 2 == 1).cloned().collect::<Vec<_>>());
+        assert_eq!(held(listing(0..2), 1e-9).len(), 1);
+        assert_eq!(held(listing(0..5), 0.999_999).len(), 4);
+        assert!(held(listing(0..1), 0.5).is_empty(), "a lone episode trains");
+    }
 
     /// Items up to the first fatal one are all read, on any thread count; on one thread,
     /// nothing after it is.

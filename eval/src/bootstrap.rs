@@ -48,6 +48,11 @@ impl Resamples {
         Resamples((0..count).map(|_| (0..videos).map(|_| rng.random_range(0..videos)).collect()).collect())
     }
 
+    /// The first `count` of these resampled sets (a costly statistic's interval from fewer).
+    pub fn first(&self, count: usize) -> Self {
+        Resamples(self.0[..count.min(self.0.len())].to_vec())
+    }
+
     /// `stat` of the whole test set, with the interval of `stat` over the resampled sets.
     pub fn estimate(&self, videos: usize, stat: impl Fn(&[usize]) -> f64) -> Estimate {
         let all: Vec<usize> = (0..videos).collect();

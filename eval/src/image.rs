@@ -5,14 +5,13 @@
 //! Frames are planar `[3, H, W]` in `[0, 1]`.
 
 /// `10·log10(1 / MSE)` over every value of the frame.
+/// An exact match scores 100 dB (MSE floored at 1e-10, as the trainer's validation does),
+/// not scikit-image's infinity: one static clip copied exactly would otherwise make every mean
+/// and interval over videos infinite or NaN.
 pub fn psnr(pred: &[f32], truth: &[f32]) -> f64 {
     assert_eq!(pred.len(), truth.len());
     let mse = pred.iter().zip(truth).map(|(p, t)| (*p as f64 - *t as f64).powi(2)).sum::<f64>() / pred.len() as f64;
-    if mse == 0.0 {
-        f64::INFINITY
-    } else {
-        10.0 * (1.0 / mse).log10()
-    }
+    10.0 * (1.0 / mse.max(1e-10)).log10()
 }
 
 /// Window half-width: scikit-image truncates its Gaussian at 3.5σ, an 11-tap window for σ = 1.5.
@@ -84,7 +83,7 @@ mod tests {
     #[test]
     fn identical_frames_are_perfect() {
         let f: Vec<f32> = (0..3 * 16 * 16).map(|i| (i % 7) as f32 / 7.0).collect();
-        assert_eq!(psnr(&f, &f), f64::INFINITY);
+        assert_eq!(psnr(&f, &f), 100.0);
         assert!((ssim(&f, &f, 3, 16, 16) - 1.0).abs() < 1e-12);
     }
 

@@ -67,8 +67,9 @@ pub struct Shown {
 
 /// What an evaluation found.
 pub struct Outcome {
-    /// The test videos, in order.
-    pub videos: Vec<(String, usize)>,
+    /// The scored videos, in order: dataset, split (the test split, or the training split
+    /// where `--allow-train-split` let a dataset without test episodes in) and episode.
+    pub videos: Vec<(String, Split, usize)>,
     /// The model's scores, `N` samples per video.
     pub model: PredictorScores,
     /// The last observed frame repeated over the horizon.
@@ -104,6 +105,13 @@ impl Outcome {
     /// The sample with the best PSNR of each video (the earliest on a tie).
     pub fn best_samples(&self) -> Vec<usize> {
         self.model.psnr.iter().map(|s| best_index(s)).collect()
+    }
+
+    /// Datasets scored on their training episodes (`--allow-train-split`), each once.
+    pub fn scored_on_train(&self) -> Vec<&str> {
+        let mut names: Vec<&str> = self.videos.iter().filter(|(_, split, _)| *split == Split::Train).map(|(d, _, _)| d.as_str()).collect();
+        names.dedup();
+        names
     }
 }
 
@@ -151,7 +159,7 @@ pub fn evaluate(
     let scorer = Scorer { nets, clips: &clips, p, size: image_size, device };
     let jobs: Vec<(usize, usize)> = (0..videos.len()).flat_map(|v| (0..p.samples).map(move |s| (v, s))).collect();
     let mut scores = PredictorScores::default();
-    let mut kept: Vec<Vec<Vec<f32>>> = vec![Vec::new(); videos.len().min(SHOWN_VIDEOS)];
+    let mut kept: Vec<Kept> = (0..videos.len().min(SHOWN_VIDEOS)).map(|_| Kept::default()).collect();
     let frame_len = 3 * image_size * image_size;
     let mut rollout_s = 0.0;
     let progress = indicatif::ProgressBar::new(jobs.len() as u64);
@@ -180,8 +188,8 @@ pub fn evaluate(
         let predicted = Predicted { rows: &rows, frames, rewards };
         scorer.add(&mut scores, &predicted, p.samples);
         let per_sample = p.horizon * frame_len;
-        for (row, &(v, _)) in chunk.iter().enumerate().filter(|(_, (v, _))| *v < SHOWN_VIDEOS) {
-            kept[v].push(predicted.frames[row * per_sample..(row + 1) * per_sample].to_vec());
+        for (row, &(v, s)) in chunk.iter().enumerate().filter(|(_, (v, _))| *v < SHOWN_VIDEOS) {
+            kept[v].offer(s, scores.psnr[v][s], &predicted.frames[row * per_sample..(row + 1) * per_sample]);
         }
         progress.inc(b as u64);
     }
@@ -193,21 +201,41 @@ pub fn evaluate(
     });
     let copy_last = scorer.deterministic(&|rows| copy_last_frame(rows, &clips, p, image_size));
     let tokenizer_ceiling = scorer.deterministic(&|rows| reconstruct_future(tok, rows, &clips, p, image_size, device));
-    let best = scores.psnr.iter().map(|s| best_index(s));
-    let shown = kept
-        .into_iter()
-        .zip(best)
-        .enumerate()
-        .map(|(v, (samples, best))| Shown {
-            truth: clips[v].frames[..t * frame_len].to_vec(),
-            first: with_context(&[v], &clips, &samples[0], p, image_size),
-            best: with_context(&[v], &clips, &samples[best], p, image_size),
-            copy_last: with_context(&[v], &clips, &copy_last_frame(&[v], &clips, p, image_size), p, image_size),
-        })
-        .collect();
-    let videos = videos.iter().map(|(_, r)| (index.datasets[r.dataset].name.clone(), r.episode)).collect();
+    let shown = kept.into_iter().enumerate().map(|(v, k)| k.shown(v, &clips, p, image_size)).collect();
+    let videos = videos.iter().map(|(split, r)| (index.datasets[r.dataset].name.clone(), *split, r.episode)).collect();
     let rollout_s_per_video = rollout_s / clips.len() as f64;
     Ok(Outcome { videos, model: scores, copy_last, tokenizer_ceiling, real_features, rollout_s_per_video, shown })
+}
+
+/// What a shown video keeps while its samples come in: the first, and the best by PSNR so far
+/// (strictly better only: a tie keeps the earlier, as [`Outcome::best_samples`] does).
+#[derive(Default)]
+struct Kept {
+    first: Vec<f32>,
+    best: Option<(f64, Vec<f32>)>,
+}
+
+impl Kept {
+    fn offer(&mut self, sample: usize, psnr: f64, frames: &[f32]) {
+        if sample == 0 {
+            self.first = frames.to_vec();
+        }
+        if self.best.as_ref().is_none_or(|(best, _)| psnr > *best) {
+            self.best = Some((psnr, frames.to_vec()));
+        }
+    }
+
+    /// Video `v`'s rows of the grid, context frames in front.
+    fn shown(self, v: usize, clips: &[Clip], p: &Protocol, size: usize) -> Shown {
+        let frame_len = 3 * size * size;
+        let full = |pred: &[f32]| with_context(&[v], clips, pred, p, size);
+        Shown {
+            truth: clips[v].frames[..(p.context + p.horizon) * frame_len].to_vec(),
+            first: full(&self.first),
+            best: full(&self.best.expect("samples >= 1").1),
+            copy_last: full(&copy_last_frame(&[v], clips, p, size)),
+        }
+    }
 }
 
 impl Scorer<'_> {

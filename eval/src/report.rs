@@ -26,10 +26,11 @@ pub fn report(outcome: &Outcome, summaries: &Summaries, p: &Protocol, sources: &
         .videos
         .iter()
         .enumerate()
-        .map(|(v, (dataset, episode))| {
+        .map(|(v, (dataset, split, episode))| {
             let m = &outcome.model;
             json!({
                 "dataset": dataset,
+                "split": split.prefix(),
                 "episode": episode,
                 "psnr": m.psnr[v],
                 "ssim": m.ssim[v],
@@ -46,9 +47,9 @@ pub fn report(outcome: &Outcome, summaries: &Summaries, p: &Protocol, sources: &
         "metrics": {
             "lpips_net": sources.lpips_net,
             "fvd_features": "I3D Kinetics-400 logits (400), clips resized to 224 (bicubic), context frames included",
-            "interval": format!("bootstrap 90 % (percentiles 5 and 95) over test videos, {RESAMPLES} resampled test sets shared by every row"),
+            "interval": format!("bootstrap 90 % over test videos, {RESAMPLES} resampled test sets shared by every row: the 5th to 95th percentiles of the resampled scores, re-centred on the estimate ([v - (m - q5), v + (q95 - m)], m their mean)"),
             "reductions": "each sample is scored by its mean over predicted frames; first_sample: each video's first sample; mean_over_samples: each video's mean over its samples; best_of_n: each video's best sample per metric (the paper's protocol); then the mean over videos",
-            "fvd": "single_sample: the first sample of each test video against the real videos (equal counts, every row); all_samples: every sample (the paper's count, the model only)",
+            "fvd": "single_sample: the first sample of each test video against the real videos (equal counts, every row); all_samples: every sample (the paper's count, the model only; past 400 fake videos its interval comes from the first 100 resampled test sets)",
         },
         "protocol": {
             "videos": outcome.videos.len(),
@@ -61,6 +62,7 @@ pub fn report(outcome: &Outcome, summaries: &Summaries, p: &Protocol, sources: &
             "temperature": p.sampling.temperature,
             "seed": p.seed,
             "kv_cache": p.attention == sampo_model::rollout::Attention::Cached,
+            "scored_on_training_episodes": outcome.scored_on_train(),
         },
         "model": summaries.model,
         "baselines": {

@@ -13,7 +13,7 @@
 
 use serde::Serialize;
 
-use crate::bootstrap::{Estimate, Resamples};
+use crate::bootstrap::{Estimate, Resamples, RESAMPLES};
 use crate::frechet::feature_distance;
 use crate::i3d;
 
@@ -114,9 +114,13 @@ impl PredictorScores {
     /// The summary of these scores, against `real_features` (`[video][400]`) for FVD.
     pub fn summarise(&self, real_features: Option<&PerSample>, r: &Resamples) -> Summary {
         let n = self.samples();
+        // Past 400 fake rows (the paper's 256 videos × 100 samples) a resampled FVD takes the
+        // covariance route, two 400² eigendecompositions and a rows × 400² product each: its
+        // interval comes from a tenth of the resampled sets.
+        let all_samples_r = if n * real_features.map_or(0, Vec::len) >= i3d::FEATURES { r.first(RESAMPLES / 10) } else { r.clone() };
         let fvd = self.features.as_ref().zip(real_features).map(|(fake, real)| FvdScores {
             single_sample: fvd(fake, real, 1, i3d::FEATURES, r),
-            all_samples: (n > 1).then(|| fvd(fake, real, n, i3d::FEATURES, r)),
+            all_samples: (n > 1).then(|| fvd(fake, real, n, i3d::FEATURES, &all_samples_r)),
         });
         Summary {
             samples_per_video: n,
@@ -132,7 +136,6 @@ impl PredictorScores {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::bootstrap::RESAMPLES;
 
     /// By hand: two videos, three samples each.
     #[test]

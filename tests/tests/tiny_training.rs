@@ -86,8 +86,7 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
     let png = std::fs::read(out.join("grid.png")).unwrap();
     let dim = |at: usize| u32::from_be_bytes(png[at..at + 4].try_into().unwrap());
     assert_eq!(&png[1..4], b"PNG");
-    assert_eq!((dim(16), dim(20)), (4 * 34 + 2, 12 * 34 + 2 + 2 * 6), "3 videos × (truth, best, random, copy-last) rows, 4 frames of 32 px");
-    // Both baselines, on the same videos and metrics.
+    assert_eq!((dim(16), dim(20)), (4 * 34 + 2, 12 * 34 + 2 + 2 * 6), "3 videos × (truth, first, best, copy-last) rows, 4 frames of 32 px");
     // Both baselines, on the same videos and metrics, one prediction each: their three
     // reductions are one score, and FVD has one fake video per real one, as the model's
     // single-sample FVD has.

@@ -57,6 +57,11 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
         "no validation episodes in {}: add val_eps_* files or set data.val_fraction > 0 (each dataset needs two training episodes to hold one out)",
         cfg.data.root
     );
+    for (d, dataset) in index.datasets.iter().enumerate() {
+        if index.episode_count(d, Split::Val) == 0 && collective.rank() == 0 {
+            tracing::warn!("{}: no validation episodes (fewer than two training episodes, or data.val_fraction = 0): validation leaves it out", dataset.name);
+        }
+    }
     std::fs::create_dir_all(&cfg.run_dir).with_context(|| format!("creating {}", cfg.run_dir.display()))?;
     if collective.rank() == 0 {
         let config = serde_json::to_string_pretty(cfg)?;
@@ -83,7 +88,7 @@ fn index_options(cfg: &RunConfig) -> IndexOptions {
     let random = RandomFrames { context: d.context_frames, window: d.future_span() };
     let random_train = (d.frame_selection == FrameSelection::Random).then_some(random);
     // The tokenizer validates at every offset of a wider window, however it trains.
-    let random_val = (cfg.stage == Stage::Tokenizer && d.future_span() > d.sequence_length - d.context_frames).then_some(random);
+    let random_val = (cfg.stage == Stage::Tokenizer && d.future_span() > d.future_frames()).then_some(random);
     IndexOptions {
         cache: Some(cfg.run_dir.join("data_index.json")),
         skip_corrupt: cfg.data.skip_corrupt,

@@ -153,16 +153,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             let mix: sampo_config::MixtureConfig = sampo_config::load_toml(&mixture)?;
             let spec = PromptSpec { config: Default::default(), context_frames: context };
             let index = MixtureIndex::build_with(&data, &mix, IndexOptions { motion_prompt: Some(spec), ..Default::default() })?;
-            // Episode 0 of every dataset, then episode 1, …: a few clips from each dataset.
-            let longest = (0..index.datasets.len()).map(|d| index.episode_count(d, Split::Test)).max().unwrap_or(0);
+            // Episode 0 of every dataset, then episode 1, …: a few clips from each dataset, from
+            // its test episodes (its training episodes where it has none: only a picture).
+            let split = |d: usize| if index.episode_count(d, Split::Test) > 0 { Split::Test } else { Split::Train };
+            let longest = (0..index.datasets.len()).map(|d| index.episode_count(d, split(d))).max().unwrap_or(0);
             let picks = (0..longest).flat_map(|e| (0..index.datasets.len()).map(move |d| (d, e)));
             let mut rows = Vec::new();
-            for (d, e) in picks.filter(|&(d, e)| e < index.episode_count(d, Split::Test)).take(clips) {
-                let clip = index.load_clip(Split::Test, &index.first_clip(d, Split::Test, e, context), size, 0)?;
+            for (d, e) in picks.filter(|&(d, e)| e < index.episode_count(d, split(d))).take(clips) {
+                let clip = index.load_clip(split(d), &index.first_clip(d, split(d), e, context), size, 0)?;
                 let prompt = clip.prompt.context("a single observed frame has no prompt: pass --context 2 or more")?;
                 rows.push([clip.frames, prompt].concat());
             }
-            anyhow::ensure!(!rows.is_empty(), "no test episodes");
+            anyhow::ensure!(!rows.is_empty(), "no episodes to draw");
             let rows: Vec<&[f32]> = rows.iter().map(Vec::as_slice).collect();
             write_frame_rows(&out, &rows, context + 1, size, 0).with_context(|| format!("writing {}", out.display()))?;
             println!("{}: {} clips, {context} observed frames + motion prompt each", out.display(), rows.len());

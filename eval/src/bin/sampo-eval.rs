@@ -86,8 +86,8 @@ struct Cli {
     /// quantisers and the metric networks run in f32.
     #[arg(long)]
     precision: Option<Precision>,
-    /// Folder with `lpips_vgg16.safetensors` (or `lpips_alexnet.safetensors`) and
-    /// `i3d_kinetics400.safetensors`.
+    /// Folder with `lpips_{--lpips-net}.safetensors` and `i3d_kinetics400.safetensors`
+    /// (`scripts/setup.sh` converts them); a missing one is reported missing, never 0.
     #[arg(long, default_value = "weights")]
     weights: PathBuf,
     /// LPIPS network: `vgg16` (the paper's) or `alexnet`.
@@ -174,7 +174,7 @@ fn scored_episodes(cli: &Cli, index: &MixtureIndex) -> anyhow::Result<Vec<(usize
                 Split::Train
             }
             0 => anyhow::bail!(
-                "{}/{}: no test episodes (test_eps_*.npz); pass --allow-train-split to score its training episodes",
+                "{}/{}: no test episodes (test_eps_*.npz, or an RLDS dataset's test_split); pass --allow-train-split to score its training episodes",
                 index.store.url(),
                 dataset.name
             ),
@@ -196,7 +196,7 @@ fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: 
         .min_by_key(|(len, _, _)| *len);
     if let Some((len, span, key)) = shortest {
         anyhow::bail!(
-            "--context {} + --horizon {} spans {span} source frames, but test episode {key} has {len}: shorten the horizon",
+            "--context {} + --horizon {} spans {span} source frames, but episode {key} has {len}: shorten the horizon",
             cli.context,
             cli.horizon
         );
@@ -270,7 +270,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     if let Some(n) = cli.videos {
         videos.truncate(n);
     }
-    ensure!(videos.len() >= 2, "{} test videos: FVD and intervals need at least 2", videos.len());
+    ensure!(videos.len() >= 2, "{} test video(s) to score (--videos, or the test episodes): FVD and intervals need at least 2", videos.len());
     let mut missing = Vec::new();
     let nets = metric_nets(&cli.weights, &cli.lpips_net, &device, &mut missing);
     let protocol = Protocol {
@@ -300,6 +300,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         outcome.rollout_s_per_video,
         sources.lpips_net.unwrap_or("missing")
     );
+    if !outcome.scored_on_train().is_empty() {
+        println!("scored on their training episodes (--allow-train-split): {}", outcome.scored_on_train().join(", "));
+    }
     println!("{}", table(&summaries));
     println!("→ {}", cli.out.join("report.json").display());
     Ok(())

@@ -50,6 +50,11 @@ impl Weights {
         Ok(Weights { path: path.to_path_buf(), arrays })
     }
 
+    /// An error about this file.
+    pub fn error(&self, message: String) -> WeightsError {
+        WeightsError::Bad { path: self.path.clone(), message }
+    }
+
     /// Whether the file holds an array `name`.
     pub fn has(&self, name: &str) -> bool {
         self.arrays.contains_key(name)

@@ -21,10 +21,28 @@ pub struct Tally {
 #[derive(Debug)]
 struct Mean {
     sums: Vec<f64>,
-    /// One count for every element of `sums`, or one per element (a binned list).
-    counts: Vec<f64>,
+    counts: Counts,
     /// Reported as a list of means (one per element of `sums`), not a number.
     list: bool,
+}
+
+/// How many items a mean's sums are over.
+#[derive(Debug)]
+enum Counts {
+    /// One count for every element of the sums.
+    Shared(f64),
+    /// A count per element (a binned list).
+    PerBin(Vec<f64>),
+}
+
+impl Counts {
+    /// The counts as they travel in the all-reduce buffer.
+    fn values(&self) -> &[f64] {
+        match self {
+            Counts::Shared(c) => std::slice::from_ref(c),
+            Counts::PerBin(c) => c,
+        }
+    }
 }
 
 impl Tally {
@@ -40,23 +58,27 @@ impl Tally {
     }
 
     fn add_sums(&mut self, name: &'static str, sums: &[f64], count: usize, list: bool) {
-        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; sums.len()], counts: vec![0.0], list });
-        assert!(mean.sums.len() == sums.len() && mean.counts.len() == 1, "metric {name} changed length or kind");
+        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; sums.len()], counts: Counts::Shared(0.0), list });
+        let (Counts::Shared(total), true) = (&mut mean.counts, mean.sums.len() == sums.len()) else {
+            panic!("metric {name} changed length or kind");
+        };
+        *total += count as f64;
         for (acc, s) in mean.sums.iter_mut().zip(sums) {
             *acc += s;
         }
-        mean.counts[0] += count as f64;
     }
 
     /// Adds `value` to bin `bin` of the list of `bins` means `name`, each bin with its own
     /// count (a bin nobody counted anything for is reported as null). Every rank names the
     /// list with the same `bins`, counted or not (`values` may be empty).
     pub fn add_binned(&mut self, name: &'static str, bins: usize, values: impl IntoIterator<Item = (usize, f64)>) {
-        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; bins], counts: vec![0.0; bins], list: true });
-        assert!(mean.sums.len() == bins && mean.counts.len() == bins, "metric {name} changed length or kind");
+        let mean = self.means.entry(name).or_insert_with(|| Mean { sums: vec![0.0; bins], counts: Counts::PerBin(vec![0.0; bins]), list: true });
+        let (Counts::PerBin(counts), true) = (&mut mean.counts, mean.sums.len() == bins) else {
+            panic!("metric {name} changed length or kind");
+        };
         for (bin, value) in values {
             mean.sums[bin] += value;
-            mean.counts[bin] += 1.0;
+            counts[bin] += 1.0;
         }
     }
 
@@ -79,7 +101,7 @@ impl Tally {
         let mut buf: Vec<f32> = Vec::new();
         for mean in self.means.values() {
             buf.extend(mean.sums.iter().map(|&s| s as f32));
-            buf.extend(mean.counts.iter().map(|&c| c as f32));
+            buf.extend(mean.counts.values().iter().map(|&c| c as f32));
         }
         for marks in self.usage.values() {
             buf.extend(marks.iter().map(|&m| m as f32));
@@ -89,11 +111,14 @@ impl Tally {
         let mut metrics = Map::new();
         for (name, mean) in self.means {
             let sums: Vec<f64> = summed.by_ref().take(mean.sums.len()).collect();
-            let counts: Vec<f64> = summed.by_ref().take(mean.counts.len()).collect();
+            let counts: Vec<f64> = summed.by_ref().take(mean.counts.values().len()).collect();
             if counts.iter().all(|&c| c == 0.0) {
                 continue;
             }
-            let count = |i: usize| counts[i.min(counts.len() - 1)];
+            let count = |i: usize| match mean.counts {
+                Counts::Shared(_) => counts[0],
+                Counts::PerBin(_) => counts[i],
+            };
             let means: Vec<Value> = sums.iter().enumerate().map(|(i, s)| if count(i) > 0.0 { Value::from(s / count(i)) } else { Value::Null }).collect();
             let value = if mean.list { Value::Array(means) } else { means.into_iter().next().expect("one sum") };
             metrics.insert(name.into(), value);

@@ -506,6 +506,16 @@ fn hold_out(train: &mut Listing, val: &mut Listing, fraction: f64) {
     }
 }
 
+/// A clip's first frame, uniform over the starts where its `span` source frames fit an
+/// episode of `len` (0 when they do not: the last frame then repeats).
+fn draw_start(rng: &mut ChaCha8Rng, len: usize, span: usize) -> usize {
+    if len > span {
+        rng.random_range(0..=len - span)
+    } else {
+        0
+    }
+}
+
 /// Clip frame offsets `round(i·step)`, so fractional strides (66.6) keep their average rate.
 fn offsets(step: f64, seq_len: usize) -> Vec<usize> {
     (0..seq_len).map(|i| (i as f64 * step).round() as usize).collect()
@@ -650,8 +660,7 @@ impl MixtureIndex {
         let (frames, steps) = match random {
             Some(random) => self.random_frames(dataset, len, random, seq_len, &mut rng),
             None => {
-                let span = self.clip_span(dataset, seq_len);
-                let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
+                let start = draw_start(&mut rng, len, self.clip_span(dataset, seq_len));
                 (self.clip_frames(dataset, len, start, seq_len), (0..seq_len).collect())
             }
         };
@@ -673,8 +682,7 @@ impl MixtureIndex {
     fn random_frames(&self, dataset: usize, len: usize, random: RandomFrames, seq_len: usize, rng: &mut ChaCha8Rng) -> (Vec<usize>, Vec<usize>) {
         let RandomFrames { context, window } = random;
         assert!(context < seq_len && seq_len - context <= window, "{seq_len} frames after {context} context frames do not fit a window of {window}");
-        let span = self.clip_span(dataset, context + window);
-        let start = if len > span { rng.random_range(0..=len - span) } else { 0 };
+        let start = draw_start(rng, len, self.clip_span(dataset, context + window));
         // A partial Fisher–Yates shuffle of the window's steps: the first `seq_len − c` drawn.
         let mut window_steps: Vec<usize> = (context..context + window).collect();
         for i in 0..seq_len - context {

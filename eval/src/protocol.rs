@@ -263,7 +263,7 @@ impl Scorer<'_> {
                 scores.reward_mse.get_or_insert_with(fresh)[v].push(mse);
             }
             if let Some(f) = &features {
-                scores.features.get_or_insert_with(|| vec![Vec::new(); videos])[v].extend_from_slice(&f[row * i3d::FEATURES..(row + 1) * i3d::FEATURES]);
+                scores.features.get_or_insert_with(fresh)[v].extend_from_slice(&f[row * i3d::FEATURES..(row + 1) * i3d::FEATURES]);
             }
         }
     }
@@ -273,11 +273,17 @@ impl Scorer<'_> {
         self.p.horizon * 3 * self.size * self.size
     }
 
+    /// Clip `v`'s true frames over the predicted horizon, `[horizon, 3, H, W]`.
+    fn true_future(&self, v: usize) -> &[f32] {
+        let frame_len = 3 * self.size * self.size;
+        &self.clips[v].frames[self.p.context * frame_len..(self.p.context + self.p.horizon) * frame_len]
+    }
+
     /// PSNR and SSIM of one prediction, each a mean over its frames.
     fn image_scores(&self, v: usize, pred: &[f32]) -> (f64, f64) {
         let frame_len = 3 * self.size * self.size;
         let unit = |x: &[f32]| x.iter().map(|v| (v + 1.0) / 2.0).collect::<Vec<f32>>();
-        let truth = unit(&self.clips[v].frames[self.p.context * frame_len..(self.p.context + self.p.horizon) * frame_len]);
+        let truth = unit(self.true_future(v));
         let (mut sp, mut ss) = (0.0, 0.0);
         for (a, g) in unit(pred).chunks(frame_len).zip(truth.chunks(frame_len)) {
             sp += psnr(a, g);
@@ -298,10 +304,8 @@ impl Scorer<'_> {
     fn lpips(&self, predicted: &Predicted) -> Option<Vec<f64>> {
         let net = self.nets.lpips.as_ref()?;
         let (p, size) = (self.p, self.size);
-        let frame_len = 3 * size * size;
         let n = predicted.rows.len() * p.horizon;
-        let truth: Vec<f32> =
-            predicted.rows.iter().flat_map(|&v| self.clips[v].frames[p.context * frame_len..(p.context + p.horizon) * frame_len].iter().copied()).collect();
+        let truth: Vec<f32> = predicted.rows.iter().flat_map(|&v| self.true_future(v).iter().copied()).collect();
         let a = Tensor::<4>::from_data(TensorData::new(predicted.frames.clone(), [n, 3, size, size]), self.device);
         let b = Tensor::<4>::from_data(TensorData::new(truth, [n, 3, size, size]), self.device);
         let d: Vec<f32> = net.distance(a, b).into_data().convert::<f32>().try_into_vec().expect("f32");

@@ -300,8 +300,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         outcome.rollout_s_per_video,
         sources.lpips_net.unwrap_or("missing")
     );
-    if !outcome.scored_on_train().is_empty() {
-        println!("scored on their training episodes (--allow-train-split): {}", outcome.scored_on_train().join(", "));
+    let on_train = outcome.scored_on_train();
+    if !on_train.is_empty() {
+        println!("scored on their training episodes (--allow-train-split): {}", on_train.join(", "));
     }
     println!("{}", table(&summaries));
     println!("→ {}", cli.out.join("report.json").display());

@@ -310,6 +310,12 @@ recipe)
     case "$stage" in
     tokenizer | tokenizer-contiguous | transformer)
         secs="${4:-540}"
+        # Without its LPIPS weights the trainer only warns and drops the perceptual term; a
+        # recipe tokenizer trained so is a different recipe, so it is refused here.
+        if [ "$stage" != transformer ] && [ ! -f weights/lpips_alexnet.safetensors ]; then
+            echo "recipe: weights/lpips_alexnet.safetensors is missing (scripts/setup.sh converts it; carry it to the GPU machine)" >&2
+            exit 2
+        fi
         config="configs/runs/metaworld_${stage%-contiguous}.toml"
         extra=()
         if [ "$stage" = tokenizer-contiguous ]; then

@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The main job, end to end on the CPU (`device = "cpu"`: torch's CPU kernels through LibTorch,
 # which this build links; a plain `cargo build` falls back to burn's pure-Rust flex backend):
-# synthetic mixture → 2-worker tokenizer training → 2-worker transformer training (MPI,
-# through sampo-launch) → checkpoints → evaluation report (sampo-eval: rollouts, PSNR, SSIM,
-# LPIPS, FVD, PNG grid).
-# Idempotent: installs nothing twice, regenerates nothing that exists.
+# real-physics Meta-World episodes rendered here once (scripts/metaworld.sh, 32 px) →
+# 2-worker tokenizer training → 2-worker transformer training (MPI, through sampo-launch) →
+# checkpoints → evaluation report on the held-out episodes (sampo-eval: the model's rollouts
+# beside copy-last-frame and the tokenizer's ceiling, PSNR, SSIM, LPIPS, FVD, PNG grid).
+# Idempotent: installs nothing twice, renders nothing that exists.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -13,29 +14,27 @@ cpu_libtorch
 
 cargo build --release --bins "${CPU_BUILD_FEATURES[@]}"
 
-data=runs/data/synthetic
-[ -d "$data/synth_push" ] || ./target/release/sampo-data synth --out "$data" --mixture configs/mixtures/synthetic.toml
+# 6 tasks × 40 episodes (36 train, 4 test), 32 frames of 32 px each, one process per core.
+data=runs/data/metaworld32
+bash scripts/metaworld.sh --out "$data" --size 32 --episodes 40 --jobs 2
 
-rm -rf runs/tiny_tokenizer runs/tiny_transformer runs/tiny_eval
-./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/tiny_tokenizer.toml
-./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/tiny_transformer.toml
+rm -rf runs/demo_tokenizer runs/demo_transformer runs/demo_eval
+./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/demo_tokenizer.toml
+./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/demo_transformer.toml
 
 python3 - <<'PY'
 import json
 def val(run):
     return [m for m in map(json.loads, open(f"runs/{run}/metrics.jsonl")) if m["split"] == "val"]
-t = val("tiny_tokenizer"); m = val("tiny_transformer")
+t = val("demo_tokenizer"); m = val("demo_transformer")
 print(f"tokenizer  validation PSNR {t[0]['psnr']:.2f} dB (step 0) -> {t[-1]['psnr']:.2f} dB (step {t[-1]['step']}): "
       f"context frames {t[-1]['psnr_context']:.2f} dB, future frames {t[-1]['psnr_future']:.2f} dB")
+print("future PSNR at offsets 1..10:", ", ".join(f"{p:.1f}" for p in t[-1]["psnr_future_offset"]))
 print(f"transformer validation CE  {m[0]['ce']:.3f} (step 0) -> {m[-1]['ce']:.3f} (step {m[-1]['step']}), "
       f"{100 * (1 - m[-1]['ce'] / m[0]['ce']):.0f}% lower")
-print("per-scale CE at the end:", ", ".join(f"{c:.3f}" for c in m[-1]["ce_scale"]))
 PY
-echo "checkpoints: runs/tiny_tokenizer/checkpoints/latest, runs/tiny_transformer/checkpoints/latest"
+echo "checkpoints: runs/demo_tokenizer/checkpoints/latest, runs/demo_transformer/checkpoints/latest"
 
-# Every test video of the mixture (4 per dataset), 4 sampled rollouts each, 2 observed + 2
-# predicted frames (the clip length the tiny configs train on).
-./target/release/sampo-eval --checkpoint runs/tiny_transformer --samples 4 --context 2 --horizon 2 --out runs/tiny_eval
-echo "evaluation: runs/tiny_eval/report.json, runs/tiny_eval/grid.png (rows: truth, first sample, best sample, copy-last)"
-
-./target/release/sampo-data prompts --data "$data" --mixture configs/mixtures/synthetic.toml --context 4 --clips 6 --out runs/prompts.png
+# Every test episode (4 per task), 4 sampled rollouts each: 2 observed + 10 predicted frames.
+./target/release/sampo-eval --checkpoint runs/demo_transformer --samples 4 --context 2 --horizon 10 --out runs/demo_eval
+echo "evaluation: runs/demo_eval/report.json, runs/demo_eval/grid.png (rows: truth, first sample, best sample, copy-last)"

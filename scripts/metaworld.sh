@@ -2,7 +2,7 @@
 # Renders Meta-World expert episodes on this machine's CPU (scripts/metaworld_episodes.py),
 # installing what that needs once: Mesa's EGL software renderer from Debian, and metaworld +
 # mujoco (+ gymnasium, which imports `packaging` without declaring it) in .venv/metaworld.
-#   bash scripts/metaworld.sh --out DIR [--tasks reach push] [--episodes N] [--size PX] …
+#   bash scripts/metaworld.sh --out DIR [--tasks reach push] [--episodes N] [--size PX] [--jobs N] …
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

@@ -11,10 +11,12 @@ float32 [T] (its answer, summed over the held steps) and `success` bool [T]: the
 each file appears by rename, so an interrupted run leaves no torn episode.
 
 usage: MUJOCO_GL=egl python3 scripts/metaworld_episodes.py --out DIR [--tasks reach push]
-       [--episodes 40] [--frames 32] [--size 64] [--repeat 4] [--noise 0.1] [--seed 7]
+       [--episodes 40] [--frames 32] [--size 64] [--repeat 4] [--noise 0.1] [--seed 7] [--jobs 1]
 """
 
 import argparse
+import concurrent.futures
+import multiprocessing
 import os
 import sys
 import time
@@ -93,11 +95,20 @@ def main():
     p.add_argument("--repeat", type=int, default=4, help="simulator steps per frame")
     p.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian action noise")
     p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--jobs", type=int, default=1, help="tasks rendered at once, one process each")
     args = p.parse_args()
-    if args.episodes < 1 or args.frames < 2 or args.size < 8 or args.repeat < 1 or args.noise < 0:
-        p.error("--episodes >= 1, --frames >= 2, --size >= 8, --repeat >= 1 and --noise >= 0")
-    for task in args.tasks:
-        render_task(task, args)
+    if args.episodes < 1 or args.frames < 2 or args.size < 8 or args.repeat < 1 or args.noise < 0 or args.jobs < 1:
+        p.error("--episodes >= 1, --frames >= 2, --size >= 8, --repeat >= 1, --noise >= 0 and --jobs >= 1")
+    if args.jobs == 1:
+        for task in args.tasks:
+            render_task(task, args)
+        return
+    # Spawned, not forked: each process opens its own EGL context. A task's episodes depend
+    # only on (seed, index), so the split over processes changes no frame.
+    spawn = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(args.jobs, mp_context=spawn) as pool:
+        for done in [pool.submit(render_task, task, args) for task in args.tasks]:
+            done.result()
 
 
 if __name__ == "__main__":

@@ -15,7 +15,9 @@ fn load(run: &str, overrides: &[&str]) -> Result<RunConfig, String> {
 
 #[test]
 fn shipped_run_configs_load() {
-    for run in ["tiny_tokenizer.toml", "tiny_transformer.toml", "gpu_S_transformer.toml"] {
+    let runs = ["tiny_tokenizer.toml", "tiny_transformer.toml", "gpu_S_transformer.toml", "demo_tokenizer.toml", "demo_transformer.toml"];
+    let recipe = ["metaworld_tokenizer.toml", "metaworld_transformer.toml"];
+    for run in runs.into_iter().chain(recipe) {
         load(run, &[]).unwrap_or_else(|e| panic!("{run}: {e}"));
     }
 }

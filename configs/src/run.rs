@@ -364,10 +364,11 @@ impl RunConfig {
         }
         for arg in overrides {
             load::apply_override(&mut table, arg)?;
-        }
-        // `--set data.mixture=other.toml` names a file too, relative to where the command runs.
-        for key in COMPONENTS {
-            load::inline_file(&mut table, key, Path::new(""), &mut sources)?;
+            // `--set tokenizer=other.toml` names a file too, relative to where the command
+            // runs; it is read at once, so a later `--set tokenizer.beta=…` edits that file's.
+            for key in COMPONENTS {
+                load::inline_file(&mut table, key, Path::new(""), &mut sources)?;
+            }
         }
         let config: RunConfig = load::deserialize(table, &sources)?;
         config.validate(&sources)?;

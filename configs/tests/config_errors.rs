@@ -23,6 +23,13 @@ fn shipped_run_configs_load() {
 }
 
 #[test]
+fn a_component_file_named_by_an_override_takes_later_overrides_of_its_keys() {
+    let tokenizer = configs().join("tokenizer/64px.toml");
+    let config = load("tiny_tokenizer.toml", &[&format!("tokenizer={}", tokenizer.display()), "tokenizer.beta=0.5"]).unwrap();
+    assert_eq!((config.tokenizer.channels.as_slice(), config.tokenizer.beta), ([128, 256, 512].as_slice(), 0.5));
+}
+
+#[test]
 fn unknown_key_names_file_and_key() {
     let err = load("tiny_tokenizer.toml", &["train.stepz=3"]).unwrap_err();
     assert!(err.contains("tiny_tokenizer.toml: train.stepz: unknown field `stepz`"), "{err}");

@@ -252,9 +252,15 @@ impl Scorer<'_> {
             let full = with_context(predicted.rows, self.clips, &predicted.frames, self.p, self.size);
             i3d_features(net, full, predicted.rows.len(), self.p.context + self.p.horizon, self.size, self.device)
         });
+        if scores.first_sample_psnr_by_offset.is_empty() {
+            scores.first_sample_psnr_by_offset = vec![Vec::new(); videos];
+        }
         for (row, &v) in predicted.rows.iter().enumerate() {
-            let (psnr, ssim) = self.image_scores(v, &predicted.frames[row * self.per_row()..(row + 1) * self.per_row()]);
-            scores.psnr[v].push(psnr);
+            let (psnr_by_frame, ssim) = self.image_scores(v, &predicted.frames[row * self.per_row()..(row + 1) * self.per_row()]);
+            if scores.psnr[v].is_empty() {
+                scores.first_sample_psnr_by_offset[v] = psnr_by_frame.clone();
+            }
+            scores.psnr[v].push(psnr_by_frame.iter().sum::<f64>() / psnr_by_frame.len() as f64);
             scores.ssim[v].push(ssim);
             if let Some(l) = &lpips {
                 scores.lpips.get_or_insert_with(fresh)[v].push(l[row]);
@@ -279,18 +285,17 @@ impl Scorer<'_> {
         &self.clips[v].frames[self.p.context * frame_len..(self.p.context + self.p.horizon) * frame_len]
     }
 
-    /// PSNR and SSIM of one prediction, each a mean over its frames.
-    fn image_scores(&self, v: usize, pred: &[f32]) -> (f64, f64) {
+    /// PSNR of each frame of one prediction, and its SSIM as a mean over its frames.
+    fn image_scores(&self, v: usize, pred: &[f32]) -> (Vec<f64>, f64) {
         let frame_len = 3 * self.size * self.size;
         let unit = |x: &[f32]| x.iter().map(|v| (v + 1.0) / 2.0).collect::<Vec<f32>>();
         let truth = unit(self.true_future(v));
-        let (mut sp, mut ss) = (0.0, 0.0);
+        let (mut psnrs, mut ss) = (Vec::with_capacity(self.p.horizon), 0.0);
         for (a, g) in unit(pred).chunks(frame_len).zip(truth.chunks(frame_len)) {
-            sp += psnr(a, g);
+            psnrs.push(psnr(a, g));
             ss += ssim(a, g, 3, self.size, self.size);
         }
-        let h = self.p.horizon as f64;
-        (sp / h, ss / h)
+        (psnrs, ss / self.p.horizon as f64)
     }
 
     /// Mean squared error of a row's predicted rewards against its clip's, when both exist.

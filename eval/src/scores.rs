@@ -34,6 +34,8 @@ pub enum Better {
 pub struct PredictorScores {
     /// PSNR (dB).
     pub psnr: PerSample,
+    /// PSNR (dB) of each video's first sample at each predicted frame: `[video][offset − 1]`.
+    pub first_sample_psnr_by_offset: PerSample,
     /// SSIM.
     pub ssim: PerSample,
     /// LPIPS, when its network is loaded.
@@ -73,6 +75,9 @@ pub struct Summary {
     pub samples_per_video: usize,
     /// PSNR (dB).
     pub psnr: Reductions,
+    /// The first sample's PSNR (dB) at each offset 1…horizon after the last observed frame,
+    /// a mean over videos: where a rollout falls behind copy-last, frame by frame.
+    pub first_sample_psnr_by_offset: Vec<f64>,
     /// SSIM.
     pub ssim: Reductions,
     /// LPIPS.
@@ -95,6 +100,12 @@ pub fn reduce(scores: &PerSample, better: Better, r: &Resamples) -> Reductions {
         mean_over_samples: r.mean(&per_video(&|s| s.iter().sum::<f64>() / s.len() as f64)),
         best_of_n: r.mean(&per_video(&best)),
     }
+}
+
+/// `[video][offset]` → the mean over videos at each offset.
+fn mean_by_offset(per_video: &PerSample) -> Vec<f64> {
+    let offsets = per_video.first().map_or(0, Vec::len);
+    (0..offsets).map(|t| per_video.iter().map(|v| v[t]).sum::<f64>() / per_video.len() as f64).collect()
 }
 
 /// FVD of the fake videos `fake[v]` (each `k · dim` features, of which the first `take` rows
@@ -125,6 +136,7 @@ impl PredictorScores {
         Summary {
             samples_per_video: n,
             psnr: reduce(&self.psnr, Better::Higher, r),
+            first_sample_psnr_by_offset: mean_by_offset(&self.first_sample_psnr_by_offset),
             ssim: reduce(&self.ssim, Better::Higher, r),
             lpips: self.lpips.as_ref().map(|s| reduce(s, Better::Lower, r)),
             reward_mse: self.reward_mse.as_ref().map(|s| reduce(s, Better::Lower, r)),
@@ -150,6 +162,13 @@ mod tests {
         // One sample: the three reductions are the same score.
         let single = reduce(&vec![vec![20.0], vec![18.0]], Better::Higher, &r);
         assert_eq!((single.first_sample, single.mean_over_samples), (single.best_of_n, single.best_of_n));
+    }
+
+    /// By hand: two videos, three offsets.
+    #[test]
+    fn psnr_by_offset_is_the_mean_over_videos_at_each_offset() {
+        assert_eq!(mean_by_offset(&vec![vec![30.0, 24.0, 20.0], vec![26.0, 22.0, 15.0]]), vec![28.0, 23.0, 17.5]);
+        assert!(mean_by_offset(&vec![]).is_empty());
     }
 
     /// Fake videos equal to the real ones: FVD 0 on the test set and on every resampled one.

@@ -245,22 +245,20 @@ impl Scorer<'_> {
         let videos = self.clips.len();
         let fresh = || vec![Vec::with_capacity(samples); videos];
         if scores.psnr.is_empty() {
-            (scores.psnr, scores.ssim) = (fresh(), fresh());
+            (scores.psnr, scores.ssim, scores.first_sample_psnr_by_offset) = (fresh(), fresh(), fresh());
         }
         let lpips = self.lpips(predicted);
         let features = self.nets.i3d.as_ref().map(|net| {
             let full = with_context(predicted.rows, self.clips, &predicted.frames, self.p, self.size);
             i3d_features(net, full, predicted.rows.len(), self.p.context + self.p.horizon, self.size, self.device)
         });
-        if scores.first_sample_psnr_by_offset.is_empty() {
-            scores.first_sample_psnr_by_offset = vec![Vec::new(); videos];
-        }
         for (row, &v) in predicted.rows.iter().enumerate() {
             let (psnr_by_frame, ssim) = self.image_scores(v, &predicted.frames[row * self.per_row()..(row + 1) * self.per_row()]);
+            let psnr = psnr_by_frame.iter().sum::<f64>() / psnr_by_frame.len() as f64;
             if scores.psnr[v].is_empty() {
-                scores.first_sample_psnr_by_offset[v] = psnr_by_frame.clone();
+                scores.first_sample_psnr_by_offset[v] = psnr_by_frame;
             }
-            scores.psnr[v].push(psnr_by_frame.iter().sum::<f64>() / psnr_by_frame.len() as f64);
+            scores.psnr[v].push(psnr);
             scores.ssim[v].push(ssim);
             if let Some(l) = &lpips {
                 scores.lpips.get_or_insert_with(fresh)[v].push(l[row]);

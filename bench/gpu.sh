@@ -336,8 +336,8 @@ recipe)
         cp runs/metaworld_eval/report.json runs/metaworld_eval/grid.png "$out/"
         ;;
     all)
-        bash "$0" recipe tokenizer "$out" "${4:-240}"
-        bash "$0" recipe transformer "$out" "${5:-270}"
+        bash "$0" recipe tokenizer "$out" "${4:-550}"
+        bash "$0" recipe transformer "$out" "${5:-420}"
         bash "$0" recipe eval "$out"
         ;;
     esac

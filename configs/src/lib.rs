@@ -10,6 +10,7 @@
 //! - [`Scales`]: a codebook's scale sides, with `N = Σ pₖ²` and each scale's offset.
 //! - [`DeviceSpec`], [`Precision`], [`GpuReduce`]: the closed choices, as enums.
 //! - [`load_toml`]: any config type from a TOML file, with the same file-and-key errors.
+//! - [`WorkerEnv`] and [`worker_env`]: what a launcher tells the workers it starts.
 //!
 //! A run file may name its component configs by path (`model = "../model/tiny.toml"`);
 //! [`RunConfig::load`] inlines them, applies `--set key=value` overrides, rejects unknown keys
@@ -28,10 +29,12 @@ mod load;
 mod mixture;
 mod model;
 mod run;
+pub mod worker_env;
 
 pub use choice::{DeviceSpec, GpuReduce, Precision};
 pub use error::ConfigError;
 pub use load::load_toml;
 pub use mixture::{DataFormat, DatasetSpec, MixtureConfig, RldsSpec};
 pub use model::{Scales, TokenizerConfig, TransformerConfig};
+pub use worker_env::WorkerEnv;
 pub use run::{AugmentConfig, DataConfig, FrameSelection, MotionPromptConfig, OptimConfig, RunConfig, Stage, TrainConfig};

@@ -4,6 +4,8 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use sampo_config::WorkerEnv;
+
 /// Where the workers run.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum World {
@@ -130,20 +132,11 @@ pub fn threads_per_rank(world: &World, cores: usize) -> usize {
     (cores / per_host.max(1)).max(1)
 }
 
-/// The env contract every rank receives, `threads` compute threads each (flex's pool and
-/// LibTorch's both read `RAYON_NUM_THREADS`). Rank and local rank come from the launcher itself
-/// (`OMPI_COMM_WORLD_RANK`/`_LOCAL_RANK` under mpirun, `SLURM_PROCID`/`SLURM_LOCALID` under srun),
-/// and a worker built with MPI takes both from MPI's own world once it has joined it.
-pub fn env_contract(run_dir: &Path, world: &World, restart: usize, threads: usize) -> BTreeMap<String, String> {
-    BTreeMap::from([
-        ("SAMPO_RUN_DIR".into(), run_dir.display().to_string()),
-        ("SAMPO_LOG_DIR".into(), run_dir.join("logs").display().to_string()),
-        ("SAMPO_WORLD_SIZE".into(), world.workers().to_string()),
-        ("SAMPO_RESTART_COUNT".into(), restart.to_string()),
-        ("RAYON_NUM_THREADS".into(), threads.to_string()),
-        // NVLink multicast stays off wherever NCCL runs.
-        ("NCCL_NVLS_ENABLE".into(), "0".into()),
-    ])
+/// The environment every rank receives ([`WorkerEnv`]): logs in `log_dir`, `threads` compute
+/// threads each. Rank and local rank come from the launcher itself (mpirun's or srun's own
+/// variables), and a worker built with MPI takes both from MPI's world once it has joined it.
+pub fn env_contract(log_dir: &Path, world: &World, restart: usize, threads: usize) -> BTreeMap<String, String> {
+    WorkerEnv { log_dir: Some(log_dir.to_path_buf()), world_size: Some(world.workers()), restart_count: restart, threads: Some(threads) }.to_vars()
 }
 
 /// The `mpirun` or `srun` command that starts `worker` with `worker_args` on every rank.
@@ -199,7 +192,7 @@ mod tests {
         .collect();
         let world = resolve_world(None, None, &env).unwrap();
         assert_eq!(world, World::Slurm { workers: 8, job_id: "4242".into(), mpi: "pmix".into(), tasks_per_node: 4 });
-        let contract = env_contract(Path::new("/runs/b"), &world, 1, threads_per_rank(&world, 16));
+        let contract = env_contract(Path::new("/runs/b/logs"), &world, 1, threads_per_rank(&world, 16));
         let cmd = command(&world, Path::new("/opt/sampo-train"), &["--config".into(), "b.toml".into()], contract, false);
         assert_eq!(cmd.program, "srun");
         assert_eq!(
@@ -208,7 +201,7 @@ mod tests {
                 "--ntasks=8",
                 "--mpi=pmix",
                 "--kill-on-bad-exit=1",
-                "--export=ALL,NCCL_NVLS_ENABLE=0,RAYON_NUM_THREADS=4,SAMPO_LOG_DIR=/runs/b/logs,SAMPO_RESTART_COUNT=1,SAMPO_RUN_DIR=/runs/b,SAMPO_WORLD_SIZE=8",
+                "--export=ALL,NCCL_NVLS_ENABLE=0,RAYON_NUM_THREADS=4,SAMPO_LOG_DIR=/runs/b/logs,SAMPO_RESTART_COUNT=1,SAMPO_WORLD_SIZE=8",
                 "/opt/sampo-train",
                 "--config",
                 "b.toml",
@@ -232,7 +225,7 @@ mod tests {
     fn local_mpirun_command_and_contract() {
         let world = resolve_world(Some(2), None, &BTreeMap::new()).unwrap();
         assert_eq!(threads_per_rank(&world, 2), 1, "two ranks share two cores");
-        let contract = env_contract(Path::new("runs/x"), &world, 0, 1);
+        let contract = env_contract(Path::new("runs/x/logs"), &world, 0, 1);
         assert_eq!(contract["RAYON_NUM_THREADS"], "1");
         let cmd = command(&world, Path::new("sampo-train"), &[], contract, true);
         assert_eq!(cmd.program, "mpirun");

@@ -117,7 +117,7 @@ fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restar
     std::fs::create_dir_all(run_dir.join("logs")).ok();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = sup.threads_per_worker.unwrap_or_else(|| threads_per_rank(world, cores));
-    let cmd = command(world, worker, args, env_contract(run_dir, world, restart, threads), unsafe { libc::geteuid() } == 0);
+    let cmd = command(world, worker, args, env_contract(&run_dir.join("logs"), world, restart, threads), unsafe { libc::geteuid() } == 0);
     tracing::info!("{} {}", cmd.program, cmd.args.join(" "));
     let mut child = match Command::new(&cmd.program).args(&cmd.args).envs(&cmd.env).stderr(Stdio::piped()).process_group(0).spawn() {
         Ok(c) => c,

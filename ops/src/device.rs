@@ -15,13 +15,7 @@ pub enum DeviceError {
     NoLibTorch(DeviceSpec),
 }
 
-/// The local rank of this process on its host (Open MPI's or Slurm's), 0 when alone.
-pub fn local_rank() -> usize {
-    ["OMPI_COMM_WORLD_LOCAL_RANK", "SLURM_LOCALID", "LOCAL_RANK"]
-        .iter()
-        .find_map(|k| std::env::var(k).ok()?.parse().ok())
-        .unwrap_or(0)
-}
+pub use sampo_config::worker_env::local_rank;
 
 /// The tensor dtype of a precision.
 pub fn float_dtype(precision: Precision) -> FloatDType {
@@ -71,10 +65,10 @@ pub fn compute_threads(spec: DeviceSpec) -> Option<usize> {
     }
 }
 
-/// The cores this rank may use: the launcher's `RAYON_NUM_THREADS` (its share of the host),
+/// The cores this rank may use: the launcher's threads per rank (its share of the host),
 /// else all of the machine's.
 pub fn rank_cores() -> usize {
-    rayon_num_threads().unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from))
+    launcher_threads().unwrap_or_else(|| std::thread::available_parallelism().map_or(1, usize::from))
 }
 
 /// Host values as an f32 tensor of `shape` on `device`. On a LibTorch GPU the copy is queued
@@ -121,9 +115,9 @@ pub fn take_memory_peak(spec: DeviceSpec, local_rank: usize) -> Option<u64> {
     gpu_memory_peak(spec.gpu_index(local_rank)?)
 }
 
-/// The launcher's `RAYON_NUM_THREADS` (threads per rank), if set to a positive count.
-fn rayon_num_threads() -> Option<usize> {
-    std::env::var("RAYON_NUM_THREADS").ok()?.parse().ok().filter(|&n| n > 0)
+/// The launcher's threads per rank, if it set them.
+fn launcher_threads() -> Option<usize> {
+    sampo_config::WorkerEnv::from_process().threads
 }
 
 #[cfg(feature = "tch")]
@@ -135,11 +129,11 @@ fn cuda(_: DeviceSpec, index: usize) -> Result<Device, DeviceError> {
 #[cfg(feature = "tch")]
 #[allow(deprecated)]
 fn libtorch_cpu(_: DeviceSpec) -> Result<Device, DeviceError> {
-    // Ranks sharing a host split its cores (the launcher's RAYON_NUM_THREADS, which flex's
+    // Ranks sharing a host split its cores (the launcher's threads per rank, which flex's
     // pool reads too); LibTorch would otherwise start one thread per core in every rank. Its
     // CPU reductions split their work by thread count, so equal threads per rank are also what
     // keeps two runs of the same batch bitwise equal.
-    if let Some(threads) = rayon_num_threads() {
+    if let Some(threads) = launcher_threads() {
         tch::set_num_threads(threads as i32);
     }
     Ok(Device::libtorch())

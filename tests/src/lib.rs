@@ -26,10 +26,16 @@ pub fn bin(name: &str) -> PathBuf {
 /// `--threads-per-worker` the same.
 pub const THREADS: &str = "1";
 
+/// The environment a launcher gives a worker computing on [`THREADS`] threads, with
+/// `world_size` if given.
+pub fn worker_env(world_size: Option<usize>) -> std::collections::BTreeMap<String, String> {
+    sampo_config::WorkerEnv { world_size, threads: THREADS.parse().ok(), ..Default::default() }.to_vars()
+}
+
 /// A command for a workspace binary, computing on [`THREADS`] threads.
 pub fn command(name: &str) -> Command {
     let mut command = Command::new(bin(name));
-    command.env("RAYON_NUM_THREADS", THREADS);
+    command.envs(worker_env(None));
     command
 }
 

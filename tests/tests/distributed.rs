@@ -111,20 +111,23 @@ fn two_worker_smoke_run_through_a_hostfile() {
     assert!(last < first, "loss {first} → {last}");
 }
 
-/// `sampo-train` as `mpirun -np N` starts it, in `dir`, computing on [`THREADS`] threads.
-fn mpirun_train(dir: &Path, ranks: &str, args: Vec<String>, env: &[(&str, &str)]) -> (bool, String) {
-    mpirun_wrapped(dir, ranks, &[], args, env)
+/// `sampo-train` as `mpirun -np N` starts it, in `dir`, computing on [`THREADS`] threads, told
+/// by the launcher's variables that it started `launched` workers, if given.
+fn mpirun_train(dir: &Path, ranks: &str, args: Vec<String>, launched: Option<usize>) -> (bool, String) {
+    mpirun_wrapped(dir, ranks, &[], args, launched)
 }
 
 /// [`mpirun_train`] with each rank's `sampo-train` started through the command `wrapper`.
-fn mpirun_wrapped(dir: &Path, ranks: &str, wrapper: &[&str], args: Vec<String>, env: &[(&str, &str)]) -> (bool, String) {
+fn mpirun_wrapped(dir: &Path, ranks: &str, wrapper: &[&str], args: Vec<String>, launched: Option<usize>) -> (bool, String) {
+    let env = sampo_tests::worker_env(launched);
     let out = std::process::Command::new("mpirun")
-        .args(["--oversubscribe", "-np", ranks, "-x", "SAMPO_WORLD_SIZE", "-x", "RAYON_NUM_THREADS"])
+        .args(["--oversubscribe", "-np", ranks])
+        .args(env.keys().flat_map(|k| ["-x", k.as_str()]))
         .args(wrapper)
         .arg(sampo_tests::bin("sampo-train"))
         .args(args)
-        .envs([("OMPI_ALLOW_RUN_AS_ROOT", "1"), ("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1"), ("RAYON_NUM_THREADS", THREADS)])
-        .envs(env.iter().copied())
+        .envs([("OMPI_ALLOW_RUN_AS_ROOT", "1"), ("OMPI_ALLOW_RUN_AS_ROOT_CONFIRM", "1")])
+        .envs(&env)
         .current_dir(dir)
         .output()
         .unwrap();
@@ -132,14 +135,14 @@ fn mpirun_wrapped(dir: &Path, ranks: &str, wrapper: &[&str], args: Vec<String>, 
 }
 
 /// A worker whose MPI world is not the size `sampo-launch` asked for (`mpirun -np 1` under a
-/// `SAMPO_WORLD_SIZE` of 2, as an `srun --mpi` plugin that MPI does not speak leaves each task
+/// launcher's world size of 2, as an `srun --mpi` plugin that MPI does not speak leaves each task
 /// a world of its own) stops before it trains, saying why.
 #[test]
 fn an_mpi_world_of_another_size_than_launched_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let args = short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("data"), &["train.steps=2"]);
-    let (ok, stderr) = mpirun_train(dir.path(), "1", args, &[("SAMPO_WORLD_SIZE", "2")]);
+    let (ok, stderr) = mpirun_train(dir.path(), "1", args, Some(2));
     assert!(!ok, "{stderr}");
     assert!(stderr.contains("sampo-launch started 2 workers, but MPI joined 1"), "{stderr}");
     assert!(!run.join("checkpoints").exists(), "nothing may be trained");
@@ -153,7 +156,7 @@ fn local_ranks_are_counted_by_mpi() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
     let args = short_run_args("tiny_tokenizer.toml", &dir.path().join("run"), &data, &["train.steps=1", "train.batch_size=2", "train.eval_batches=1"]);
-    let (ok, stderr) = mpirun_wrapped(dir.path(), "2", &["env", "-u", "OMPI_COMM_WORLD_LOCAL_RANK"], args, &[]);
+    let (ok, stderr) = mpirun_wrapped(dir.path(), "2", &["env", "-u", "OMPI_COMM_WORLD_LOCAL_RANK"], args, None);
     assert!(ok, "{stderr}");
     for rank in 0..2 {
         assert!(stderr.contains(&format!("rank {rank} of 2, local rank {rank}:")), "rank {rank}:\n{stderr}");
@@ -167,7 +170,7 @@ fn a_micro_batch_larger_than_a_worker_s_share_is_refused() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let args = short_run_args("tiny_tokenizer.toml", &run, &dir.path().join("no-data"), &["train.batch_size=4", "train.micro_batch=4"]);
-    let (ok, stderr) = mpirun_train(dir.path(), "2", args, &[]);
+    let (ok, stderr) = mpirun_train(dir.path(), "2", args, None);
     assert!(!ok, "{stderr}");
     assert!(stderr.contains("train.micro_batch 4 does not divide the 2 clips of each of the 2 workers"), "{stderr}");
     assert!(!run.exists(), "nothing may be written");

@@ -43,28 +43,7 @@ pub fn all_reduce_through_host(collective: &(impl Collective + ?Sized), buf: Ten
     Tensor::from_data(TensorData::new(host, [n]), &device)
 }
 
-/// The names launchers give this process's rank: mpirun's, PMI's, PMIx's (`srun --mpi=pmix`)
-/// and Slurm's own.
-const RANK_VARS: [&str; 4] = ["OMPI_COMM_WORLD_RANK", "PMI_RANK", "PMIX_RANK", "SLURM_PROCID"];
-/// The variables whose presence means an MPI launcher started this process.
-#[cfg(feature = "mpi")]
-const MPI_VARS: [&str; 3] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK"];
-/// The world size `sampo-launch` exports to every worker, whichever launcher it drives.
-const LAUNCH_WORLD_VAR: &str = "SAMPO_WORLD_SIZE";
-/// The names launchers give the world size: mpirun's, PMI's, `sampo-launch`'s and srun's. srun
-/// sets its step's task count even without an `--mpi` plugin, so `srun -n 2` of a build that
-/// cannot join them is refused on both tasks instead of task 0 training alone. (Not
-/// `SLURM_NTASKS`: a batch script's one process sees the allocation's count there.)
-const WORLD_VARS: [&str; 4] = ["OMPI_COMM_WORLD_SIZE", "PMI_SIZE", LAUNCH_WORLD_VAR, "SLURM_STEP_NUM_TASKS"];
-
-fn env_number(vars: &[&str]) -> Option<usize> {
-    vars.iter().find_map(|v| std::env::var(v).ok()?.parse().ok())
-}
-
-/// This process's rank as its launcher exported it, 0 when started alone.
-pub fn launcher_rank() -> usize {
-    env_number(&RANK_VARS).unwrap_or(0)
-}
+pub use sampo_config::worker_env::launcher_rank;
 
 /// The collective this process was launched into: MPI under `mpirun`/`srun` (they export the
 /// world size), else one process. Several ranks in a build without MPI is an error, not N
@@ -72,9 +51,9 @@ pub fn launcher_rank() -> usize {
 /// `sampo-launch` that started it asked for.
 pub fn launched() -> anyhow::Result<Box<dyn Collective>> {
     #[cfg(feature = "mpi")]
-    if MPI_VARS.iter().any(|v| std::env::var_os(v).is_some()) {
+    if sampo_config::worker_env::started_by_mpi() {
         let mpi = crate::mpi_collective::MpiCollective::init().ok_or_else(|| anyhow::anyhow!("MPI was already initialised"))?;
-        if let Some(asked) = env_number(&[LAUNCH_WORLD_VAR]) {
+        if let Some(asked) = sampo_config::WorkerEnv::from_process().world_size {
             anyhow::ensure!(
                 mpi.world_size() == asked,
                 "sampo-launch started {asked} workers, but MPI joined {} into this one's world: the launcher and the MPI library disagree (srun's --mpi plugin?)",
@@ -83,7 +62,7 @@ pub fn launched() -> anyhow::Result<Box<dyn Collective>> {
         }
         return Ok(Box::new(mpi));
     }
-    let ranks = env_number(&WORLD_VARS).unwrap_or(1);
+    let ranks = sampo_config::worker_env::launcher_world_size();
     let rank = launcher_rank();
     let why = if cfg!(feature = "mpi") {
         "no MPI launcher started it (mpirun, or srun with an --mpi plugin the MPI library speaks, such as pmix)"

@@ -40,14 +40,14 @@ fn nccl(host: Box<dyn Collective>, _: usize) -> anyhow::Result<Box<dyn Collectiv
     Ok(host)
 }
 
-/// Logs to stderr, and with `SAMPO_LOG_DIR` set (by `sampo-launch`) to `rank_K.log` there;
+/// Logs to stderr, and where `sampo-launch` names a log folder to `rank_K.log` there;
 /// only rank 0 keeps the console.
 fn init_logging() {
     use tracing_subscriber::fmt::writer::{BoxMakeWriter, MakeWriterExt};
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let rank = sampo_trainer::collective::launcher_rank();
-    let file = std::env::var_os("SAMPO_LOG_DIR").and_then(|dir| {
-        let path = std::path::Path::new(&dir).join(format!("rank_{rank}.log"));
+    let file = sampo_config::WorkerEnv::from_process().log_dir.and_then(|dir| {
+        let path = dir.join(format!("rank_{rank}.log"));
         std::fs::OpenOptions::new().create(true).append(true).open(path).ok()
     });
     let writer = match (file, rank) {
@@ -60,6 +60,10 @@ fn init_logging() {
 
 fn main() {
     init_logging();
+    let restarts = sampo_config::WorkerEnv::from_process().restart_count;
+    if restarts > 0 {
+        tracing::info!("started again by sampo-launch after {restarts} failed attempt(s)");
+    }
     let cli = Cli::parse();
     let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
     let result = sampo_trainer::collective::launched().and_then(|c| with_gpu_reduce(c, &cfg)).and_then(|c| train(&cfg, c.as_ref(), cli.resume));

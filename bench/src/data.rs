@@ -174,7 +174,7 @@ fn clips_per_s(index: &MixtureIndex) -> anyhow::Result<f64> {
 /// Clips per second of training, from the steady-state step time (steps after the first).
 fn consumption(cfg: &RunConfig) -> anyhow::Result<f64> {
     sampo_trainer::train(cfg, &SingleProcess, false)?;
-    let text = std::fs::read_to_string(cfg.run_dir.join("metrics.jsonl"))?;
+    let text = std::fs::read_to_string(sampo_checkpoint::RunDir::new(&cfg.run_dir).metrics_file())?;
     let steps: Vec<f64> = text
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())

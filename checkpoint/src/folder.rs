@@ -105,7 +105,7 @@ fn write_synced(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
 
 /// `run_dir/checkpoints/step_XXXXXXXX`.
 pub fn step_dir(run_dir: &Path, step: u64) -> PathBuf {
-    run_dir.join("checkpoints").join(format!("step_{step:08}"))
+    crate::RunDir::new(run_dir).checkpoints().join(format!("step_{step:08}"))
 }
 
 /// Writes its contents into the stream it is given.
@@ -211,7 +211,7 @@ pub fn publish(run_dir: &Path, step: u64, files: &[(&str, &[u8])]) -> Result<Pat
 
 /// [`publish`] with each file streamed by its writer.
 pub fn publish_files(run_dir: &Path, step: u64, files: Vec<CheckpointFile<'_>>) -> Result<PathBuf, CheckpointError> {
-    let root = run_dir.join("checkpoints");
+    let root = crate::RunDir::new(run_dir).checkpoints();
     std::fs::create_dir_all(&root).map_err(io(&root))?;
     let final_dir = step_dir(run_dir, step);
     let tmp = root.join(format!("step_{step:08}.tmp"));
@@ -259,7 +259,7 @@ fn published(run_dir: &Path) -> Vec<PathBuf> {
 
 /// Every `step_XXXXXXXX` folder (not `.tmp`), oldest first.
 fn step_dirs(run_dir: &Path) -> Vec<PathBuf> {
-    let Ok(entries) = std::fs::read_dir(run_dir.join("checkpoints")) else { return Vec::new() };
+    let Ok(entries) = std::fs::read_dir(crate::RunDir::new(run_dir).checkpoints()) else { return Vec::new() };
     let mut dirs: Vec<PathBuf> = entries
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| {

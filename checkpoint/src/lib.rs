@@ -1,5 +1,5 @@
-//! Everything written to and read from a run dir (`checkpoints/step_XXXXXXXX/`,
-//! `metrics.jsonl`), as types.
+//! Everything written to and read from a run dir, as types: its layout ([`RunDir`]), its
+//! checkpoints and its metrics log.
 //!
 //! # Brief overview
 //! - [`checkpoint_files`]: `model.safetensors`, the weights as bf16 safetensors with PyTorch
@@ -18,7 +18,8 @@
 //!   [`resolve`] turns a folder, run dir or URL into one checked checkpoint.
 //! - [`BackgroundWriter`]: writing happens off the training thread; [`prune`] keeps the
 //!   newest N; [`mirror`] copies checkpoints to and from an object store.
-//! - [`metrics`]: the run's `metrics.jsonl`, written and read.
+//! - [`metrics`]: the run's metrics log, written and read.
+//! - [`RunDir`]: every path under a run dir, and its config read back as a `RunConfig`.
 #![deny(missing_docs)]
 
 mod background;
@@ -29,6 +30,7 @@ mod meta;
 pub mod metrics;
 pub mod mirror;
 mod resolve;
+pub mod run_dir;
 mod state;
 mod weights;
 
@@ -37,6 +39,7 @@ pub use folder::{
     newest_valid, prune, publish, publish_files, step_dir, verify, verify_file, CheckpointError, CheckpointFile, Manifest, ManifestEntry, WriteFn,
 };
 pub use layout::{ParamLayout, ParamSpec};
+pub use run_dir::{RunDir, RunDirError};
 pub use meta::{read_metadata, ModelMeta};
 pub use resolve::{resolve, Located};
 pub use state::{TrainMeta, TrainState};

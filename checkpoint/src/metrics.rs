@@ -1,13 +1,10 @@
-//! `run_dir/metrics.jsonl`: one JSON object per line (`split` is `train` or `val`), flushed
+//! A run's metrics log ([`crate::RunDir::metrics_file`]): one JSON object per line (`split` is `train` or `val`), flushed
 //! as written; the trainer writes it, sweeps, reports and tests read it.
 
 use std::io::Write;
 use std::path::Path;
 
 use serde_json::{Map, Value};
-
-/// File name of the metrics log inside a run dir.
-pub const METRICS_FILE: &str = "metrics.jsonl";
 
 /// Appends metric lines to a file.
 pub struct MetricsWriter {
@@ -32,7 +29,7 @@ impl MetricsWriter {
 /// The lines of a run's metrics log whose `split` is `split`, in order; a torn last line (a
 /// crash mid-write) is skipped.
 pub fn read_metrics(run_dir: &Path, split: &str) -> std::io::Result<Vec<Map<String, Value>>> {
-    let text = std::fs::read_to_string(run_dir.join(METRICS_FILE))?;
+    let text = std::fs::read_to_string(crate::RunDir::new(run_dir).metrics_file())?;
     Ok(text
         .lines()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok()?.as_object().cloned())
@@ -47,11 +44,12 @@ mod tests {
     #[test]
     fn reads_back_one_split_and_skips_a_torn_line() {
         let dir = tempfile::tempdir().unwrap();
-        let mut w = MetricsWriter::open(&dir.path().join(METRICS_FILE)).unwrap();
+        let path = crate::RunDir::new(dir.path()).metrics_file();
+        let mut w = MetricsWriter::open(&path).unwrap();
         for (step, split) in [(0, "val"), (10, "train"), (10, "val")] {
             w.write(serde_json::json!({ "step": step, "split": split }).as_object().unwrap().clone()).unwrap();
         }
-        std::fs::OpenOptions::new().append(true).open(dir.path().join(METRICS_FILE)).unwrap().write_all(b"{\"step\": 2").unwrap();
+        std::fs::OpenOptions::new().append(true).open(&path).unwrap().write_all(b"{\"step\": 2").unwrap();
         let val: Vec<u64> = read_metrics(dir.path(), "val").unwrap().iter().map(|m| m["step"].as_u64().unwrap()).collect();
         assert_eq!(val, vec![0, 10]);
     }

@@ -41,7 +41,7 @@ pub fn resolve(source: &str, scratch: &Path) -> Result<Located, CheckpointError>
         newest_valid(path).ok_or_else(|| missing("no valid checkpoint in this run dir"))?
     };
     verify_file(&dir, MODEL_FILE)?;
-    let run_dir = dir.parent().and_then(Path::parent).filter(|r| r.join("checkpoints").is_dir()).map(Path::to_path_buf);
+    let run_dir = dir.parent().and_then(Path::parent).filter(|r| crate::RunDir::new(r).checkpoints().is_dir()).map(Path::to_path_buf);
     Ok(Located { dir, run_dir })
 }
 

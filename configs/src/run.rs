@@ -305,7 +305,7 @@ fn default_log_every() -> u64 {
 pub struct RunConfig {
     /// Which model this run trains.
     pub stage: Stage,
-    /// Output folder: `config.json`, `metrics.jsonl`, `checkpoints/`.
+    /// Output folder: the run's config, metrics log, checkpoints (its layout: `sampo_checkpoint::RunDir`).
     pub run_dir: PathBuf,
     /// Seeds initialisation, sampling and dropout.
     #[serde(default)]

@@ -173,7 +173,7 @@ fn cached_index_skips_unchanged_files_and_rereads_changed_ones() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data");
     write_data(&data);
-    let cache = dir.path().join("run/data_index.json");
+    let cache = dir.path().join("run/index_cache.json");
     let options = IndexOptions { cache: Some(cache.clone()), ..Default::default() };
     let first = build(&data, options.clone()).unwrap();
     assert!(cache.exists());

@@ -8,6 +8,8 @@ use std::process::{Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
+use sampo_checkpoint::RunDir;
+
 use crate::plan::{command, env_contract, threads_per_rank, World};
 
 /// How a run is watched.
@@ -96,7 +98,7 @@ fn parse_failure(line: &str, pending_rank: &mut Option<usize>) -> Option<(usize,
 /// The seconds rank `rank` has gone without progress, if past its limit: `timeout` since its last
 /// heartbeat, or the startup limit since launch while it has none yet.
 fn stalled(run_dir: &Path, rank: usize, started: Instant, sup: &Supervision) -> Option<Duration> {
-    let path = run_dir.join("progress").join(format!("rank_{rank}"));
+    let path = RunDir::new(run_dir).heartbeat_file(rank);
     let (age, limit) = match std::fs::metadata(path).and_then(|m| m.modified()) {
         Ok(t) => (SystemTime::now().duration_since(t).unwrap_or_default(), sup.timeout),
         Err(_) => (started.elapsed(), sup.timeout.max(sup.startup_timeout)),
@@ -113,11 +115,12 @@ fn kill_group(pid: u32) {
 
 /// One attempt: `Ok` when every rank finished.
 fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restart: usize, sup: &Supervision) -> Result<(), Failure> {
-    let _ = std::fs::remove_dir_all(run_dir.join("progress"));
-    std::fs::create_dir_all(run_dir.join("logs")).ok();
+    let run = RunDir::new(run_dir);
+    let _ = std::fs::remove_dir_all(run.progress());
+    std::fs::create_dir_all(run.logs()).ok();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = sup.threads_per_worker.unwrap_or_else(|| threads_per_rank(world, cores));
-    let cmd = command(world, worker, args, env_contract(&run_dir.join("logs"), world, restart, threads), unsafe { libc::geteuid() } == 0);
+    let cmd = command(world, worker, args, env_contract(&run.logs(), world, restart, threads), unsafe { libc::geteuid() } == 0);
     tracing::info!("{} {}", cmd.program, cmd.args.join(" "));
     let mut child = match Command::new(&cmd.program).args(&cmd.args).envs(&cmd.env).stderr(Stdio::piped()).process_group(0).spawn() {
         Ok(c) => c,
@@ -226,8 +229,8 @@ mod tests {
         assert_eq!(stalled(run.path(), 0, launched(20), &sup), None);
         assert!(stalled(run.path(), 0, launched(70), &sup).is_some_and(|age| age >= Duration::from_secs(70)));
         // Once it has beaten, the timeout counts from the heartbeat, whenever the launch was.
-        std::fs::create_dir_all(run.path().join("progress")).unwrap();
-        let beat = std::fs::File::create(run.path().join("progress/rank_0")).unwrap();
+        std::fs::create_dir_all(RunDir::new(run.path()).progress()).unwrap();
+        let beat = std::fs::File::create(RunDir::new(run.path()).heartbeat_file(0)).unwrap();
         assert_eq!(stalled(run.path(), 0, launched(70), &sup), None);
         beat.set_modified(SystemTime::now() - Duration::from_secs(10)).unwrap();
         assert!(stalled(run.path(), 0, launched(70), &sup).is_some_and(|age| (10..12).contains(&age.as_secs())));

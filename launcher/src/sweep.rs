@@ -85,7 +85,7 @@ pub fn run_sweep(spec: &SweepSpec, world: &World, worker: &Path, sup: &Supervisi
     let mut rows = Vec::new();
     for size in &spec.sizes {
         let run_dir = spec.sweep_dir.join(size);
-        let done = run_dir.join("DONE.json");
+        let done = sampo_checkpoint::RunDir::new(&run_dir).sweep_row_file();
         if done.exists() {
             eprintln!("sweep: {size} already done, not rerun");
             rows.push(serde_json::from_slice::<Value>(&std::fs::read(&done)?)?);

@@ -6,6 +6,8 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use sampo_checkpoint::RunDir;
+
 /// The repository root.
 pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
@@ -56,9 +58,9 @@ pub fn run_ok(name: &str, args: &[&str], cwd: &Path) -> Output {
     out
 }
 
-/// Lines of `run_dir/metrics.jsonl` whose `split` is `split`.
+/// Lines of the run's metrics log whose `split` is `split`.
 pub fn metrics(run_dir: &Path, split: &str) -> Vec<serde_json::Map<String, serde_json::Value>> {
-    sampo_checkpoint::metrics::read_metrics(run_dir, split).expect("metrics.jsonl")
+    sampo_checkpoint::metrics::read_metrics(run_dir, split).expect("the metrics log")
 }
 
 /// Writes a small synthetic mixture under `dir/data` and returns the root.
@@ -182,7 +184,7 @@ impl Drop for S3Server {
 /// Waits until `rank`'s heartbeat in `run` reports `step` done; panics after `limit`.
 pub fn wait_for_step(run: &Path, rank: usize, step: u64, limit: std::time::Duration) {
     let start = std::time::Instant::now();
-    let beat = run.join(format!("progress/rank_{rank}"));
+    let beat = RunDir::new(run).heartbeat_file(rank);
     while start.elapsed() < limit {
         if std::fs::read_to_string(&beat).ok().and_then(|s| s.trim().parse::<u64>().ok()).is_some_and(|s| s >= step) {
             return;
@@ -194,7 +196,7 @@ pub fn wait_for_step(run: &Path, rank: usize, step: u64, limit: std::time::Durat
 
 /// The pid `rank` of the run in `run` wrote beside its heartbeat.
 pub fn pid_of(run: &Path, rank: usize) -> i32 {
-    std::fs::read_to_string(run.join(format!("progress/rank_{rank}.pid"))).unwrap().trim().parse().unwrap()
+    std::fs::read_to_string(RunDir::new(run).pid_file(rank)).unwrap().trim().parse().unwrap()
 }
 
 /// Sends `signal` to `pid`.

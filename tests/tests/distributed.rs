@@ -3,13 +3,14 @@
 use std::path::Path;
 use std::time::Duration;
 
+use sampo_checkpoint::RunDir;
 use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, kill, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step, THREADS};
 
 const TOKENIZER: &[&str] = &["train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5"];
 
 fn last_checkpoint(run_dir: &Path) -> std::path::PathBuf {
     let latest = std::fs::read_to_string(run_dir.join("checkpoints/latest")).unwrap();
-    run_dir.join("checkpoints").join(latest.trim())
+    RunDir::new(run_dir).checkpoints().join(latest.trim())
 }
 
 /// `sampo-launch --workers N --threads-per-worker T` of `config` into `dir/name`.
@@ -34,7 +35,7 @@ fn two_workers_equal_one_worker_bitwise() {
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tok1")), &last_checkpoint(&dir.path().join("tok2")));
     assert_same_validation(&dir.path().join("tok1"), &dir.path().join("tok2"));
-    let log = std::fs::read_to_string(dir.path().join("tok2/logs/rank_0.log")).unwrap();
+    let log = std::fs::read_to_string(RunDir::new(dir.path().join("tok2")).rank_log(0)).unwrap();
     assert!(log.contains(&format!(", {THREADS} thread")), "a worker computed on another thread count: {log}");
     assert!(log.contains("validation on 2 held-out clips per worker"), "each worker validates half the batch: {log}");
 
@@ -45,7 +46,7 @@ fn two_workers_equal_one_worker_bitwise() {
     }
     assert_bitwise(&last_checkpoint(&dir.path().join("tr1")), &last_checkpoint(&dir.path().join("tr2")));
     assert_same_validation(&dir.path().join("tr1"), &dir.path().join("tr2"));
-    assert!(dir.path().join("tr2/logs/rank_1.log").exists(), "per-rank logs");
+    assert!(RunDir::new(dir.path().join("tr2")).rank_log(1).exists(), "per-rank logs");
 }
 
 /// Each rank validates its share of the held-out clips and the sums are reduced, so both runs
@@ -88,7 +89,7 @@ fn flex_workers_equal_one_worker_at_any_thread_count() {
     assert_bitwise(&last_checkpoint(&dir.path().join("flex1")), &last_checkpoint(&dir.path().join("flex2")));
     // The threads each worker was given are the ones its backend computes on.
     for (name, backend) in [("flex1", "device flex (flex, 2 threads)"), ("flex2", "device flex (flex, 1 thread)")] {
-        let log = std::fs::read_to_string(dir.path().join(name).join("logs/rank_0.log")).unwrap();
+        let log = std::fs::read_to_string(RunDir::new(dir.path().join(name)).rank_log(0)).unwrap();
         assert!(log.contains(backend), "{name} ran on another backend or thread count: {log}");
     }
 }
@@ -145,7 +146,7 @@ fn an_mpi_world_of_another_size_than_launched_is_refused() {
     let (ok, stderr) = mpirun_train(dir.path(), "1", args, Some(2));
     assert!(!ok, "{stderr}");
     assert!(stderr.contains("sampo-launch started 2 workers, but MPI joined 1"), "{stderr}");
-    assert!(!run.join("checkpoints").exists(), "nothing may be trained");
+    assert!(!RunDir::new(&run).checkpoints().exists(), "nothing may be trained");
 }
 
 /// Each rank's local rank (the GPU a bare `cuda` takes) is MPI's count of the ranks on its

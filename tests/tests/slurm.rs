@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
+use sampo_checkpoint::RunDir;
 use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, bin, checkpoint_at, kill, pid_of, repo, run_args, short_run_args, synth_data, wait_for_step};
 
 const TOKENIZER: &[&str] = &["train.steps=6", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
@@ -95,7 +96,7 @@ fn two_tasks_under_slurm_equal_two_mpirun_workers_bitwise() {
 
     assert_bitwise(&checkpoint_at(&dir.path().join("mpirun"), 6), &checkpoint_at(&slurm_run, 6));
     for rank in 0..2 {
-        assert!(slurm_run.join(format!("logs/rank_{rank}.log")).exists(), "no log of rank {rank}");
+        assert!(RunDir::new(&slurm_run).rank_log(rank).exists(), "no log of rank {rank}");
     }
 }
 

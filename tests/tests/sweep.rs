@@ -3,6 +3,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use sampo_checkpoint::RunDir;
 use sampo_tests::{command, repo, run_args, short_run_args, synth_data};
 
 fn sweep_args(sweep_dir: &Path, data: &Path, tok: &Path) -> Vec<String> {
@@ -33,22 +34,22 @@ fn sweep_over_three_tiny_depths_resumes_what_is_missing() {
     // Interrupt once the first size is done and the second has started.
     let mut child = command("sampo-launch").args(&args).current_dir(dir.path()).stderr(std::process::Stdio::null()).spawn().unwrap();
     let start = Instant::now();
-    while !sweep.join("tiny-2/progress/rank_0").exists() {
+    while !RunDir::new(sweep.join("tiny-2")).heartbeat_file(0).exists() {
         assert!(start.elapsed() < Duration::from_secs(300), "the sweep never reached tiny-2");
         std::thread::sleep(Duration::from_millis(50));
     }
     child.kill().unwrap();
     child.wait().unwrap();
     std::thread::sleep(Duration::from_millis(500)); // let the orphaned workers of tiny-2 die with mpirun
-    let done_1 = std::fs::metadata(sweep.join("tiny-1/DONE.json")).unwrap().modified().unwrap();
-    assert!(!sweep.join("tiny-3/DONE.json").exists());
+    let done_1 = std::fs::metadata(RunDir::new(sweep.join("tiny-1")).sweep_row_file()).unwrap().modified().unwrap();
+    assert!(!RunDir::new(sweep.join("tiny-3")).sweep_row_file().exists());
 
     let out = run_args("sampo-launch", &args, dir.path());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(stderr.contains("sweep: tiny-1 already done, not rerun"), "{stderr}");
     assert!(stderr.contains("sweep: training tiny-2") && stderr.contains("sweep: training tiny-3"), "{stderr}");
-    assert_eq!(std::fs::metadata(sweep.join("tiny-1/DONE.json")).unwrap().modified().unwrap(), done_1, "tiny-1 was rerun");
+    assert_eq!(std::fs::metadata(RunDir::new(sweep.join("tiny-1")).sweep_row_file()).unwrap().modified().unwrap(), done_1, "tiny-1 was rerun");
 
     let csv = std::fs::read_to_string(sweep.join("sweep.csv")).unwrap();
     let lines: Vec<&str> = csv.lines().collect();

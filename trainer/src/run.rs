@@ -9,7 +9,7 @@ use std::time::Instant;
 use anyhow::{ensure, Context};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use sampo_checkpoint::metrics::{MetricsWriter, METRICS_FILE};
+use sampo_checkpoint::metrics::MetricsWriter;
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainMeta, TrainState};
 use sampo_config::{DeviceSpec, FrameSelection, RunConfig, Stage};
 use sampo_ops::device::float_dtype;
@@ -64,8 +64,7 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     }
     std::fs::create_dir_all(&cfg.run_dir).with_context(|| format!("creating {}", cfg.run_dir.display()))?;
     if collective.rank() == 0 {
-        let config = serde_json::to_string_pretty(cfg)?;
-        std::fs::write(cfg.run_dir.join("config.json"), config).context("writing config.json")?;
+        ckpt::RunDir::new(&cfg.run_dir).write_config(cfg)?;
     }
     let shape = ClipShape::of(cfg);
     match cfg.stage {
@@ -90,7 +89,7 @@ fn index_options(cfg: &RunConfig) -> IndexOptions {
     // The tokenizer validates at every offset of a wider window, however it trains.
     let random_val = (cfg.stage == Stage::Tokenizer && d.future_span() > d.future_frames()).then_some(random);
     IndexOptions {
-        cache: Some(cfg.run_dir.join("data_index.json")),
+        cache: Some(ckpt::RunDir::new(&cfg.run_dir).data_index_file()),
         skip_corrupt: cfg.data.skip_corrupt,
         augment: cfg.data.augment.clone(),
         motion_prompt: cfg
@@ -108,7 +107,7 @@ fn index_options(cfg: &RunConfig) -> IndexOptions {
 
 fn load_tokenizer(cfg: &RunConfig, device: &Device) -> anyhow::Result<AsymmetricTokenizer> {
     let source = cfg.tokenizer_checkpoint.as_ref().expect("validated");
-    let located = ckpt::resolve(&source.to_string_lossy(), &cfg.run_dir.join("downloads")).context("the tokenizer checkpoint (train the tokenizer first)")?;
+    let located = ckpt::resolve(&source.to_string_lossy(), &ckpt::RunDir::new(&cfg.run_dir).downloads()).context("the tokenizer checkpoint (train the tokenizer first)")?;
     let file = located.model_file();
     let stored = ModelMeta::read(&file)?.tokenizer;
     ensure!(stored == cfg.tokenizer, "{}: trained with a different tokenizer config than the run's `tokenizer` ({stored:?})", file.display());
@@ -298,7 +297,7 @@ impl Window {
 
 impl Logger {
     fn open(cfg: &RunConfig, rank: usize, index: Arc<MixtureIndex>) -> anyhow::Result<Self> {
-        let metrics = if rank == 0 { Some(MetricsWriter::open(&cfg.run_dir.join(METRICS_FILE))?) } else { None };
+        let metrics = if rank == 0 { Some(MetricsWriter::open(&ckpt::RunDir::new(&cfg.run_dir).metrics_file())?) } else { None };
         Ok(Logger {
             metrics,
             progress: progress_bar(cfg.train.steps, rank),
@@ -445,7 +444,7 @@ impl<'a> Checkpointer<'a> {
     }
 }
 
-/// `run_dir/progress/rank_K`: the last finished step, rewritten every step, so a launcher can
+/// Rank K's heartbeat file ([`ckpt::RunDir::heartbeat_file`]): the last finished step, rewritten every step, so a launcher can
 /// tell a slow rank from a hung one.
 struct Heartbeat {
     path: PathBuf,
@@ -453,11 +452,12 @@ struct Heartbeat {
 
 impl Heartbeat {
     fn new(run_dir: &Path, rank: usize) -> anyhow::Result<Self> {
-        let dir = run_dir.join("progress");
+        let run = ckpt::RunDir::new(run_dir);
+        let dir = run.progress();
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let pid = dir.join(format!("rank_{rank}.pid"));
+        let pid = run.pid_file(rank);
         std::fs::write(&pid, std::process::id().to_string()).with_context(|| format!("writing {}", pid.display()))?;
-        Ok(Heartbeat { path: dir.join(format!("rank_{rank}")) })
+        Ok(Heartbeat { path: run.heartbeat_file(rank) })
     }
     fn beat(&self, step: u64) -> anyhow::Result<()> {
         std::fs::write(&self.path, step.to_string()).with_context(|| format!("writing {}", self.path.display()))

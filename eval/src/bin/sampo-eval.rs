@@ -9,7 +9,7 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 use clap::Parser;
 use sampo_checkpoint as ckpt;
-use sampo_config::{DeviceSpec, MixtureConfig, MotionPromptConfig, Precision, TokenizerConfig, TransformerConfig};
+use sampo_config::{DeviceSpec, MixtureConfig, Precision, RunConfig, TokenizerConfig, TransformerConfig};
 use sampo_data::prompt::PromptSpec;
 use sampo_data::{ClipRef, IndexOptions, MixtureIndex, Split};
 use sampo_eval::i3d::I3d;
@@ -20,7 +20,7 @@ use sampo_model::rollout::Attention;
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::{transformer, SampoTransformer};
 use sampo_ops::sample::SamplingConfig;
-use serde_json::{json, Value};
+use serde_json::json;
 
 #[derive(Parser)]
 #[command(name = "sampo-eval", about = "Video-prediction metrics of a SAMPO checkpoint")]
@@ -117,7 +117,7 @@ struct Located {
     tok_path: PathBuf,
     tok_cfg: TokenizerConfig,
     model_cfg: TransformerConfig,
-    run_config: Option<Value>,
+    run_config: Option<RunConfig>,
 }
 
 struct Models {
@@ -126,21 +126,19 @@ struct Models {
 }
 
 fn locate(cli: &Cli) -> anyhow::Result<Located> {
-    let scratch = cli.out.join("downloads");
+    let scratch = ckpt::run_dir::downloads_in(&cli.out);
     let model = ckpt::resolve(&cli.checkpoint, &scratch)?;
     let model_path = model.model_file();
     let meta = ckpt::ModelMeta::read(&model_path)?;
     let model_cfg = meta.transformer(&model_path)?.clone();
     let tok_cfg = meta.tokenizer;
-    let run_config: Option<Value> = model
-        .run_dir
-        .map(|d| d.join("config.json"))
-        .filter(|p| p.exists())
-        .map(|p| -> anyhow::Result<Value> { Ok(serde_json::from_slice(&std::fs::read(&p)?).with_context(|| p.display().to_string())?) })
-        .transpose()?;
+    let run_config = match &model.run_dir {
+        Some(dir) => ckpt::RunDir::new(dir).read_config()?,
+        None => None,
+    };
     let tok_source = match (&cli.tokenizer, &run_config) {
         (Some(t), _) => t.clone(),
-        (None, Some(c)) => c["tokenizer_checkpoint"].as_str().context("the run's config.json has no tokenizer_checkpoint")?.to_string(),
+        (None, Some(c)) => c.tokenizer_checkpoint.as_ref().context("the run's config has no tokenizer_checkpoint")?.to_string_lossy().into_owned(),
         (None, None) => anyhow::bail!("{}: no run config beside it; pass --tokenizer", cli.checkpoint),
     };
     let tok_path = ckpt::resolve(&tok_source, &scratch)?.model_file();
@@ -201,9 +199,9 @@ fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: 
             cli.horizon
         );
     }
-    let trained = at.run_config.as_ref().and_then(|c| c["data"]["sequence_length"].as_u64());
+    let trained = at.run_config.as_ref().map(|c| c.data.sequence_length);
     match trained {
-        Some(n) if t as u64 > n && !cli.allow_extrapolation => anyhow::bail!(
+        Some(n) if t > n && !cli.allow_extrapolation => anyhow::bail!(
             "--context {} + --horizon {} = {t} frames is longer than the {n} the model was trained on (data.sequence_length); pass --allow-extrapolation to roll out past it",
             cli.context,
             cli.horizon
@@ -217,12 +215,10 @@ fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: 
 /// The test index: `--data` as a root or a mixture file, the run's otherwise; with motion
 /// prompts (the run's settings, or the defaults) for a prompted model.
 fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
-    let run_config = m.run_config.as_ref();
-    let run_data = run_config.map(|c| &c["data"]);
-    let run_root = run_data.and_then(|d| d["root"].as_str()).map(str::to_string);
+    let run_data = m.run_config.as_ref().map(|c| &c.data);
+    let run_root = run_data.map(|d| d.root.clone());
     let run_mixture = || -> anyhow::Result<MixtureConfig> {
-        let m = run_data.map(|d| d["mixture"].clone()).context("no --data and no run config to take the mixture from")?;
-        Ok(serde_json::from_value(m)?)
+        Ok(run_data.context("no --data and no run config to take the mixture from")?.mixture.clone())
     };
     let (root, mixture) = match &cli.data {
         Some(d) if d.ends_with(".toml") => {
@@ -234,10 +230,7 @@ fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
         None => (run_root.context("no --data and no run config to take data.root from")?, run_mixture()?),
     };
     let motion_prompt = (m.model_cfg.motion_prompt && !cli.no_prompt).then(|| -> anyhow::Result<PromptSpec> {
-        let config = match run_data.map(|d| d["motion_prompt"].clone()).filter(|v| !v.is_null()) {
-            Some(v) => serde_json::from_value(v)?,
-            None => MotionPromptConfig::default(),
-        };
+        let config = run_data.and_then(|d| d.motion_prompt.clone()).unwrap_or_default();
         Ok(PromptSpec { config, context_frames: cli.context })
     });
     let options = IndexOptions { motion_prompt: motion_prompt.transpose()?, ..Default::default() };

@@ -47,7 +47,7 @@ fn init_logging() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let rank = sampo_trainer::collective::launcher_rank();
     let file = sampo_config::WorkerEnv::from_process().log_dir.and_then(|dir| {
-        let path = dir.join(format!("rank_{rank}.log"));
+        let path = sampo_checkpoint::run_dir::rank_log_in(&dir, rank);
         std::fs::OpenOptions::new().create(true).append(true).open(path).ok()
     });
     let writer = match (file, rank) {

@@ -17,6 +17,7 @@
 use std::path::{Path, PathBuf};
 
 use sampo_config::RunConfig;
+use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 /// A run dir: the paths of its files, and its config read and written as a [`RunConfig`].
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -24,7 +25,29 @@ pub struct RunDir {
     root: PathBuf,
 }
 
-/// A run's `config.json` that cannot be written or read back.
+/// A finished sweep size's results, one row of the sweep's table, kept in the size's run dir
+/// so that a rerun of the sweep skips it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SweepRow {
+    /// The size's name (`configs/model/<size>.toml`) or model config path.
+    pub size: String,
+    /// Trained parameters.
+    pub parameters: u64,
+    /// Tokens the size trained on.
+    pub tokens_seen: u64,
+    /// The last training loss logged.
+    pub train_loss: Option<f64>,
+    /// The last validation cross-entropy (summed over scales).
+    pub val_ce: Option<f64>,
+    /// The last validation cross-entropy of each scale.
+    pub val_ce_scale: Vec<f64>,
+    /// Wall time of the size's training, seconds.
+    pub wall_s: f64,
+    /// Mean training throughput over the logged windows.
+    pub tokens_per_s: f64,
+}
+
+/// A run-dir file that cannot be written or read back.
 #[derive(Debug, thiserror::Error)]
 pub enum RunDirError {
     /// Reading or writing a file failed.
@@ -35,8 +58,8 @@ pub enum RunDirError {
         /// The cause.
         source: std::io::Error,
     },
-    /// The file is not a run config.
-    #[error("{path}: not a run config: {source}")]
+    /// The file does not hold what its name says.
+    #[error("{path}: {source}")]
     Parse {
         /// The file.
         path: PathBuf,
@@ -74,20 +97,22 @@ impl RunDir {
 
     /// Writes `cfg` as the run's `config.json`.
     pub fn write_config(&self, cfg: &RunConfig) -> Result<(), RunDirError> {
-        let path = self.config_file();
-        let text = serde_json::to_string_pretty(cfg).map_err(|source| RunDirError::Parse { path: path.clone(), source })?;
-        std::fs::write(&path, text).map_err(|source| RunDirError::Io { path, source })
+        write_json(&self.config_file(), cfg)
     }
 
     /// The run's config as it trained, `None` where the run dir has none.
     pub fn read_config(&self) -> Result<Option<RunConfig>, RunDirError> {
-        let path = self.config_file();
-        let bytes = match std::fs::read(&path) {
-            Ok(bytes) => bytes,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(source) => return Err(RunDirError::Io { path, source }),
-        };
-        serde_json::from_slice(&bytes).map(Some).map_err(|source| RunDirError::Parse { path, source })
+        read_json(&self.config_file())
+    }
+
+    /// Records the run as a finished sweep size with its results.
+    pub fn write_sweep_row(&self, row: &SweepRow) -> Result<(), RunDirError> {
+        write_json(&self.sweep_row_file(), row)
+    }
+
+    /// The run's sweep results, `None` while it is not a finished sweep size.
+    pub fn read_sweep_row(&self) -> Result<Option<SweepRow>, RunDirError> {
+        read_json(&self.sweep_row_file())
     }
 
     /// `metrics.jsonl`.
@@ -141,6 +166,21 @@ impl RunDir {
     }
 }
 
+fn write_json(path: &Path, value: &impl Serialize) -> Result<(), RunDirError> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| RunDirError::Parse { path: path.to_path_buf(), source })?;
+    std::fs::write(path, text).map_err(|source| RunDirError::Io { path: path.to_path_buf(), source })
+}
+
+/// `path` as a `T`, `None` where there is no such file.
+fn read_json<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, RunDirError> {
+    let bytes = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(source) => return Err(RunDirError::Io { path: path.to_path_buf(), source }),
+    };
+    serde_json::from_slice(&bytes).map(Some).map_err(|source| RunDirError::Parse { path: path.to_path_buf(), source })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -156,5 +196,18 @@ mod tests {
         assert_eq!(run.read_config().unwrap(), Some(cfg));
         std::fs::write(run.config_file(), "{\"stage\": 3}").unwrap();
         assert!(matches!(run.read_config(), Err(RunDirError::Parse { .. })));
+    }
+
+    #[test]
+    fn a_sweep_row_round_trips_and_reads_the_rows_written_before_it_was_typed() {
+        let dir = tempfile::tempdir().unwrap();
+        let run = RunDir::new(dir.path());
+        assert!(run.read_sweep_row().unwrap().is_none());
+        let row = SweepRow { size: "tiny-1".into(), parameters: 1234, tokens_seen: 96, train_loss: Some(3.5), val_ce: None, val_ce_scale: vec![0.25, 1.5], wall_s: 2.0, tokens_per_s: 48.0 };
+        run.write_sweep_row(&row).unwrap();
+        assert_eq!(run.read_sweep_row().unwrap(), Some(row));
+        let untyped = r#"{"size":"S","parameters":7,"tokens_seen":8,"train_loss":null,"val_ce":2.5,"val_ce_scale":[],"wall_s":1.0,"tokens_per_s":0.0}"#;
+        std::fs::write(run.sweep_row_file(), untyped).unwrap();
+        assert_eq!(run.read_sweep_row().unwrap().unwrap().val_ce, Some(2.5));
     }
 }

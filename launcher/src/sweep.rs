@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
+use sampo_checkpoint::{RunDir, SweepRow};
 use sampo_config::RunConfig;
 use serde_json::{json, Value};
 
@@ -60,22 +61,22 @@ fn parameters(run_dir: &Path) -> anyhow::Result<u64> {
     Ok(state.meta.layout.total as u64)
 }
 
-/// One row of `sweep.csv`, as stored in the size's `DONE.json`.
-fn result_row(size: &str, run_dir: &Path, cfg: &RunConfig, steps: u64, wall: f64) -> anyhow::Result<Value> {
+/// One row of `sweep.csv`, from the size's metrics log and newest checkpoint.
+fn result_row(size: &str, run_dir: &Path, cfg: &RunConfig, steps: u64, wall: f64) -> anyhow::Result<SweepRow> {
     let train = sampo_checkpoint::metrics::read_metrics(run_dir, "train").unwrap_or_default();
     let val = sampo_checkpoint::metrics::read_metrics(run_dir, "val").unwrap_or_default();
-    let last_val = val.last().context("no validation line in metrics.jsonl")?;
+    let last_val = val.last().context("no validation line in the metrics log")?;
     let tokens_per_s: Vec<f64> = train.iter().filter_map(|m| m.get("tokens_per_s")?.as_f64()).collect();
-    Ok(json!({
-        "size": size,
-        "parameters": parameters(run_dir)?,
-        "tokens_seen": steps * tokens_per_step(cfg),
-        "train_loss": train.last().and_then(|m| m.get("loss")).cloned().unwrap_or(Value::Null),
-        "val_ce": last_val.get("ce").or_else(|| last_val.get("loss")).cloned().unwrap_or(Value::Null),
-        "val_ce_scale": last_val.get("ce_scale").cloned().unwrap_or(json!([])),
-        "wall_s": wall,
-        "tokens_per_s": tokens_per_s.iter().sum::<f64>() / tokens_per_s.len().max(1) as f64,
-    }))
+    Ok(SweepRow {
+        size: size.to_string(),
+        parameters: parameters(run_dir)?,
+        tokens_seen: steps * tokens_per_step(cfg),
+        train_loss: train.last().and_then(|m| m.get("loss")?.as_f64()),
+        val_ce: last_val.get("ce").or_else(|| last_val.get("loss")).and_then(Value::as_f64),
+        val_ce_scale: last_val.get("ce_scale").and_then(Value::as_array).map_or(Vec::new(), |a| a.iter().filter_map(Value::as_f64).collect()),
+        wall_s: wall,
+        tokens_per_s: tokens_per_s.iter().sum::<f64>() / tokens_per_s.len().max(1) as f64,
+    })
 }
 
 /// Runs every size not yet done, then writes `sweep.csv`, `fit.json` and `sweep.png`.
@@ -85,10 +86,10 @@ pub fn run_sweep(spec: &SweepSpec, world: &World, worker: &Path, sup: &Supervisi
     let mut rows = Vec::new();
     for size in &spec.sizes {
         let run_dir = spec.sweep_dir.join(size);
-        let done = sampo_checkpoint::RunDir::new(&run_dir).sweep_row_file();
-        if done.exists() {
+        let run = RunDir::new(&run_dir);
+        if let Some(row) = run.read_sweep_row()? {
             eprintln!("sweep: {size} already done, not rerun");
-            rows.push(serde_json::from_slice::<Value>(&std::fs::read(&done)?)?);
+            rows.push(row);
             continue;
         }
         let mut overrides = spec.overrides.clone();
@@ -115,38 +116,39 @@ pub fn run_sweep(spec: &SweepSpec, world: &World, worker: &Path, sup: &Supervisi
             return Ok(code);
         }
         let row = result_row(size, &run_dir, &cfg, steps, start.elapsed().as_secs_f64())?;
-        std::fs::write(&done, serde_json::to_vec_pretty(&row)?)?;
+        run.write_sweep_row(&row)?;
         rows.push(row);
     }
     write_results(&spec.sweep_dir, &rows)?;
     Ok(0)
 }
 
-fn write_results(dir: &Path, rows: &[Value]) -> anyhow::Result<()> {
-    let k = rows.iter().map(|r| r["val_ce_scale"].as_array().map_or(0, Vec::len)).max().unwrap_or(0);
+fn write_results(dir: &Path, rows: &[SweepRow]) -> anyhow::Result<()> {
+    let k = rows.iter().map(|r| r.val_ce_scale.len()).max().unwrap_or(0);
     let mut csv = String::from("size,parameters,tokens_seen,train_loss,val_ce");
     for s in 1..=k {
         csv.push_str(&format!(",val_ce_scale_{s}"));
     }
     csv.push_str(",wall_s,tokens_per_s\n");
     for r in rows {
-        let scales: Vec<String> = (0..k).map(|i| r["val_ce_scale"].get(i).map_or(String::new(), |v| v.to_string())).collect();
+        let scales: Vec<String> = (0..k).map(|i| r.val_ce_scale.get(i).map_or(String::new(), f64::to_string)).collect();
+        let or_blank = |v: Option<f64>| v.map_or(String::new(), |v| v.to_string());
         csv.push_str(&format!(
             "{},{},{},{},{},{}{}{},{}\n",
-            r["size"].as_str().unwrap_or(""),
-            r["parameters"],
-            r["tokens_seen"],
-            r["train_loss"],
-            r["val_ce"],
+            r.size,
+            r.parameters,
+            r.tokens_seen,
+            or_blank(r.train_loss),
+            or_blank(r.val_ce),
             scales.join(","),
             if k > 0 { "," } else { "" },
-            r["wall_s"],
-            r["tokens_per_s"]
+            r.wall_s,
+            r.tokens_per_s
         ));
     }
     std::fs::write(dir.join("sweep.csv"), csv)?;
     let points: Vec<(f64, f64)> =
-        rows.iter().filter_map(|r| Some((r["parameters"].as_f64()?, r["val_ce"].as_f64()?))).collect();
+        rows.iter().filter_map(|r| Some((r.parameters as f64, r.val_ce?))).collect();
     let law = fit_power_law(&points);
     let fit = match &law {
         Some(PowerLaw { a, alpha, c, sse }) => json!({ "law": "L(N) = a * N^(-alpha) + c", "a": a, "alpha": alpha, "c": c, "sse": sse, "points": points.len() }),

@@ -3,8 +3,9 @@
 //! # Brief overview
 //! - [`train`]: runs one [`sampo_config::RunConfig`] on this rank as components: the loader
 //!   (`sampo_data::loader`) streams this rank's slots of every global batch, the [`Trainer`]
-//!   takes each step, a logger writes `run_dir/metrics.jsonl`, the checkpoint manager
-//!   writes `run_dir/checkpoints/` off the training thread.
+//!   takes each step, the logger (`logger`) writes the metrics log, the checkpointer
+//!   (`checkpointer`) writes checkpoints off the training thread, and every rank's heartbeat
+//!   (`heartbeat`) tells the launcher it is alive.
 //! - [`Trainer::step`]: forward, loss and backward per micro-batch, the gradient sum
 //!   all-reduced over ranks ([`Collective`]: MPI, or NCCL on GPUs), averaged, clipped,
 //!   checked, and one AdamW update; `sampo-train`, `bench-gpu` and the tests call it.
@@ -20,11 +21,14 @@
 #![deny(missing_docs)]
 
 pub mod batches;
+mod checkpointer;
 pub mod collective;
 pub mod device;
 pub mod flat;
+mod heartbeat;
 #[cfg(all(test, feature = "tch"))]
 mod libtorch_step_tests;
+mod logger;
 #[cfg(feature = "nccl")]
 pub mod nccl;
 #[cfg(feature = "mpi")]

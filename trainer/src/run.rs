@@ -1,16 +1,14 @@
 //! A training run on this rank, as components: the loader reads this rank's share of each
-//! global batch, the [`Trainer`] takes the step, the metrics logger and the checkpoint
-//! manager keep their cadences.
+//! global batch, the [`Trainer`] takes the step, the [`Logger`], [`Checkpointer`] and
+//! [`Heartbeat`] keep their cadences.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::{ensure, Context};
 use burn::tensor::Device;
-use indicatif::{ProgressBar, ProgressStyle};
-use sampo_checkpoint::metrics::MetricsWriter;
-use sampo_checkpoint::{self as ckpt, ModelMeta, TrainMeta, TrainState};
+use sampo_checkpoint::{self as ckpt, ModelMeta, TrainState};
 use sampo_config::{DeviceSpec, FrameSelection, RunConfig, Stage};
 use sampo_ops::device::float_dtype;
 use sampo_data::loader::{default_loader_threads, rank_slots, read_step, Prefetcher, StreamSpec};
@@ -18,13 +16,16 @@ use sampo_data::prompt::PromptSpec;
 use sampo_data::{Clip, IndexOptions, MixtureIndex, RandomFrames, Split};
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::transformer;
-use serde_json::{json, Map, Value};
+use serde_json::{Map, Value};
 
 use crate::batches::BatchStream;
+use crate::checkpointer::Checkpointer;
 use crate::collective::Collective;
+use crate::heartbeat::Heartbeat;
+use crate::logger::Logger;
 use crate::optim::lr_at;
 use crate::stage::{ClipShape, Objective, TokenizerObjective, TransformerObjective};
-use crate::step::{Phases, StepSettings, StepStats, Trainer};
+use crate::step::{StepSettings, Trainer};
 
 /// Where a finished run left its results.
 #[derive(Debug, Clone)]
@@ -264,202 +265,4 @@ fn time_is_up(limit: Option<f64>, started: Instant, collective: &dyn Collective)
         collective.broadcast(&mut up);
     }
     up[0] > 0.0
-}
-
-/// Rank 0's `metrics.jsonl` and progress bar: a train line every `log_every` steps with the
-/// window's throughput and time shares, a val line per evaluation.
-struct Logger {
-    metrics: Option<MetricsWriter>,
-    progress: ProgressBar,
-    index: Arc<MixtureIndex>,
-    log_every: u64,
-    tokens_per_step: usize,
-    /// Whether the steps' phases are the device's times (`train.profile`), worth a line each.
-    profile: bool,
-    window: Window,
-}
-
-/// Time spent training since the last train line (validation's time is left out).
-struct Window {
-    start: Instant,
-    /// Steps recorded since `start`: fewer than `log_every` in the first window after a
-    /// resume from a step that is not a multiple of it (a time-limit stop saves at any step).
-    steps: u64,
-    data_wait_s: f64,
-    phases: Phases,
-}
-
-impl Window {
-    fn new() -> Self {
-        Window { start: Instant::now(), steps: 0, data_wait_s: 0.0, phases: Phases::default() }
-    }
-}
-
-impl Logger {
-    fn open(cfg: &RunConfig, rank: usize, index: Arc<MixtureIndex>) -> anyhow::Result<Self> {
-        let metrics = if rank == 0 { Some(MetricsWriter::open(&ckpt::RunDir::new(&cfg.run_dir).metrics_file())?) } else { None };
-        Ok(Logger {
-            metrics,
-            progress: progress_bar(cfg.train.steps, rank),
-            index,
-            log_every: cfg.train.log_every,
-            tokens_per_step: cfg.train.batch_size * cfg.tokens_per_clip(),
-            profile: cfg.train.profile,
-            window: Window::new(),
-        })
-    }
-
-    /// Training starts (or resumes) at `step`: the progress bar and the first window start here.
-    fn start(&mut self, step: u64) {
-        self.progress.set_position(step);
-        self.progress.reset_eta();
-        self.window = Window::new();
-    }
-
-    fn write(&mut self, line: Value, mut fields: Map<String, Value>) -> anyhow::Result<()> {
-        if let Some(m) = self.metrics.as_mut() {
-            let mut line = line.as_object().cloned().expect("an object");
-            line.append(&mut fields);
-            m.write(line)?;
-        }
-        Ok(())
-    }
-
-    /// Records step `done`; writes the window's line every `log_every` steps and at the end.
-    fn train(&mut self, done: u64, lr: f64, stats: &StepStats, data_wait_s: f64, last: bool) -> anyhow::Result<()> {
-        self.progress.set_position(done);
-        self.progress.set_message(format!("loss {:.4}", stats.loss));
-        self.window.steps += 1;
-        self.window.data_wait_s += data_wait_s;
-        self.window.phases += stats.phases;
-        if done % self.log_every != 0 && !last {
-            return Ok(());
-        }
-        let w = std::mem::replace(&mut self.window, Window::new());
-        let elapsed = w.start.elapsed().as_secs_f64();
-        let n = w.steps as f64;
-        let line = json!({
-            "step": done,
-            "split": "train",
-            "loss": stats.loss,
-            "grad_norm": stats.grad_norm,
-            "lr": lr,
-            "window_steps": w.steps,
-            "tokens_per_s": self.tokens_per_step as f64 * n / elapsed,
-            "step_s": elapsed / n,
-            "data_wait_share": w.data_wait_s / elapsed,
-            "allreduce_share": w.phases.reduce_s / elapsed,
-            "skipped_episodes": self.index.skipped(),
-        });
-        let mut fields = stats.parts.clone();
-        if self.profile {
-            let p = w.phases;
-            let per_step = |s: f64| json!(s / n);
-            let phases = [("forward", p.forward_s), ("backward", p.backward_s), ("reduce", p.reduce_s), ("update", p.update_s)];
-            fields.insert("phase_s".into(), Value::Object(phases.into_iter().map(|(k, s)| (k.to_string(), per_step(s))).collect()));
-        }
-        self.write(line, fields)
-    }
-
-    /// Evaluates, writes a val line and returns its fields. The evaluation's time is left out
-    /// of the open window, so a train line's tokens/s and shares are the training step's alone.
-    fn validation(&mut self, step: u64, evaluate: impl FnOnce() -> Map<String, Value>) -> anyhow::Result<Map<String, Value>> {
-        let started = Instant::now();
-        let fields = evaluate();
-        self.window.start += started.elapsed();
-        if self.metrics.is_some() {
-            tracing::info!("step {step} validation {}", serde_json::Value::Object(fields.clone()));
-        }
-        self.write(json!({ "step": step, "split": "val" }), fields.clone())?;
-        Ok(fields)
-    }
-
-    fn finish(&self) {
-        self.progress.finish_and_clear();
-    }
-}
-
-fn progress_bar(steps: u64, rank: usize) -> ProgressBar {
-    if rank != 0 {
-        return ProgressBar::hidden();
-    }
-    let bar = ProgressBar::new(steps);
-    bar.set_style(
-        ProgressStyle::with_template("{bar:30} {pos}/{len} steps {msg} [{elapsed_precise} < {eta_precise}]").expect("valid template"),
-    );
-    bar
-}
-
-/// Rank 0's checkpoints: the state copied off the device on the training thread, then
-/// written, hashed, published, mirrored and pruned on the background writer.
-struct Checkpointer<'a> {
-    cfg: &'a RunConfig,
-    writer: Option<ckpt::BackgroundWriter>,
-    world: usize,
-}
-
-impl<'a> Checkpointer<'a> {
-    fn new(cfg: &'a RunConfig, collective: &dyn Collective, mirror: Option<sampo_store::Store>) -> Self {
-        let writer = (collective.rank() == 0).then(|| ckpt::BackgroundWriter::default().with_mirror(mirror));
-        Checkpointer { cfg, writer, world: collective.world_size() }
-    }
-
-    /// Saves after step `done` when it is the run's `last` or falls on `train.checkpoint_every`.
-    fn save_if_due<O: Objective>(&mut self, trainer: &Trainer<'_, O::Model>, done: u64, last: bool) -> anyhow::Result<()> {
-        let every = self.cfg.train.checkpoint_every;
-        if last || (every > 0 && done % every == 0) {
-            self.save::<O>(trainer, done)?;
-        }
-        Ok(())
-    }
-
-    fn save<O: Objective>(&mut self, trainer: &Trainer<'_, O::Model>, step: u64) -> anyhow::Result<()> {
-        let Some(writer) = self.writer.as_mut() else { return Ok(()) };
-        let (master, adam_m, adam_v) = trainer.optimizer().download();
-        let cfg = self.cfg;
-        let meta = TrainMeta {
-            step,
-            adam_t: trainer.optimizer().t,
-            world_size: self.world,
-            global_batch: cfg.train.batch_size,
-            layout: trainer.layout().clone(),
-            config: cfg.clone(),
-        };
-        let state = TrainState { meta, master, adam_m, adam_v };
-        let model_meta = ModelMeta { stage: O::STAGE, step, tokenizer: cfg.tokenizer.clone(), transformer: cfg.model.clone() };
-        // Only the copy off the device happens here; the bf16 conversion and every write run
-        // on the writer's thread.
-        let files = move || ckpt::checkpoint_files(model_meta, state);
-        if let Some(dir) = writer.submit(&cfg.run_dir, step, cfg.train.keep_last, files)? {
-            tracing::info!("checkpoint {}", dir.display());
-        }
-        Ok(())
-    }
-
-    /// Waits for the checkpoint in flight; returns its folder.
-    fn finish(&mut self) -> anyhow::Result<Option<PathBuf>> {
-        let Some(dir) = self.writer.as_mut().map(ckpt::BackgroundWriter::finish).transpose()?.flatten() else { return Ok(None) };
-        tracing::info!("checkpoint {}", dir.display());
-        Ok(Some(dir))
-    }
-}
-
-/// Rank K's heartbeat file ([`ckpt::RunDir::heartbeat_file`]): the last finished step, rewritten every step, so a launcher can
-/// tell a slow rank from a hung one.
-struct Heartbeat {
-    path: PathBuf,
-}
-
-impl Heartbeat {
-    fn new(run_dir: &Path, rank: usize) -> anyhow::Result<Self> {
-        let run = ckpt::RunDir::new(run_dir);
-        let dir = run.progress();
-        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
-        let pid = run.pid_file(rank);
-        std::fs::write(&pid, std::process::id().to_string()).with_context(|| format!("writing {}", pid.display()))?;
-        Ok(Heartbeat { path: run.heartbeat_file(rank) })
-    }
-    fn beat(&self, step: u64) -> anyhow::Result<()> {
-        std::fs::write(&self.path, step.to_string()).with_context(|| format!("writing {}", self.path.display()))
-    }
 }

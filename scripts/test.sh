@@ -7,6 +7,10 @@ bash scripts/setup.sh
 source scripts/libtorch.sh
 cpu_libtorch
 
+# The tree as rustfmt.toml formats it: a misformatted line fails the suite before it builds.
+cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt
+cargo fmt --all -- --check
+
 # The CPU build the demo runs (LibTorch's CPU kernels behind `device = "cpu"`), and its tests;
 # flex, the fallback of a plain build, is tested through `device = "flex"` and the unit tests.
 cargo build --release --bins "${CPU_BUILD_FEATURES[@]}"

@@ -129,9 +129,11 @@ fn write_rlds_copy(npz_root: &Path, rlds_root: &Path, mixture: &MixtureConfig) -
                 std::fs::write(dir.join(format!("{}-{split}.tfrecord-{s:05}-of-{shards:05}", d.name)), bytes)?;
             }
         }
-        let tensor = |dims: Vec<String>| serde_json::json!({
+        let tensor = |dims: Vec<String>| {
+            serde_json::json!({
             "pythonClassName": "tensorflow_datasets.core.features.tensor_feature.Tensor",
-            "tensor": {"dtype": "float32", "encoding": "none", "shape": {"dimensions": dims}}});
+            "tensor": {"dtype": "float32", "encoding": "none", "shape": {"dimensions": dims}}})
+        };
         let image = serde_json::json!({
             "pythonClassName": "tensorflow_datasets.core.features.image_feature.Image",
             "image": {"dtype": "uint8", "encodingFormat": "jpeg", "shape": {"dimensions": [SIZE.to_string(), SIZE.to_string(), "3"]}}});
@@ -142,7 +144,13 @@ fn write_rlds_copy(npz_root: &Path, rlds_root: &Path, mixture: &MixtureConfig) -
                 "action": tensor(vec![action_dim.to_string()])}}}}}}}});
         std::fs::write(dir.join("features.json"), serde_json::to_vec_pretty(&features)?)?;
         d.format = DataFormat::Rlds;
-        d.rlds = Some(RldsSpec { version: "1.0.0".into(), image: "observation/image".into(), action: vec!["action".into()], reward: None, test_split: "test".into() });
+        d.rlds = Some(RldsSpec {
+            version: "1.0.0".into(),
+            image: "observation/image".into(),
+            action: vec!["action".into()],
+            reward: None,
+            test_split: "test".into(),
+        });
     }
     Ok(rlds_mixture)
 }

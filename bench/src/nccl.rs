@@ -8,8 +8,8 @@
 use std::time::Instant;
 
 use burn::prelude::*;
-use sampo_trainer::nccl::NcclCollective;
 use sampo_trainer::collective::all_reduce_through_host;
+use sampo_trainer::nccl::NcclCollective;
 use sampo_trainer::Collective;
 
 fn main() -> anyhow::Result<()> {

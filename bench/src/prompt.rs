@@ -18,9 +18,17 @@ const USAGE: &str = "bench-prompt [--tokenizer runs/tiny_tokenizer] [--data runs
 fn main() -> anyhow::Result<()> {
     let flags = Flags::parse(USAGE)?;
     let text = |name: &str, default: &str| flags.value::<String>(name, default);
-    let (tok, data, steps, work) = (text("--tokenizer", "runs/tiny_tokenizer")?, text("--data", "runs/data/synthetic")?, flags.value::<usize>("--steps", "200")?, text("--work", "runs/bench_prompt")?);
+    let (tok, data, steps, work) = (
+        text("--tokenizer", "runs/tiny_tokenizer")?,
+        text("--data", "runs/data/synthetic")?,
+        flags.value::<usize>("--steps", "200")?,
+        text("--work", "runs/bench_prompt")?,
+    );
     let mut rows = Vec::new();
-    for (name, extra) in [("without prompts", vec![]), ("with prompts (dropout 0.5)", vec!["model.motion_prompt=true".to_string(), "data.motion_prompt={ dropout = 0.5 }".to_string()])] {
+    for (name, extra) in [
+        ("without prompts", vec![]),
+        ("with prompts (dropout 0.5)", vec!["model.motion_prompt=true".to_string(), "data.motion_prompt={ dropout = 0.5 }".to_string()]),
+    ] {
         let run_dir = Path::new(&work).join(if extra.is_empty() { "plain" } else { "prompt" });
         let _ = std::fs::remove_dir_all(&run_dir);
         let mut overrides = vec![

@@ -41,7 +41,17 @@ fn models(model_cfg: &str, tok_cfg: &str, device: &Device) -> anyhow::Result<(Tr
 
 /// Seconds of one batched rollout of `horizon` frames from `context` observed ones.
 #[allow(clippy::too_many_arguments)]
-fn time_rollout(tok: &AsymmetricTokenizer, model: &SampoTransformer, m: &TransformerConfig, t: &TokenizerConfig, batch: usize, context: usize, horizon: usize, attention: Attention, device: &Device) -> f64 {
+fn time_rollout(
+    tok: &AsymmetricTokenizer,
+    model: &SampoTransformer,
+    m: &TransformerConfig,
+    t: &TokenizerConfig,
+    batch: usize,
+    context: usize,
+    horizon: usize,
+    attention: Attention,
+    device: &Device,
+) -> f64 {
     let frames = Tensor::<5>::random([batch, context, 3, t.image_size, t.image_size], Distribution::Uniform(-1.0, 1.0), device);
     let actions = Tensor::<3>::random([batch, horizon, m.action_dim], Distribution::Normal(0.0, 1.0), device);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);

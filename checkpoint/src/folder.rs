@@ -281,8 +281,7 @@ fn fault_injection_point(step: u64) {
 }
 
 fn read_manifest(dir: &Path) -> Result<Manifest, CheckpointError> {
-    let text = std::fs::read(dir.join("manifest.json"))
-        .map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })?;
+    let text = std::fs::read(dir.join("manifest.json")).map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })?;
     serde_json::from_slice(&text).map_err(|e| CheckpointError::NoManifest { path: dir.to_path_buf(), message: e.to_string() })
 }
 
@@ -313,10 +312,11 @@ pub fn verify(dir: &Path) -> Result<Manifest, CheckpointError> {
 /// the model weights, not the much larger train state).
 pub fn verify_file(dir: &Path, file: &str) -> Result<PathBuf, CheckpointError> {
     let manifest = read_manifest(dir)?;
-    let entry = manifest.files.iter().find(|e| e.file == file).ok_or_else(|| CheckpointError::NoManifest {
-        path: dir.to_path_buf(),
-        message: format!("the manifest lists no {file}"),
-    })?;
+    let entry = manifest
+        .files
+        .iter()
+        .find(|e| e.file == file)
+        .ok_or_else(|| CheckpointError::NoManifest { path: dir.to_path_buf(), message: format!("the manifest lists no {file}") })?;
     let path = dir.join(file);
     let bytes = std::fs::read(&path).map_err(io(&path))?;
     check_entry(path.clone(), &bytes, entry)?;

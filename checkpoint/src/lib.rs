@@ -39,9 +39,9 @@ pub use folder::{
     newest_valid, prune, publish, publish_files, step_dir, verify, verify_file, CheckpointError, CheckpointFile, Manifest, ManifestEntry, WriteFn,
 };
 pub use layout::{ParamLayout, ParamSpec};
-pub use run_dir::{RunDir, RunDirError, SweepRow};
 pub use meta::{read_metadata, ModelMeta};
 pub use resolve::{resolve, Located};
+pub use run_dir::{RunDir, RunDirError, SweepRow};
 pub use state::{TrainMeta, TrainState};
 pub use weights::{load_model, model_safetensors};
 

@@ -74,19 +74,19 @@ pub fn fetch_model(store: &Store, local: &Path) -> Result<PathBuf, CheckpointErr
     let (prefix, name) = match store.get("manifest.json") {
         Ok(_) => (String::new(), store.url().rsplit('/').next().unwrap_or("step").to_string()),
         Err(_) => {
-            let (_, dir) = remote_steps(store)?.pop().ok_or_else(|| CheckpointError::NoManifest {
-                path: store.url().into(),
-                message: "no step_*/manifest.json under it".into(),
-            })?;
+            let (_, dir) = remote_steps(store)?
+                .pop()
+                .ok_or_else(|| CheckpointError::NoManifest { path: store.url().into(), message: "no step_*/manifest.json under it".into() })?;
             (format!("{dir}/"), dir)
         }
     };
     let manifest: Manifest = serde_json::from_slice(&store.get(&format!("{prefix}manifest.json"))?)
         .map_err(|e| CheckpointError::NoManifest { path: store.url().into(), message: e.to_string() })?;
-    let entry = manifest.files.iter().find(|e| e.file == crate::MODEL_FILE).ok_or_else(|| CheckpointError::NoManifest {
-        path: store.url().into(),
-        message: format!("the manifest lists no {}", crate::MODEL_FILE),
-    })?;
+    let entry = manifest
+        .files
+        .iter()
+        .find(|e| e.file == crate::MODEL_FILE)
+        .ok_or_else(|| CheckpointError::NoManifest { path: store.url().into(), message: format!("the manifest lists no {}", crate::MODEL_FILE) })?;
     let bytes = store.get(&format!("{prefix}{}", crate::MODEL_FILE))?;
     let url = PathBuf::from(format!("{}/{prefix}{}", store.url(), crate::MODEL_FILE));
     check_entry(url, &bytes, entry)?;
@@ -119,4 +119,3 @@ fn fetch(store: &Store, dir: &str, step: u64) -> Result<Vec<(String, Vec<u8>)>, 
         })
         .collect()
 }
-

@@ -203,7 +203,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let run = RunDir::new(dir.path());
         assert!(run.read_sweep_row().unwrap().is_none());
-        let row = SweepRow { size: "tiny-1".into(), parameters: 1234, tokens_seen: 96, train_loss: Some(3.5), val_ce: None, val_ce_scale: vec![0.25, 1.5], wall_s: 2.0, tokens_per_s: 48.0 };
+        let row = SweepRow {
+            size: "tiny-1".into(),
+            parameters: 1234,
+            tokens_seen: 96,
+            train_loss: Some(3.5),
+            val_ce: None,
+            val_ce_scale: vec![0.25, 1.5],
+            wall_s: 2.0,
+            tokens_per_s: 48.0,
+        };
         run.write_sweep_row(&row).unwrap();
         assert_eq!(run.read_sweep_row().unwrap(), Some(row));
         let untyped = r#"{"size":"S","parameters":7,"tokens_seen":8,"train_loss":null,"val_ce":2.5,"val_ce_scale":[],"wall_s":1.0,"tokens_per_s":0.0}"#;

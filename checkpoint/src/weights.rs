@@ -12,9 +12,7 @@ use crate::{CheckpointError, ModelMeta};
 /// keys = module paths; `meta` goes into the safetensors header.
 pub fn model_safetensors<M: Module>(module: &M, meta: &ModelMeta) -> Result<Vec<u8>, CheckpointError> {
     let content = |message: String| CheckpointError::Content { path: "model.safetensors".into(), message };
-    let mut store = SafetensorsStore::from_bytes(None)
-        .with_to_adapter(BurnToPyTorchAdapter.chain(FloatCastAdapter::to(DType::BF16)))
-        .skip_enum_variants(true);
+    let mut store = SafetensorsStore::from_bytes(None).with_to_adapter(BurnToPyTorchAdapter.chain(FloatCastAdapter::to(DType::BF16))).skip_enum_variants(true);
     for (k, v) in meta.header() {
         store = store.metadata(k, v);
     }
@@ -26,9 +24,7 @@ pub fn model_safetensors<M: Module>(module: &M, meta: &ModelMeta) -> Result<Vec<
 /// of the module must be present, and every tensor of the file must be used.
 pub fn load_model<M: Module>(mut module: M, path: &Path) -> Result<M, CheckpointError> {
     let content = |message: String| CheckpointError::Content { path: path.to_path_buf(), message };
-    let mut store = SafetensorsStore::from_file(path)
-        .with_from_adapter(PyTorchToBurnAdapter.chain(FloatCastAdapter::to(DType::F32)))
-        .skip_enum_variants(true);
+    let mut store = SafetensorsStore::from_file(path).with_from_adapter(PyTorchToBurnAdapter.chain(FloatCastAdapter::to(DType::F32))).skip_enum_variants(true);
     let result = module.load_from(&mut store).map_err(|e| content(e.to_string()))?;
     if !result.missing.is_empty() {
         let names: Vec<&str> = result.missing.iter().map(|(n, _)| n.as_str()).collect();

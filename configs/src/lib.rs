@@ -36,5 +36,5 @@ pub use error::ConfigError;
 pub use load::load_toml;
 pub use mixture::{DataFormat, DatasetSpec, MixtureConfig, RldsSpec};
 pub use model::{Scales, TokenizerConfig, TransformerConfig};
-pub use worker_env::WorkerEnv;
 pub use run::{AugmentConfig, DataConfig, FrameSelection, MotionPromptConfig, OptimConfig, RunConfig, Stage, TrainConfig};
+pub use worker_env::WorkerEnv;

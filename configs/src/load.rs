@@ -42,8 +42,7 @@ pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
 }
 
 pub(crate) fn parse(path: &Path, text: &str) -> Result<Table, ConfigError> {
-    text.parse::<Table>()
-        .map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.message().to_string() })
+    text.parse::<Table>().map_err(|e| ConfigError::Syntax { path: path.to_path_buf(), message: e.message().to_string() })
 }
 
 /// Replaces a string value at dotted `key` with the parsed TOML file it names.
@@ -74,11 +73,7 @@ pub(crate) fn apply_override(table: &mut Table, arg: &str) -> Result<(), ConfigE
     if key.is_empty() || key.split('.').any(str::is_empty) {
         return Err(bad("empty key"));
     }
-    let value = format!("v = {raw}")
-        .parse::<Table>()
-        .ok()
-        .and_then(|mut t| t.remove("v"))
-        .unwrap_or_else(|| Value::String(raw.to_string()));
+    let value = format!("v = {raw}").parse::<Table>().ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| Value::String(raw.to_string()));
     let parts: Vec<&str> = key.split('.').collect();
     let mut node = table;
     for part in &parts[..parts.len() - 1] {

@@ -68,11 +68,7 @@ impl TransformerConfig {
     pub(crate) fn check(&self, c: &mut Check) {
         c.require(self.depth >= 1, "depth", "must be >= 1");
         c.require(self.heads() >= 1, "heads", "must be >= 1");
-        c.require(
-            self.width() % self.heads().max(1) == 0,
-            "width",
-            format!("width {} is not divisible by heads {}", self.width(), self.heads()),
-        );
+        c.require(self.width() % self.heads().max(1) == 0, "width", format!("width {} is not divisible by heads {}", self.width(), self.heads()));
         c.require(self.mlp_ratio > 0.0, "mlp_ratio", "must be > 0");
         c.require((0.0..1.0).contains(&self.dropout()), "dropout", "must be in [0, 1)");
         c.require(self.action_dim >= 1, "action_dim", "must be >= 1");

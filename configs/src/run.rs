@@ -349,12 +349,7 @@ impl RunConfig {
     }
 
     /// As [`RunConfig::load`] for text already read; `dir` resolves component paths.
-    pub fn from_toml_str(
-        path: impl AsRef<Path>,
-        text: &str,
-        dir: &Path,
-        overrides: &[String],
-    ) -> Result<Self, ConfigError> {
+    pub fn from_toml_str(path: impl AsRef<Path>, text: &str, dir: &Path, overrides: &[String]) -> Result<Self, ConfigError> {
         let path = path.as_ref();
         let mut table = load::parse(path, text)?;
         let mut sources = Sources::new(path);
@@ -403,11 +398,7 @@ impl RunConfig {
         c.require(self.train.time_limit_s.is_none_or(|s| s >= 0.0), "train.time_limit_s", "must be >= 0");
         c.require((0.0..1.0).contains(&d.val_fraction), "data.val_fraction", format!("must be in [0, 1), found {}", d.val_fraction));
         let future = d.future_frames();
-        c.require(
-            d.future_span() >= future,
-            "data.future_window",
-            format!("{} frames cannot hold the {future} future frames of a clip", d.future_span()),
-        );
+        c.require(d.future_span() >= future, "data.future_window", format!("{} frames cannot hold the {future} future frames of a clip", d.future_span()));
         c.require(
             d.frame_selection == FrameSelection::Contiguous || self.stage == Stage::Tokenizer,
             "data.frame_selection",
@@ -456,11 +447,7 @@ impl RunConfig {
         c.require(self.train.eval_batches >= 1, "train.eval_batches", "must be >= 1");
         if self.stage == Stage::Transformer {
             c.require(self.model.is_some(), "model", "stage `transformer` needs a [model] table or file");
-            c.require(
-                self.tokenizer_checkpoint.is_some(),
-                "tokenizer_checkpoint",
-                "stage `transformer` needs the checkpoint of a trained tokenizer",
-            );
+            c.require(self.tokenizer_checkpoint.is_some(), "tokenizer_checkpoint", "stage `transformer` needs the checkpoint of a trained tokenizer");
         }
         c.finish()
     }

@@ -69,11 +69,7 @@ fn width_must_split_into_heads() {
 
 #[test]
 fn mixture_weights_summing_to_zero_are_refused() {
-    let err = load(
-        "tiny_tokenizer.toml",
-        &["data.mixture.datasets=[{name=\"a\",weight=0.0},{name=\"b\",weight=0.0}]"],
-    )
-    .unwrap_err();
+    let err = load("tiny_tokenizer.toml", &["data.mixture.datasets=[{name=\"a\",weight=0.0},{name=\"b\",weight=0.0}]"]).unwrap_err();
     assert!(err.contains("mixtures/synthetic.toml: datasets: weights sum to 0"), "{err}");
 }
 

@@ -190,7 +190,10 @@ mod tests {
                     let (y, x, c) = (i / 3 / size, i / 3 % size, i % 3);
                     let span = |i: usize, n: usize| (i * n / size, ((i + 1) * n).div_ceil(size).max(i * n / size + 1));
                     let ((ya, yb), (xa, xb)) = (span(y, rect.h), span(x, rect.w));
-                    let values: Vec<f64> = (ya..yb).flat_map(|sy| (xa..xb).map(move |sx| (sy, sx))).map(|(sy, sx)| src[((rect.y0 + sy) * width + rect.x0 + sx) * 3 + c] as f64).collect();
+                    let values: Vec<f64> = (ya..yb)
+                        .flat_map(|sy| (xa..xb).map(move |sx| (sy, sx)))
+                        .map(|(sy, sx)| src[((rect.y0 + sy) * width + rect.x0 + sx) * 3 + c] as f64)
+                        .collect();
                     let mean = values.iter().sum::<f64>() / values.len() as f64;
                     assert_eq!(got as f64, mean.round(), "{rect:?} to {size}: pixel ({y}, {x}) channel {c}");
                 }

@@ -236,12 +236,7 @@ fn read_floats<R: Read>(file: npyz::NpyFile<R>, key: &str, path: &Path) -> Resul
         "<f4" => 4,
         "<f8" => 8,
         other => {
-            return Err(DataError::BadArray {
-                path: path.to_path_buf(),
-                key: key.to_string(),
-                expected: "float32 or float64".into(),
-                found: other.to_string(),
-            })
+            return Err(DataError::BadArray { path: path.to_path_buf(), key: key.to_string(), expected: "float32 or float64".into(), found: other.to_string() })
         }
     };
     let shape: Vec<usize> = file.shape().iter().map(|&d| d as usize).collect();

@@ -32,14 +32,14 @@
 
 pub mod augment;
 mod episode;
+mod error;
 pub mod import_1x;
 pub mod loader;
+mod mixture;
 pub mod picture;
+mod progress;
 pub mod prompt;
 pub mod rlds;
-mod error;
-mod mixture;
-mod progress;
 pub mod synth;
 pub mod track;
 

@@ -379,7 +379,8 @@ fn list_rlds(
         Some(split) if split == rlds.test_split => Some(1),
         _ => None,
     };
-    let shards: Vec<(String, u64, usize)> = store.list_sized(&folder)?.into_iter().filter_map(|(key, size)| Some((key.clone(), size, split_of(&key)?))).collect();
+    let shards: Vec<(String, u64, usize)> =
+        store.list_sized(&folder)?.into_iter().filter_map(|(key, size)| Some((key.clone(), size, split_of(&key)?))).collect();
     let progress = Progress::new(format!("{folder} shards"), shards.len());
     for (key, size, split) in shards {
         let listing = &mut listings[split];
@@ -399,7 +400,11 @@ fn list_rlds(
         for &(span, len) in &shard.records {
             match min_len.filter(|&min| len < min) {
                 Some(min) => {
-                    tracing::warn!("skipping {} record {}: {len} steps, shorter than one clip ({min} frames)", episode_name(store, &key).display(), span.number);
+                    tracing::warn!(
+                        "skipping {} record {}: {len} steps, shorter than one clip ({min} frames)",
+                        episode_name(store, &key).display(),
+                        span.number
+                    );
                     listing.short += 1;
                 }
                 None => listing.entries.push((EpisodeEntry { file: entry_file.clone(), len, record: Some(span) }, layout.action_dim())),
@@ -582,7 +587,15 @@ impl MixtureIndex {
                 });
             }
             let entries = |l: Listing| l.entries.into_iter().map(|(e, _)| e).collect();
-            datasets.push(DatasetIndex { name: spec.name.clone(), step: spec.step, weight, action_dim, train: entries(train), val: entries(val), test: entries(test) });
+            datasets.push(DatasetIndex {
+                name: spec.name.clone(),
+                step: spec.step,
+                weight,
+                action_dim,
+                train: entries(train),
+                val: entries(val),
+                test: entries(test),
+            });
         }
         if let Some(path) = options.cache.as_ref().filter(|_| read > 0) {
             cache.save(path)?;
@@ -737,16 +750,7 @@ impl MixtureIndex {
     /// Draws and reads the clip of a slot. With `skip_corrupt`, an unreadable episode is
     /// counted and the slot redrawn, deterministically, so every worker still agrees.
     #[allow(clippy::too_many_arguments)]
-    pub fn load_slot(
-        &self,
-        split: Split,
-        seed: u64,
-        step: u64,
-        slot: u64,
-        seq_len: usize,
-        image_size: usize,
-        action_dim: usize,
-    ) -> Result<Clip, DataError> {
+    pub fn load_slot(&self, split: Split, seed: u64, step: u64, slot: u64, seq_len: usize, image_size: usize, action_dim: usize) -> Result<Clip, DataError> {
         let mut n = 0;
         loop {
             let r = self.redraw(split, seed, step, slot, seq_len, n);

@@ -3,8 +3,8 @@
 //! Lucas–Kanade tracker of [`crate::track`] — filtered to the moving ones and drawn on the last
 //! observed frame.
 
-use sampo_config::MotionPromptConfig;
 use crate::track::{draw_prompt, dynamic_tracks, track, TrackerConfig, Tracks};
+use sampo_config::MotionPromptConfig;
 
 use crate::augment::Rect;
 use crate::Episode;

@@ -91,16 +91,7 @@ pub fn synth_episode(seed: u64, spec: &SynthSpec) -> Episode {
             push_dir = rng.random_range(0.0..std::f32::consts::TAU);
         }
     }
-    Episode {
-        frames,
-        len: spec.frames,
-        height: spec.size,
-        width: spec.size,
-        actions,
-        action_dim: spec.action_dim,
-        rewards: None,
-        tracks: None,
-    }
+    Episode { frames, len: spec.frames, height: spec.size, width: spec.size, actions, action_dim: spec.action_dim, rewards: None, tracks: None }
 }
 
 /// Moves a block out of the gripper disc along the shortest axis (an axis-aligned push).
@@ -132,11 +123,7 @@ fn background(rng: &mut ChaCha8Rng, size: usize) -> Vec<u8> {
     for y in 0..size {
         for x in 0..size {
             let grad = 20.0 * (y as f32 / size as f32 - 0.5);
-            let spot: f32 = spots
-                .iter()
-                .filter(|(sx, sy, r, _)| (x as f32 - sx).powi(2) + (y as f32 - sy).powi(2) < r * r)
-                .map(|s| s.3)
-                .sum();
+            let spot: f32 = spots.iter().filter(|(sx, sy, r, _)| (x as f32 - sx).powi(2) + (y as f32 - sy).powi(2) < r * r).map(|s| s.3).sum();
             for c in 0..3 {
                 img[(y * size + x) * 3 + c] = (base[c] + grad + spot).clamp(0.0, 255.0) as u8;
             }

@@ -51,7 +51,14 @@ pub struct TrackerConfig {
 impl TrackerConfig {
     /// The paper's grid for a frame side: 12 at 64 px, 16 at 256 px and above.
     pub fn for_size(size: usize) -> Self {
-        TrackerConfig { grid: if size >= 256 { 16 } else { 12 }, window: 8, radius: 4, levels: if size >= 256 { 4 } else { 3 }, fb_sigma: 0.5, residual_scale: 0.03 }
+        TrackerConfig {
+            grid: if size >= 256 { 16 } else { 12 },
+            window: 8,
+            radius: 4,
+            levels: if size >= 256 { 4 } else { 3 },
+            fb_sigma: 0.5,
+            residual_scale: 0.03,
+        }
     }
 }
 

@@ -263,13 +263,7 @@ fn parallel_indexing_is_the_single_thread_index() {
 fn augmentation_crops_every_frame_alike_and_spares_validation() {
     let dir = tempfile::tempdir().unwrap();
     write_data(dir.path());
-    let cfg = sampo_config::AugmentConfig {
-        crop_scale: [0.5, 0.9],
-        crop_ratio: [0.8, 1.25],
-        brightness: 0.2,
-        contrast: 0.2,
-        saturation: 0.2,
-    };
+    let cfg = sampo_config::AugmentConfig { crop_scale: [0.5, 0.9], crop_ratio: [0.8, 1.25], brightness: 0.2, contrast: 0.2, saturation: 0.2 };
     // One episode of each dataset held out to validate on.
     let plain = build(dir.path(), IndexOptions { val_fraction: 0.34, ..Default::default() }).unwrap();
     let aug = build(dir.path(), IndexOptions { augment: Some(cfg), val_fraction: 0.34, ..Default::default() }).unwrap();
@@ -314,7 +308,8 @@ fn prompting(dropout: f64) -> IndexOptions {
 fn prompt_dropout_per_slot_and_never_on_validation() {
     let dir = tempfile::tempdir().unwrap();
     write_data(dir.path());
-    let (all, none, half) = (build(dir.path(), prompting(0.0)).unwrap(), build(dir.path(), prompting(1.0)).unwrap(), build(dir.path(), prompting(0.5)).unwrap());
+    let (all, none, half) =
+        (build(dir.path(), prompting(0.0)).unwrap(), build(dir.path(), prompting(1.0)).unwrap(), build(dir.path(), prompting(0.5)).unwrap());
     let mut kept = 0;
     for slot in 0..40 {
         let c = |i: &MixtureIndex| i.load_slot(Split::Train, 1, 2, slot, 4, 64, 4).unwrap();

@@ -64,7 +64,14 @@ impl I3d {
         let mut names: Vec<(String, [usize; 3])> =
             vec![("Conv3d_1a_7x7".into(), [2, 2, 2]), ("Conv3d_2b_1x1".into(), [1, 1, 1]), ("Conv3d_2c_3x3".into(), [1, 1, 1])];
         for (block, _) in MIXED {
-            for unit in ["Branch_0/Conv3d_0a_1x1", "Branch_1/Conv3d_0a_1x1", "Branch_1/Conv3d_0b_3x3", "Branch_2/Conv3d_0a_1x1", "Branch_2/Conv3d_0b_3x3", "Branch_3/Conv3d_0b_1x1"] {
+            for unit in [
+                "Branch_0/Conv3d_0a_1x1",
+                "Branch_1/Conv3d_0a_1x1",
+                "Branch_1/Conv3d_0b_3x3",
+                "Branch_2/Conv3d_0a_1x1",
+                "Branch_2/Conv3d_0b_3x3",
+                "Branch_3/Conv3d_0b_1x1",
+            ] {
                 names.push((format!("{block}/{unit}"), [1, 1, 1]));
             }
         }

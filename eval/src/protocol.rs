@@ -99,7 +99,11 @@ impl Outcome {
     pub fn summarise(&self, seed: u64) -> Summaries {
         let r = Resamples::draw(self.videos.len(), RESAMPLES, seed);
         let real = self.real_features.as_ref();
-        Summaries { model: self.model.summarise(real, &r), copy_last: self.copy_last.summarise(real, &r), tokenizer_ceiling: self.tokenizer_ceiling.summarise(real, &r) }
+        Summaries {
+            model: self.model.summarise(real, &r),
+            copy_last: self.copy_last.summarise(real, &r),
+            tokenizer_ceiling: self.tokenizer_ceiling.summarise(real, &r),
+        }
     }
 
     /// The sample with the best PSNR of each video (the earliest on a tie).
@@ -172,8 +176,7 @@ pub fn evaluate(
             Tensor::<5>::from_data(TensorData::new(rows.iter().flat_map(|&v| f(&clips[v])).collect::<Vec<f32>>(), shape), device)
         };
         let context = stack(&|c| c.frames[..p.context * frame_len].to_vec(), [b, p.context, 3, image_size, image_size]);
-        let actions = stack(&|c| c.leading_actions(p.context, t, action_dim).to_vec(), [b, p.horizon, action_dim, 1, 1])
-            .reshape([b, p.horizon, action_dim]);
+        let actions = stack(&|c| c.leading_actions(p.context, t, action_dim).to_vec(), [b, p.horizon, action_dim, 1, 1]).reshape([b, p.horizon, action_dim]);
         // Motion prompts when every clip of the batch has one (the index makes them for a
         // prompted model; a single observed frame has none).
         let prompts: Option<Vec<f32>> = rows.iter().map(|&v| clips[v].prompt.clone()).collect::<Option<Vec<_>>>().map(|p| p.concat());
@@ -331,10 +334,7 @@ impl Scorer<'_> {
 fn with_context(rows: &[usize], clips: &[Clip], pred: &[f32], p: &Protocol, size: usize) -> Vec<f32> {
     let frame_len = 3 * size * size;
     let per_row = p.horizon * frame_len;
-    rows.iter()
-        .enumerate()
-        .flat_map(|(row, &v)| [&clips[v].frames[..p.context * frame_len], &pred[row * per_row..(row + 1) * per_row]].concat())
-        .collect()
+    rows.iter().enumerate().flat_map(|(row, &v)| [&clips[v].frames[..p.context * frame_len], &pred[row * per_row..(row + 1) * per_row]].concat()).collect()
 }
 
 /// The last observed frame of each clip, repeated over the horizon.
@@ -363,7 +363,8 @@ pub fn i3d_features(net: &I3d, clips: Vec<f32>, n: usize, t: usize, size: usize,
     let frame_len = 3 * size * size;
     let (clips, t) = if t < i3d::MIN_FRAMES {
         let target = 16;
-        let stretched = (0..n).flat_map(|c| (0..target).flat_map(|i| clips[(c * t + i * t / target) * frame_len..][..frame_len].to_vec()).collect::<Vec<_>>()).collect();
+        let stretched =
+            (0..n).flat_map(|c| (0..target).flat_map(|i| clips[(c * t + i * t / target) * frame_len..][..frame_len].to_vec()).collect::<Vec<_>>()).collect();
         (stretched, target)
     } else {
         (clips, t)

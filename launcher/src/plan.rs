@@ -100,10 +100,7 @@ pub fn resolve_world(workers: Option<usize>, hostfile: Option<&Path>, env: &BTre
         let workers = workers.or(ntasks).ok_or_else(|| PlanError::Workers("inside Slurm: pass --workers or set SLURM_NTASKS".into()))?;
         let mpi = env.get("SLURM_MPI_TYPE").cloned().unwrap_or_else(|| "pmix".into());
         // "4(x2)": four tasks on each of two nodes; "3,2": three here, two on the next.
-        let tasks_per_node = env
-            .get("SLURM_TASKS_PER_NODE")
-            .and_then(|v| v.split(|c: char| !c.is_ascii_digit()).next()?.parse().ok())
-            .unwrap_or(1);
+        let tasks_per_node = env.get("SLURM_TASKS_PER_NODE").and_then(|v| v.split(|c: char| !c.is_ascii_digit()).next()?.parse().ok()).unwrap_or(1);
         return Ok(World::Slurm { workers, job_id: job_id.clone(), mpi, tasks_per_node });
     }
     let workers = workers.ok_or_else(|| PlanError::Workers("pass --workers N (or a --hostfile)".into()))?;
@@ -211,11 +208,10 @@ mod tests {
 
     #[test]
     fn a_clusters_own_mpi_plugin_and_uneven_tasks_per_node() {
-        let env: BTreeMap<String, String> =
-            [("SLURM_JOB_ID", "7"), ("SLURM_NTASKS", "5"), ("SLURM_TASKS_PER_NODE", "3,2"), ("SLURM_MPI_TYPE", "pmi2")]
-                .into_iter()
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .collect();
+        let env: BTreeMap<String, String> = [("SLURM_JOB_ID", "7"), ("SLURM_NTASKS", "5"), ("SLURM_TASKS_PER_NODE", "3,2"), ("SLURM_MPI_TYPE", "pmi2")]
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
         let world = resolve_world(None, None, &env).unwrap();
         assert_eq!(world, World::Slurm { workers: 5, job_id: "7".into(), mpi: "pmi2".into(), tasks_per_node: 3 });
         assert_eq!(threads_per_rank(&world, 12), 4);

@@ -168,10 +168,7 @@ fn attempt(world: &World, worker: &Path, args: &[String], run_dir: &Path, restar
 /// Whether Slurm still runs job `job_id` (after `scancel` or at its time limit it does not, and
 /// every srun in it would fail).
 fn slurm_job_running(job_id: &str) -> bool {
-    Command::new("squeue")
-        .args(["-h", "-j", job_id, "-o", "%T"])
-        .output()
-        .is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "RUNNING")
+    Command::new("squeue").args(["-h", "-j", job_id, "-o", "%T"]).output().is_ok_and(|out| String::from_utf8_lossy(&out.stdout).trim() == "RUNNING")
 }
 
 /// Runs the workers until they finish, restarting from the newest valid checkpoint after a
@@ -193,7 +190,10 @@ pub fn supervise(world: &World, worker: &Path, args: &[String], run_dir: &Path, 
                 let from: PathBuf = sampo_checkpoint::newest_valid(run_dir).unwrap_or_else(|| "step 0 (no valid checkpoint yet)".into());
                 if let World::Slurm { job_id, .. } = world {
                     if !slurm_job_running(job_id) {
-                        eprintln!("sampo-launch: Slurm job {job_id} is no longer running (cancelled or out of time): not restarting; newest valid checkpoint {}", from.display());
+                        eprintln!(
+                            "sampo-launch: Slurm job {job_id} is no longer running (cancelled or out of time): not restarting; newest valid checkpoint {}",
+                            from.display()
+                        );
                         return failure.code();
                     }
                 }
@@ -223,7 +223,8 @@ mod tests {
     #[test]
     fn startup_gets_its_own_limit_and_progress_the_timeout() {
         let run = tempfile::tempdir().unwrap();
-        let sup = Supervision { timeout: Duration::from_secs(8), startup_timeout: Duration::from_secs(60), max_restarts: 0, resume: false, threads_per_worker: None };
+        let sup =
+            Supervision { timeout: Duration::from_secs(8), startup_timeout: Duration::from_secs(60), max_restarts: 0, resume: false, threads_per_worker: None };
         let launched = |ago| Instant::now() - Duration::from_secs(ago);
         // No heartbeat yet: 20 s into startup is within the startup limit, 70 s is not.
         assert_eq!(stalled(run.path(), 0, launched(20), &sup), None);

@@ -147,11 +147,12 @@ fn write_results(dir: &Path, rows: &[SweepRow]) -> anyhow::Result<()> {
         ));
     }
     std::fs::write(dir.join("sweep.csv"), csv)?;
-    let points: Vec<(f64, f64)> =
-        rows.iter().filter_map(|r| Some((r.parameters as f64, r.val_ce?))).collect();
+    let points: Vec<(f64, f64)> = rows.iter().filter_map(|r| Some((r.parameters as f64, r.val_ce?))).collect();
     let law = fit_power_law(&points);
     let fit = match &law {
-        Some(PowerLaw { a, alpha, c, sse }) => json!({ "law": "L(N) = a * N^(-alpha) + c", "a": a, "alpha": alpha, "c": c, "sse": sse, "points": points.len() }),
+        Some(PowerLaw { a, alpha, c, sse }) => {
+            json!({ "law": "L(N) = a * N^(-alpha) + c", "a": a, "alpha": alpha, "c": c, "sse": sse, "points": points.len() })
+        }
         None => json!({ "law": "L(N) = a * N^(-alpha) + c", "points": points.len(), "note": "fewer than 3 points: a 3-parameter fit is not meaningful" }),
     };
     eprintln!("sweep: fit {fit}");

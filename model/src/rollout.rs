@@ -168,8 +168,7 @@ impl<'a> Runner<'a> {
             let inputs = std::mem::take(&mut r.current);
             let [b, _] = action.dims();
             let e = r.context_f_hat.dims()[3];
-            let inputs =
-                if inputs.is_empty() { Tensor::<3>::zeros([b, 0, e], &action.device()).cast(action.dtype()) } else { Tensor::cat(inputs, 1) };
+            let inputs = if inputs.is_empty() { Tensor::<3>::zeros([b, 0, e], &action.device()).cast(action.dtype()) } else { Tensor::cat(inputs, 1) };
             r.done.push((action, inputs));
         }
     }

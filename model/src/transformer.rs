@@ -21,9 +21,9 @@ use burn::tensor::{DType, FloatDType};
 use sampo_config::{Scales, TokenizerConfig, TransformerConfig};
 use sampo_ops::attention::{masked, merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
-use sampo_ops::{dropout, linear};
 use sampo_ops::mask::{token_levels, SequenceMask};
 use sampo_ops::norm::layer_norm;
+use sampo_ops::{dropout, linear};
 
 const INIT_STD: f64 = 0.02;
 
@@ -212,9 +212,7 @@ pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Devi
     let w = cfg.width();
     let n_future = tok.future_tokens();
     let n_latent = tok.latent_size() * tok.latent_size();
-    let normal = |shape: [usize; 2]| {
-        Param::from_tensor(Tensor::random(shape, burn::tensor::Distribution::Normal(0.0, INIT_STD), device))
-    };
+    let normal = |shape: [usize; 2]| Param::from_tensor(Tensor::random(shape, burn::tensor::Distribution::Normal(0.0, INIT_STD), device));
     SampoTransformer {
         context_embed: init_linear(tok.embed_dim, w, device),
         word_embed: init_linear(tok.embed_dim, w, device),
@@ -222,9 +220,7 @@ pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Devi
         action_embed: init_linear(cfg.action_dim, w, device),
         separator: cfg.motion_prompt.then(|| normal([1, w])),
         prompt_marker: cfg.motion_prompt.then(|| normal([1, w])),
-        level_embed: EmbeddingConfig::new(tok.future_scales.len() + 1, w)
-            .with_initializer(Initializer::Normal { mean: 0.0, std: INIT_STD })
-            .init(device),
+        level_embed: EmbeddingConfig::new(tok.future_scales.len() + 1, w).with_initializer(Initializer::Normal { mean: 0.0, std: INIT_STD }).init(device),
         pos_context: normal([n_latent, w]),
         pos_future: normal([n_future, w]),
         blocks: (0..cfg.depth).map(|_| Block::new(cfg, device)).collect(),
@@ -270,8 +266,7 @@ impl SampoTransformer {
     /// Level id (1 + scale) of each position within a future frame, `[N]`.
     fn future_level_ids(&self, device: &Device) -> Tensor<2, Int> {
         // Uploaded as floats (exact) and cast on the device: see `sampo_ops::device::upload`.
-        let ids: Vec<f32> =
-            self.scales.iter().enumerate().flat_map(|(s, &pn)| std::iter::repeat_n(1.0 + s as f32, pn * pn)).collect();
+        let ids: Vec<f32> = self.scales.iter().enumerate().flat_map(|(s, &pn)| std::iter::repeat_n(1.0 + s as f32, pn * pn)).collect();
         let n = ids.len();
         sampo_ops::device::upload(&ids, [1, n], device).int()
     }

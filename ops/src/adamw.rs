@@ -147,7 +147,13 @@ pub struct Clipping {
 /// it, so one read per step keeps the device's queue full.
 pub fn clip_factor(grad: &Tensor<1>, multiplier: f64, max_norm: f64, riders: Vec<Tensor<1>>) -> Clipping {
     for rider in &riders {
-        assert!(rider.dtype() == burn::tensor::DType::F32 && rider.device() == grad.device(), "a rider is {:?} on {:?}; the gradient f32 on {:?}", rider.dtype(), rider.device(), grad.device());
+        assert!(
+            rider.dtype() == burn::tensor::DType::F32 && rider.device() == grad.device(),
+            "a rider is {:?} on {:?}; the gradient f32 on {:?}",
+            rider.dtype(),
+            rider.device(),
+            grad.device()
+        );
     }
     let (norm, riders) = norm_and_riders(grad, riders);
     let norm = norm * multiplier;

@@ -114,7 +114,11 @@ mod tests {
             let w = random(&[2, 2, n, 4], 3, &device);
             let run = |chunked: bool| {
                 let [q, k, v] = [&q, &k, &v].map(|t| t.clone().autodiff().require_grad());
-                let out = if chunked { masked(q.clone(), k.clone(), v.clone(), &mask) } else { reference(q.clone(), k.clone(), v.clone(), Some(mask.blocked.clone())) };
+                let out = if chunked {
+                    masked(q.clone(), k.clone(), v.clone(), &mask)
+                } else {
+                    reference(q.clone(), k.clone(), v.clone(), Some(mask.blocked.clone()))
+                };
                 let grads = (out.clone() * w.clone()).sum().backward();
                 [out.detach(), q.grad(&grads).unwrap(), k.grad(&grads).unwrap(), v.grad(&grads).unwrap()].map(|t| t.to_data().try_to_vec::<f32>().unwrap())
             };

@@ -43,10 +43,10 @@ pub mod norm;
 pub mod quant;
 pub mod resize;
 pub mod sample;
-#[cfg(feature = "tch")]
-mod torch;
 #[cfg(test)]
 mod testing;
+#[cfg(feature = "tch")]
+mod torch;
 
 pub use quant::{MultiScaleQuantizer, Quantized, QuantizerConfig};
 pub use sample::SamplingConfig;

@@ -41,12 +41,7 @@ pub struct ScaleLoss {
 /// # Shapes
 /// `logits: [batch, frames·N, V]`, `targets: [batch, frames·N]` with `N = Σ pn²`, each frame's
 /// tokens ordered scale by scale.
-pub fn scale_weighted_cross_entropy(
-    logits: Tensor<3>,
-    targets: Tensor<2, Int>,
-    scales: &Scales,
-    weights: &[f64],
-) -> ScaleLoss {
+pub fn scale_weighted_cross_entropy(logits: Tensor<3>, targets: Tensor<2, Int>, scales: &Scales, weights: &[f64]) -> ScaleLoss {
     let [b, len, _] = logits.dims();
     let n = scales.tokens();
     assert_eq!(len % n, 0, "sequence of {len} tokens is not a whole number of frames of {n}");
@@ -89,12 +84,7 @@ mod tests {
     fn weighted_ce_matches_pytorch() {
         let fx = Fixtures::load();
         let scales = Scales(vec![1, 2, 3]);
-        let out = scale_weighted_cross_entropy(
-            fx.float::<3>("ce.logits"),
-            fx.int::<2>("ce.targets"),
-            &scales,
-            &scale_weights(&scales),
-        );
+        let out = scale_weighted_cross_entropy(fx.float::<3>("ce.logits"), fx.int::<2>("ce.targets"), &scales, &scale_weights(&scales));
         assert_close("total", out.total, fx.float::<1>("ce.total"), 1e-5);
         let per = Tensor::cat(out.per_scale, 0);
         assert_close("per scale", per, fx.float::<1>("ce.per_scale"), 1e-5);

@@ -45,23 +45,12 @@ impl QuantizerConfig {
     /// Builds the quantiser with a uniform codebook in `±1/V` (VAR's init) and default convs.
     pub fn init(&self, device: &Device) -> MultiScaleQuantizer {
         let v = self.codebook_size as f64;
-        let embedding = EmbeddingConfig::new(self.codebook_size, self.embed_dim)
-            .with_initializer(Initializer::Uniform { min: -1.0 / v, max: 1.0 / v })
-            .init(device);
+        let embedding =
+            EmbeddingConfig::new(self.codebook_size, self.embed_dim).with_initializer(Initializer::Uniform { min: -1.0 / v, max: 1.0 / v }).init(device);
         let quant_resi = (0..self.phi_count)
-            .map(|_| {
-                Conv2dConfig::new([self.embed_dim, self.embed_dim], [3, 3])
-                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                    .init(device)
-            })
+            .map(|_| Conv2dConfig::new([self.embed_dim, self.embed_dim], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(device))
             .collect();
-        MultiScaleQuantizer {
-            embedding,
-            quant_resi,
-            scales: self.scales.clone(),
-            beta: self.beta,
-            phi_ratio: self.phi_ratio,
-        }
+        MultiScaleQuantizer { embedding, quant_resi, scales: self.scales.clone(), beta: self.beta, phi_ratio: self.phi_ratio }
     }
 }
 

@@ -44,11 +44,7 @@ pub(crate) fn assert_close<const D: usize>(name: &str, got: Tensor<D>, want: Ten
     let got: Vec<f32> = got.to_data().try_to_vec().unwrap();
     let want: Vec<f32> = want.to_data().try_to_vec().unwrap();
     let scale = want.iter().fold(0f64, |m, w| m.max(w.abs() as f64)).max(1e-12);
-    let (i, diff) = got
-        .iter()
-        .zip(&want)
-        .map(|(g, w)| (*g as f64 - *w as f64).abs())
-        .enumerate()
-        .fold((0, 0f64), |acc, (i, d)| if d > acc.1 { (i, d) } else { acc });
+    let (i, diff) =
+        got.iter().zip(&want).map(|(g, w)| (*g as f64 - *w as f64).abs()).enumerate().fold((0, 0f64), |acc, (i, d)| if d > acc.1 { (i, d) } else { acc });
     assert!(diff / scale <= tol, "{name}: relative error {:.2e} at {i} (got {}, want {})", diff / scale, got[i], want[i]);
 }

@@ -39,20 +39,13 @@ type TrackedTensor = FloatTensor<Tracked>;
 
 /// Torch's fused attention over `q, k, v: [batch, heads, len, d]`, where `blocked`
 /// (`[1 or batch, len_q, len_k]`, `true` = may not attend) is torch's `attn_mask` inverted.
-pub(crate) fn attention(
-    q: &Tensor<4>,
-    k: &Tensor<4>,
-    v: &Tensor<4>,
-    blocked: Option<&Tensor<3, Bool>>,
-) -> Option<Tensor<4>> {
+pub(crate) fn attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, blocked: Option<&Tensor<3, Bool>>) -> Option<Tensor<4>> {
     let allowed = match blocked {
         Some(m) => Some(allowed_mask(m)?),
         None => None,
     };
     let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
-    let out = island(inputs, Output::SavedByTorch, |[q, k, v]| {
-        tch::Tensor::scaled_dot_product_attention(q, k, v, allowed.as_ref(), 0.0, false, None, false)
-    })?;
+    let out = island(inputs, Output::SavedByTorch, |[q, k, v]| tch::Tensor::scaled_dot_product_attention(q, k, v, allowed.as_ref(), 0.0, false, None, false))?;
     Some(Tensor::from_dispatch(out))
 }
 
@@ -174,7 +167,8 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
         OpsKind::Tracked(prep) => {
             let log_probs = tch::no_grad(|| log_probs(&logits.tensor));
             let out = tch::no_grad(|| nll(&log_probs));
-            let state = TokenNllState { log_probs: TchTensor::new(log_probs), targets: TchTensor::new(targets), shape: [b, len, vocab], kind: logits.tensor.kind() };
+            let state =
+                TokenNllState { log_probs: TchTensor::new(log_probs), targets: TchTensor::new(targets), shape: [b, len, vocab], kind: logits.tensor.kind() };
             prep.finish(state, TchTensor::new(out))
         }
         OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(untracked(&logits.tensor))),
@@ -304,9 +298,7 @@ pub(crate) fn sync_queued(device: &Device) {
 /// untracked, so they are the same in both kinds of graph).
 fn torch_untracked(t: DispatchTensor) -> Option<tch::Tensor> {
     match (tracked(t.clone()), plain(t)) {
-        (Some(BackendTensor::Bool(t) | BackendTensor::Int(t)), _) | (_, Some(BackendTensor::Bool(t) | BackendTensor::Int(t))) => {
-            Some(t.tensor)
-        }
+        (Some(BackendTensor::Bool(t) | BackendTensor::Int(t)), _) | (_, Some(BackendTensor::Bool(t) | BackendTensor::Int(t))) => Some(t.tensor),
         _ => None,
     }
 }
@@ -342,11 +334,7 @@ enum Output {
 
 /// `f` over the torch tensors behind `inputs`, as one node of burn's graph when they are
 /// tracked; `None` unless all are LibTorch float tensors of one kind (tracked or plain).
-fn island<const N: usize>(
-    inputs: [DispatchTensor; N],
-    output: Output,
-    f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor,
-) -> Option<DispatchTensor> {
+fn island<const N: usize>(inputs: [DispatchTensor; N], output: Output, f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor) -> Option<DispatchTensor> {
     if let Some(inputs) = all(&inputs, |t| match tracked(t)? {
         BackendTensor::Float(t) => Some(t),
         _ => None,
@@ -366,11 +354,7 @@ fn all<T, const N: usize>(inputs: &[DispatchTensor; N], convert: impl Fn(Dispatc
 
 /// `f` recorded by torch's autograd on detached leaves that share the inputs' buffers, and
 /// registered in burn's graph as one step whose backward runs torch's.
-fn tracked_island<const N: usize>(
-    inputs: [TrackedTensor; N],
-    output: Output,
-    f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor,
-) -> TrackedTensor {
+fn tracked_island<const N: usize>(inputs: [TrackedTensor; N], output: Output, f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor) -> TrackedTensor {
     let guards = inputs.each_ref().map(|t| t.node());
     let inputs = inputs.map(|t| t.into_primitive());
     match TorchBackward::<N>.prepare::<NoCheckpointing>(guards).compute_bound().stateful() {
@@ -485,11 +469,7 @@ mod tests {
 
     /// Output and the q, k, v gradients of `Σ w·(attend(q, k, v) + 1)²`: the `+ 1` is where
     /// burn would write in place into the output buffer torch saved, were it not pinned.
-    fn run(
-        attend: impl Fn(Tensor<4>, Tensor<4>, Tensor<4>) -> Tensor<4>,
-        [q, k, v]: &[Tensor<4>; 3],
-        w: &Tensor<4>,
-    ) -> [Tensor<4>; 4] {
+    fn run(attend: impl Fn(Tensor<4>, Tensor<4>, Tensor<4>) -> Tensor<4>, [q, k, v]: &[Tensor<4>; 3], w: &Tensor<4>) -> [Tensor<4>; 4] {
         let [q, k, v] = [q, k, v].map(|t| t.clone().autodiff().require_grad());
         let out = attend(q.clone(), k.clone(), v.clone());
         let loss = (out.clone().add_scalar(1.0).powi_scalar(2) * w.clone()).sum();
@@ -506,11 +486,7 @@ mod tests {
                     let qkv = [0, 1, 2].map(|s| random([b, h, len, d], 2.0, s, &device, dtype));
                     let w = random([b, h, len, d], 1.0, 3, &device, dtype);
                     let mask = blocked(len, per_sample, &device);
-                    let fused = run(
-                        |q, k, v| attention(&q, &k, &v, Some(&mask)).expect("LibTorch tensors take the island"),
-                        &qkv,
-                        &w,
-                    );
+                    let fused = run(|q, k, v| attention(&q, &k, &v, Some(&mask)).expect("LibTorch tensors take the island"), &qkv, &w);
                     let composed = run(|q, k, v| reference(q, k, v, Some(mask.clone())), &qkv, &w);
                     for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(fused.into_iter().zip(composed)) {
                         let err = max_rel(got, want);

@@ -88,11 +88,7 @@ impl Store {
 
     fn open_with(root: &str, create: bool) -> Result<Self, StoreError> {
         let open_err = |message: String| StoreError::Open { url: root.to_string(), message };
-        let runtime = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .map_err(|e| open_err(e.to_string()))?;
+        let runtime = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().map_err(|e| open_err(e.to_string()))?;
         let (inner, prefix): (Arc<dyn ObjectStore>, ObjectPath) = if is_url(root) && !root.starts_with("file://") {
             let url = url::Url::parse(root).map_err(|e| open_err(e.to_string()))?;
             let options: Vec<(String, String)> = std::env::vars()
@@ -137,19 +133,13 @@ impl Store {
     /// The bytes of `key`.
     pub fn get(&self, key: &str) -> Result<Vec<u8>, StoreError> {
         let path = self.key(key);
-        self.runtime
-            .block_on(async { self.inner.get(&path).await?.bytes().await })
-            .map(|b| b.to_vec())
-            .map_err(|e| self.op_err(key, e))
+        self.runtime.block_on(async { self.inner.get(&path).await?.bytes().await }).map(|b| b.to_vec()).map_err(|e| self.op_err(key, e))
     }
 
     /// The `len` bytes of `key` from byte `offset` (one ranged request on an object store).
     pub fn get_range(&self, key: &str, offset: u64, len: u64) -> Result<Vec<u8>, StoreError> {
         let path = self.key(key);
-        self.runtime
-            .block_on(self.inner.get_range(&path, offset..offset + len))
-            .map(|b| b.to_vec())
-            .map_err(|e| self.op_err(key, e))
+        self.runtime.block_on(self.inner.get_range(&path, offset..offset + len)).map(|b| b.to_vec()).map_err(|e| self.op_err(key, e))
     }
 
     /// Writes `key` (whole-object put: readers never see part of it), retrying transient
@@ -193,9 +183,7 @@ impl Store {
         let root = self.prefix.as_ref().to_string();
         let mut keys: Vec<(String, u64)> = self
             .runtime
-            .block_on(async {
-                self.inner.list(Some(&path)).map_ok(|m| (m.location.to_string(), m.size)).try_collect::<Vec<_>>().await
-            })
+            .block_on(async { self.inner.list(Some(&path)).map_ok(|m| (m.location.to_string(), m.size)).try_collect::<Vec<_>>().await })
             .map_err(|e| self.op_err(prefix, e))?
             .into_iter()
             .map(|(k, size)| (k.strip_prefix(&root).unwrap_or(&k).trim_start_matches('/').to_string(), size))

@@ -49,12 +49,7 @@ pub fn run(name: &str, args: &[&str], cwd: &Path) -> Output {
 /// Runs and panics with its output unless it succeeds.
 pub fn run_ok(name: &str, args: &[&str], cwd: &Path) -> Output {
     let out = run(name, args, cwd);
-    assert!(
-        out.status.success(),
-        "{name} {args:?} failed ({:?}):\n{}",
-        out.status,
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "{name} {args:?} failed ({:?}):\n{}", out.status, String::from_utf8_lossy(&out.stderr));
     out
 }
 

@@ -87,7 +87,8 @@ fn skip_corrupt_trains_past_a_bad_episode() {
     let root = data(dir.path());
     write(&root, "synth_push", 0, |s| SynthSpec { action_dim: 7, ..s }, 5);
     let run_dir = dir.path().join("run");
-    let args = short_run_args("tiny_tokenizer.toml", &run_dir, &root, &["train.steps=1", "train.batch_size=2", "train.eval_batches=1", "data.skip_corrupt=true"]);
+    let args =
+        short_run_args("tiny_tokenizer.toml", &run_dir, &root, &["train.steps=1", "train.batch_size=2", "train.eval_batches=1", "data.skip_corrupt=true"]);
     let out = run_args("sampo-train", &args, dir.path());
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");

@@ -6,7 +6,15 @@ use std::time::{Duration, Instant};
 use sampo_tests::checkpoint_at as step;
 use sampo_tests::{assert_bitwise, command, repo, run_args, short_run_args, synth_data};
 
-const CFG: &[&str] = &["train.steps=8", "train.checkpoint_every=2", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
+const CFG: &[&str] = &[
+    "train.steps=8",
+    "train.checkpoint_every=2",
+    "train.batch_size=4",
+    "train.micro_batch=2",
+    "train.eval_every=1000",
+    "train.eval_batches=1",
+    "optim.warmup_steps=2",
+];
 
 fn ok(out: std::process::Output, what: &str) -> String {
     let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
@@ -31,7 +39,10 @@ fn python_reads_bf16_weights_equal_to_rounded_master() {
     ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &tok, &data, &["train.steps=2", "train.eval_batches=1"]), dir.path()), "tokenizer");
     let tok_ckpt = format!("tokenizer_checkpoint={}", tok.display());
     let tr = dir.path().join("tr");
-    ok(run_args("sampo-train", &short_run_args("tiny_transformer.toml", &tr, &data, &["train.steps=2", "train.eval_batches=1", &tok_ckpt]), dir.path()), "transformer");
+    ok(
+        run_args("sampo-train", &short_run_args("tiny_transformer.toml", &tr, &data, &["train.steps=2", "train.eval_batches=1", &tok_ckpt]), dir.path()),
+        "transformer",
+    );
     for ckpt in [step(&tok, 2), step(&tr, 2)] {
         let out = std::process::Command::new("python3")
             .arg(repo().join("tests/python/check_model_safetensors.py"))
@@ -172,12 +183,7 @@ fn kill_during_checkpoint_write_keeps_the_previous_one() {
 
     let run = dir.path().join("run");
     let args = short_run_args("tiny_tokenizer.toml", &run, &data, CFG);
-    let out = command("sampo-train")
-        .args(&args)
-        .current_dir(dir.path())
-        .env("SAMPO_FAULT_KILL_DURING_CHECKPOINT", "4")
-        .output()
-        .unwrap();
+    let out = command("sampo-train").args(&args).current_dir(dir.path()).env("SAMPO_FAULT_KILL_DURING_CHECKPOINT", "4").output().unwrap();
     use std::os::unix::process::ExitStatusExt;
     assert_eq!(out.status.signal(), Some(9), "the run should die by SIGKILL mid-write");
     let torn = run.join("checkpoints/step_00000004.tmp");

@@ -103,7 +103,12 @@ fn two_worker_smoke_run_through_a_hostfile() {
     let hostfile = dir.path().join("hosts");
     std::fs::write(&hostfile, "localhost slots=2\n").unwrap();
     let run = dir.path().join("smoke");
-    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=16", "train.log_every=4", "train.batch_size=4", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=4"]);
+    let mut args = short_run_args(
+        "tiny_tokenizer.toml",
+        &run,
+        &data,
+        &["train.steps=16", "train.log_every=4", "train.batch_size=4", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=4"],
+    );
     args.extend(["--hostfile".into(), hostfile.display().to_string()]);
     assert_ok(&run_args("sampo-launch", &args, dir.path()), "smoke");
     assert!(last_checkpoint(&run).join("model.safetensors").exists());
@@ -178,12 +183,7 @@ fn a_micro_batch_larger_than_a_worker_s_share_is_refused() {
 }
 
 fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
-    sampo_tests::command("sampo-launch")
-        .args(args)
-        .current_dir(cwd)
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap()
+    sampo_tests::command("sampo-launch").args(args).current_dir(cwd).stderr(std::process::Stdio::piped()).spawn().unwrap()
 }
 
 /// `kill -9` of one worker mid-run is noticed, named, and restarted from
@@ -193,7 +193,15 @@ fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
 fn killed_worker_is_restarted_from_the_newest_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
-    let cfg = ["train.steps=10", "train.checkpoint_every=3", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=3"];
+    let cfg = [
+        "train.steps=10",
+        "train.checkpoint_every=3",
+        "train.batch_size=4",
+        "train.micro_batch=2",
+        "train.eval_every=1000",
+        "train.eval_batches=1",
+        "optim.warmup_steps=3",
+    ];
     let straight = dir.path().join("straight");
     let mut args = short_run_args("tiny_tokenizer.toml", &straight, &data, &cfg);
     args.extend(["--workers".into(), "2".into()]);
@@ -231,8 +239,8 @@ fn stalled_worker_is_detected_within_the_timeout() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
     let run = dir.path().join("stalled");
-    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
+    let mut args =
+        short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
     args.extend(["--workers", "2", "--max-restarts", "0", "--timeout", "8"].map(String::from));
     assert_stall_detected(spawn_launch(&args, dir.path()), &run, Duration::from_secs(40));
 }
-

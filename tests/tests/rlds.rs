@@ -42,9 +42,7 @@ fn mixed_data(dir: &Path) -> (PathBuf, PathBuf) {
 /// Global batch `step` as `world` workers load it, each its own slots, concatenated.
 fn batch(index: &MixtureIndex, step: u64, global: u64, world: u64) -> Vec<Clip> {
     let per = global / world;
-    (0..world)
-        .flat_map(|rank| (rank * per..(rank + 1) * per).map(move |slot| index.load_slot(Split::Train, 3, step, slot, 4, 64, 7).unwrap()))
-        .collect()
+    (0..world).flat_map(|rank| (rank * per..(rank + 1) * per).map(move |slot| index.load_slot(Split::Train, 3, step, slot, 4, 64, 7).unwrap())).collect()
 }
 
 #[test]

@@ -19,8 +19,7 @@ fn s3_data_and_checkpoints() {
     // Data: byte-identical clips from s3:// and from the local copy.
     let store = Store::open("s3://sampo/data").unwrap();
     upload_dir(&store, &data, "");
-    let mixture: sampo_config::MixtureConfig =
-        toml::from_str(&std::fs::read_to_string(repo().join("configs/mixtures/synthetic.toml")).unwrap()).unwrap();
+    let mixture: sampo_config::MixtureConfig = toml::from_str(&std::fs::read_to_string(repo().join("configs/mixtures/synthetic.toml")).unwrap()).unwrap();
     let local = MixtureIndex::build(data.to_str().unwrap(), &mixture).unwrap();
     let remote = MixtureIndex::build("s3://sampo/data", &mixture).unwrap();
     assert_eq!(local.datasets, remote.datasets);

@@ -7,9 +7,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use sampo_checkpoint::RunDir;
-use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, bin, checkpoint_at, kill, pid_of, repo, run_args, short_run_args, synth_data, wait_for_step};
+use sampo_tests::{
+    assert_bitwise, assert_ok, assert_stall_detected, bin, checkpoint_at, kill, pid_of, repo, run_args, short_run_args, synth_data, wait_for_step,
+};
 
-const TOKENIZER: &[&str] = &["train.steps=6", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
+const TOKENIZER: &[&str] =
+    &["train.steps=6", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2"];
 
 /// The cluster, stopped when dropped; one at a time (its daemons listen on fixed ports).
 struct Cluster {
@@ -108,7 +111,15 @@ fn killed_task_is_restarted_from_the_newest_checkpoint_bitwise() {
     let dir = tempfile::tempdir().unwrap();
     let cluster = Cluster::start(&dir.path().join("cluster"));
     let data = synth_data(dir.path());
-    let cfg = ["train.steps=10", "train.checkpoint_every=3", "train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=3"];
+    let cfg = [
+        "train.steps=10",
+        "train.checkpoint_every=3",
+        "train.batch_size=4",
+        "train.micro_batch=2",
+        "train.eval_every=1000",
+        "train.eval_batches=1",
+        "optim.warmup_steps=3",
+    ];
     let straight = dir.path().join("straight");
     let child = cluster.launch(&short_run_args("tiny_tokenizer.toml", &straight, &data, &cfg), dir.path());
     assert_ok(&child.wait_with_output().unwrap(), "uninterrupted");
@@ -134,7 +145,8 @@ fn stalled_task_is_detected_within_the_timeout() {
     let cluster = Cluster::start(&dir.path().join("cluster"));
     let data = synth_data(dir.path());
     let run = dir.path().join("stalled");
-    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
+    let mut args =
+        short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
     args.extend(["--max-restarts", "0", "--timeout", "8"].map(String::from));
     assert_stall_detected(cluster.launch(&args, dir.path()), &run, Duration::from_secs(60));
 }
@@ -147,7 +159,12 @@ fn cancelled_job_exits_non_zero_and_keeps_the_newest_checkpoint() {
     let cluster = Cluster::start(&dir.path().join("cluster"));
     let data = synth_data(dir.path());
     let run = dir.path().join("cancelled");
-    let mut args = short_run_args("tiny_tokenizer.toml", &run, &data, &["train.steps=200", "train.checkpoint_every=2", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"]);
+    let mut args = short_run_args(
+        "tiny_tokenizer.toml",
+        &run,
+        &data,
+        &["train.steps=200", "train.checkpoint_every=2", "train.batch_size=2", "train.eval_every=1000", "train.eval_batches=1"],
+    );
     args.extend(["--max-restarts", "2"].map(String::from));
     let child = cluster.launch(&args, dir.path());
     wait_for_step(&run, 0, 3, Duration::from_secs(120));

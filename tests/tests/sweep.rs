@@ -12,7 +12,14 @@ fn sweep_args(sweep_dir: &Path, data: &Path, tok: &Path) -> Vec<String> {
         "tiny_transformer.toml",
         &sweep_dir.join("unused"),
         data,
-        &[&format!("tokenizer_checkpoint={}", tok.display()), "train.batch_size=4", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=2", "train.log_every=2"],
+        &[
+            &format!("tokenizer_checkpoint={}", tok.display()),
+            "train.batch_size=4",
+            "train.eval_every=1000",
+            "train.eval_batches=1",
+            "optim.warmup_steps=2",
+            "train.log_every=2",
+        ],
     ));
     args.extend(["--sizes", "tiny-1,tiny-2,tiny-3", "--steps", "8", "--sweep-dir"].map(String::from));
     args.push(sweep_dir.display().to_string());

@@ -45,8 +45,16 @@ fn tokenizer_then_transformer_learn() {
 
 fn eval(cwd: &std::path::Path, tr_dir: &std::path::Path, out: &std::path::Path, weights: &std::path::Path, extra: &[&str]) -> serde_json::Value {
     let mut args = vec![
-        "--checkpoint", tr_dir.to_str().unwrap(), "--context", "2", "--horizon", "2", "--out", out.to_str().unwrap(),
-        "--weights", weights.to_str().unwrap(),
+        "--checkpoint",
+        tr_dir.to_str().unwrap(),
+        "--context",
+        "2",
+        "--horizon",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
     ];
     args.extend_from_slice(extra);
     run_ok("sampo-eval", &args, cwd);
@@ -135,7 +143,8 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
             }
         }
     }
-    let args = ["--checkpoint", tr_dir.to_str().unwrap(), "--data", no_test.to_str().unwrap(), "--context", "2", "--horizon", "2", "--out", refused.to_str().unwrap()];
+    let args =
+        ["--checkpoint", tr_dir.to_str().unwrap(), "--data", no_test.to_str().unwrap(), "--context", "2", "--horizon", "2", "--out", refused.to_str().unwrap()];
     let refusal = sampo_tests::run("sampo-eval", &args, cwd);
     let stderr = String::from_utf8_lossy(&refusal.stderr);
     assert_eq!(refusal.status.code(), Some(2), "{stderr}");

@@ -169,9 +169,8 @@ mod tests {
     fn both_ways_hand_over_each_step_s_clips_in_order() {
         let dir = tempfile::tempdir().unwrap();
         let (index, spec) = mixture(dir.path());
-        let want: Vec<Vec<Vec<f32>>> = STEPS
-            .map(|step| read_step(&index, &spec, step).unwrap().chunks(2).map(|c| c.iter().map(|c| c.frames.iter().sum()).collect()).collect())
-            .collect();
+        let want: Vec<Vec<Vec<f32>>> =
+            STEPS.map(|step| read_step(&index, &spec, step).unwrap().chunks(2).map(|c| c.iter().map(|c| c.frames.iter().sum()).collect()).collect()).collect();
         for ahead in [false, true] {
             let mut batches = stream(&index, &spec, sums(None), ahead);
             let got: Vec<_> = STEPS.map(|_| batches.next().unwrap().0).collect();

@@ -29,10 +29,10 @@ mod heartbeat;
 #[cfg(all(test, feature = "tch"))]
 mod libtorch_step_tests;
 mod logger;
-#[cfg(feature = "nccl")]
-pub mod nccl;
 #[cfg(feature = "mpi")]
 pub mod mpi_collective;
+#[cfg(feature = "nccl")]
+pub mod nccl;
 pub mod optim;
 pub mod parts;
 mod run;

@@ -7,12 +7,12 @@
 //! must not put a build without MPI where the CPU build's `target/release/sampo-train` is.
 #![allow(deprecated)] // burn's LibTorch backend (see the trainer's `tch` feature)
 
+use crate::flat;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_model::transformer::{transformer, PromptBatch, TransformerBatch};
-use crate::flat;
 
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> T {
     let path = format!("{}/../configs/{path}", env!("CARGO_MANIFEST_DIR"));

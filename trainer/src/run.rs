@@ -10,12 +10,12 @@ use anyhow::{ensure, Context};
 use burn::tensor::Device;
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainState};
 use sampo_config::{DeviceSpec, FrameSelection, RunConfig, Stage};
-use sampo_ops::device::float_dtype;
 use sampo_data::loader::{default_loader_threads, rank_slots, read_step, Prefetcher, StreamSpec};
 use sampo_data::prompt::PromptSpec;
 use sampo_data::{Clip, IndexOptions, MixtureIndex, RandomFrames, Split};
 use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::transformer;
+use sampo_ops::device::float_dtype;
 use serde_json::{Map, Value};
 
 use crate::batches::BatchStream;
@@ -99,7 +99,11 @@ fn index_options(cfg: &RunConfig) -> IndexOptions {
             .clone()
             .filter(|_| cfg.stage == Stage::Transformer)
             .map(|config| PromptSpec { config, context_frames: cfg.data.context_frames }),
-        clip_frames: Some(if random_val.is_some() || random_train.is_some() { cfg.data.context_frames + cfg.data.future_span() } else { cfg.data.sequence_length }),
+        clip_frames: Some(if random_val.is_some() || random_train.is_some() {
+            cfg.data.context_frames + cfg.data.future_span()
+        } else {
+            cfg.data.sequence_length
+        }),
         val_fraction: cfg.data.val_fraction,
         random_train_frames: random_train,
         random_val_frames: random_val,
@@ -108,7 +112,8 @@ fn index_options(cfg: &RunConfig) -> IndexOptions {
 
 fn load_tokenizer(cfg: &RunConfig, device: &Device) -> anyhow::Result<AsymmetricTokenizer> {
     let source = cfg.tokenizer_checkpoint.as_ref().expect("validated");
-    let located = ckpt::resolve(&source.to_string_lossy(), &ckpt::RunDir::new(&cfg.run_dir).downloads()).context("the tokenizer checkpoint (train the tokenizer first)")?;
+    let located = ckpt::resolve(&source.to_string_lossy(), &ckpt::RunDir::new(&cfg.run_dir).downloads())
+        .context("the tokenizer checkpoint (train the tokenizer first)")?;
     let file = located.model_file();
     let stored = ModelMeta::read(&file)?.tokenizer;
     ensure!(stored == cfg.tokenizer, "{}: trained with a different tokenizer config than the run's `tokenizer` ({stored:?})", file.display());
@@ -238,7 +243,12 @@ fn loader_threads(cfg: &RunConfig) -> usize {
 
 /// The train state to continue from: rank 0 first fetches a newer remote checkpoint into the
 /// run dir, then every rank reads the newest valid one (`None`: start at step 0).
-fn resume_state(cfg: &RunConfig, collective: &dyn Collective, mirror: Option<&sampo_store::Store>, layout: &ckpt::ParamLayout) -> anyhow::Result<Option<TrainState>> {
+fn resume_state(
+    cfg: &RunConfig,
+    collective: &dyn Collective,
+    mirror: Option<&sampo_store::Store>,
+    layout: &ckpt::ParamLayout,
+) -> anyhow::Result<Option<TrainState>> {
     if let (Some(store), 0) = (mirror, collective.rank()) {
         ckpt::mirror::sync_newest(store, &cfg.run_dir)?;
     }

@@ -221,7 +221,8 @@ impl Objective for TransformerObjective {
             let [_, _, n, e] = f_hat.dims();
             PromptBatch { f_hat: f_hat.reshape([b, n, e]), keep }
         });
-        let batch = TransformerBatch { context_f_hat: codes.context_f_hat, teacher_forcing: codes.teacher_forcing, actions, targets: codes.targets, rewards, prompt };
+        let batch =
+            TransformerBatch { context_f_hat: codes.context_f_hat, teacher_forcing: codes.teacher_forcing, actions, targets: codes.targets, rewards, prompt };
         self.cast(batch)
     }
 
@@ -303,8 +304,7 @@ mod tests {
              codebook_size = 16\ncontext_scales = [1, 2, 4, 8]\nfuture_scales = [1, 2]\ncross_attn_heads = 2\n",
         )
         .unwrap();
-        let model_cfg: TransformerConfig =
-            toml::from_str("depth = 1\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 2\nreward_head = true\n").unwrap();
+        let model_cfg: TransformerConfig = toml::from_str("depth = 1\nwidth = 32\nheads = 2\ndropout = 0.0\naction_dim = 2\nreward_head = true\n").unwrap();
         let optim: OptimConfig = toml::from_str("lr = 1e-2\nweight_decay = 0.0\n").unwrap();
         let _rng = crate::lock_backend_rng();
         let device = Device::flex();

@@ -79,9 +79,7 @@ fn turbojpeg() -> Result<&'static TurboJpeg, String> {
     static LIBRARY: OnceLock<Result<TurboJpeg, String>> = OnceLock::new();
     LIBRARY
         .get_or_init(|| {
-            let missing = |e: libloading::Error| {
-                format!("JPEG images need libjpeg-turbo's libturbojpeg.so.0 (Debian: apt install libturbojpeg0): {e}")
-            };
+            let missing = |e: libloading::Error| format!("JPEG images need libjpeg-turbo's libturbojpeg.so.0 (Debian: apt install libturbojpeg0): {e}");
             // SAFETY: loading the system's libjpeg-turbo runs no initialisers beyond libc's,
             // and each symbol's type is its declaration in turbojpeg.h (API version 2.x).
             unsafe {

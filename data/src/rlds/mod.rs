@@ -39,9 +39,7 @@ pub struct FeatureSpec {
 /// (`observation/image`, `action/world_vector`, `reward`, ...).
 pub fn step_features(features_json: &str) -> Result<BTreeMap<String, FeatureSpec>, String> {
     let root: Value = serde_json::from_str(features_json).map_err(|e| format!("features.json: {e}"))?;
-    let steps = root
-        .pointer("/featuresDict/features/steps/sequence/feature")
-        .ok_or("features.json: no `steps` sequence (not an RLDS dataset)")?;
+    let steps = root.pointer("/featuresDict/features/steps/sequence/feature").ok_or("features.json: no `steps` sequence (not an RLDS dataset)")?;
     let mut out = BTreeMap::new();
     collect_leaves(steps, "", &mut out);
     Ok(out)

@@ -193,11 +193,7 @@ fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: 
         .filter(|(len, span, _)| len < span)
         .min_by_key(|(len, _, _)| *len);
     if let Some((len, span, key)) = shortest {
-        anyhow::bail!(
-            "--context {} + --horizon {} spans {span} source frames, but episode {key} has {len}: shorten the horizon",
-            cli.context,
-            cli.horizon
-        );
+        anyhow::bail!("--context {} + --horizon {} spans {span} source frames, but episode {key} has {len}: shorten the horizon", cli.context, cli.horizon);
     }
     let trained = at.run_config.as_ref().map(|c| c.data.sequence_length);
     match trained {
@@ -217,9 +213,7 @@ fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: 
 fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
     let run_data = m.run_config.as_ref().map(|c| &c.data);
     let run_root = run_data.map(|d| d.root.clone());
-    let run_mixture = || -> anyhow::Result<MixtureConfig> {
-        Ok(run_data.context("no --data and no run config to take the mixture from")?.mixture.clone())
-    };
+    let run_mixture = || -> anyhow::Result<MixtureConfig> { Ok(run_data.context("no --data and no run config to take the mixture from")?.mixture.clone()) };
     let (root, mixture) = match &cli.data {
         Some(d) if d.ends_with(".toml") => {
             let mixture: MixtureConfig = sampo_config::load_toml(Path::new(d))?;
@@ -238,9 +232,7 @@ fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
 }
 
 fn metric_nets(weights: &Path, lpips_net: &str, device: &Device, missing: &mut Vec<(String, String)>) -> MetricNets {
-    let lpips = Lpips::load(&weights.join(format!("lpips_{lpips_net}.safetensors")), device)
-        .map_err(|e| missing.push(("lpips".into(), e.to_string())))
-        .ok();
+    let lpips = Lpips::load(&weights.join(format!("lpips_{lpips_net}.safetensors")), device).map_err(|e| missing.push(("lpips".into(), e.to_string()))).ok();
     let i3d = I3d::load(&weights.join("i3d_kinetics400.safetensors"), device).map_err(|e| missing.push(("fvd".into(), e.to_string()))).ok();
     for (metric, why) in missing.iter() {
         tracing::warn!("{metric} will be reported as missing: {why}");

@@ -49,9 +49,9 @@ impl Trunk {
                 .map(|(i, (stride, pad))| Layer { stride, pad, pool_before: (i == 1 || i == 2).then_some(3), tap: true })
                 .collect(),
             // VGG16 "D": [64, 64, M, 128, 128, M, 256 ×3, M, 512 ×3, M, 512 ×3].
-            Trunk::Vgg16 => (0..13)
-                .map(|i| Layer { stride: 1, pad: 1, pool_before: [2, 4, 7, 10].contains(&i).then_some(2), tap: [1, 3, 6, 9, 12].contains(&i) })
-                .collect(),
+            Trunk::Vgg16 => {
+                (0..13).map(|i| Layer { stride: 1, pad: 1, pool_before: [2, 4, 7, 10].contains(&i).then_some(2), tap: [1, 3, 6, 9, 12].contains(&i) }).collect()
+            }
         }
     }
 }

@@ -62,10 +62,7 @@ impl Weights {
 
     /// The array `name` as a `D`-dimensional tensor of the stored shape.
     pub fn tensor<const D: usize>(&self, name: &str, device: &Device) -> Result<Tensor<D>, WeightsError> {
-        let (shape, values) = self
-            .arrays
-            .get(name)
-            .ok_or_else(|| WeightsError::Bad { path: self.path.clone(), message: format!("no tensor `{name}`") })?;
+        let (shape, values) = self.arrays.get(name).ok_or_else(|| WeightsError::Bad { path: self.path.clone(), message: format!("no tensor `{name}`") })?;
         if shape.len() != D {
             return Err(WeightsError::Bad { path: self.path.clone(), message: format!("`{name}` has shape {shape:?}, expected {D} dims") });
         }

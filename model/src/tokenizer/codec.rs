@@ -137,15 +137,10 @@ impl Encoder {
             .iter()
             .enumerate()
             .map(|(i, &c)| {
-                let block = (0..cfg.res_blocks)
-                    .map(|j| ResBlock::new(if j == 0 { c_prev } else { c }, c, g, device))
-                    .collect();
+                let block = (0..cfg.res_blocks).map(|j| ResBlock::new(if j == 0 { c_prev } else { c }, c, g, device)).collect();
                 c_prev = c;
                 let downsample = (i + 1 < n).then(|| Downsample {
-                    conv: Conv2dConfig::new([c, c], [3, 3])
-                        .with_stride([2, 2])
-                        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-                        .init(device),
+                    conv: Conv2dConfig::new([c, c], [3, 3]).with_stride([2, 2]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(device),
                 });
                 EncoderStage { block, downsample, cross_attn: cross.block(cfg.encoder_stage_resolution(i), c, cfg, device) }
             })
@@ -217,9 +212,7 @@ impl Decoder {
             .rev()
             .enumerate()
             .map(|(i, &c)| {
-                let block = (0..cfg.res_blocks + 1)
-                    .map(|j| ResBlock::new(if j == 0 { c_prev } else { c }, c, g, device))
-                    .collect();
+                let block = (0..cfg.res_blocks + 1).map(|j| ResBlock::new(if j == 0 { c_prev } else { c }, c, g, device)).collect();
                 c_prev = c;
                 let upsample = (i + 1 < n).then(|| Upsample { conv: conv3x3(c, c, device) });
                 DecoderStage { block, upsample, cross_attn: cross.block(cfg.decoder_stage_resolution(i), c, cfg, device) }

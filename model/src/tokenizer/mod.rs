@@ -21,9 +21,9 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_config::TokenizerConfig;
 
+use crate::cast_weights;
 pub use blocks::sincos_2d;
 pub use codec::{Branch, Decoder, Encoder};
-use crate::cast_weights;
 
 /// Losses and outputs of one tokenizer training forward.
 #[derive(Debug)]
@@ -240,7 +240,8 @@ mod tests {
     use burn::tensor::Distribution;
 
     fn config(max_resolution: usize) -> TokenizerConfig {
-        let mut cfg: TokenizerConfig = toml::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tokenizer/tiny.toml")).unwrap()).unwrap();
+        let mut cfg: TokenizerConfig =
+            toml::from_str(&std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/tokenizer/tiny.toml")).unwrap()).unwrap();
         cfg.cross_attn_max_resolution = max_resolution;
         cfg
     }
@@ -338,7 +339,11 @@ mod tests {
                 for i in 0..quarter {
                     let angle = coord as f64 / 10000f64.powf(i as f64 / quarter as f64);
                     let (sin, cos) = (got[axis * 2 * quarter + i], got[axis * 2 * quarter + quarter + i]);
-                    assert_eq!((sin.to_bits(), cos.to_bits()), ((angle.sin() as f32).to_bits(), (angle.cos() as f32).to_bits()), "cell {cell} axis {axis} i {i}");
+                    assert_eq!(
+                        (sin.to_bits(), cos.to_bits()),
+                        ((angle.sin() as f32).to_bits(), (angle.cos() as f32).to_bits()),
+                        "cell {cell} axis {axis} i {i}"
+                    );
                 }
             }
             assert_eq!(&got[4 * quarter..], &[0.0, 0.0]);

@@ -174,7 +174,15 @@ pub(crate) struct FusedAdamW {
 /// step number, from 1, as a one-element f32 tensor on their device. With `grad_scale` (the
 /// same kind of tensor) the kernel divides each gradient by it and writes the quotient back
 /// into `grads`.
-pub(crate) fn fused_adamw(params: &[tch::Tensor], grads: &[tch::Tensor], exp_avgs: &[tch::Tensor], exp_avg_sqs: &[tch::Tensor], step: &tch::Tensor, grad_scale: Option<&tch::Tensor>, s: FusedAdamW) {
+pub(crate) fn fused_adamw(
+    params: &[tch::Tensor],
+    grads: &[tch::Tensor],
+    exp_avgs: &[tch::Tensor],
+    exp_avg_sqs: &[tch::Tensor],
+    step: &tch::Tensor,
+    grad_scale: Option<&tch::Tensor>,
+    s: FusedAdamW,
+) {
     let n = params.len();
     assert!(grads.len() == n && exp_avgs.len() == n && exp_avg_sqs.len() == n, "one gradient and two moments per parameter");
     let handles = |ts: &[tch::Tensor]| ts.iter().map(handle).collect::<Vec<_>>();
@@ -183,7 +191,20 @@ pub(crate) fn fused_adamw(params: &[tch::Tensor], grads: &[tch::Tensor], exp_avg
     // SAFETY: live tch tensors (a null grad_scale is none); the shim writes into the
     // parameters, the moments and, with a grad_scale, the gradients only.
     let error = unsafe {
-        sampo_shim_fused_adamw(p.as_ptr(), g.as_ptr(), m.as_ptr(), v.as_ptr(), n as c_int, handle(step), grad_scale, s.lr, s.beta1, s.beta2, s.weight_decay, s.eps)
+        sampo_shim_fused_adamw(
+            p.as_ptr(),
+            g.as_ptr(),
+            m.as_ptr(),
+            v.as_ptr(),
+            n as c_int,
+            handle(step),
+            grad_scale,
+            s.lr,
+            s.beta1,
+            s.beta2,
+            s.weight_decay,
+            s.eps,
+        )
     };
     check(error, "_fused_adamw_");
 }

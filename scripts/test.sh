@@ -16,5 +16,9 @@ cargo fmt --all -- --check
 cargo build --release --bins "${CPU_BUILD_FEATURES[@]}"
 cargo test --release --workspace "${CPU_BUILD_FEATURES[@]}"
 
+# Clippy's lints, less the two allowed in Cargo.toml's [workspace.lints], as errors.
+cargo clippy --version >/dev/null 2>&1 || rustup component add clippy
+cargo clippy --release --workspace --all-targets "${CPU_BUILD_FEATURES[@]}" -- -D warnings
+
 # The GPU code path (feature tch, burn's LibTorch backend) compiles, without a GPU.
 bash bench/gpu.sh check

@@ -40,7 +40,6 @@ fn models(model_cfg: &str, tok_cfg: &str, device: &Device) -> anyhow::Result<(Tr
 }
 
 /// Seconds of one batched rollout of `horizon` frames from `context` observed ones.
-#[allow(clippy::too_many_arguments)]
 fn time_rollout(
     tok: &AsymmetricTokenizer,
     model: &SampoTransformer,

@@ -68,7 +68,7 @@ impl TransformerConfig {
     pub(crate) fn check(&self, c: &mut Check) {
         c.require(self.depth >= 1, "depth", "must be >= 1");
         c.require(self.heads() >= 1, "heads", "must be >= 1");
-        c.require(self.width() % self.heads().max(1) == 0, "width", format!("width {} is not divisible by heads {}", self.width(), self.heads()));
+        c.require(self.width().is_multiple_of(self.heads().max(1)), "width", format!("width {} is not divisible by heads {}", self.width(), self.heads()));
         c.require(self.mlp_ratio > 0.0, "mlp_ratio", "must be > 0");
         c.require((0.0..1.0).contains(&self.dropout()), "dropout", "must be in [0, 1)");
         c.require(self.action_dim >= 1, "action_dim", "must be >= 1");
@@ -211,7 +211,7 @@ impl TokenizerConfig {
         c.require(!self.channels.is_empty(), "channels", "must list at least one stage");
         let stages = self.channels.len().max(1) as u32;
         c.require(
-            self.image_size > 0 && self.image_size % 2usize.pow(stages - 1) == 0,
+            self.image_size > 0 && self.image_size.is_multiple_of(2usize.pow(stages - 1)),
             "image_size",
             format!("{} is not divisible by 2^{} (one halving per stage after the first)", self.image_size, stages - 1),
         );

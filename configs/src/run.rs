@@ -437,7 +437,7 @@ impl RunConfig {
         c.require(self.train.batch_size >= 1, "train.batch_size", "must be >= 1");
         if let Some(micro) = self.train.micro_batch {
             c.require(
-                micro >= 1 && self.train.batch_size % micro == 0,
+                micro >= 1 && self.train.batch_size.is_multiple_of(micro),
                 "train.micro_batch",
                 format!("{micro} does not divide train.batch_size {}", self.train.batch_size),
             );

@@ -203,7 +203,6 @@ pub fn import_split(dir: &Path, out: &Path, split: &str, p: &Import1x) -> Result
 
 /// Decodes a shard once, front to back, writing each window as an episode as soon as its
 /// last frame arrives; only one window of frames is ever held.
-#[allow(clippy::too_many_arguments)]
 fn write_windows(
     shard: &Shard,
     kept: &[usize],

@@ -749,7 +749,6 @@ impl MixtureIndex {
 
     /// Draws and reads the clip of a slot. With `skip_corrupt`, an unreadable episode is
     /// counted and the slot redrawn, deterministically, so every worker still agrees.
-    #[allow(clippy::too_many_arguments)]
     pub fn load_slot(&self, split: Split, seed: u64, step: u64, slot: u64, seq_len: usize, image_size: usize, action_dim: usize) -> Result<Clip, DataError> {
         let mut n = 0;
         loop {

@@ -14,7 +14,7 @@ pub fn write_frame_rows(path: &Path, rows: &[&[f32]], columns: usize, size: usiz
     let mut img = vec![255u8; width * height * 3];
     let n = size * size;
     for (r, row) in rows.iter().enumerate() {
-        let y0 = gap + r * (size + gap) + if group == 0 { 0 } else { r / group * 3 * gap };
+        let y0 = gap + r * (size + gap) + r.checked_div(group).unwrap_or(0) * 3 * gap;
         for col in 0..columns {
             let frame = &row[col * 3 * n..(col + 1) * 3 * n];
             let x0 = gap + col * (size + gap);

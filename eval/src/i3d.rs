@@ -88,8 +88,8 @@ impl I3d {
         }
         Ok(I3d {
             units,
-            logits_kernel: w.conv_kernel(&"params/Logits/Conv3d_0c_1x1/Conv_0/kernel".to_string(), device)?,
-            logits_bias: w.tensor(&"params/Logits/Conv3d_0c_1x1/Conv_0/bias".to_string(), device)?,
+            logits_kernel: w.conv_kernel("params/Logits/Conv3d_0c_1x1/Conv_0/kernel", device)?,
+            logits_bias: w.tensor("params/Logits/Conv3d_0c_1x1/Conv_0/bias", device)?,
         })
     }
 

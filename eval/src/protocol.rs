@@ -146,7 +146,6 @@ struct Scorer<'a> {
 
 /// Runs the protocol on `videos` (each a clip of `context + horizon` frames of an episode of
 /// its split).
-#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     tok: &AsymmetricTokenizer,
     model: &SampoTransformer,

@@ -42,7 +42,6 @@ pub struct Rollout {
 /// # Shapes
 /// `context: [batch, Tc, 3, H, W]` in `[-1, 1]`, `actions: [batch, horizon, A]` (the action
 /// leading into each predicted frame; zeros when action-free), `prompt: [batch, 3, H, W]`
-#[allow(clippy::too_many_arguments)]
 pub fn rollout<R: Rng>(
     tok: &AsymmetricTokenizer,
     model: &SampoTransformer,

@@ -193,7 +193,7 @@ mod tests {
             state = update(state, flat(g), &decay, s);
         }
         let params = host(state[0].clone());
-        let torch = [0.49384776, -0.97855657, 1.96881342, 0.23274177, 3.00695920];
+        let torch = [0.49384776, -0.978_556_6, 1.968_813_4, 0.23274177, 3.006_959_2];
         for (a, b) in params.iter().zip(torch) {
             assert!((a - b).abs() < 2e-6, "{params:?}");
         }

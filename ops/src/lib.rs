@@ -12,7 +12,7 @@
 //!   query chunks.
 //! - [`norm`]: layer normalisation.
 //! - [`linear`]: linear layers.
-//! - [`dropout`]: dropout.
+//! - [`dropout`]: the dropout layer.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
 //! - [`adamw`]: AdamW and gradient-norm clipping over flat buffers (torch's fused AdamW on

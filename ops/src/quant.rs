@@ -169,8 +169,8 @@ impl MultiScaleQuantizer {
         let sn = self.scales.len();
         let mut inputs = Vec::with_capacity(sn.saturating_sub(1));
         let mut f_hat: Option<Tensor<4>> = None;
-        for si in 0..sn - 1 {
-            let h = self.scale_residual(indices[si].clone(), si, latent);
+        for (si, codes) in indices.iter().enumerate().take(sn - 1) {
+            let h = self.scale_residual(codes.clone(), si, latent);
             let acc = match f_hat {
                 Some(acc) => acc + h,
                 None => h,

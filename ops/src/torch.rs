@@ -213,6 +213,8 @@ impl Backward<LibTorch, 1> for TokenNllBackward {
 /// (the decaying runs of the buffer and the rest) as views. It updates in place only buffers
 /// no other tensor shares (the state is taken by value); a shared one is copied first. Other
 /// tensors come back unchanged.
+// The error hands the caller's buffers back unchanged (for the composed path), by design.
+#[allow(clippy::result_large_err)]
 pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s: AdamWStep) -> Result<[Tensor<1>; 3], ([Tensor<1>; 3], Tensor<1>)> {
     let Some(g) = plain_float(grad.clone().into_dispatch()) else { return Err((state, grad)) };
     let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err((state, grad)) };

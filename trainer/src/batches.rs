@@ -62,7 +62,7 @@ impl<O: Objective> BatchStream<O> {
 
     /// The next step's micro-batches, and the seconds this waited for them (the loader's
     /// share of the step, and the preparation's unless it ran ahead and kept up).
-    pub fn next(&mut self) -> anyhow::Result<(Vec<O::Batch>, f64)> {
+    pub fn next_step(&mut self) -> anyhow::Result<(Vec<O::Batch>, f64)> {
         let wait = Instant::now();
         let batches = match &mut self.source {
             Source::OnDemand { objective, loader, micro, left } => match left.next() {
@@ -173,9 +173,9 @@ mod tests {
             STEPS.map(|step| read_step(&index, &spec, step).unwrap().chunks(2).map(|c| c.iter().map(|c| c.frames.iter().sum()).collect()).collect()).collect();
         for ahead in [false, true] {
             let mut batches = stream(&index, &spec, sums(None), ahead);
-            let got: Vec<_> = STEPS.map(|_| batches.next().unwrap().0).collect();
+            let got: Vec<_> = STEPS.map(|_| batches.next_step().unwrap().0).collect();
             assert_eq!(got, want, "ahead: {ahead}");
-            assert_eq!(batches.next().unwrap_err().to_string(), "no batch left to prepare", "ahead: {ahead}");
+            assert_eq!(batches.next_step().unwrap_err().to_string(), "no batch left to prepare", "ahead: {ahead}");
         }
     }
 
@@ -188,15 +188,15 @@ mod tests {
         // Micro-batch 5 is step 2's second (two per step).
         let mut batches = stream(&index, &spec, sums(Some(5)), true);
         for _ in 0..2 {
-            batches.next().unwrap();
+            batches.next_step().unwrap();
         }
-        let panic = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| batches.next())).expect_err("the thread's panic");
+        let panic = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| batches.next_step())).expect_err("the thread's panic");
         let message = panic.downcast_ref::<String>().cloned().unwrap_or_default();
         assert!(message.contains("micro-batch 5 is unpreparable"), "{message}");
 
         let objective = sums(None);
         let mut early = stream(&index, &spec, objective.clone(), true);
-        early.next().unwrap();
+        early.next_step().unwrap();
         drop(early);
         let prepared = objective.prepared.load(std::sync::atomic::Ordering::SeqCst);
         std::thread::sleep(std::time::Duration::from_millis(50));

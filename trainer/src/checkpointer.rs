@@ -28,7 +28,7 @@ impl<'a> Checkpointer<'a> {
     /// Saves after step `done` when it is the run's `last` or falls on `train.checkpoint_every`.
     pub(crate) fn save_if_due<O: Objective>(&mut self, trainer: &Trainer<'_, O::Model>, done: u64, last: bool) -> anyhow::Result<()> {
         let every = self.cfg.train.checkpoint_every;
-        if last || (every > 0 && done % every == 0) {
+        if last || (every > 0 && done.is_multiple_of(every)) {
             self.save::<O>(trainer, done)?;
         }
         Ok(())

@@ -79,7 +79,7 @@ impl Logger {
         self.window.steps += 1;
         self.window.data_wait_s += data_wait_s;
         self.window.phases += stats.phases;
-        if done % self.log_every != 0 && !last {
+        if !done.is_multiple_of(self.log_every) && !last {
             return Ok(());
         }
         let w = std::mem::replace(&mut self.window, Window::new());

@@ -43,7 +43,7 @@ pub struct TrainOutcome {
 /// restored, and the sample stream is a function of the step).
 pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyhow::Result<TrainOutcome> {
     let world = collective.world_size();
-    ensure!(cfg.train.batch_size % world == 0, "train.batch_size {} is not divisible by the {world} workers", cfg.train.batch_size);
+    ensure!(cfg.train.batch_size.is_multiple_of(world), "train.batch_size {} is not divisible by the {world} workers", cfg.train.batch_size);
     let micro = micro_batch(cfg, world)?;
     let local_rank = collective.local_rank();
     let chosen = cfg.device.gpu_index(local_rank).map_or(cfg.device, |gpu| DeviceSpec::Cuda(Some(gpu)));
@@ -169,7 +169,7 @@ fn run_loop<O: Objective>(
     for step in start..steps {
         // A batch that fails to load fails the step that needs it, once the step before is
         // logged and checkpointed.
-        let (micro_batches, data_wait) = batches.next()?;
+        let (micro_batches, data_wait) = batches.next_step()?;
         let lr = lr_at(&cfg.optim, step, steps);
         let stats = trainer.step(step, lr, &micro_batches, |model, b| objective.loss(model, b))?;
         heartbeat.beat(step + 1)?;
@@ -212,7 +212,7 @@ fn read_held_out(cfg: &RunConfig, index: &MixtureIndex, collective: &dyn Collect
 fn micro_batch(cfg: &RunConfig, world: usize) -> anyhow::Result<usize> {
     let local = cfg.train.batch_size / world;
     let micro = cfg.train.micro_batch.unwrap_or(local);
-    ensure!(micro > 0 && local % micro == 0, "train.micro_batch {micro} does not divide the {local} clips of each of the {world} workers");
+    ensure!(micro > 0 && local.is_multiple_of(micro), "train.micro_batch {micro} does not divide the {local} clips of each of the {world} workers");
     Ok(micro)
 }
 

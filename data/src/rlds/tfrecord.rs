@@ -119,7 +119,7 @@ mod tests {
     #[test]
     fn masked_crc_is_the_rotated_castagnoli_crc_plus_the_constant() {
         assert_eq!(crc32c::crc32c(b"123456789"), 0xE306_9283);
-        let rotated = (0xE306_9283u32 >> 15) | (0xE306_9283u32 << 17);
+        let rotated = 0xE306_9283u32.rotate_right(15);
         assert_eq!(masked_crc(b"123456789"), rotated.wrapping_add(0xa282_ead8));
     }
 

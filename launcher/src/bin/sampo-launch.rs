@@ -140,7 +140,7 @@ fn main() {
             std::process::exit(2);
         }
     };
-    if cfg.train.batch_size % world.workers() != 0 {
+    if !cfg.train.batch_size.is_multiple_of(world.workers()) {
         eprintln!("error: train.batch_size {} is not divisible by {} workers", cfg.train.batch_size, world.workers());
         std::process::exit(2);
     }

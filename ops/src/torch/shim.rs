@@ -25,7 +25,6 @@ extern "C" {
     fn sampo_shim_sync_current_stream(index: c_int) -> *mut c_char;
     fn sampo_shim_upload_pinned(data: *const f32, sizes: *const i64, ndim: c_int, index: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_chunked_attention(q: Handle, k: Handle, v: Handle, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
-    #[allow(clippy::too_many_arguments)]
     fn sampo_shim_fused_adamw(
         params: *const Handle,
         grads: *const Handle,

@@ -28,6 +28,18 @@ pub fn bin(name: &str) -> PathBuf {
 /// `--threads-per-worker` the same.
 pub const THREADS: &str = "1";
 
+/// The overrides of the short tokenizer run the restart tests kill and restart: 10 steps, a
+/// checkpoint every 3, two micro-batches per step, so a restart resumes mid-schedule.
+pub const RESTARTED_RUN: [&str; 7] = [
+    "train.steps=10",
+    "train.checkpoint_every=3",
+    "train.batch_size=4",
+    "train.micro_batch=2",
+    "train.eval_every=1000",
+    "train.eval_batches=1",
+    "optim.warmup_steps=3",
+];
+
 /// The environment a launcher gives a worker computing on [`THREADS`] threads, with
 /// `world_size` if given.
 pub fn worker_env(world_size: Option<usize>) -> std::collections::BTreeMap<String, String> {

@@ -4,7 +4,9 @@ use std::path::Path;
 use std::time::Duration;
 
 use sampo_checkpoint::RunDir;
-use sampo_tests::{assert_bitwise, assert_ok, assert_stall_detected, kill, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step, THREADS};
+use sampo_tests::{
+    assert_bitwise, assert_ok, assert_stall_detected, kill, metrics, pid_of, run_args, short_run_args, synth_data, wait_for_step, RESTARTED_RUN, THREADS,
+};
 
 const TOKENIZER: &[&str] = &["train.batch_size=4", "train.micro_batch=2", "train.eval_every=1000", "train.eval_batches=1", "optim.warmup_steps=5"];
 
@@ -193,15 +195,7 @@ fn spawn_launch(args: &[String], cwd: &Path) -> std::process::Child {
 fn killed_worker_is_restarted_from_the_newest_checkpoint() {
     let dir = tempfile::tempdir().unwrap();
     let data = synth_data(dir.path());
-    let cfg = [
-        "train.steps=10",
-        "train.checkpoint_every=3",
-        "train.batch_size=4",
-        "train.micro_batch=2",
-        "train.eval_every=1000",
-        "train.eval_batches=1",
-        "optim.warmup_steps=3",
-    ];
+    let cfg = RESTARTED_RUN;
     let straight = dir.path().join("straight");
     let mut args = short_run_args("tiny_tokenizer.toml", &straight, &data, &cfg);
     args.extend(["--workers".into(), "2".into()]);

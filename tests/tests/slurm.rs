@@ -9,6 +9,7 @@ use std::time::Duration;
 use sampo_checkpoint::RunDir;
 use sampo_tests::{
     assert_bitwise, assert_ok, assert_stall_detected, bin, checkpoint_at, kill, pid_of, repo, run_args, short_run_args, synth_data, wait_for_step,
+    RESTARTED_RUN,
 };
 
 const TOKENIZER: &[&str] =
@@ -111,15 +112,7 @@ fn killed_task_is_restarted_from_the_newest_checkpoint_bitwise() {
     let dir = tempfile::tempdir().unwrap();
     let cluster = Cluster::start(&dir.path().join("cluster"));
     let data = synth_data(dir.path());
-    let cfg = [
-        "train.steps=10",
-        "train.checkpoint_every=3",
-        "train.batch_size=4",
-        "train.micro_batch=2",
-        "train.eval_every=1000",
-        "train.eval_batches=1",
-        "optim.warmup_steps=3",
-    ];
+    let cfg = RESTARTED_RUN;
     let straight = dir.path().join("straight");
     let child = cluster.launch(&short_run_args("tiny_tokenizer.toml", &straight, &data, &cfg), dir.path());
     assert_ok(&child.wait_with_output().unwrap(), "uninterrupted");

@@ -11,6 +11,7 @@
 //! - [`DeviceSpec`], [`Precision`], [`GpuReduce`]: the closed choices, as enums.
 //! - [`load_toml`]: any config type from a TOML file, with the same file-and-key errors.
 //! - [`WorkerEnv`] and [`worker_env`]: what a launcher tells the workers it starts.
+//! - [`cli`]: the `--config`, `--set` and `--resume` flags the binaries that start runs share.
 //!
 //! A run file may name its component configs by path (`model = "../model/tiny.toml"`);
 //! [`RunConfig::load`] inlines them, applies `--set key=value` overrides, rejects unknown keys
@@ -24,6 +25,7 @@
 #![deny(missing_docs)]
 
 mod choice;
+pub mod cli;
 mod error;
 mod load;
 mod mixture;

@@ -14,7 +14,7 @@ use sampo_data::synth::{synth_episode, SynthSpec};
 use sampo_data::{Episode, IndexOptions, MixtureIndex, Split};
 
 #[derive(Parser)]
-#[command(name = "sampo-data", about = "SAMPO data tools")]
+#[command(name = "sampo-data", version, about = "SAMPO data tools")]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -23,7 +23,7 @@ use sampo_ops::sample::SamplingConfig;
 use serde_json::json;
 
 #[derive(Parser)]
-#[command(name = "sampo-eval", about = "Video-prediction metrics of a SAMPO checkpoint")]
+#[command(name = "sampo-eval", version, about = "Video-prediction metrics of a SAMPO checkpoint")]
 struct Cli {
     /// Transformer checkpoint: a checkpoint folder, a run dir (its newest valid checkpoint),
     /// or an object-store URL of either.

@@ -7,16 +7,36 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::Parser;
-use sampo_config::RunConfig;
+use sampo_config::cli::{ConfigArgs, RunArgs};
 use sampo_launch::plan::resolve_world;
 use sampo_launch::supervise::{supervise, Supervision};
 
 #[derive(Parser)]
-#[command(name = "sampo-launch", about = "Start SAMPO training workers under mpirun or srun and keep them running")]
+#[command(
+    name = "sampo-launch",
+    version,
+    about = "Start SAMPO training workers under mpirun or srun and keep them running",
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true
+)]
 struct Cli {
-    /// Run config (TOML).
-    #[arg(long)]
-    config: PathBuf,
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    launch: LaunchArgs,
+}
+
+#[derive(clap::Subcommand)]
+enum Command {
+    /// Train one model per size on the same data and budget, then fit a scaling law.
+    Sweep(SweepArgs),
+}
+
+/// One run on N workers.
+#[derive(clap::Args)]
+struct LaunchArgs {
+    #[command(flatten)]
+    run: RunArgs,
     /// Worker processes (default: the hostfile's slots, or SLURM_NTASKS inside Slurm).
     #[arg(long)]
     workers: Option<usize>,
@@ -25,21 +45,14 @@ struct Cli {
     hostfile: Option<PathBuf>,
     #[command(flatten)]
     supervision: SupervisionArgs,
-    /// Continue from the run dir's newest valid checkpoint.
-    #[arg(long)]
-    resume: bool,
-    /// Config overrides passed to every worker (`--set train.steps=50`).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    overrides: Vec<String>,
 }
 
 /// `sampo-launch sweep`: one training per model size, then `sweep.csv`, `fit.json`, `sweep.png`.
-#[derive(Parser)]
-#[command(name = "sampo-launch sweep", about = "Train one model per size on the same data and budget, then fit a scaling law")]
-struct SweepCli {
-    /// Run config every size starts from.
-    #[arg(long)]
-    config: PathBuf,
+#[derive(clap::Args)]
+struct SweepArgs {
+    /// The run every size starts from, with overrides for every size.
+    #[command(flatten)]
+    base: ConfigArgs,
     /// Comma-separated sizes: names of configs/model/<name>.toml (S,B,L or tiny-1,tiny-2,tiny-3) or paths.
     #[arg(long, value_delimiter = ',', required = true)]
     sizes: Vec<String>,
@@ -57,9 +70,6 @@ struct SweepCli {
     sweep_dir: PathBuf,
     #[command(flatten)]
     supervision: SupervisionArgs,
-    /// Overrides for every size.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    overrides: Vec<String>,
 }
 
 /// How workers are watched and restarted, the same for one run and for each size of a sweep.
@@ -97,17 +107,17 @@ fn worker_binary() -> PathBuf {
     std::env::current_exe().ok().and_then(|p| Some(p.parent()?.join("sampo-train"))).unwrap_or_else(|| "sampo-train".into())
 }
 
-fn sweep_main(cli: SweepCli) -> ! {
+fn sweep_main(cli: SweepArgs) -> ! {
     let env: BTreeMap<String, String> = std::env::vars().collect();
     let world = resolve_world(Some(cli.workers.unwrap_or(1)), None, &env).unwrap_or_else(|err| {
         eprintln!("error: {err}");
         std::process::exit(2);
     });
     // Validate the base config once, so a bad one fails before any size runs.
-    RunConfig::load_or_exit(&cli.config, &cli.overrides);
+    cli.base.load_or_exit();
     let spec = sampo_launch::sweep::SweepSpec {
-        config: cli.config,
-        overrides: cli.overrides,
+        config: cli.base.config().to_path_buf(),
+        overrides: cli.base.overrides,
         sizes: cli.sizes,
         steps: cli.steps,
         tokens: cli.tokens,
@@ -126,12 +136,16 @@ fn sweep_main(cli: SweepCli) -> ! {
 
 fn main() {
     tracing_subscriber::fmt().with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into())).init();
-    if std::env::args().nth(1).as_deref() == Some("sweep") {
-        sweep_main(SweepCli::parse_from(std::env::args().skip(1)));
-    }
     let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Sweep(sweep)) => sweep_main(sweep),
+        None => launch_main(cli.launch),
+    }
+}
+
+fn launch_main(cli: LaunchArgs) -> ! {
     // Validate once here, so a bad config fails before any worker starts.
-    let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
+    let cfg = cli.run.config.load_or_exit();
     let env: BTreeMap<String, String> = std::env::vars().collect();
     let world = match resolve_world(cli.workers, cli.hostfile.as_deref(), &env) {
         Ok(w) => w,
@@ -144,11 +158,6 @@ fn main() {
         eprintln!("error: train.batch_size {} is not divisible by {} workers", cfg.train.batch_size, world.workers());
         std::process::exit(2);
     }
-    let worker = worker_binary();
-    let mut args = vec!["--config".to_string(), cli.config.display().to_string()];
-    for o in &cli.overrides {
-        args.extend(["--set".to_string(), o.clone()]);
-    }
-    let sup = cli.supervision.supervision(cli.resume);
-    std::process::exit(supervise(&world, &worker, &args, &cfg.run_dir, &sup));
+    let sup = cli.supervision.supervision(cli.run.resume);
+    std::process::exit(supervise(&world, &worker_binary(), &cli.run.config.to_args(), &cfg.run_dir, &sup));
 }

@@ -11,9 +11,17 @@ fn load<T: serde::de::DeserializeOwned>(path: std::path::PathBuf) -> anyhow::Res
     toml::from_str(&text).with_context(|| format!("parsing {}", path.display()))
 }
 
+#[derive(clap::Parser)]
+#[command(name = "sampo-params", version, about = "SAMPO's parameter counts beside the paper's tables A and B")]
+struct Cli {
+    /// The configs folder (its tokenizer/ and model/ files are counted).
+    #[arg(default_value = "configs")]
+    configs: std::path::PathBuf,
+}
+
 fn main() -> anyhow::Result<()> {
-    let dir = std::env::args().nth(1).unwrap_or_else(|| "configs".into());
-    let dir = std::path::Path::new(&dir);
+    let cli = <Cli as clap::Parser>::parse();
+    let dir = cli.configs.as_path();
     let tok: TokenizerConfig = load(dir.join("tokenizer/64px.toml"))?;
     let tok_n = tokenizer_params(&tok);
     let tok_256: TokenizerConfig = load(dir.join("tokenizer/256px.toml"))?;

@@ -1,23 +1,14 @@
 //! `sampo-train --config FILE [--set key=value ...]`: one training worker.
 
-use std::path::PathBuf;
-
 use clap::Parser;
 use sampo_config::RunConfig;
 use sampo_trainer::{train, Collective};
 
 #[derive(Parser)]
-#[command(name = "sampo-train", about = "Train a SAMPO tokenizer or transformer")]
+#[command(name = "sampo-train", version, about = "Train a SAMPO tokenizer or transformer")]
 struct Cli {
-    /// Run config (TOML), e.g. configs/runs/tiny_tokenizer.toml.
-    #[arg(long)]
-    config: PathBuf,
-    /// Override a config key, e.g. `--set train.steps=50` (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    overrides: Vec<String>,
-    /// Continue from the run dir's newest valid checkpoint (a fresh start if there is none).
-    #[arg(long)]
-    resume: bool,
+    #[command(flatten)]
+    run: sampo_config::cli::RunArgs,
 }
 
 /// NCCL for the device gradients when several ranks train on GPUs and `train.gpu_reduce` is
@@ -65,8 +56,8 @@ fn main() {
         tracing::info!("started again by sampo-launch after {restarts} failed attempt(s)");
     }
     let cli = Cli::parse();
-    let cfg = RunConfig::load_or_exit(&cli.config, &cli.overrides);
-    let result = sampo_trainer::collective::launched().and_then(|c| with_gpu_reduce(c, &cfg)).and_then(|c| train(&cfg, c.as_ref(), cli.resume));
+    let cfg = cli.run.config.load_or_exit();
+    let result = sampo_trainer::collective::launched().and_then(|c| with_gpu_reduce(c, &cfg)).and_then(|c| train(&cfg, c.as_ref(), cli.run.resume));
     match result {
         Ok(out) => println!("{}", out.checkpoint.display()),
         Err(err) => {

@@ -1,0 +1,439 @@
+//! Tests of `torch.rs`, beside it so that the module itself reads as the code alone.
+
+//! Each island against burn's composed op (`attention::reference`, `LayerNorm::forward`,
+//! `loss::token_nll_reference`, `Linear::forward`) on LibTorch's CPU device and, where there
+//! is one, its GPU: outputs and the gradients of every input, attention (whole and chunked)
+//! with one mask for the batch and one per sample, f32 and bf16; on the GPU also chunked
+//! attention against SDPA at the training shapes; the fused AdamW against the host loop. `bash scripts/test.sh` runs them on the CPU (CI), `bash
+//! bench/gpu.sh test` on the GPU machine.
+use super::*;
+use crate::attention::reference;
+use burn::tensor::{DType, Device, TensorData};
+use rand::{Rng, SeedableRng};
+
+fn devices() -> Vec<Device> {
+    let mut devices = vec![Device::libtorch()];
+    if tch::Cuda::is_available() {
+        devices.push(Device::libtorch_cuda(0));
+    }
+    devices
+}
+
+fn random(shape: [usize; 4], scale: f32, seed: u64, device: &Device, dtype: DType) -> Tensor<4> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let v: Vec<f32> = (0..shape.iter().product()).map(|_| scale * (rng.random::<f32>() * 2.0 - 1.0)).collect();
+    Tensor::<4>::from_data(TensorData::new(v, shape), device).cast(dtype)
+}
+
+/// Block-causal over blocks of 1, 3 and 5 tokens; with `per_sample`, sample 1 also may not
+/// see keys 1..4 (a withheld prompt), so the two samples' masks differ.
+fn blocked(len: usize, per_sample: bool, device: &Device) -> Tensor<3, Bool> {
+    let block = |i: usize| [1, 4, 9].iter().position(|&end| i < end).unwrap();
+    let samples = if per_sample { 2 } else { 1 };
+    let mut v = Vec::new();
+    for s in 0..samples {
+        for i in 0..len {
+            for j in 0..len {
+                v.push(block(j) > block(i) || (s == 1 && i >= 4 && (1..4).contains(&j)));
+            }
+        }
+    }
+    Tensor::<3, Bool>::from_data(TensorData::new(v, [samples, len, len]), device)
+}
+
+fn max_rel(got: Tensor<4>, want: Tensor<4>) -> f32 {
+    let got: Vec<f32> = got.cast(DType::F32).to_data().convert::<f32>().try_to_vec().unwrap();
+    let want: Vec<f32> = want.cast(DType::F32).to_data().convert::<f32>().try_to_vec().unwrap();
+    let scale = want.iter().fold(0f32, |m, w| m.max(w.abs()));
+    got.iter().zip(&want).fold(0f32, |m, (g, w)| m.max((g - w).abs())) / scale
+}
+
+/// Output and the q, k, v gradients of `Σ w·(attend(q, k, v) + 1)²`: the `+ 1` is where
+/// burn would write in place into the output buffer torch saved, were it not pinned.
+fn run(attend: impl Fn(Tensor<4>, Tensor<4>, Tensor<4>) -> Tensor<4>, [q, k, v]: &[Tensor<4>; 3], w: &Tensor<4>) -> [Tensor<4>; 4] {
+    let [q, k, v] = [q, k, v].map(|t| t.clone().autodiff().require_grad());
+    let out = attend(q.clone(), k.clone(), v.clone());
+    let loss = (out.clone().add_scalar(1.0).powi_scalar(2) * w.clone()).sum();
+    let grads = loss.backward();
+    [out.detach(), q.grad(&grads).unwrap(), k.grad(&grads).unwrap(), v.grad(&grads).unwrap()]
+}
+
+#[test]
+fn fused_attention_matches_the_composed_one() {
+    let [b, h, len, d] = [2, 3, 9, 16];
+    for device in devices() {
+        for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+            for per_sample in [false, true] {
+                let qkv = [0, 1, 2].map(|s| random([b, h, len, d], 2.0, s, &device, dtype));
+                let w = random([b, h, len, d], 1.0, 3, &device, dtype);
+                let mask = blocked(len, per_sample, &device);
+                let fused = run(|q, k, v| attention(&q, &k, &v, Some(&mask)).expect("LibTorch tensors take the island"), &qkv, &w);
+                let composed = run(|q, k, v| reference(q, k, v, Some(mask.clone())), &qkv, &w);
+                for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(fused.into_iter().zip(composed)) {
+                    let err = max_rel(got, want);
+                    assert!(err <= tol, "{device:?} {dtype:?} per_sample={per_sample} {name}: {err:.2e}");
+                }
+            }
+        }
+    }
+}
+
+/// `Σ w·(out + 1)²`, whose gradient depends on the output (and the `+ 1` is where burn
+/// would write in place into a buffer torch saved, were it not pinned).
+fn loss_of<const D: usize>(out: Tensor<D>, w: Tensor<D>) -> Tensor<1> {
+    (out.add_scalar(1.0).powi_scalar(2) * w).sum()
+}
+
+fn flat<const D: usize>(t: Tensor<D>) -> Tensor<4> {
+    let n = t.shape().num_elements();
+    t.reshape([1, 1, 1, n])
+}
+
+#[test]
+fn fused_layer_norm_matches_burns() {
+    for device in devices() {
+        for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+            let x = random([2, 5, 3, 24], 3.0, 0, &device, dtype);
+            let w = random([2, 5, 3, 24], 1.0, 1, &device, dtype);
+            let mut ln = burn::nn::LayerNormConfig::new(24).init(&device.clone().autodiff());
+            ln.gamma = ln.gamma.map(|_| random([1, 1, 1, 24], 1.0, 2, &device, DType::F32).reshape([24]).add_scalar(1.0).autodiff().require_grad());
+            let run = |fused: bool| {
+                let ln = ln.clone();
+                let x = x.clone().autodiff().require_grad();
+                let (gamma, beta) = (ln.gamma.val().cast(dtype), ln.beta.as_ref().unwrap().val().cast(dtype));
+                let out = if fused {
+                    layer_norm(&x, gamma, beta, 1e-5).expect("LibTorch tensors take the island")
+                } else {
+                    let mut cast = ln.clone();
+                    cast.gamma = cast.gamma.map(|g| g.cast(dtype));
+                    cast.beta = cast.beta.map(|b| b.map(|b| b.cast(dtype)));
+                    cast.forward(x.clone())
+                };
+                let grads = loss_of(out.clone(), w.clone()).backward();
+                let gamma = ln.gamma.val().grad(&grads).unwrap();
+                let beta = ln.beta.as_ref().unwrap().val().grad(&grads).unwrap();
+                [flat(out.detach()), flat(x.grad(&grads).unwrap()), flat(gamma), flat(beta)]
+            };
+            for (name, (got, want)) in ["out", "dx", "dgamma", "dbeta"].iter().zip(run(true).into_iter().zip(run(false))) {
+                let err = max_rel(got, want);
+                assert!(err <= tol, "{device:?} {dtype:?} {name}: {err:.2e}");
+            }
+        }
+    }
+}
+
+/// The loss and its gradient against burn's log-softmax on the same values (bf16 logits
+/// against the f32 reference of their values: torch takes the log-softmax in f32 either
+/// way), tracked and, for the loss, untracked.
+#[test]
+fn fused_cross_entropy_matches_burns() {
+    for device in devices() {
+        for (dtype, grad_tol) in [(DType::F32, 1e-5), (DType::BF16, 1e-2)] {
+            let logits = random([2, 7, 1, 33], 4.0, 0, &device, dtype).reshape([2, 7, 33]);
+            let targets: Vec<i64> = (0..14).map(|i| (i * 5 % 33) as i64).collect();
+            let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [2, 7]), &device);
+            let w = random([1, 1, 2, 7], 1.0, 1, &device, DType::F32).reshape([2, 7]);
+            let run = |fused: bool| {
+                let logits = if fused { logits.clone() } else { logits.clone().cast(DType::F32) }.autodiff().require_grad();
+                let nll = if fused {
+                    token_nll(&logits, &targets).expect("LibTorch tensors take the node")
+                } else {
+                    crate::loss::token_nll_reference(logits.clone(), targets.clone())
+                };
+                let grads = loss_of(nll.clone(), w.clone()).backward();
+                let dlogits = logits.grad(&grads).unwrap();
+                if fused {
+                    assert_eq!(dlogits.dtype(), dtype, "the gradient comes back in the logits' precision");
+                }
+                [flat(nll.detach()), flat(dlogits)]
+            };
+            let [nll, dlogits] = run(true);
+            let [want_nll, want_dlogits] = run(false);
+            let untracked = token_nll(&logits, &targets).expect("plain LibTorch tensors take the node");
+            for (name, got, want, tol) in
+                [("nll", nll, want_nll.clone(), 1e-5), ("dlogits", dlogits, want_dlogits, grad_tol), ("untracked nll", flat(untracked), want_nll, 1e-5)]
+            {
+                let err = max_rel(got, want);
+                assert!(err <= tol, "{device:?} {dtype:?} {name}: {err:.2e}");
+            }
+        }
+    }
+}
+
+#[test]
+fn untracked_tensors_take_the_island_too() {
+    for device in devices() {
+        let [q, k, v] = [0, 1, 2].map(|s| random([2, 2, 9, 8], 2.0, s, &device, DType::F32));
+        let mask = blocked(9, true, &device);
+        let fused = attention(&q, &k, &v, Some(&mask)).expect("plain LibTorch tensors take the island");
+        assert!(max_rel(fused, reference(q, k, v, Some(mask))) <= 1e-5, "{device:?}");
+    }
+}
+
+/// Three AdamW steps of torch's fused kernel against the host loop (itself tested against
+/// torch.optim.AdamW), with weight decay on part of the buffer: master weights and both
+/// moments within float rounding.
+#[test]
+fn torch_adamw_matches_the_host_update() {
+    // The second step's gradient clipped (torch's kernel unscales it), the third's clipped
+    // while another tensor shares its buffer (scaled into a new one first), the fourth's
+    // scaled up (a factor above 1 is applied too, not taken for "no factor").
+    let factor = |t| match t {
+        1 => 1.0,
+        4 => 2.0,
+        _ => 0.3,
+    };
+    let step = |t| AdamWStep { lr: 1e-2, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.1, t, grad_factor: factor(t) };
+    let on_flex = |t: &Tensor<1>| Tensor::<1>::from_data(t.to_data(), &Device::flex());
+    for device in devices() {
+        let buffer = |seed, scale| random([1, 1, 4, 25], scale, seed, &device, DType::F32).reshape([100]);
+        // Decay on two runs with a gap between: two groups, three views for torch's kernel.
+        let flags: Vec<f32> = (0..100).map(|i| if i < 40 || (70..90).contains(&i) { 1.0 } else { 0.0 }).collect();
+        let decay = DecayMask::new(&flags, &device);
+        let host_decay = DecayMask::new(&flags, &Device::flex());
+        let zeros = Tensor::<1>::zeros([100], &device);
+        let mut fused = [buffer(0, 1.0), zeros.clone(), zeros];
+        let mut host = fused.each_ref().map(on_flex);
+        for t in 1..=4 {
+            let g = buffer(t, 0.5);
+            let on_host = on_flex(&g);
+            let sharer = (t == 3).then(|| g.clone());
+            let Ok(updated) = adamw(fused, g, &decay, step(t)) else { panic!("LibTorch tensors take torch's update") };
+            drop(sharer);
+            fused = updated;
+            host = crate::adamw::update(host, on_host, &host_decay, step(t));
+        }
+        let host = host.map(|t| Tensor::<1>::from_data(t.into_data(), &device));
+        for (name, (got, want)) in ["master", "m", "v"].iter().zip(fused.into_iter().zip(host)) {
+            let err = max_rel(flat(got), flat(want));
+            assert!(err <= 1e-6, "{device:?} {name}: {err:.2e}");
+        }
+    }
+    let flex = Tensor::<1>::zeros([3], &Device::flex());
+    assert!(adamw([flex.clone(), flex.clone(), flex.clone()], flex, &DecayMask::new(&[1.0; 3], &Device::flex()), step(1)).is_err());
+}
+
+/// Torch's dropout as a node: each output is 0 or `x / (1 − p)`, about `p` of them 0;
+/// the gradient of `Σ w·y` is `w / (1 − p)` where `x` was kept and 0 where it was dropped;
+/// a seed draws one mask. Through the layer, a plain tensor or a frozen layer pass `x` on
+/// unchanged.
+#[test]
+fn torch_dropout_keeps_scales_and_drops_as_defined() {
+    let p = 0.25;
+    let scale = 1.0 / (1.0 - p as f32);
+    for device in devices() {
+        for (dtype, tol) in [(DType::F32, 1e-6), (DType::BF16, 1e-2)] {
+            let x = random([4, 8, 32, 64], 2.0, 0, &device, dtype);
+            let w = random([4, 8, 32, 64], 1.0, 1, &device, dtype);
+            let run = |seed| {
+                device.seed(seed);
+                let x = x.clone().autodiff().require_grad();
+                let y = dropout(&x, p).expect("LibTorch tensors take the node");
+                let grads = (y.clone() * w.clone()).sum().backward();
+                (y.detach(), x.grad(&grads).unwrap())
+            };
+            let ((y, dx), (again, _)) = (run(3), run(3));
+            let values = |t: Tensor<4>| t.cast(DType::F32).to_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+            assert_eq!(values(y.clone()), values(again), "{dtype:?}: one seed, two masks");
+            let (xs, ws, ys, dxs) = (values(x.clone()), values(w), values(y), values(dx));
+            let mut dropped = 0;
+            for (((x, w), y), dx) in xs.iter().zip(&ws).zip(&ys).zip(&dxs) {
+                if *y == 0.0 && *x != 0.0 {
+                    dropped += 1;
+                    assert_eq!(*dx, 0.0, "{dtype:?}: a dropped value passed a gradient");
+                } else {
+                    assert!((y - x * scale).abs() <= tol * (x * scale).abs(), "{dtype:?}: kept {x} became {y}");
+                    assert!((dx - w * scale).abs() <= tol * (w * scale).abs().max(1e-3), "{dtype:?}: gradient {dx} for weight {w}");
+                }
+            }
+            let share = dropped as f64 / xs.len() as f64;
+            // 65 536 draws: the share's standard deviation is 0.0017.
+            assert!((share - p).abs() < 0.01, "{dtype:?}: dropped {share}");
+
+            let layer = burn::nn::DropoutConfig::new(p).init();
+            let untouched = |out: Tensor<4>| assert_eq!(values(out), xs, "{dtype:?}: dropout outside training");
+            untouched(crate::dropout::forward(&layer, x.clone()));
+            untouched(crate::dropout::forward(&burn::module::Module::freeze(layer.clone()), x.clone().autodiff()).inner());
+        }
+    }
+}
+
+/// torch's `linear` against burn's `Linear::forward`: output and the gradients of input,
+/// weight and bias, with and without a bias, f32 and bf16.
+#[test]
+fn torch_linear_matches_burns() {
+    for device in devices() {
+        for (dtype, tol) in [(DType::F32, 1e-5), (DType::BF16, 3e-2)] {
+            for with_bias in [true, false] {
+                let tracked = device.clone().autodiff();
+                let mut layer: burn::nn::Linear = burn::nn::LinearConfig::new(24, 10).with_bias(with_bias).init(&tracked);
+                layer.weight = layer.weight.map(|_| random([1, 1, 24, 10], 0.5, 2, &device, dtype).reshape([24, 10]).autodiff().require_grad());
+                layer.bias = layer.bias.map(|b| b.map(|_| random([1, 1, 1, 10], 0.5, 3, &device, dtype).reshape([10]).autodiff().require_grad()));
+                let x = random([2, 3, 5, 24], 2.0, 0, &device, dtype);
+                let w = random([2, 3, 5, 10], 1.0, 1, &device, dtype);
+                let run = |fused: bool| {
+                    let x = x.clone().autodiff().require_grad();
+                    let out = if fused {
+                        linear(&x, &layer.weight.val(), layer.bias.as_ref().map(|b| b.val()).as_ref()).expect("LibTorch tensors take the island")
+                    } else {
+                        layer.forward(x.clone())
+                    };
+                    let grads = loss_of(out.clone(), w.clone()).backward();
+                    let mut got = vec![flat(out.detach()), flat(x.grad(&grads).unwrap()), flat(layer.weight.val().grad(&grads).unwrap())];
+                    got.extend(layer.bias.as_ref().map(|b| flat(b.val().grad(&grads).unwrap())));
+                    got
+                };
+                for (name, (got, want)) in ["out", "dx", "dweight", "dbias"].iter().zip(run(true).into_iter().zip(run(false))) {
+                    let err = max_rel(got, want);
+                    assert!(err <= tol, "{device:?} {dtype:?} bias={with_bias} {name}: {err:.2e}");
+                }
+            }
+        }
+    }
+}
+
+/// Chunked attention in one torch island against burn's composed attention under the
+/// whole mask, outputs and gradients, f32 and bf16, a mask for the batch and one per sample.
+#[test]
+fn chunked_attention_matches_the_whole_mask() {
+    use crate::mask::{token_levels, SequenceMask};
+    let levels = token_levels(4, &[1, 2, 3], 3);
+    let len = levels.len();
+    for device in devices() {
+        for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+            for hidden in [0..0, 1..3] {
+                let mask = SequenceMask::block_causal(&levels, &[4, 4 + 14, 4 + 28], &device).hide_keys(hidden.clone(), &[true, false]);
+                assert_eq!(mask.chunks.len(), 4, "the context and three frames");
+                let qkv = [0, 1, 2].map(|s| random([2, 3, len, 16], 2.0, s, &device, dtype));
+                let w = random([2, 3, len, 16], 1.0, 3, &device, dtype);
+                let chunked = run(|q, k, v| chunked_attention(&q, &k, &v, &mask.chunks).expect("LibTorch tensors take the island"), &qkv, &w);
+                let whole = run(|q, k, v| reference(q, k, v, Some(mask.blocked.clone())), &qkv, &w);
+                for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(chunked.into_iter().zip(whole)) {
+                    let err = max_rel(got, want);
+                    assert!(err <= tol, "{device:?} {dtype:?} hidden {hidden:?} {name}: {err:.2e}");
+                }
+            }
+        }
+    }
+}
+
+/// The same at SAMPO's training shapes (the 64 px layout: 2 × 256 context tokens, 14
+/// frames of 91; 12 heads of 64) on the GPU, against torch's SDPA under the whole mask,
+/// with chunks of 1 and 3 future frames and with all future frames in one.
+#[test]
+fn chunked_attention_matches_sdpa_at_training_shapes() {
+    use crate::mask::{token_levels, SequenceMask};
+    if !tch::Cuda::is_available() {
+        return;
+    }
+    let device = Device::libtorch_cuda(0);
+    let levels = token_levels(512, &[1, 2, 3, 4, 5, 6], 14);
+    let len = levels.len();
+    for (dtype, tol) in [(DType::F32, 1e-3), (DType::BF16, 3e-2)] {
+        for frames in [1, 3, 14] {
+            let cuts: Vec<usize> = std::iter::once(512).chain((frames..14).step_by(frames).map(|f| 512 + 91 * f)).collect();
+            let mask = SequenceMask::block_causal(&levels, &cuts, &device);
+            let qkv = [0, 1, 2].map(|s| random([2, 12, len, 64], 2.0, s, &device, dtype));
+            let w = random([2, 12, len, 64], 1.0, 3, &device, dtype);
+            let chunked = run(|q, k, v| chunked_attention(&q, &k, &v, &mask.chunks).expect("CUDA tensors take the island"), &qkv, &w);
+            let sdpa = run(|q, k, v| attention(&q, &k, &v, Some(&mask.blocked)).expect("CUDA tensors take the island"), &qkv, &w);
+            for (name, (got, want)) in ["out", "dq", "dk", "dv"].iter().zip(chunked.into_iter().zip(sdpa)) {
+                let err = max_rel(got, want);
+                assert!(err <= tol, "{dtype:?} {frames} frames per chunk {name}: {err:.2e}");
+            }
+        }
+    }
+}
+
+/// The one-pass gather of bf16 and f32 parts into an f32 buffer equals casting each and
+/// concatenating.
+#[test]
+fn cat_f32_converts_as_it_copies() {
+    for device in devices() {
+        let parts = vec![
+            random([1, 1, 1, 7], 1.0, 0, &device, DType::BF16).reshape([7]),
+            random([1, 1, 1, 5], 1.0, 1, &device, DType::F32).reshape([5]),
+            random([1, 1, 1, 3], 1.0, 2, &device, DType::BF16).reshape([3]),
+        ];
+        let want = Tensor::cat(parts.iter().map(|p| p.clone().cast(DType::F32)).collect(), 0);
+        let got = cat_f32(&parts).expect("plain LibTorch tensors");
+        assert_eq!(got.dtype(), DType::F32);
+        assert_eq!(got.to_data().try_to_vec::<f32>().unwrap(), want.to_data().try_to_vec::<f32>().unwrap());
+    }
+}
+
+/// What another thread queues on its side stream, uploads included, behind a long matmul
+/// there, and waits for there, is whole when this thread reads it on its own idle stream
+/// (without the wait the read would race the side stream); and it is what the same ops
+/// make on this thread's stream.
+#[test]
+fn side_stream_work_is_whole_once_waited_for() {
+    for device in devices() {
+        let values: Vec<f32> = (0..1 << 20).map(|i| (i % 977) as f32 * 1e-3).collect();
+        // Elementwise only: a scan or a matmul may round differently from run to run.
+        let ops = |x: Tensor<1>| x.clone().exp() * x.clone().sin() + x.sqrt();
+        let want = ops(crate::device::upload(&values, [values.len()], &device)).to_data();
+        let side = device.clone();
+        // About a millisecond of the GPU's time; little on the CPU, where nothing races.
+        let len = if device == Device::libtorch() { 64 } else { 1024 };
+        let (got, busy) = std::thread::spawn(move || {
+            crate::device::use_side_stream(&side);
+            let busy = random([16, 8, len, 64], 1.0, 0, &side, DType::F32);
+            let busy = busy.clone().matmul(busy.swap_dims(2, 3)).sum();
+            let got = ops(crate::device::upload(&values, [values.len()], &side));
+            crate::device::sync_queued(&side);
+            (got, busy)
+        })
+        .join()
+        .unwrap();
+        assert_eq!(got.to_data(), want, "{device:?}");
+        assert!(busy.into_scalar::<f32>().is_finite());
+    }
+}
+
+/// An upload equals `from_data`'s tensor: on the GPU through pinned memory, queued behind
+/// a matmul and unaffected by the host buffer changing right after; on an autodiff device
+/// a graph constant; on LibTorch's CPU device plain `from_data`.
+#[test]
+fn uploads_match_from_data() {
+    for device in devices() {
+        let mut values: Vec<f32> = (0..6000).map(|i| i as f32 * 0.5 - 7.0).collect();
+        let want = Tensor::<3>::from_data(TensorData::new(values.clone(), [10, 20, 30]), &device).to_data();
+        let busy = random([4, 4, 256, 64], 1.0, 0, &device, DType::F32);
+        let busy = busy.clone().matmul(busy.swap_dims(2, 3));
+        assert_eq!(upload(&values, [10, 20, 30], &device).is_some(), device != Device::libtorch(), "the pinned path on the GPU only");
+        let got = crate::device::upload(&values, [10, 20, 30], &device);
+        let tracked = crate::device::upload(&values, [10, 20, 30], &device.clone().autodiff());
+        values.fill(f32::NAN);
+        assert!(tracked.is_autodiff());
+        assert_eq!(got.to_data(), want);
+        assert_eq!(tracked.inner().to_data(), want);
+        assert!(busy.slice([0..1, 0..1, 0..1, 0..1]).into_scalar::<f32>().is_finite());
+    }
+}
+
+/// The clipping norm on LibTorch (torch's f32 norm, read back with the riders) against
+/// flex's f64 sum of squares, the riders unchanged by the trip.
+#[test]
+fn clip_norm_comes_back_with_its_riders() {
+    let values: Vec<f32> = (0..5000).map(|i| ((i * 37) % 101) as f32 * 0.01 - 0.5).collect();
+    let on = |device: &Device| {
+        let grad = Tensor::<1>::from_data(TensorData::new(values.clone(), [values.len()]), device);
+        let riders = vec![Tensor::<1>::from_data([2.5f32], device), Tensor::<1>::from_data([-1.0f32, 0.125], device)];
+        crate::adamw::clip_factor(&grad, 1.0, 1.0, riders)
+    };
+    let want = on(&Device::flex());
+    for device in devices() {
+        assert!(l2_norm(&Tensor::<1>::zeros([3], &device)).is_some(), "torch's norm on {device:?}");
+        let got = on(&device);
+        assert!((got.norm - want.norm).abs() < 1e-5 * want.norm, "{got:?} vs {want:?}");
+        assert_eq!(got.riders, vec![2.5, -1.0, 0.125]);
+    }
+}
+
+#[test]
+fn other_backends_are_left_to_burn() {
+    let device = Device::flex();
+    let [q, k, v] = [0, 1, 2].map(|s| random([1, 1, 9, 4], 1.0, s, &device, DType::F32));
+    assert!(attention(&q, &k, &v, None).is_none());
+}

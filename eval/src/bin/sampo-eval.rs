@@ -110,9 +110,10 @@ fn main() {
     }
 }
 
-/// Where the two checkpoints are and what they were trained as, read from their metadata
-/// and the run's `config.json` without loading any weights.
-struct Located {
+/// The transformer and the tokenizer it was trained over: where both checkpoints are and what
+/// they were trained as, read from their metadata and the run's config without loading any
+/// weights.
+struct TrainedPair {
     model_path: PathBuf,
     tok_path: PathBuf,
     tok_cfg: TokenizerConfig,
@@ -125,7 +126,7 @@ struct Models {
     model: SampoTransformer,
 }
 
-fn locate(cli: &Cli) -> anyhow::Result<Located> {
+fn locate(cli: &Cli) -> anyhow::Result<TrainedPair> {
     let scratch = ckpt::run_dir::downloads_in(&cli.out);
     let model = ckpt::resolve(&cli.checkpoint, &scratch)?;
     let model_path = model.model_file();
@@ -144,10 +145,10 @@ fn locate(cli: &Cli) -> anyhow::Result<Located> {
     let tok_path = ckpt::resolve(&tok_source, &scratch)?.model_file();
     let tok_stored = ckpt::ModelMeta::read(&tok_path)?.tokenizer;
     ensure!(tok_stored == tok_cfg, "{}: a different tokenizer than the one {} was trained on", tok_path.display(), model_path.display());
-    Ok(Located { model_path, tok_path, tok_cfg, model_cfg, run_config })
+    Ok(TrainedPair { model_path, tok_path, tok_cfg, model_cfg, run_config })
 }
 
-fn load_models(at: &Located, device: &Device, dtype: FloatDType) -> anyhow::Result<Models> {
+fn load_models(at: &TrainedPair, device: &Device, dtype: FloatDType) -> anyhow::Result<Models> {
     tracing::info!("transformer {} ({dtype:?}) over tokenizer {}", at.model_path.display(), at.tok_path.display());
     let tok = ckpt::load_model(tokenizer(&at.tok_cfg, device), &at.tok_path)?;
     let model = ckpt::load_model(transformer(&at.model_cfg, &at.tok_cfg, device), &at.model_path)?;
@@ -185,7 +186,7 @@ fn scored_episodes(cli: &Cli, index: &MixtureIndex) -> anyhow::Result<Vec<(usize
 
 /// Refuses a protocol whose clips would run past the end of a scored episode (the last frame
 /// would repeat and be scored as a prediction) or past the sequence the model was trained on.
-fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: &[(usize, Split, usize)]) -> anyhow::Result<()> {
+fn check_protocol_fits(cli: &Cli, at: &TrainedPair, index: &MixtureIndex, episodes: &[(usize, Split, usize)]) -> anyhow::Result<()> {
     let t = cli.context + cli.horizon;
     let shortest = episodes
         .iter()
@@ -210,7 +211,7 @@ fn check_protocol_fits(cli: &Cli, at: &Located, index: &MixtureIndex, episodes: 
 
 /// The test index: `--data` as a root or a mixture file, the run's otherwise; with motion
 /// prompts (the run's settings, or the defaults) for a prompted model.
-fn test_index(cli: &Cli, m: &Located) -> anyhow::Result<MixtureIndex> {
+fn test_index(cli: &Cli, m: &TrainedPair) -> anyhow::Result<MixtureIndex> {
     let run_data = m.run_config.as_ref().map(|c| &c.data);
     let run_root = run_data.map(|d| d.root.clone());
     let run_mixture = || -> anyhow::Result<MixtureConfig> { Ok(run_data.context("no --data and no run config to take the mixture from")?.mixture.clone()) };

@@ -85,11 +85,6 @@ impl RunDir {
         RunDir { root: root.into() }
     }
 
-    /// Its folder.
-    pub fn root(&self) -> &Path {
-        &self.root
-    }
-
     /// `config.json`.
     pub fn config_file(&self) -> PathBuf {
         self.root.join("config.json")

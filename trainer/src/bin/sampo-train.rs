@@ -1,7 +1,7 @@
 //! `sampo-train --config FILE [--set key=value ...]`: one training worker.
 
 use clap::Parser;
-use sampo_config::RunConfig;
+use sampo_config::{RunConfig, WorkerEnv};
 use sampo_trainer::{train, Collective};
 
 #[derive(Parser)]
@@ -33,12 +33,12 @@ fn nccl(host: Box<dyn Collective>, _: usize) -> anyhow::Result<Box<dyn Collectiv
 
 /// Logs to stderr, and where `sampo-launch` names a log folder to `rank_K.log` there;
 /// only rank 0 keeps the console.
-fn init_logging() {
+fn init_logging(env: &WorkerEnv) {
     use tracing_subscriber::fmt::writer::{BoxMakeWriter, MakeWriterExt};
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let rank = sampo_trainer::collective::launcher_rank();
-    let file = sampo_config::WorkerEnv::from_process().log_dir.and_then(|dir| {
-        let path = sampo_checkpoint::run_dir::rank_log_in(&dir, rank);
+    let file = env.log_dir.as_ref().and_then(|dir| {
+        let path = sampo_checkpoint::run_dir::rank_log_in(dir, rank);
         std::fs::OpenOptions::new().create(true).append(true).open(path).ok()
     });
     let writer = match (file, rank) {
@@ -50,10 +50,10 @@ fn init_logging() {
 }
 
 fn main() {
-    init_logging();
-    let restarts = sampo_config::WorkerEnv::from_process().restart_count;
-    if restarts > 0 {
-        tracing::info!("started again by sampo-launch after {restarts} failed attempt(s)");
+    let env = WorkerEnv::from_process();
+    init_logging(&env);
+    if env.restart_count > 0 {
+        tracing::info!("started again by sampo-launch after {} failed attempt(s)", env.restart_count);
     }
     let cli = Cli::parse();
     let cfg = cli.run.config.load_or_exit();

@@ -16,7 +16,7 @@ cargo build --release --bins "${CPU_BUILD_FEATURES[@]}"
 
 # 6 tasks × 40 episodes (36 train, 4 test), 32 frames of 32 px each, one process per core.
 data=runs/data/metaworld32
-bash scripts/metaworld.sh --out "$data" --size 32 --episodes 40 --jobs 2
+bash scripts/metaworld.sh --out "$data" --size 32 --supersample 2 --episodes 40 --jobs 2
 
 rm -rf runs/demo_tokenizer runs/demo_transformer runs/demo_eval
 ./target/release/sampo-launch --workers 2 --max-restarts 2 --config configs/runs/demo_tokenizer.toml
@@ -35,6 +35,7 @@ print(f"transformer validation CE  {m[0]['ce']:.3f} (step 0) -> {m[-1]['ce']:.3f
 PY
 echo "checkpoints: runs/demo_tokenizer/checkpoints/latest, runs/demo_transformer/checkpoints/latest"
 
-# Every test episode (4 per task), 4 sampled rollouts each: 2 observed + 10 predicted frames.
-./target/release/sampo-eval --checkpoint runs/demo_transformer --samples 4 --context 2 --horizon 10 --out runs/demo_eval
+# Every test episode (4 per task), one greedy rollout each (temperature 0: on the validation
+# episodes, `--split val`, it scored above sampled rollouts): 2 observed + 10 predicted frames.
+./target/release/sampo-eval --checkpoint runs/demo_transformer --temperature 0 --samples 1 --context 2 --horizon 10 --out runs/demo_eval
 echo "evaluation: runs/demo_eval/report.json, runs/demo_eval/grid.png (rows: truth, first sample, best sample, copy-last)"

@@ -12,6 +12,7 @@ each file appears by rename, so an interrupted run leaves no torn episode.
 
 usage: MUJOCO_GL=egl python3 scripts/metaworld_episodes.py --out DIR [--tasks reach push]
        [--episodes 40] [--frames 32] [--size 64] [--repeat 4] [--noise 0.1] [--seed 7] [--jobs 1]
+       [--supersample 1]
 """
 
 import argparse
@@ -27,13 +28,23 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 
-def episode(env, policy, rng, frames, repeat, noise):
+def frame(env, supersample):
+    """The camera's image, upright; a supersampled render averaged down in `supersample`² blocks."""
+    # The raw corner4 frame is rotated by 180 degrees.
+    image = env.render()[::-1, ::-1]
+    if supersample == 1:
+        return image.copy()
+    h, w, c = image.shape
+    blocks = image.reshape(h // supersample, supersample, w // supersample, supersample, c)
+    return np.rint(blocks.mean(axis=(1, 3), dtype=np.float32)).astype(np.uint8)
+
+
+def episode(env, policy, rng, frames, repeat, noise, supersample):
     """One episode: `frames` rendered frames, the noisy expert action after each."""
     obs, _ = env.reset()
     images, actions, rewards, success = [], [], [], []
     for _ in range(frames):
-        # The raw corner4 frame is rotated by 180 degrees.
-        images.append(env.render()[::-1, ::-1].copy())
+        images.append(frame(env, supersample))
         a = np.clip(policy.get_action(obs) + rng.normal(0.0, noise, 4), -1.0, 1.0).astype(np.float32)
         reward, solved = 0.0, False
         for _ in range(repeat):
@@ -64,9 +75,17 @@ def render_task(task, args):
         return
     env_name = f"{task}-v3"
     mt1 = metaworld.MT1(env_name, seed=args.seed)
-    env = mt1.train_classes[env_name](render_mode="rgb_array", camera_name="corner4", width=args.size, height=args.size)
-    # A smaller shadow map than MuJoCo's 4096² halves the software renderer's time per frame.
-    env.model.vis.quality.shadowsize = 1024
+    px = args.size * args.supersample
+    env = mt1.train_classes[env_name](render_mode="rgb_array", camera_name="corner4", width=px, height=px)
+    if args.supersample == 1:
+        # A smaller shadow map than MuJoCo's 4096² halves the software renderer's time per frame.
+        env.model.vis.quality.shadowsize = 1024
+    else:
+        # Supersampling is the anti-aliasing: without MuJoCo's 4× multisampling and with a
+        # 256² shadow map, a 64 px frame averaged to 32 px renders in a third of the time
+        # of a multisampled 32 px one on Mesa's software renderer.
+        env.model.vis.quality.offsamples = 0
+        env.model.vis.quality.shadowsize = 256
     policy = ENV_POLICY_MAP[env_name]()
     started = time.time()
     for i in todo:
@@ -74,7 +93,7 @@ def render_task(task, args):
         # filled later is the episode an uninterrupted run would have written.
         env.set_task(mt1.train_tasks[i % len(mt1.train_tasks)])
         rng = np.random.default_rng([args.seed, i])
-        ep = episode(env, policy, rng, args.frames, args.repeat, args.noise)
+        ep = episode(env, policy, rng, args.frames, args.repeat, args.noise, args.supersample)
         # A name the episode listing never picks up (it takes *_eps_*.npz).
         tmp = paths[i].parent / f".{paths[i].name}.tmp"
         with open(tmp, "wb") as f:
@@ -96,9 +115,10 @@ def main():
     p.add_argument("--noise", type=float, default=0.1, help="std of the Gaussian action noise")
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--jobs", type=int, default=1, help="tasks rendered at once, one process each")
+    p.add_argument("--supersample", type=int, default=1, help="render N× larger without multisampling, average down")
     args = p.parse_args()
-    if args.episodes < 1 or args.frames < 2 or args.size < 8 or args.repeat < 1 or args.noise < 0 or args.jobs < 1:
-        p.error("--episodes >= 1, --frames >= 2, --size >= 8, --repeat >= 1, --noise >= 0 and --jobs >= 1")
+    if args.episodes < 1 or args.frames < 2 or args.size < 8 or args.repeat < 1 or args.noise < 0 or args.jobs < 1 or args.supersample < 1:
+        p.error("--episodes >= 1, --frames >= 2, --size >= 8, --repeat >= 1, --noise >= 0, --jobs >= 1 and --supersample >= 1")
     if args.jobs == 1:
         for task in args.tasks:
             render_task(task, args)

@@ -111,6 +111,14 @@ impl Outcome {
         self.model.psnr.iter().map(|s| best_index(s)).collect()
     }
 
+    /// The splits the videos came from (`test`; `val` with `--split val`), each once.
+    pub fn splits(&self) -> Vec<&'static str> {
+        let mut names: Vec<&str> = self.videos.iter().map(|(_, split, _)| split.prefix()).collect();
+        names.sort_unstable();
+        names.dedup();
+        names
+    }
+
     /// Datasets scored on their training episodes (`--allow-train-split`), each once.
     pub fn scored_on_train(&self) -> Vec<&str> {
         let mut names: Vec<&str> = self.videos.iter().filter(|(_, split, _)| *split == Split::Train).map(|(d, _, _)| d.as_str()).collect();

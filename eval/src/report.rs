@@ -53,6 +53,7 @@ pub fn report(outcome: &Outcome, summaries: &Summaries, p: &Protocol, sources: &
         },
         "protocol": {
             "videos": outcome.videos.len(),
+            "splits": outcome.splits(),
             "samples_per_video": p.samples,
             "context_frames": p.context,
             "predicted_frames": p.horizon,

@@ -154,6 +154,15 @@ fn evaluation_of_the_trained_checkpoints(cwd: &std::path::Path, tr_dir: &std::pa
     let allowed = eval(cwd, tr_dir, &cwd.join("allowed"), none, &[&greedy[..], &["--data", no_test.to_str().unwrap(), "--allow-train-split"]].concat());
     assert_eq!(allowed["protocol"]["videos"], 2);
 
+    // `--split val` scores the episodes training validated on: data.val_fraction (0.05) of
+    // each dataset's 8 training episodes, at least one, so one per dataset.
+    let val = eval(cwd, tr_dir, &cwd.join("val"), none, &["--samples", "1", "--temperature", "0", "--split", "val"]);
+    assert_eq!(val["protocol"]["splits"], serde_json::json!(["val"]), "{val}");
+    let per_video = val["per_video"].as_array().unwrap();
+    assert!(per_video.iter().all(|v| v["split"] == "val"), "{val}");
+    let datasets: std::collections::BTreeSet<&str> = per_video.iter().map(|v| v["dataset"].as_str().unwrap()).collect();
+    assert_eq!((per_video.len(), datasets.len()), (3, 3), "{val}");
+
     // A checkpoint that is not there: one line, exit 2.
     let bad = sampo_tests::run("sampo-eval", &["--checkpoint", "/no/such/run", "--out", out.to_str().unwrap()], cwd);
     assert_eq!(bad.status.code(), Some(2));

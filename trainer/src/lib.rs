@@ -22,6 +22,7 @@
 
 pub mod batches;
 mod checkpointer;
+pub mod code_noise;
 pub mod collective;
 pub mod device;
 pub mod flat;

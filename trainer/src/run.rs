@@ -71,7 +71,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     match cfg.stage {
         Stage::Tokenizer => {
             let model = tokenizer(&cfg.tokenizer, &device);
-            let objective = TokenizerObjective { shape, device: base.clone(), perceptual: TokenizerObjective::perceptual(cfg, &device) };
+            let perceptual = TokenizerObjective::perceptual(cfg, &device);
+            let objective = TokenizerObjective { shape, device: base.clone(), perceptual, code_noise: TokenizerObjective::code_noise(cfg) };
             run_loop(cfg, &objective, model, index, collective, resume, &base, micro)
         }
         Stage::Transformer => {

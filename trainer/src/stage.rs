@@ -9,6 +9,7 @@ use sampo_model::pretrained::lpips::Lpips;
 use sampo_model::tokenizer::AsymmetricTokenizer;
 use sampo_model::transformer::{PromptBatch, SampoTransformer, TransformerBatch};
 
+use crate::code_noise::CodeNoise;
 use crate::parts::LossParts;
 use crate::tally::Tally;
 use crate::tensors::{leading_actions, leading_rewards, ClipTensors};
@@ -86,6 +87,17 @@ pub struct TokenizerObjective {
     pub device: Device,
     /// The perceptual term: the LPIPS network (frozen, on the autodiff device) and its weight.
     pub perceptual: Option<(Lpips, f64)>,
+    /// Future codes replaced in the decoder's input (`train.future_code_noise`), training only.
+    pub code_noise: Option<CodeNoise>,
+}
+
+/// A tokenizer micro-batch: its clips, and the codes the future decoder is given in place of
+/// its own when the run replaces some.
+pub struct TokenizerBatch {
+    /// The clips on the autodiff device.
+    pub clips: ClipTensors,
+    /// Per future scale `[batch·Tf, pn²]`, `-1` where a position keeps its own code.
+    pub replaced_codes: Option<Vec<Tensor<2, Int>>>,
 }
 
 impl TokenizerObjective {
@@ -104,6 +116,12 @@ impl TokenizerObjective {
             }
         }
     }
+
+    /// The code replacement a run asks for, over its tokenizer's future codes.
+    pub fn code_noise(cfg: &RunConfig) -> Option<CodeNoise> {
+        let share = cfg.train.future_code_noise;
+        (share > 0.0).then(|| CodeNoise { share, scales: cfg.tokenizer.future_scales.0.clone(), codebook_size: cfg.tokenizer.codebook_size })
+    }
 }
 
 /// PSNR of each frame for images in `[-1, 1]` (peak-to-peak 2), clip-major.
@@ -119,15 +137,19 @@ fn frame_psnr(recon: Tensor<5>, target: Tensor<5>) -> Vec<f64> {
 
 impl Objective for TokenizerObjective {
     type Model = AsymmetricTokenizer;
-    type Batch = ClipTensors;
+    type Batch = TokenizerBatch;
     const STAGE: Stage = Stage::Tokenizer;
 
-    fn prepare(&self, clips: &[Clip]) -> ClipTensors {
-        ClipTensors::of(&self.shape.collate(clips), &self.device.clone().autodiff())
+    fn prepare(&self, clips: &[Clip]) -> TokenizerBatch {
+        let host = self.shape.collate(clips);
+        let device = self.device.clone().autodiff();
+        let replaced_codes = self.code_noise.as_ref().map(|noise| noise.draw(&host, self.shape.context, &device));
+        TokenizerBatch { clips: ClipTensors::of(&host, &device), replaced_codes }
     }
 
-    fn loss(&self, model: &Self::Model, batch: &ClipTensors) -> (Tensor<1>, LossParts) {
-        let out = model.forward(batch.frames.clone(), self.shape.context);
+    fn loss(&self, model: &Self::Model, batch: &TokenizerBatch) -> (Tensor<1>, LossParts) {
+        let (batch, replaced) = (&batch.clips, batch.replaced_codes.as_deref());
+        let out = model.forward_with_replaced_codes(batch.frames.clone(), self.shape.context, replaced);
         let mut parts = LossParts::default().one("l1", out.l1.clone()).one("vq_context", out.vq_context.clone()).one("vq_future", out.vq_future.clone());
         let mut loss = out.loss();
         if let Some((net, weight)) = &self.perceptual {

@@ -97,6 +97,11 @@ struct Cli {
     /// otherwise: a model is never scored on what it trained on without saying so).
     #[arg(long)]
     allow_train_split: bool,
+    /// The episodes to score: `test`, or `val` (the run's validation episodes, held out from
+    /// training as `data.val_fraction` says): sampling settings are chosen on `val` so that
+    /// the test episodes stay unseen until the final score.
+    #[arg(long, default_value = "test", value_parser = ["test", "val"])]
+    split: String,
     /// Output folder.
     #[arg(long)]
     out: PathBuf,
@@ -162,9 +167,13 @@ fn weight_dtype(cli: &Cli) -> FloatDType {
     sampo_ops::device::float_dtype(cli.precision.unwrap_or(default))
 }
 
-/// The episodes to score: every dataset's test episodes. A dataset without any is refused,
-/// naming it, unless `--allow-train-split` scores its training episodes instead.
+/// The episodes to score: every dataset's test episodes (or, with `--split val`, its
+/// validation episodes). A dataset without any is refused, naming it, unless
+/// `--allow-train-split` scores its training episodes instead.
 fn scored_episodes(cli: &Cli, index: &MixtureIndex) -> anyhow::Result<Vec<(usize, Split, usize)>> {
+    if cli.split == "val" {
+        return validation_episodes(index);
+    }
     let mut episodes = Vec::new();
     for (d, dataset) in index.datasets.iter().enumerate() {
         let split = match index.episode_count(d, Split::Test) {
@@ -180,6 +189,17 @@ fn scored_episodes(cli: &Cli, index: &MixtureIndex) -> anyhow::Result<Vec<(usize
             _ => Split::Test,
         };
         episodes.extend((0..index.episode_count(d, split)).map(|e| (d, split, e)));
+    }
+    Ok(episodes)
+}
+
+/// Every dataset's validation episodes; a dataset without any is refused, naming it.
+fn validation_episodes(index: &MixtureIndex) -> anyhow::Result<Vec<(usize, Split, usize)>> {
+    let mut episodes = Vec::new();
+    for (d, dataset) in index.datasets.iter().enumerate() {
+        let n = index.episode_count(d, Split::Val);
+        ensure!(n > 0, "{}/{}: no validation episodes (val_eps_*.npz, or data.val_fraction of its training episodes)", index.store.url(), dataset.name);
+        episodes.extend((0..n).map(|e| (d, Split::Val, e)));
     }
     Ok(episodes)
 }
@@ -228,7 +248,9 @@ fn test_index(cli: &Cli, m: &TrainedPair) -> anyhow::Result<MixtureIndex> {
         let config = run_data.and_then(|d| d.motion_prompt.clone()).unwrap_or_default();
         Ok(PromptSpec { config, context_frames: cli.context })
     });
-    let options = IndexOptions { motion_prompt: motion_prompt.transpose()?, ..Default::default() };
+    // The run's validation share, so that `--split val` scores the episodes training held out.
+    let val_fraction = run_data.map_or(IndexOptions::default().val_fraction, |d| d.val_fraction);
+    let options = IndexOptions { motion_prompt: motion_prompt.transpose()?, val_fraction, ..Default::default() };
     Ok(MixtureIndex::build_with(&root, &mixture, options)?)
 }
 
@@ -268,7 +290,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         seed: cli.seed,
         attention: if cli.no_cache { Attention::Recompute } else { Attention::Cached },
     };
-    tracing::info!("{} test videos × {} samples, {} + {} frames", videos.len(), cli.samples, cli.context, cli.horizon);
+    tracing::info!("{} {} videos × {} samples, {} + {} frames", videos.len(), cli.split, cli.samples, cli.context, cli.horizon);
     let size = located.tok_cfg.image_size;
     let outcome = evaluate(&m.tok, &m.model, &nets, &index, &videos, size, located.model_cfg.action_dim, &protocol, &device)?;
     let summaries = outcome.summarise(cli.seed);
@@ -278,14 +300,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     std::fs::write(cli.out.join("report.json"), serde_json::to_string_pretty(&rep)?)?;
     write_grid(&cli.out.join("grid.png"), &outcome.shown, t, size)?;
     println!(
-        "{} test videos × {} samples, {} + {} frames, {:.2} s/video; 90 % bootstrap intervals over videos; LPIPS {}",
+        "{} {} videos × {} samples, {} + {} frames, {:.2} s/video; 90 % bootstrap intervals over videos; LPIPS {}",
         videos.len(),
+        cli.split,
         cli.samples,
         cli.context,
         cli.horizon,
         outcome.rollout_s_per_video,
         sources.lpips_net.unwrap_or("missing")
     );
+    if cli.split == "val" {
+        println!("scored on the validation episodes (--split val), not the test episodes");
+    }
     let on_train = outcome.scored_on_train();
     if !on_train.is_empty() {
         println!("scored on their training episodes (--allow-train-split): {}", on_train.join(", "));

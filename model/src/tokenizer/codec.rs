@@ -117,7 +117,7 @@ impl Mid {
 /// Image → latent `[batch, embed_dim, latent, latent]`.
 #[derive(Module, Debug)]
 pub struct Encoder {
-    conv_in: Conv2d,
+    pub(crate) conv_in: Conv2d,
     pub(crate) down: Vec<EncoderStage>,
     mid: Mid,
     norm_out: GroupNorm,

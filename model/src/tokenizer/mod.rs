@@ -120,6 +120,17 @@ impl AsymmetricTokenizer {
     /// # Shapes
     /// `frames: [batch, T, 3, H, W]` in `[-1, 1]`
     pub fn forward(&self, frames: Tensor<5>, context_frames: usize) -> TokenizerOutput {
+        self.forward_with_replaced_codes(frames, context_frames, None)
+    }
+
+    /// [`Self::forward`], with the future decoder given other codes where `replace` holds one
+    /// (`>= 0`; `-1` keeps the frame's own code): the decoder's input takes the replaced
+    /// codes' value and passes the encoder its gradient as the straight-through estimator
+    /// does. The returned codes and VQ losses are the frame's own.
+    ///
+    /// # Shapes
+    /// `replace[si]: [batch·Tf, pn²]`, as the future codes
+    pub fn forward_with_replaced_codes(&self, frames: Tensor<5>, context_frames: usize, replace: Option<&[Tensor<2, Int>]>) -> TokenizerOutput {
         let [b, t, c, h, w] = frames.dims();
         let tf = t - context_frames;
         let ctx = frames.clone().slice([0..b, 0..context_frames]);
@@ -132,7 +143,16 @@ impl AsymmetricTokenizer {
 
         let (z_fut, _) = self.future.encoder.forward(frames_to_batch(fut.clone()), Some(&as_memory(encoder_taps, b)));
         let q_fut = self.future.quantize.forward(z_fut);
-        let (recon_fut, _) = self.future.decoder.forward(q_fut.f_st, Some(&as_memory(decoder_taps, b)));
+        let decoder_input = match replace {
+            Some(replace) => {
+                let codes: Vec<_> =
+                    q_fut.indices.iter().zip(replace).map(|(own, r)| own.clone().mask_where(r.clone().greater_equal_elem(0), r.clone())).collect();
+                let replaced = self.future.quantize.f_hat_from_indices(&codes, self.latent).detach();
+                q_fut.f_st.clone() + (replaced - q_fut.f_hat.clone().detach())
+            }
+            None => q_fut.f_st.clone(),
+        };
+        let (recon_fut, _) = self.future.decoder.forward(decoder_input, Some(&as_memory(decoder_taps, b)));
         let recon_fut = recon_fut.reshape([b, tf, c, h, w]);
 
         let abs_err = (recon_ctx.clone() - ctx).abs().sum() + (recon_fut.clone() - fut).abs().sum();
@@ -273,6 +293,36 @@ mod tests {
                 assert!(size > 0.0, "{name} meeting point {i} ({:?}): zero gradient", m.dims());
             }
         }
+    }
+
+    /// Replaced codes: `-1` everywhere is the plain forward to the bit; codes everywhere make
+    /// the future decoder decode those codes (as a rollout decodes predicted ones), while the
+    /// returned codes stay the frame's own and the future encoder still gets its gradient.
+    #[test]
+    fn replaced_codes_are_what_the_future_decoder_decodes() {
+        let device = Device::flex().autodiff();
+        device.seed(3);
+        let tok = tokenizer(&config(32), &device);
+        let frames = Tensor::<5>::random([1, 3, 3, 64, 64], Distribution::Uniform(-1.0, 1.0), &device);
+        let plain = tok.forward(frames.clone(), 2);
+        let shapes: Vec<[usize; 2]> = plain.future_indices.iter().map(|i| i.dims()).collect();
+        let keep: Vec<Tensor<2, Int>> = shapes.iter().map(|&s| Tensor::full(s, -1, &device)).collect();
+        let kept = tok.forward_with_replaced_codes(frames.clone(), 2, Some(&keep));
+        assert_eq!(kept.recon_future.into_data(), plain.recon_future.clone().into_data());
+
+        let other: Vec<Tensor<2, Int>> =
+            plain.future_indices.iter().map(|i| (i.clone() + 1).remainder_scalar(tok.future.quantize.codebook_size() as i64)).collect();
+        let replaced = tok.forward_with_replaced_codes(frames.clone(), 2, Some(&other));
+        let (_, memory) = tok.encode_context(frames.slice([0..1, 0..2]));
+        let want = tok.decode_future(&other, &memory);
+        let gap: f32 = (replaced.recon_future.clone() - want).abs().max().into_scalar();
+        assert!(gap < 1e-4, "decoded the replacement codes: max gap {gap}");
+        for (own, plain) in replaced.future_indices.iter().zip(&plain.future_indices) {
+            assert_eq!(own.to_data(), plain.to_data(), "the codes returned are the frame's own");
+        }
+        let grads = replaced.recon_future.square().sum().backward();
+        let g = tok.future.encoder.conv_in.weight.grad(&grads).expect("future encoder gradient");
+        assert!(g.abs().sum().into_scalar::<f32>() > 0.0);
     }
 
     /// With the maximum at the latent size only the mid blocks meet, as before.

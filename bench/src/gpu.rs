@@ -32,28 +32,62 @@ use sampo_config::{load_toml, DeviceSpec, OptimConfig, TokenizerConfig, Transfor
 use sampo_model::transformer::{transformer, TransformerBatch};
 use sampo_trainer::{Collective, LossParts, Phases, SingleProcess, StepSettings, Trainer};
 
-mod flags;
-use flags::Flags;
+#[derive(clap::Parser)]
+#[command(name = "bench-gpu", version, about = "Tokens/s, MFU and peak memory of the transformer's training step on a GPU")]
+struct Cli {
+    /// The GPU (`cuda` binds each rank to its local rank's GPU).
+    #[arg(long, default_value = "cuda:0")]
+    device: DeviceSpec,
+    /// Model sizes, comma-separated (`configs/model/<size>.toml`).
+    #[arg(long, default_value = "S,B")]
+    sizes: String,
+    /// Precisions, comma-separated (`f32`, `bf16`).
+    #[arg(long, default_value = "f32,bf16")]
+    precision: String,
+    /// Clips per step.
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Frames per clip (2 observed).
+    #[arg(long, default_value_t = 16)]
+    frames: usize,
+    /// Timed steps (and as many profiled ones).
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+    /// The data-parallel all-reduce in every step.
+    #[arg(long, value_enum, default_value_t = Reduce::None)]
+    reduce: Reduce,
+    /// Future frames per query chunk of the attention (`all`: one chunk); default: the model config's.
+    #[arg(long)]
+    attention_chunk_frames: Option<String>,
+    /// The tokenizer config whose code layout the sequences have.
+    #[arg(long, default_value = "configs/tokenizer/64px.toml")]
+    tokenizer: String,
+    /// Dropout rate, or `config` for the model config's own.
+    #[arg(long, default_value = "0")]
+    dropout: String,
+}
 
-const USAGE: &str = "bench-gpu [--device cuda:0] [--sizes S,B] [--precision f32,bf16] [--batch 16] [--frames 16] [--steps 20] [--reduce nccl] \
-[--attention-chunk-frames N|all] [--tokenizer configs/tokenizer/64px.toml] [--dropout 0|RATE|config]";
+/// How gradients are summed across ranks in the benchmarked step.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Reduce {
+    /// One rank, no all-reduce.
+    None,
+    /// NCCL in GPU memory (a build with the `nccl` feature), one process per GPU under `mpirun`.
+    Nccl,
+}
 
 fn main() -> anyhow::Result<()> {
-    let flags = Flags::parse(USAGE)?;
-    let gpu_spec: DeviceSpec = flags.value("--device", "cuda:0")?;
-    let reduction = reduction(&flags.value::<String>("--reduce", "none")?, gpu_spec)?;
+    let cli = <Cli as clap::Parser>::parse();
+    let gpu_spec = cli.device;
+    let reduction = reduction(cli.reduce, gpu_spec)?;
     let collective: &dyn Collective = reduction.as_deref().unwrap_or(&SingleProcess);
     let local_rank = collective.local_rank();
     let base = sampo_trainer::device::select(gpu_spec, local_rank)?;
     let device = base.clone().autodiff();
-    let batch: usize = flags.value("--batch", "16")?;
-    let frames: usize = flags.value("--frames", "16")?;
-    let steps: usize = flags.value("--steps", "20")?;
-    let tok: TokenizerConfig = load_toml(Path::new(&flags.value::<String>("--tokenizer", "configs/tokenizer/64px.toml")?))?;
+    let (batch, frames, steps) = (cli.batch, cli.frames, cli.steps);
+    let tok: TokenizerConfig = load_toml(Path::new(&cli.tokenizer))?;
     let optim: OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
-    let dropout = flags.value::<String>("--dropout", "0")?;
-    let sizes = flags.value::<String>("--sizes", "S,B")?;
-    let precisions = flags.value::<String>("--precision", "f32,bf16")?;
+    let (dropout, sizes, precisions) = (&cli.dropout, &cli.sizes, &cli.precision);
     let runs = sizes.split(',').flat_map(|s| precisions.split(',').map(move |p| (s.to_string(), p.to_string())));
     for (size, precision) in runs {
         let dtype = sampo_ops::device::float_dtype(precision.parse().map_err(anyhow::Error::msg)?);
@@ -62,10 +96,10 @@ fn main() -> anyhow::Result<()> {
             let rate = dropout.parse().ok().filter(|r| (0.0..1.0).contains(r));
             cfg.dropout = Some(rate.with_context(|| format!("--dropout {dropout:?}: a rate in [0, 1), or `config`"))?);
         }
-        match flags.optional("--attention-chunk-frames").unwrap_or_default() {
-            "" => {}
-            "all" => cfg.attention_chunk_frames = None,
-            n => cfg.attention_chunk_frames = Some(n.parse()?),
+        match cli.attention_chunk_frames.as_deref() {
+            None => {}
+            Some("all") => cfg.attention_chunk_frames = None,
+            Some(n) => cfg.attention_chunk_frames = Some(n.parse().with_context(|| format!("--attention-chunk-frames {n:?}: a count, or `all`"))?),
         }
         let model = transformer(&cfg, &tok, &device);
         let settings = StepSettings { grad_clip: 1.0, dtype, seed: 0 };
@@ -147,16 +181,20 @@ fn main() -> anyhow::Result<()> {
 /// The collective `--reduce` asks for: none, or NCCL over the ranks this process was
 /// launched into.
 #[cfg_attr(not(feature = "nccl"), allow(unused_variables))]
-fn reduction(kind: &str, gpu_spec: DeviceSpec) -> anyhow::Result<Option<Box<dyn sampo_trainer::Collective>>> {
+fn reduction(kind: Reduce, gpu_spec: DeviceSpec) -> anyhow::Result<Option<Box<dyn sampo_trainer::Collective>>> {
     match kind {
-        "none" => Ok(None),
+        Reduce::None => Ok(None),
         #[cfg(feature = "nccl")]
-        "nccl" => {
+        Reduce::Nccl => {
             let host = sampo_trainer::collective::launched()?;
             let gpu = gpu_spec.gpu_index(host.local_rank()).ok_or_else(|| anyhow::anyhow!("--reduce nccl needs a cuda device"))?;
             Ok(Some(Box::new(sampo_trainer::nccl::NcclCollective::init(host, gpu)?)))
         }
-        other => anyhow::bail!("--reduce {other}: expected none or nccl (nccl needs a build with the nccl feature)"),
+        #[cfg(not(feature = "nccl"))]
+        Reduce::Nccl => {
+            let _ = gpu_spec;
+            anyhow::bail!("--reduce nccl needs a build with the nccl feature")
+        }
     }
 }
 

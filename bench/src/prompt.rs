@@ -7,23 +7,29 @@
 
 use std::path::Path;
 
+use clap::Parser;
 use sampo_config::RunConfig;
 use sampo_trainer::SingleProcess;
 
-mod flags;
-use flags::Flags;
-
-const USAGE: &str = "bench-prompt [--tokenizer runs/tiny_tokenizer] [--data runs/data/synthetic] [--steps 200] [--work runs/bench_prompt]";
+#[derive(Parser)]
+#[command(name = "bench-prompt", version, about = "Validation CE of the tiny transformer trained with and without motion prompts")]
+struct Cli {
+    /// The tokenizer both transformers train over (a run dir or checkpoint).
+    #[arg(long, default_value = "runs/tiny_tokenizer")]
+    tokenizer: String,
+    /// Data root of the synthetic mixture.
+    #[arg(long, default_value = "runs/data/synthetic")]
+    data: String,
+    /// Training steps of each run.
+    #[arg(long, default_value_t = 200)]
+    steps: usize,
+    /// Where the two runs are written (replaced).
+    #[arg(long, default_value = "runs/bench_prompt")]
+    work: String,
+}
 
 fn main() -> anyhow::Result<()> {
-    let flags = Flags::parse(USAGE)?;
-    let text = |name: &str, default: &str| flags.value::<String>(name, default);
-    let (tok, data, steps, work) = (
-        text("--tokenizer", "runs/tiny_tokenizer")?,
-        text("--data", "runs/data/synthetic")?,
-        flags.value::<usize>("--steps", "200")?,
-        text("--work", "runs/bench_prompt")?,
-    );
+    let Cli { tokenizer: tok, data, steps, work } = Cli::parse();
     let mut rows = Vec::new();
     for (name, extra) in [
         ("without prompts", vec![]),

@@ -21,11 +21,35 @@ use sampo_model::tokenizer::{tokenizer, AsymmetricTokenizer};
 use sampo_model::transformer::{transformer, SampoTransformer};
 use sampo_ops::sample::SamplingConfig;
 
-mod flags;
-use flags::Flags;
-
-const USAGE: &str = "bench-rollout [--device flex|cuda:0] [--batch 16] [--horizon 10 on the CPU, 15 on a GPU] \
-[--s-batch 2] [--s-horizon 2] (the CPU's S row) [--context 1] [--repeats 3] [--precision bf16|f32] (a GPU's)";
+#[derive(clap::Parser)]
+#[command(name = "bench-rollout", version, about = "Rollout time: KV cache against recomputation on the CPU, SAMPO-S on a GPU")]
+struct Cli {
+    /// `flex` (or `cpu`): the CPU table, tiny and S on flex; a GPU (`cuda:0`): SAMPO-S with
+    /// the KV cache, as JSON.
+    #[arg(long, default_value = "flex")]
+    device: String,
+    /// Rollouts per batch (the CPU's tiny row, or the GPU's).
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    /// Predicted frames (default: 10 on the CPU, 15 on a GPU).
+    #[arg(long)]
+    horizon: Option<usize>,
+    /// Rollouts per batch of the CPU's S row.
+    #[arg(long, default_value_t = 2)]
+    s_batch: usize,
+    /// Predicted frames of the CPU's S row.
+    #[arg(long, default_value_t = 2)]
+    s_horizon: usize,
+    /// Observed frames (a GPU's run).
+    #[arg(long, default_value_t = 1)]
+    context: usize,
+    /// Timed rollouts after the warm-up; the best is reported (a GPU's run).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Weights of the transformer and the tokenizer's decoders (a GPU's run).
+    #[arg(long, default_value = "bf16", value_parser = ["bf16", "f32"])]
+    precision: String,
+}
 
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> anyhow::Result<T> {
     Ok(sampo_config::load_toml(std::path::Path::new(path))?)
@@ -77,11 +101,11 @@ fn time_tokenizer(tok: &AsymmetricTokenizer, t: &TokenizerConfig, batch: usize, 
 /// SAMPO-S with the KV cache on a GPU: the best of `--repeats` after one warm-up, as JSON.
 /// The transformer's and the tokenizer decoders' weights are bf16 (as under PyTorch's
 /// autocast) unless `--precision f32`.
-fn gpu(spec: &str, flags: &Flags) -> anyhow::Result<()> {
+fn gpu(cli: &Cli) -> anyhow::Result<()> {
+    let spec = &cli.device;
     let device = sampo_ops::device::select(spec.parse().map_err(anyhow::Error::msg)?, 0)?;
-    let count = |name: &str, default: &str| flags.value::<usize>(name, default);
-    let (batch, context, horizon, repeats) = (count("--batch", "16")?, count("--context", "1")?, count("--horizon", "15")?, count("--repeats", "3")?);
-    let precision = flags.value::<String>("--precision", "bf16")?;
+    let (batch, context, horizon, repeats) = (cli.batch, cli.context, cli.horizon.unwrap_or(15), cli.repeats);
+    let precision = &cli.precision;
     let dtype = if precision == "f32" { FloatDType::F32 } else { FloatDType::BF16 };
     let (m, t, tok, model) = models("configs/model/S.toml", "configs/tokenizer/64px.toml", &device)?;
     let (tok, model) = (tok.cast_decoders(dtype), model.cast_weights(dtype));
@@ -100,16 +124,15 @@ fn gpu(spec: &str, flags: &Flags) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    let flags = Flags::parse(USAGE)?;
+    let cli = <Cli as clap::Parser>::parse();
     // The CPU table compares the two attention paths on flex, the backend they were written for.
-    if let Some(spec) = flags.optional("--device").filter(|d| *d != "cpu" && *d != "flex") {
-        return gpu(spec, &flags);
+    if cli.device != "cpu" && cli.device != "flex" {
+        return gpu(&cli);
     }
     let device = Device::flex();
-    let count = |name: &str, default: &str| flags.value::<usize>(name, default);
     let runs = [
-        ("tiny", "configs/model/tiny.toml", "configs/tokenizer/tiny.toml", count("--batch", "16")?, count("--horizon", "10")?),
-        ("S", "configs/model/S.toml", "configs/tokenizer/64px.toml", count("--s-batch", "2")?, count("--s-horizon", "2")?),
+        ("tiny", "configs/model/tiny.toml", "configs/tokenizer/tiny.toml", cli.batch, cli.horizon.unwrap_or(10)),
+        ("S", "configs/model/S.toml", "configs/tokenizer/64px.toml", cli.s_batch, cli.s_horizon),
     ];
     println!("| model | batch | context + predicted | s/video, KV cache | s/video, recomputed | speed-up |");
     println!("|---|---|---|---|---|---|");

@@ -201,7 +201,7 @@ fn reduction(kind: Reduce, gpu_spec: DeviceSpec) -> anyhow::Result<Option<Box<dy
 /// Whether every rank's weights equal rank 0's, bit for bit (rank 0's copy broadcast over the
 /// host collective).
 fn same_on_every_rank(c: &dyn sampo_trainer::Collective, master: &Tensor<1>) -> bool {
-    let mine: Vec<f32> = master.clone().into_data().convert::<f32>().try_into_vec().expect("f32 weights");
+    let mine = sampo_ops::device::download(master.clone());
     let mut rank0 = mine.clone();
     c.broadcast(&mut rank0);
     let same = mine.iter().zip(&rank0).all(|(a, b)| a.to_bits() == b.to_bits());

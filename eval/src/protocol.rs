@@ -17,6 +17,7 @@ use sampo_data::{Clip, ClipRef, MixtureIndex, Split};
 use sampo_model::rollout::{rollout, Attention};
 use sampo_model::tokenizer::AsymmetricTokenizer;
 use sampo_model::transformer::SampoTransformer;
+use sampo_ops::device::download;
 use sampo_ops::resize::bicubic_resize;
 use sampo_ops::sample::SamplingConfig;
 
@@ -191,8 +192,8 @@ pub fn evaluate(
         let started = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(p.seed.wrapping_add(chunk_index as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let out = rollout(tok, model, context, actions, prompt, &p.sampling, p.attention, &mut rng);
-        let frames: Vec<f32> = out.frames.clamp(-1.0, 1.0).into_data().convert::<f32>().try_into_vec().expect("f32 frames");
-        let rewards = out.rewards.map(|r| r.into_data().convert::<f32>().try_into_vec().expect("f32 rewards"));
+        let frames = download(out.frames.clamp(-1.0, 1.0));
+        let rewards = out.rewards.map(download);
         rollout_s += started.elapsed().as_secs_f64();
 
         let predicted = Predicted { rows: &rows, frames, rewards };
@@ -321,7 +322,7 @@ impl Scorer<'_> {
         let truth: Vec<f32> = predicted.rows.iter().flat_map(|&v| self.true_future(v).iter().copied()).collect();
         let a = Tensor::<4>::from_data(TensorData::new(predicted.frames.clone(), [n, 3, size, size]), self.device);
         let b = Tensor::<4>::from_data(TensorData::new(truth, [n, 3, size, size]), self.device);
-        let d: Vec<f32> = net.distance(a, b).into_data().convert::<f32>().try_into_vec().expect("f32");
+        let d = download(net.distance(a, b));
         Some(d.chunks(p.horizon).map(|c| c.iter().map(|&x| x as f64).sum::<f64>() / p.horizon as f64).collect())
     }
 
@@ -360,7 +361,7 @@ fn reconstruct_future(tok: &AsymmetricTokenizer, rows: &[usize], clips: &[Clip],
     let frames: Vec<f32> = rows.iter().flat_map(|&v| clips[v].frames[..t * frame_len].iter().copied()).collect();
     let frames = Tensor::<5>::from_data(TensorData::new(frames, [rows.len(), t, 3, size, size]), device);
     let recon = tok.forward(frames, p.context).recon_future.clamp(-1.0, 1.0);
-    recon.into_data().convert::<f32>().try_into_vec().expect("f32 frames")
+    download(recon)
 }
 
 /// I3D features of `n` clips of `t` frames (`[n, t, 3, size, size]` in `[-1, 1]`): frames
@@ -382,7 +383,7 @@ pub fn i3d_features(net: &I3d, clips: Vec<f32>, n: usize, t: usize, size: usize,
         let m = (n - c).min(2);
         let x = Tensor::<4>::from_data(TensorData::new(clips[c * t * frame_len..(c + m) * t * frame_len].to_vec(), [m * t, 3, size, size]), device);
         let x = bicubic_resize(x, i3d::SIZE).clamp(-1.0, 1.0).reshape([m, t, 3, i3d::SIZE, i3d::SIZE]);
-        let f: Vec<f32> = net.features(x).into_data().convert::<f32>().try_into_vec().expect("f32");
+        let f = download(net.features(x));
         out.extend(f.into_iter().map(|v| v as f64));
     }
     out

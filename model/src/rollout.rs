@@ -107,7 +107,7 @@ fn sample_scale<R: Rng>(logits: Tensor<3>, sampling: &SamplingConfig, rng: &mut 
     if sampling.temperature <= 0.0 || sampling.top_k == 1 {
         return logits.argmax(2).reshape([b, n]);
     }
-    let host = |t: Tensor<3>| -> Vec<f32> { t.into_data().convert::<f32>().try_into_vec().expect("f32 logits") };
+    let host = sampo_ops::device::download::<3>;
     let picked: Vec<i64> = if sampling.top_k == 0 || sampling.top_k >= v {
         // Every code is a candidate (nucleus sampling alone): the full rows cross.
         sample_codes(&host(logits), v, sampling, rng).into_iter().map(|c| c as i64).collect()

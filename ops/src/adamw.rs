@@ -5,6 +5,8 @@
 
 use burn::prelude::*;
 
+use crate::device::download;
+
 /// The scalars of one AdamW update.
 #[derive(Debug, Clone, Copy)]
 pub struct AdamWStep {
@@ -83,8 +85,8 @@ pub fn update(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s: Adam
         Err(unchanged) => unchanged,
     };
     let device = grad.device();
-    let [mut p, mut m, mut v] = state.map(host);
-    update_host(&mut p, &mut m, &mut v, &host(grad), &host(decay.mask.clone()), s);
+    let [mut p, mut m, mut v] = state.map(download);
+    update_host(&mut p, &mut m, &mut v, &download(grad), &download(decay.mask.clone()), s);
     [p, m, v].map(|buffer| {
         let n = buffer.len();
         Tensor::from_data(TensorData::new(buffer, [n]), &device)
@@ -100,10 +102,6 @@ pub fn flat_f32(parts: Vec<Tensor<1>>) -> Tensor<1> {
         return flat;
     }
     Tensor::cat(parts.into_iter().map(|p| p.cast(burn::tensor::FloatDType::F32)).collect(), 0)
-}
-
-fn host(t: Tensor<1>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("an f32 buffer")
 }
 
 /// [`update`] on host buffers, in place.
@@ -164,12 +162,12 @@ pub fn clip_factor(grad: &Tensor<1>, multiplier: f64, max_norm: f64, riders: Vec
 fn norm_and_riders(grad: &Tensor<1>, riders: Vec<Tensor<1>>) -> (f64, Vec<f32>) {
     #[cfg(feature = "tch")]
     if let Some(norm) = crate::torch::l2_norm(grad) {
-        let mut values = host(Tensor::cat([vec![norm], riders].concat(), 0));
+        let mut values = download(Tensor::cat([vec![norm], riders].concat(), 0));
         let norm = values.remove(0) as f64;
         return (norm, values);
     }
-    let norm = host(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>().sqrt();
-    (norm, if riders.is_empty() { Vec::new() } else { host(Tensor::cat(riders, 0)) })
+    let norm = download(grad.clone()).iter().map(|&g| (g as f64) * (g as f64)).sum::<f64>().sqrt();
+    (norm, if riders.is_empty() { Vec::new() } else { download(Tensor::cat(riders, 0)) })
 }
 
 #[cfg(test)]
@@ -192,7 +190,7 @@ mod tests {
             let s = AdamWStep { lr: 0.01, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.1, t: t as u64 + 1, grad_factor: 1.0 };
             state = update(state, flat(g), &decay, s);
         }
-        let params = host(state[0].clone());
+        let params = download(state[0].clone());
         let torch = [0.49384776, -0.978_556_6, 1.968_813_4, 0.23274177, 3.006_959_2];
         for (a, b) in params.iter().zip(torch) {
             assert!((a - b).abs() < 2e-6, "{params:?}");
@@ -240,7 +238,7 @@ mod tests {
         let folded = update(state(), flat(&[3.0, -4.0, 0.5]), &decay, AdamWStep { grad_factor: factor as f64, ..s });
         let scaled = update(state(), flat(&[3.0 * factor, -4.0 * factor, 0.5 * factor]), &decay, s);
         for (a, b) in folded.into_iter().zip(scaled) {
-            assert_eq!(host(a), host(b));
+            assert_eq!(download(a), download(b));
         }
     }
 }

@@ -84,6 +84,12 @@ pub fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device
     Tensor::from_data(TensorData::new(values.to_vec(), shape), device)
 }
 
+/// A tensor's values on the host as f32, whatever its dtype: a read-back, so it waits for the
+/// work queued before it on the tensor's stream.
+pub fn download<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("a float tensor converts to f32")
+}
+
 /// Moves what this thread queues on `device` from here on to a stream of its own, so it runs
 /// beside what other threads queue on theirs (batches tokenized while the step before trains)
 /// instead of after it. On a LibTorch GPU; elsewhere a no-op, since every CPU backend computes

@@ -37,7 +37,7 @@ pub trait Collective {
 /// [`Collective::all_reduce_sum`], upload (the default, and the baseline NCCL is timed against).
 pub fn all_reduce_through_host(collective: &(impl Collective + ?Sized), buf: Tensor<1>) -> Tensor<1> {
     let device = buf.device();
-    let mut host = buf.into_data().convert::<f32>().try_into_vec::<f32>().expect("an f32 buffer");
+    let mut host = sampo_ops::device::download(buf);
     collective.all_reduce_sum(&mut host);
     let n = host.len();
     Tensor::from_data(TensorData::new(host, [n]), &device)

@@ -51,15 +51,11 @@ pub fn layout<M: Module>(module: &M) -> ParamLayout {
     v.layout
 }
 
-fn host_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 data")
-}
-
 struct ValueGatherer(Vec<f32>);
 
 impl ModuleVisitor for ValueGatherer {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-        self.0.extend(host_f32(param.val()));
+        self.0.extend(sampo_ops::device::download(param.val()));
     }
 }
 

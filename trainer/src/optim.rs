@@ -25,12 +25,13 @@ pub struct FlatAdamW {
     pub t: u64,
 }
 
+/// A flat host buffer on the device, through the upload that does not drain a GPU's queue.
 fn upload(values: &[f32], device: &Device) -> Tensor<1> {
-    Tensor::from_data(TensorData::new(values.to_vec(), [values.len()]), device)
+    sampo_ops::device::upload(values, [values.len()], device)
 }
 
 fn download(t: &Tensor<1>) -> Vec<f32> {
-    t.clone().into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 data")
+    sampo_ops::device::download(t.clone())
 }
 
 impl FlatAdamW {

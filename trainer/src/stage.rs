@@ -131,7 +131,7 @@ impl TokenizerObjective {
 fn frame_psnr(recon: Tensor<5>, target: Tensor<5>) -> Vec<f64> {
     let [b, t, c, h, w] = target.dims();
     let mse = (recon.clamp(-1.0, 1.0) - target).square().reshape([b * t, c * h * w]).mean_dim(1);
-    let mse: Vec<f32> = mse.into_data().convert::<f32>().try_into_vec().expect("f32");
+    let mse = sampo_ops::device::download(mse);
     mse.iter().map(|&m| 10.0 * (4.0 / (m as f64).max(1e-10)).log10()).collect()
 }
 

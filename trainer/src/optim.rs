@@ -30,10 +30,6 @@ fn upload(values: &[f32], device: &Device) -> Tensor<1> {
     sampo_ops::device::upload(values, [values.len()], device)
 }
 
-fn download(t: &Tensor<1>) -> Vec<f32> {
-    sampo_ops::device::download(t.clone())
-}
-
 impl FlatAdamW {
     /// Fresh state (zero moments, `t = 0`) over the weights `master`.
     pub fn new(cfg: &OptimConfig, layout: &ParamLayout, master: &[f32], device: &Device) -> Self {
@@ -49,7 +45,7 @@ impl FlatAdamW {
 
     /// Master weights and moments on the host (for a checkpoint).
     pub fn download(&self) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        (download(&self.master), download(&self.m), download(&self.v))
+        [&self.master, &self.m, &self.v].map(|t| sampo_ops::device::download(t.clone())).into()
     }
 
     /// One update with the gradient `grad` times `grad_factor` (its mean's 1 / count and the

@@ -100,11 +100,29 @@ struct Cli {
     /// The episodes to score: `test`, or `val` (the run's validation episodes, held out from
     /// training as `data.val_fraction` says): sampling settings are chosen on `val` so that
     /// the test episodes stay unseen until the final score.
-    #[arg(long, default_value = "test", value_parser = ["test", "val"])]
-    split: String,
+    #[arg(long, value_enum, default_value_t = ScoredSplit::Test)]
+    split: ScoredSplit,
     /// Output folder.
     #[arg(long)]
     out: PathBuf,
+}
+
+/// The episodes `sampo-eval` scores.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum ScoredSplit {
+    /// The test episodes, seen by nothing before.
+    Test,
+    /// The run's validation episodes.
+    Val,
+}
+
+impl ScoredSplit {
+    fn split(self) -> Split {
+        match self {
+            ScoredSplit::Test => Split::Test,
+            ScoredSplit::Val => Split::Val,
+        }
+    }
 }
 
 fn main() {
@@ -171,7 +189,7 @@ fn weight_dtype(cli: &Cli) -> FloatDType {
 /// validation episodes). A dataset without any is refused, naming it, unless
 /// `--allow-train-split` scores its training episodes instead.
 fn scored_episodes(cli: &Cli, index: &MixtureIndex) -> anyhow::Result<Vec<(usize, Split, usize)>> {
-    if cli.split == "val" {
+    if cli.split == ScoredSplit::Val {
         return validation_episodes(index);
     }
     let mut episodes = Vec::new();
@@ -290,7 +308,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         seed: cli.seed,
         attention: if cli.no_cache { Attention::Recompute } else { Attention::Cached },
     };
-    tracing::info!("{} {} videos × {} samples, {} + {} frames", videos.len(), cli.split, cli.samples, cli.context, cli.horizon);
+    tracing::info!("{} {} videos × {} samples, {} + {} frames", videos.len(), cli.split.split().prefix(), cli.samples, cli.context, cli.horizon);
     let size = located.tok_cfg.image_size;
     let outcome = evaluate(&m.tok, &m.model, &nets, &index, &videos, size, located.model_cfg.action_dim, &protocol, &device)?;
     let summaries = outcome.summarise(cli.seed);
@@ -302,14 +320,14 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     println!(
         "{} {} videos × {} samples, {} + {} frames, {:.2} s/video; 90 % bootstrap intervals over videos; LPIPS {}",
         videos.len(),
-        cli.split,
+        cli.split.split().prefix(),
         cli.samples,
         cli.context,
         cli.horizon,
         outcome.rollout_s_per_video,
         sources.lpips_net.unwrap_or("missing")
     );
-    if cli.split == "val" {
+    if cli.split == ScoredSplit::Val {
         println!("scored on the validation episodes (--split val), not the test episodes");
     }
     let on_train = outcome.scored_on_train();

@@ -249,6 +249,10 @@ impl Kept {
     }
 }
 
+fn mean(values: &[f64]) -> f64 {
+    values.iter().sum::<f64>() / values.len() as f64
+}
+
 impl Scorer<'_> {
     /// Adds each predicted row's scores to its video in `scores` (rows come video by video,
     /// samples in order, so a video's sample `s` lands at index `s`).
@@ -256,7 +260,8 @@ impl Scorer<'_> {
         let videos = self.clips.len();
         let fresh = || vec![Vec::with_capacity(samples); videos];
         if scores.psnr.is_empty() {
-            (scores.psnr, scores.ssim, scores.first_sample_psnr_by_offset) = (fresh(), fresh(), fresh());
+            (scores.psnr, scores.ssim) = (fresh(), fresh());
+            (scores.first_sample_psnr_by_offset, scores.first_sample_ssim_by_offset) = (fresh(), fresh());
         }
         let lpips = self.lpips(predicted);
         let features = self.nets.i3d.as_ref().map(|net| {
@@ -264,13 +269,13 @@ impl Scorer<'_> {
             i3d_features(net, full, predicted.rows.len(), self.p.context + self.p.horizon, self.size, self.device)
         });
         for (row, &v) in predicted.rows.iter().enumerate() {
-            let (psnr_by_frame, ssim) = self.image_scores(v, &predicted.frames[row * self.per_row()..(row + 1) * self.per_row()]);
-            let psnr = psnr_by_frame.iter().sum::<f64>() / psnr_by_frame.len() as f64;
-            if scores.psnr[v].is_empty() {
+            let (psnr_by_frame, ssim_by_frame) = self.image_scores(v, &predicted.frames[row * self.per_row()..(row + 1) * self.per_row()]);
+            scores.psnr[v].push(mean(&psnr_by_frame));
+            scores.ssim[v].push(mean(&ssim_by_frame));
+            if scores.psnr[v].len() == 1 {
                 scores.first_sample_psnr_by_offset[v] = psnr_by_frame;
+                scores.first_sample_ssim_by_offset[v] = ssim_by_frame;
             }
-            scores.psnr[v].push(psnr);
-            scores.ssim[v].push(ssim);
             if let Some(l) = &lpips {
                 scores.lpips.get_or_insert_with(fresh)[v].push(l[row]);
             }
@@ -294,17 +299,16 @@ impl Scorer<'_> {
         &self.clips[v].frames[self.p.context * frame_len..(self.p.context + self.p.horizon) * frame_len]
     }
 
-    /// PSNR of each frame of one prediction, and its SSIM as a mean over its frames.
-    fn image_scores(&self, v: usize, pred: &[f32]) -> (Vec<f64>, f64) {
+    /// PSNR and SSIM of each frame of one prediction.
+    fn image_scores(&self, v: usize, pred: &[f32]) -> (Vec<f64>, Vec<f64>) {
         let frame_len = 3 * self.size * self.size;
         let unit = |x: &[f32]| x.iter().map(|v| (v + 1.0) / 2.0).collect::<Vec<f32>>();
         let truth = unit(self.true_future(v));
-        let (mut psnrs, mut ss) = (Vec::with_capacity(self.p.horizon), 0.0);
-        for (a, g) in unit(pred).chunks(frame_len).zip(truth.chunks(frame_len)) {
-            psnrs.push(psnr(a, g));
-            ss += ssim(a, g, 3, self.size, self.size);
-        }
-        (psnrs, ss / self.p.horizon as f64)
+        let pred = unit(pred);
+        let pairs = || pred.chunks(frame_len).zip(truth.chunks(frame_len));
+        let psnrs = pairs().map(|(a, g)| psnr(a, g)).collect();
+        let ssims = pairs().map(|(a, g)| ssim(a, g, 3, self.size, self.size)).collect();
+        (psnrs, ssims)
     }
 
     /// Mean squared error of a row's predicted rewards against its clip's, when both exist.

@@ -98,11 +98,13 @@ pub fn table(s: &Summaries) -> String {
     if let Some(all) = s.model.fvd.and_then(|f| f.all_samples) {
         lines.push(format!("model FVD over all {n} samples per video (the paper's count): {}", all.show(0)));
     }
-    let offsets = |summary: &Summary| summary.first_sample_psnr_by_offset.iter().map(|p| format!("{p:.1}")).collect::<Vec<_>>().join(" ");
-    lines.push("first-sample PSNR (dB) at offsets 1…horizon:".into());
-    lines.push(format!("  model      {}", offsets(&s.model)));
-    lines.push(format!("  copy last  {}", offsets(&s.copy_last)));
-    lines.push(format!("  tokenizer  {}", offsets(&s.tokenizer_ceiling)));
+    let show = |values: &[f64], digits: usize| values.iter().map(|p| format!("{p:.digits$}")).collect::<Vec<_>>().join(" ");
+    for (metric, by_offset, digits) in [("PSNR (dB)", (|s: &Summary| &s.first_sample_psnr_by_offset) as fn(&Summary) -> &Vec<f64>, 1), ("SSIM", |s| &s.first_sample_ssim_by_offset, 3)] {
+        lines.push(format!("first-sample {metric} at offsets 1…horizon:"));
+        lines.push(format!("  model      {}", show(by_offset(&s.model), digits)));
+        lines.push(format!("  copy last  {}", show(by_offset(&s.copy_last), digits)));
+        lines.push(format!("  tokenizer  {}", show(by_offset(&s.tokenizer_ceiling), digits)));
+    }
     if let Some(r) = &s.model.reward_mse {
         lines.push(format!("model reward MSE: first sample {}, mean of {n} {}", r.first_sample.show(4), r.mean_over_samples.show(4)));
     }

@@ -38,6 +38,8 @@ pub struct PredictorScores {
     pub first_sample_psnr_by_offset: PerSample,
     /// SSIM.
     pub ssim: PerSample,
+    /// SSIM of each video's first sample at each predicted frame: `[video][offset − 1]`.
+    pub first_sample_ssim_by_offset: PerSample,
     /// LPIPS, when its network is loaded.
     pub lpips: Option<PerSample>,
     /// MSE of the predicted rewards against the episode's, when the predictor has a reward
@@ -80,6 +82,8 @@ pub struct Summary {
     pub first_sample_psnr_by_offset: Vec<f64>,
     /// SSIM.
     pub ssim: Reductions,
+    /// The first sample's SSIM at each offset, as `first_sample_psnr_by_offset`.
+    pub first_sample_ssim_by_offset: Vec<f64>,
     /// LPIPS.
     pub lpips: Option<Reductions>,
     /// Reward MSE.
@@ -138,6 +142,7 @@ impl PredictorScores {
             psnr: reduce(&self.psnr, Better::Higher, r),
             first_sample_psnr_by_offset: mean_by_offset(&self.first_sample_psnr_by_offset),
             ssim: reduce(&self.ssim, Better::Higher, r),
+            first_sample_ssim_by_offset: mean_by_offset(&self.first_sample_ssim_by_offset),
             lpips: self.lpips.as_ref().map(|s| reduce(s, Better::Lower, r)),
             reward_mse: self.reward_mse.as_ref().map(|s| reduce(s, Better::Lower, r)),
             fvd,

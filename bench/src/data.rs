@@ -180,7 +180,7 @@ fn clips_per_s(index: &MixtureIndex) -> anyhow::Result<f64> {
 
 /// Clips per second of training, from the steady-state step time (steps after the first).
 fn consumption(cfg: &RunConfig) -> anyhow::Result<f64> {
-    sampo_trainer::train(cfg, &SingleProcess, false)?;
+    sampo_trainer::train(cfg, &SingleProcess, &sampo_config::cli::Resume::Fresh)?;
     let train = sampo_checkpoint::metrics::train_lines(&cfg.run_dir)?;
     let steps: Vec<f64> = train.iter().map(|t| t.step_s).skip(1).collect();
     anyhow::ensure!(!steps.is_empty(), "{}: no train lines", cfg.run_dir.display());

@@ -48,7 +48,7 @@ fn main() -> anyhow::Result<()> {
         ];
         overrides.extend(extra);
         let cfg = RunConfig::load(Path::new("configs/runs/tiny_transformer.toml"), &overrides)?;
-        let outcome = sampo_trainer::train(&cfg, &SingleProcess, false)?;
+        let outcome = sampo_trainer::train(&cfg, &SingleProcess, &sampo_config::cli::Resume::Fresh)?;
         let ce = outcome.final_eval.get("ce").and_then(Metric::one).unwrap_or(f64::NAN);
         let scales: Vec<f64> = outcome.final_eval.get("ce_scale").and_then(Metric::each).map(|a| a.iter().flatten().copied().collect()).unwrap_or_default();
         rows.push((name, ce, scales));

@@ -63,6 +63,14 @@ pub enum CheckpointError {
         /// What differs.
         message: String,
     },
+    /// `--resume-from` named something other than one of the run's own valid checkpoints.
+    #[error("--resume-from {path}: {message}")]
+    NotAResumePoint {
+        /// What was named.
+        path: PathBuf,
+        /// Why it cannot be resumed from.
+        message: String,
+    },
     /// A run started afresh in a run dir where an earlier run left checkpoints.
     #[error("{run_dir} holds an earlier run's checkpoints (newest {newest}): pass --resume to continue it, or choose another run_dir")]
     UsedRunDir {
@@ -78,7 +86,7 @@ impl CheckpointError {
     /// structure than asked for), not the machine or a damaged file: such a run exits 2, as a
     /// bad config does.
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, CheckpointError::UsedRunDir { .. } | CheckpointError::Incompatible { .. })
+        matches!(self, CheckpointError::UsedRunDir { .. } | CheckpointError::Incompatible { .. } | CheckpointError::NotAResumePoint { .. })
     }
 }
 
@@ -256,10 +264,16 @@ pub fn publish_files(run_dir: &Path, step: u64, files: Vec<CheckpointFile<'_>>) 
         std::fs::remove_dir_all(&final_dir).map_err(io(&final_dir))?;
     }
     std::fs::rename(&tmp, &final_dir).map_err(io(&final_dir))?;
-    let latest_tmp = root.join("latest.tmp");
-    write_synced(&latest_tmp, final_dir.file_name().unwrap().to_string_lossy().as_bytes())?;
-    std::fs::rename(&latest_tmp, root.join("latest")).map_err(io(&root))?;
+    point_latest_at(run_dir, &final_dir)?;
     Ok(final_dir)
+}
+
+/// Rewrites `checkpoints/latest` to name the folder `dir`, atomically.
+fn point_latest_at(run_dir: &Path, dir: &Path) -> Result<(), CheckpointError> {
+    let root = crate::RunDir::new(run_dir).checkpoints();
+    let latest_tmp = root.join("latest.tmp");
+    write_synced(&latest_tmp, dir.file_name().unwrap_or_default().to_string_lossy().as_bytes())?;
+    std::fs::rename(&latest_tmp, root.join("latest")).map_err(io(&root))
 }
 
 /// Deletes all but the newest `keep_last` published checkpoints (0 keeps all). Only complete
@@ -347,6 +361,52 @@ pub fn verify_file(dir: &Path, file: &str) -> Result<PathBuf, CheckpointError> {
     let bytes = std::fs::read(&path).map_err(io(&path))?;
     check_entry(path.clone(), &bytes, entry)?;
     Ok(path)
+}
+
+/// The checkpoint folder of `run_dir` that `chosen` names (its path, or its folder name
+/// `step_XXXXXXXX`), checked against its manifest: a resume from it continues exactly that
+/// run, so a folder of another run dir, or a damaged one, is refused.
+pub fn resume_point(run_dir: &Path, chosen: &Path) -> Result<PathBuf, CheckpointError> {
+    let refuse = |message: String| CheckpointError::NotAResumePoint { path: chosen.to_path_buf(), message };
+    let by_name = crate::RunDir::new(run_dir).checkpoints().join(chosen);
+    let named = if chosen.components().count() == 1 { by_name } else { chosen.to_path_buf() };
+    let canonical = |p: &Path| p.canonicalize().map_err(|e| refuse(format!("{}: {e}", p.display())));
+    let dir = canonical(&named)?;
+    let ours: Vec<PathBuf> = step_dirs(run_dir).iter().filter_map(|d| d.canonicalize().ok()).collect();
+    if !ours.contains(&dir) {
+        return Err(refuse(format!(
+            "not a checkpoint folder of {} (its checkpoints/step_XXXXXXXX folders; train.init_from starts a new run from another run's weights)",
+            run_dir.display()
+        )));
+    }
+    verify(&dir).map_err(|e| refuse(e.to_string()))?;
+    Ok(dir)
+}
+
+/// Moves every checkpoint folder of `run_dir` newer than `dir` into `checkpoints/superseded/`
+/// and points `latest` at `dir`: after a resume from `dir` they belong to an abandoned line,
+/// and a later `--resume` must not continue it. Returns the folders moved.
+pub fn supersede_newer(run_dir: &Path, dir: &Path) -> Result<Vec<PathBuf>, CheckpointError> {
+    let run = crate::RunDir::new(run_dir);
+    let name = dir.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let newer: Vec<PathBuf> = step_dirs(run_dir).into_iter().filter(|d| d.file_name().is_some_and(|n| n > name.as_os_str())).collect();
+    let aside = run.superseded_checkpoints();
+    let mut moved = Vec::with_capacity(newer.len());
+    for d in newer {
+        std::fs::create_dir_all(&aside).map_err(io(&aside))?;
+        let mut to = aside.join(d.file_name().expect("a step folder"));
+        // An earlier resume may have set aside a folder of the same step.
+        for n in 1.. {
+            if !to.exists() {
+                break;
+            }
+            to = aside.join(format!("{}.{n}", d.file_name().expect("a step folder").to_string_lossy()));
+        }
+        std::fs::rename(&d, &to).map_err(io(&d))?;
+        moved.push(to);
+    }
+    point_latest_at(run_dir, dir)?;
+    Ok(moved)
 }
 
 /// The newest checkpoint folder of a run that passes [`verify`]; invalid ones are skipped

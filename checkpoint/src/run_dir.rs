@@ -13,6 +13,7 @@
 //!   progress/rank_K         the rank's last finished step, rewritten every step
 //!   progress/rank_K.pid     the rank's process id
 //!   checkpoints/            step_XXXXXXXX/ folders and `latest` (crate::publish)
+//!   checkpoints/superseded/ folders newer than the one `--resume-from` continued from
 //!   DONE.json               a finished sweep size's result row
 //! ```
 
@@ -171,6 +172,12 @@ impl RunDir {
     /// `checkpoints/`.
     pub fn checkpoints(&self) -> PathBuf {
         self.root.join("checkpoints")
+    }
+
+    /// `checkpoints/superseded/`: where a resume from an older checkpoint moves the newer
+    /// ones, out of reach of the next `--resume` (which would continue the abandoned line).
+    pub fn superseded_checkpoints(&self) -> PathBuf {
+        self.checkpoints().join("superseded")
     }
 
     /// `DONE.json`: the result row of a finished sweep size.

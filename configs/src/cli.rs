@@ -51,7 +51,7 @@ impl ConfigArgs {
     }
 }
 
-/// [`ConfigArgs`] and `--resume`.
+/// [`ConfigArgs`], `--resume` and `--resume-from`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct RunArgs {
     #[command(flatten)]
@@ -60,4 +60,30 @@ pub struct RunArgs {
     /// Continue from the run dir's newest valid checkpoint (a fresh start if there is none).
     #[arg(long)]
     pub resume: bool,
+    /// Continue from this checkpoint of the run dir (its folder, or the folder's name
+    /// `step_XXXXXXXX`) rather than the newest; newer ones move to `checkpoints/superseded/`.
+    #[arg(long, value_name = "CHECKPOINT", conflicts_with = "resume")]
+    pub resume_from: Option<PathBuf>,
+}
+
+/// Where a run starts.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Resume {
+    /// At step 0, in a run dir without checkpoints.
+    Fresh,
+    /// From the run dir's newest valid checkpoint (step 0 if there is none).
+    Newest,
+    /// From this checkpoint folder of the run dir.
+    From(PathBuf),
+}
+
+impl RunArgs {
+    /// Where `--resume` and `--resume-from` say the run starts.
+    pub fn start(&self) -> Resume {
+        match (&self.resume_from, self.resume) {
+            (Some(dir), _) => Resume::From(dir.clone()),
+            (None, true) => Resume::Newest,
+            (None, false) => Resume::Fresh,
+        }
+    }
 }

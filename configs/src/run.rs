@@ -270,6 +270,13 @@ pub struct TrainConfig {
     /// the data-wait share): slower, for finding what holds a run back.
     #[serde(default)]
     pub profile: bool,
+    /// Start from another run's model weights (a checkpoint folder, run dir or URL) instead
+    /// of a random initialisation: step 0, a fresh optimiser, this run's data and schedule (a
+    /// fine-tune). The checkpoint must be of this stage, every tensor the shape this model
+    /// wants, and a transformer's trained over this run's tokenizer. A resumed run continues
+    /// from its own checkpoint and ignores it.
+    #[serde(default)]
+    pub init_from: Option<String>,
 }
 
 fn default_perceptual_weights() -> PathBuf {
@@ -379,6 +386,11 @@ impl RunConfig {
         let noise = self.train.future_code_noise;
         c.require((0.0..1.0).contains(&noise), "train.future_code_noise", format!("must be in [0, 1), found {noise}"));
         c.require(self.train.time_limit_s.is_none_or(|s| s >= 0.0), "train.time_limit_s", "must be >= 0");
+        c.require(
+            self.train.init_from.as_deref().is_none_or(|s| !s.trim().is_empty()),
+            "train.init_from",
+            "is empty: name a checkpoint folder, run dir or URL",
+        );
         c.require((0.0..1.0).contains(&d.val_fraction), "data.val_fraction", format!("must be in [0, 1), found {}", d.val_fraction));
         let future = d.future_frames();
         c.require(d.future_span() >= future, "data.future_window", format!("{} frames cannot hold the {future} future frames of a clip", d.future_span()));

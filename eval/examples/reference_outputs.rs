@@ -67,8 +67,11 @@ impl Outputs {
     }
 
     fn write(&self, path: &std::path::Path, metadata: HashMap<String, String>) -> anyhow::Result<()> {
-        let views: Vec<(String, TensorView)> =
-            self.0.iter().map(|(name, dtype, shape, bytes)| Ok((name.clone(), TensorView::new(*dtype, shape.clone(), bytes)?))).collect::<anyhow::Result<_>>()?;
+        let views: Vec<(String, TensorView)> = self
+            .0
+            .iter()
+            .map(|(name, dtype, shape, bytes)| Ok((name.clone(), TensorView::new(*dtype, shape.clone(), bytes)?)))
+            .collect::<anyhow::Result<_>>()?;
         std::fs::write(path, safetensors::serialize(views, &Some(metadata))?)?;
         Ok(())
     }

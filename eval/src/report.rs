@@ -99,7 +99,9 @@ pub fn table(s: &Summaries) -> String {
         lines.push(format!("model FVD over all {n} samples per video (the paper's count): {}", all.show(0)));
     }
     let show = |values: &[f64], digits: usize| values.iter().map(|p| format!("{p:.digits$}")).collect::<Vec<_>>().join(" ");
-    for (metric, by_offset, digits) in [("PSNR (dB)", (|s: &Summary| &s.first_sample_psnr_by_offset) as fn(&Summary) -> &Vec<f64>, 1), ("SSIM", |s| &s.first_sample_ssim_by_offset, 3)] {
+    for (metric, by_offset, digits) in
+        [("PSNR (dB)", (|s: &Summary| &s.first_sample_psnr_by_offset) as fn(&Summary) -> &Vec<f64>, 1), ("SSIM", |s| &s.first_sample_ssim_by_offset, 3)]
+    {
         lines.push(format!("first-sample {metric} at offsets 1…horizon:"));
         lines.push(format!("  model      {}", show(by_offset(&s.model), digits)));
         lines.push(format!("  copy last  {}", show(by_offset(&s.copy_last), digits)));

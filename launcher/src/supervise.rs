@@ -9,6 +9,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime};
 
 use sampo_checkpoint::RunDir;
+use sampo_config::cli::Resume;
 
 use crate::plan::{command, env_contract, threads_per_rank, World};
 
@@ -22,8 +23,8 @@ pub struct Supervision {
     pub startup_timeout: Duration,
     /// Restarts after a failure before giving up.
     pub max_restarts: usize,
-    /// Pass `--resume` from the first attempt on.
-    pub resume: bool,
+    /// Where the first attempt starts (every restart continues from the newest checkpoint).
+    pub start: Resume,
     /// Compute threads per worker; `None`: the host's cores split among its workers.
     pub threads_per_worker: Option<usize>,
 }
@@ -176,8 +177,10 @@ fn slurm_job_running(job_id: &str) -> bool {
 pub fn supervise(world: &World, worker: &Path, args: &[String], run_dir: &Path, sup: &Supervision) -> i32 {
     for restart in 0..=sup.max_restarts {
         let mut argv = args.to_vec();
-        if sup.resume || restart > 0 {
-            argv.push("--resume".into());
+        match (&sup.start, restart) {
+            (Resume::From(dir), 0) => argv.extend(["--resume-from".into(), dir.display().to_string()]),
+            (Resume::Fresh, 0) => {}
+            _ => argv.push("--resume".into()),
         }
         match attempt(world, worker, &argv, run_dir, restart, sup) {
             Ok(()) => return 0,
@@ -223,8 +226,13 @@ mod tests {
     #[test]
     fn startup_gets_its_own_limit_and_progress_the_timeout() {
         let run = tempfile::tempdir().unwrap();
-        let sup =
-            Supervision { timeout: Duration::from_secs(8), startup_timeout: Duration::from_secs(60), max_restarts: 0, resume: false, threads_per_worker: None };
+        let sup = Supervision {
+            timeout: Duration::from_secs(8),
+            startup_timeout: Duration::from_secs(60),
+            max_restarts: 0,
+            start: Resume::Fresh,
+            threads_per_worker: None,
+        };
         let launched = |ago| Instant::now() - Duration::from_secs(ago);
         // No heartbeat yet: 20 s into startup is within the startup limit, 70 s is not.
         assert_eq!(stalled(run.path(), 0, launched(20), &sup), None);

@@ -7,6 +7,7 @@ use std::time::Instant;
 use anyhow::{bail, Context};
 use sampo_checkpoint::metrics::{self, Metric};
 use sampo_checkpoint::{RunDir, SweepRow};
+use sampo_config::cli::Resume;
 use sampo_config::RunConfig;
 use serde_json::json;
 
@@ -110,7 +111,7 @@ pub fn run_sweep(spec: &SweepSpec, world: &World, worker: &Path, sup: &Supervisi
         eprintln!("sweep: training {size} for {steps} steps in {}", run_dir.display());
         let start = Instant::now();
         // An interrupted size resumes from its newest checkpoint (a fresh start if it has none).
-        let code = supervise(world, worker, &args, &run_dir, &Supervision { resume: true, ..sup.clone() });
+        let code = supervise(world, worker, &args, &run_dir, &Supervision { start: Resume::Newest, ..sup.clone() });
         if code != 0 {
             eprintln!("sweep: {size} failed; rerun the same command to continue");
             return Ok(code);

@@ -244,3 +244,71 @@ fn resume_on_another_world_size() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("saved with global batch 4, this run has train.batch_size 2"));
 }
+
+/// `--resume-from` an older checkpoint of a finished run, through the launcher: the newer
+/// checkpoints move to `checkpoints/superseded/`, the run ends bitwise where it ended
+/// before, and every step is logged once. A folder of another run, or a step the run never
+/// reached, is refused (exit 2).
+#[test]
+fn resume_from_an_older_checkpoint_is_the_run_that_stopped_there() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let straight = straight_run(dir.path(), &data);
+    let rewound = dir.path().join("rewound");
+    let cfg = [CFG, &["train.log_every=1"]].concat();
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &rewound, &data, &cfg), dir.path()), "first run");
+
+    let launch = |extra: &[&str]| {
+        let mut args: Vec<String> = ["--workers", "1", "--threads-per-worker", sampo_tests::THREADS, "--max-restarts", "0"].map(String::from).to_vec();
+        args.extend(short_run_args("tiny_tokenizer.toml", &rewound, &data, &cfg));
+        args.extend(extra.iter().map(|s| s.to_string()));
+        run_args("sampo-launch", &args, dir.path())
+    };
+    let stderr = ok(launch(&["--resume-from", "step_00000002"]), "resume from step 2");
+    assert!(stderr.contains("resumed from") && stderr.contains("at step 2; 3 newer checkpoint(s) moved to"), "{stderr}");
+    let aside: Vec<String> =
+        std::fs::read_dir(rewound.join("checkpoints/superseded")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert_eq!(aside.len(), 3, "{aside:?}");
+    assert_bitwise(&step(&straight, 8), &step(&rewound, 8));
+    assert_bitwise(&step(&straight, 8), &rewound.join("checkpoints/superseded/step_00000008"));
+    let train: Vec<u64> = sampo_tests::train_lines(&rewound).iter().map(|t| t.step).collect();
+    let val: Vec<u64> = sampo_tests::val_lines(&rewound).iter().map(|v| v.step).collect();
+    assert_eq!((train, val), ((1..=8).collect(), vec![0, 8]), "each step once in the metrics log");
+
+    for chosen in [step(&straight, 4).display().to_string(), "step_00000099".to_string()] {
+        let out = launch(&["--resume-from", &chosen]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{chosen}: {stderr}");
+        assert!(stderr.contains(&format!("--resume-from {chosen}: ")), "{chosen}: {stderr}");
+    }
+}
+
+/// `train.init_from` a tokenizer checkpoint: the new run starts where that one ended (its
+/// step-0 validation is the source's last, up to the bf16 weights), at step 0 of its own
+/// schedule; a model of another shape is refused, exit 2, naming a tensor.
+#[test]
+fn init_from_starts_a_new_run_from_the_weights() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let source = straight_run(dir.path(), &data);
+    let init = format!("train.init_from={}", source.display());
+    let tuned = dir.path().join("tuned");
+    let stderr =
+        ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &tuned, &data, &[CFG, &["train.steps=2", &init]].concat()), dir.path()), "init");
+    assert!(stderr.contains("train.init_from; optimiser and schedule start at step 0"), "{stderr}");
+    let first_val = |run: &Path| sampo_tests::metric(&sampo_tests::val_lines(run)[0].metrics, "psnr");
+    let last_val = |run: &Path| sampo_tests::metric(&sampo_tests::val_lines(run).last().unwrap().metrics, "psnr");
+    let fresh = dir.path().join("fresh");
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &fresh, &data, &[CFG, &["train.steps=1"]].concat()), dir.path()), "fresh");
+    let (started, ended, untrained) = (first_val(&tuned), last_val(&source), first_val(&fresh));
+    assert!(
+        (started - ended).abs() < 0.1 && (started - untrained).abs() > 1.0,
+        "step-0 PSNR {started} dB: the source ended at {ended}, a fresh model starts at {untrained}"
+    );
+
+    let narrower = dir.path().join("narrower");
+    let out = run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &narrower, &data, &[CFG, &[&init, "tokenizer.embed_dim=4"]].concat()), dir.path());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("tensors of another shape than this model's") && stderr.contains("encoder.conv_out.weight 4×"), "{stderr}");
+}

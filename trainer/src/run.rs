@@ -10,6 +10,7 @@ use anyhow::{ensure, Context};
 use burn::tensor::Device;
 use sampo_checkpoint::metrics::Metrics;
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainState};
+use sampo_config::cli::Resume;
 use sampo_config::{DeviceSpec, FrameSelection, RunConfig, Stage, StageConfig};
 use sampo_data::loader::{default_loader_threads, rank_slots, read_step, Prefetcher, StreamSpec};
 use sampo_data::prompt::PromptSpec;
@@ -38,16 +39,25 @@ pub struct TrainOutcome {
     pub final_eval: Metrics,
 }
 
-/// Trains the run described by `cfg` on this rank; with `resume`, continues from the run dir's
-/// newest valid checkpoint (bitwise: master weights, AdamW moments and the step counter are
-/// restored, and the sample stream is a function of the step).
-pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyhow::Result<TrainOutcome> {
+/// Trains the run described by `cfg` on this rank from where `resume` says: step 0, or the
+/// run dir's newest valid checkpoint, or one chosen (bitwise: master weights, AdamW moments
+/// and the step counter are restored, and the sample stream is a function of the step).
+pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> anyhow::Result<TrainOutcome> {
     let world = collective.world_size();
     ensure!(cfg.train.batch_size.is_multiple_of(world), "train.batch_size {} is not divisible by the {world} workers", cfg.train.batch_size);
     let micro = micro_batch(cfg, world)?;
-    if !resume {
+    if *resume == Resume::Fresh {
         ckpt::ensure_unused(&cfg.run_dir)?;
     }
+    // Checked on every rank before anything moves, so that all refuse alike.
+    let resume_point = match resume {
+        Resume::From(chosen) => {
+            ensure!(cfg.train.checkpoint_url.is_none(), "--resume-from with train.checkpoint_url: the mirror keeps the newer checkpoints, which a restart would continue; resume with --resume, or unset the mirror");
+            Some(ckpt::resume_point(&cfg.run_dir, chosen)?)
+        }
+        _ => None,
+    };
+    let resuming = resume_point.is_some() || (*resume == Resume::Newest && ckpt::newest_valid(&cfg.run_dir).is_some());
     let local_rank = collective.local_rank();
     let chosen = cfg.device.gpu_index(local_rank).map_or(cfg.device, |gpu| DeviceSpec::Cuda(Some(gpu)));
     tracing::info!("rank {} of {world}, local rank {local_rank}: device {chosen}", collective.rank());
@@ -73,18 +83,40 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: bool) -> anyh
     let shape = ClipShape::of(cfg);
     match &cfg.stage {
         StageConfig::Tokenizer => {
-            let model = tokenizer(&cfg.tokenizer, &device);
+            let model = initial_weights(cfg, tokenizer(&cfg.tokenizer, &device), resuming)?;
             let perceptual = TokenizerObjective::perceptual(cfg, &device);
             let objective = TokenizerObjective { shape, device: base.clone(), perceptual, code_noise: TokenizerObjective::code_noise(cfg) };
-            run_loop(cfg, &objective, model, index, collective, resume, &base, micro)
+            run_loop(cfg, &objective, model, index, collective, resume_point.as_deref(), resuming, &base, micro)
         }
         StageConfig::Transformer { model, tokenizer_checkpoint } => {
             let tok = load_tokenizer(cfg, tokenizer_checkpoint, &base)?;
-            let model = transformer(model, &cfg.tokenizer, &device);
+            let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resuming)?;
             let objective = TransformerObjective { tokenizer: tok, shape, device: base.clone(), dtype: float_dtype(cfg.train.precision) };
-            run_loop(cfg, &objective, model, index, collective, resume, &base, micro)
+            run_loop(cfg, &objective, model, index, collective, resume_point.as_deref(), resuming, &base, micro)
         }
     }
+}
+
+/// `model`, or at a fresh start with `train.init_from` that checkpoint's weights in it: a
+/// checkpoint of this stage (for a transformer, trained over this run's tokenizer), every
+/// tensor the shape this model wants.
+fn initial_weights<M: burn::module::Module>(cfg: &RunConfig, model: M, resuming: bool) -> anyhow::Result<M> {
+    let Some(source) = &cfg.train.init_from else { return Ok(model) };
+    if resuming {
+        tracing::info!("resuming: the run's own checkpoint, not train.init_from {source}");
+        return Ok(model);
+    }
+    let located = ckpt::resolve(source, &ckpt::RunDir::new(&cfg.run_dir).downloads()).with_context(|| format!("train.init_from {source}"))?;
+    let file = located.model_file();
+    let meta = ModelMeta::read(&file)?;
+    meta.expect_stage(cfg.stage.kind(), &file)?;
+    if cfg.stage.kind() == Stage::Transformer && meta.tokenizer != cfg.tokenizer {
+        let message = "a transformer trained over another tokenizer config than this run's: its codes mean other things here".to_string();
+        return Err(ckpt::CheckpointError::Incompatible { path: file, message }.into());
+    }
+    let model = ckpt::load_model(model, &file)?;
+    tracing::info!("weights from {} (its step {}): train.init_from; optimiser and schedule start at step 0", located.dir.display(), meta.step);
+    Ok(model)
 }
 
 fn index_options(cfg: &RunConfig) -> IndexOptions {
@@ -130,15 +162,17 @@ fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: Cli
     StreamSpec { split, seed: cfg.seed, slots, seq_len: shape.frames, image_size: shape.size, action_dim: shape.action_dim }
 }
 
-/// The run on this rank: the model trained by `objective` from step 0 or, with `resume`, the
-/// newest checkpoint, `micro` clips (see [`micro_batch`]) to a micro-step.
+/// The run on this rank: the model trained by `objective` from step 0 or, `resuming`, from
+/// `resume_point` or else the newest checkpoint, `micro` clips (see [`micro_batch`]) to a
+/// micro-step.
 fn run_loop<O: Objective>(
     cfg: &RunConfig,
     objective: &O,
     model: O::Model,
     index: Arc<MixtureIndex>,
     collective: &dyn Collective,
-    resume: bool,
+    resume_point: Option<&Path>,
+    resuming: bool,
     base: &Device,
     micro: usize,
 ) -> anyhow::Result<TrainOutcome> {
@@ -147,7 +181,12 @@ fn run_loop<O: Objective>(
     let mut trainer = Trainer::new(model, &cfg.optim, settings, collective, base);
     trainer.profile = cfg.train.profile;
     let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
-    let start = match resume.then(|| resume_state(cfg, collective, mirror.as_ref(), trainer.layout())).transpose()?.flatten() {
+    let state = match resume_point {
+        Some(dir) => Some(rewound_state(cfg, collective, dir, trainer.layout())?),
+        None if resuming => resume_state(cfg, collective, mirror.as_ref(), trainer.layout())?,
+        None => None,
+    };
+    let start = match state {
         Some(state) => {
             trainer.restore(&state);
             state.meta.step
@@ -271,6 +310,19 @@ fn resume_state(
     Ok(Some(state))
 }
 
+/// The train state of the chosen checkpoint `dir`, once rank 0 has set the newer ones aside.
+fn rewound_state(cfg: &RunConfig, collective: &dyn Collective, dir: &Path, layout: &ckpt::ParamLayout) -> anyhow::Result<TrainState> {
+    let state = TrainState::resume(dir, cfg, layout)?;
+    if collective.rank() == 0 {
+        let moved = ckpt::supersede_newer(&cfg.run_dir, dir)?;
+        let aside = ckpt::RunDir::new(&cfg.run_dir).superseded_checkpoints();
+        let note = if moved.is_empty() { String::new() } else { format!("; {} newer checkpoint(s) moved to {}", moved.len(), aside.display()) };
+        tracing::info!("resumed from {} at step {}{note}", dir.display(), state.meta.step);
+    }
+    collective.barrier();
+    Ok(state)
+}
+
 /// Whether `limit` seconds have passed since `started`, as rank 0's clock says: every rank
 /// must stop after the same step, or the next all-reduce would wait for ranks that left.
 fn time_is_up(limit: Option<f64>, started: Instant, collective: &dyn Collective) -> bool {
@@ -280,4 +332,56 @@ fn time_is_up(limit: Option<f64>, started: Instant, collective: &dyn Collective)
         collective.broadcast(&mut up);
     }
     up[0] > 0.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::flat::gather_values;
+
+    /// The nearest bf16 (ties to even) as an f32: what a checkpoint's `model.safetensors` keeps.
+    fn bf16_rounded(x: f32) -> f32 {
+        let bits = x.to_bits();
+        f32::from_bits((bits + 0x7FFF + ((bits >> 16) & 1)) & 0xFFFF_0000)
+    }
+
+    fn tiny_tokenizer_run(run_dir: &Path, extra: &[&str]) -> RunConfig {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/runs/tiny_tokenizer.toml");
+        let overrides: Vec<String> = [format!("run_dir={:?}", run_dir.display().to_string())].into_iter().chain(extra.iter().map(|s| s.to_string())).collect();
+        RunConfig::load(&path, &overrides).unwrap()
+    }
+
+    /// A fresh run with `train.init_from` holds the checkpoint's weights (its bf16 values,
+    /// every one), a resumed run keeps its own, and a model of another shape is refused as
+    /// bad input naming a tensor and both shapes.
+    #[test]
+    fn init_from_loads_the_checkpoint_weights_and_refuses_another_shape() {
+        let dir = tempfile::tempdir().unwrap();
+        let source_dir = dir.path().join("source");
+        let cfg = tiny_tokenizer_run(&source_dir, &[]);
+        let device = Device::flex();
+        device.seed(1);
+        let source = tokenizer(&cfg.tokenizer, &device);
+        let meta = ModelMeta { stage: Stage::Tokenizer, step: 7, tokenizer: cfg.tokenizer.clone(), transformer: None };
+        let bytes = ckpt::model_safetensors(&source, &meta).unwrap();
+        ckpt::publish(&source_dir, 7, &[(ckpt::MODEL_FILE, &bytes)]).unwrap();
+
+        let init = format!("train.init_from={:?}", source_dir.display().to_string());
+        let run = tiny_tokenizer_run(&dir.path().join("fine_tune"), &[&init]);
+        device.seed(2);
+        let fresh = tokenizer(&run.tokenizer, &device);
+        let own = gather_values(&fresh);
+        let want: Vec<u32> = gather_values(&source).into_iter().map(|x| bf16_rounded(x).to_bits()).collect();
+        let loaded: Vec<u32> = gather_values(&initial_weights(&run, fresh.clone(), false).unwrap()).into_iter().map(f32::to_bits).collect();
+        assert_eq!(loaded.len(), want.len());
+        assert_eq!(loaded.iter().zip(&want).filter(|(a, b)| a != b).count(), 0, "every weight is the checkpoint's");
+        assert_eq!(gather_values(&initial_weights(&run, fresh, true).unwrap()), own, "a resumed run keeps its own weights");
+
+        let narrower = tiny_tokenizer_run(&dir.path().join("narrower"), &[&init, "tokenizer.embed_dim=4"]);
+        let err = initial_weights(&narrower, tokenizer(&narrower.tokenizer, &device), false).unwrap_err();
+        let message = format!("{err:#}");
+        let checkpoint_error = err.downcast_ref::<ckpt::CheckpointError>().expect("a checkpoint error");
+        assert!(checkpoint_error.is_bad_input(), "{message}");
+        assert!(message.contains("32 tensors (context.encoder.conv_out.weight 4×32×3×3 here, 16×32×3×3 in the checkpoint, "), "{message}");
+    }
 }

@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use clap::Parser;
-use sampo_config::cli::{ConfigArgs, RunArgs};
+use sampo_config::cli::{ConfigArgs, Resume, RunArgs};
 use sampo_launch::plan::resolve_world;
 use sampo_launch::supervise::{supervise, Supervision};
 
@@ -92,12 +92,12 @@ struct SupervisionArgs {
 }
 
 impl SupervisionArgs {
-    fn supervision(&self, resume: bool) -> Supervision {
+    fn supervision(&self, start: Resume) -> Supervision {
         Supervision {
             timeout: Duration::from_secs(self.timeout),
             startup_timeout: Duration::from_secs(self.startup_timeout),
             max_restarts: self.max_restarts,
-            resume,
+            start,
             threads_per_worker: self.threads_per_worker.map(NonZeroUsize::get),
         }
     }
@@ -124,7 +124,7 @@ fn sweep_main(cli: SweepArgs) -> ! {
         sweep_dir: cli.sweep_dir,
     };
     // Each size resumes its own run dir, so a rerun sweep continues where it stopped.
-    let sup = cli.supervision.supervision(true);
+    let sup = cli.supervision.supervision(Resume::Newest);
     match sampo_launch::sweep::run_sweep(&spec, &world, &worker_binary(), &sup) {
         Ok(code) => std::process::exit(code),
         Err(err) => {
@@ -161,10 +161,11 @@ fn launch_main(cli: LaunchArgs) -> ! {
         std::process::exit(2);
     }
     // Here too, not only in the workers: a restart resumes, and would continue the old run.
-    if let (false, Err(err)) = (cli.run.resume, sampo_checkpoint::ensure_unused(&cfg.run_dir)) {
+    let start = cli.run.start();
+    if let (Resume::Fresh, Err(err)) = (&start, sampo_checkpoint::ensure_unused(&cfg.run_dir)) {
         eprintln!("error: {err}");
         std::process::exit(2);
     }
-    let sup = cli.supervision.supervision(cli.run.resume);
+    let sup = cli.supervision.supervision(start);
     std::process::exit(supervise(&world, &worker_binary(), &cli.run.config.to_args(), &cfg.run_dir, &sup));
 }

@@ -82,7 +82,7 @@ fn main() {
     }
     sampo_trainer::oom::explain_out_of_memory(&cfg);
     let result =
-        sampo_trainer::collective::launched().and_then(|c| with_gpu_reduce(c, &cfg)).and_then(|c| Ok((c.rank(), train(&cfg, c.as_ref(), cli.run.resume)?)));
+        sampo_trainer::collective::launched().and_then(|c| with_gpu_reduce(c, &cfg)).and_then(|c| Ok((c.rank(), train(&cfg, c.as_ref(), &cli.run.start())?)));
     match result {
         // Rank 0's checkpoint, the one it wrote: the other ranks would print whichever was
         // newest on their disk.

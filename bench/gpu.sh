@@ -310,8 +310,9 @@ recipe)
     # budgets for a comparison: RECIPE_SET="train.steps=300 optim.warmup_steps=50").
     #   bash bench/gpu.sh recipe eval [OUT_DIR]                              # report.json, grid.png
     #   bash bench/gpu.sh recipe all [OUT_DIR] [TOKENIZER_S] [TRANSFORMER_S] # all three in one call
+    #   bash bench/gpu.sh recipe finetune [OUT_DIR] [STEPS]                  # the fine-tuning comparison (below)
     # The data: $SAMPO_DATA, else runs/data/metaworld64 (scripts/metaworld.sh renders it).
-    stage="${2:?tokenizer, transformer, eval or all}"
+    stage="${2:?tokenizer, transformer, eval, all or finetune}"
     out="${3:-runs/gpu_recipe}"
     mkdir -p "$out"
     torch_libs
@@ -350,6 +351,25 @@ recipe)
         bash "$0" recipe tokenizer "$out" "${4:-550}"
         bash "$0" recipe transformer "$out" "${5:-420}"
         bash "$0" recipe eval "$out"
+        ;;
+    finetune)
+        # The fine-tuning comparison, after the tokenizer and transformer stages ran with
+        # RECIPE_SET="data.mixture=configs/mixtures/metaworld_five_tasks.toml" (plate-slide held
+        # out of both): the transformer trained on plate-slide for STEPS steps from scratch and
+        # from the five-task weights (train.init_from), both scored alike on its test episodes.
+        #   bash bench/gpu.sh recipe finetune [OUT_DIR] [STEPS]
+        steps="${4:-600}"
+        for arm in scratch tuned; do
+            extra=(--set "data.root=$data" --set data.mixture=configs/mixtures/metaworld_plate_slide.toml --set "run_dir=runs/finetune_$arm"
+                --set "train.steps=$steps" --set "optim.warmup_steps=$((steps / 10))" --set "train.eval_every=$((steps / 4))" --set "train.checkpoint_every=$steps")
+            if [ "$arm" = tuned ]; then extra+=(--set train.init_from=runs/metaworld_transformer); fi
+            bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml "${extra[@]}" --resume > "$out/finetune_$arm.log" 2>&1
+            tail -3 "$out/finetune_$arm.log"
+            bench/bin/sampo-eval --device cuda --checkpoint "runs/finetune_$arm" --context 2 --horizon 10 --samples 8 \
+                --out "runs/finetune_${arm}_eval" 2>&1 | tee "$out/finetune_${arm}_eval.log" | tail -12
+            cp "runs/finetune_${arm}_eval/report.json" "$out/finetune_${arm}_report.json"
+            rm -rf "${out:?}/finetune_$arm" && cp -r "runs/finetune_$arm" "$out/finetune_$arm" && rm -rf "$out/finetune_$arm/checkpoints"
+        done
         ;;
     esac
     ;;

@@ -7,6 +7,17 @@ bash scripts/setup.sh
 source scripts/libtorch.sh
 cpu_libtorch
 
+# PyTorch (the PyPI torch 2.11.0 wheel, on the CPU here) in a venv of its own, once, and the
+# Python package python/sampo_torch installed into it afresh on every run: its equivalence
+# test (tests/tests/python_package.rs) checks the code as it is now.
+venv=.tools/torch-venv
+if ! "$venv/bin/python" -c "import torch, wheel" 2>/dev/null; then
+    echo "setup: pip install torch==2.11.0 into $venv (once)"
+    python3 -m venv --system-site-packages "$venv"
+    "$venv/bin/pip" install -q --disable-pip-version-check torch==2.11.0 wheel
+fi
+"$venv/bin/pip" install -q --disable-pip-version-check --no-deps --no-build-isolation ./python
+
 # The tree as rustfmt.toml formats it: a misformatted line fails the suite before it builds.
 cargo fmt --version >/dev/null 2>&1 || rustup component add rustfmt
 cargo fmt --all -- --check

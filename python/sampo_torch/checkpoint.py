@@ -144,9 +144,9 @@ def _tokenizer_source(meta: CheckpointMeta, cwd: Path) -> Path:
                                f"{cwd} or any folder above {run}: pass tokenizer=")
 
 
-def _config_difference(a: TokenizerConfig, b: TokenizerConfig) -> str:
-    keys = [k for k in a.__dataclass_fields__ if getattr(a, k) != getattr(b, k)]
-    return ", ".join(f"{k}: {getattr(a, k)!r} vs {getattr(b, k)!r}" for k in keys)
+def _config_difference(recorded: TokenizerConfig, found: TokenizerConfig) -> str:
+    keys = [k for k in recorded.__dataclass_fields__ if getattr(recorded, k) != getattr(found, k)]
+    return "; ".join(f"{k} = {getattr(recorded, k)!r} in its header, {getattr(found, k)!r} in the tokenizer's" for k in keys)
 
 
 def load(path: PathLike, tokenizer: Union[None, PathLike, AsymmetricTokenizer] = None,

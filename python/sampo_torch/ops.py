@@ -26,9 +26,13 @@ from torch import Tensor, nn
 class Linear(nn.Linear):
     """`nn.Linear` (weight `[out, in]`, as the checkpoint stores it) whose weight lies in memory
     as burn's does, a contiguous `[in, out]` buffer seen transposed. `load_state_dict` copies
-    into that layout, so the matrix products get the operands burn hands torch, and round as
-    they do. `separate_bias` adds the bias in a pass of its own, as burn's own `Linear` does
-    (the tokenizer's attention); without it the bias rides in torch's `linear`, as in
+    into that layout, so the matrix products get the operands burn hands torch and round as
+    they do (for products of a few rows, such as a rollout's first scale at batch 1 to 3, the
+    BLAS kernel torch picks rounds differently for the two layouts). Such a weight is a
+    non-contiguous view: save with `safetensors.torch.save_model`, not `save_file`.
+
+    `separate_bias` adds the bias in a pass of its own, as burn's own `Linear` does (the
+    tokenizer's attention); without it the bias rides in torch's `linear`, as in
     `ops/src/linear.rs` (the transformer).
     """
 

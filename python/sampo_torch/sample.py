@@ -39,14 +39,14 @@ def sample_codes(logits: Tensor, temperature: float = 1.0, top_k: int = 100, top
     mass = probs.cumsum(dim=1)
     reached = mass >= top_p - 1e-12
     # Shortest prefix reaching top_p: up to the first position where the mass reaches it.
-    keep = torch.where(reached.any(dim=1), reached.int().argmax(dim=1) + 1, torch.full_like(reached[:, 0], probs.shape[1], dtype=torch.int64))
+    keep = torch.where(reached.any(dim=1), reached.int().argmax(dim=1) + 1, probs.shape[1])
     positions = torch.arange(probs.shape[1], device=probs.device)
     probs = torch.where(positions[None, :] < keep[:, None], probs, torch.zeros_like(probs))
     mass = probs.cumsum(dim=1)
     u = torch.rand(rows.shape[0], dtype=torch.float64, generator=generator, device=generator.device if generator is not None else rows.device)
     u = u.to(rows.device) * mass[:, -1]
-    pick = (mass > u[:, None]).int().argmax(dim=1)
-    pick = torch.minimum(pick, keep - 1)
-    # Where no prefix exceeds u (float round-off), the last kept code, as the Rust loop falls back to.
-    pick = torch.where((mass > u[:, None]).any(dim=1), pick, keep - 1)
+    # The first code whose running mass passes u; where none does (float round-off), the last
+    # kept one, as the Rust loop falls back to.
+    passed = mass > u[:, None]
+    pick = torch.where(passed.any(dim=1), passed.int().argmax(dim=1), keep - 1)
     return order.gather(1, pick[:, None]).reshape(lead)

@@ -261,7 +261,8 @@ class AsymmetricTokenizer(nn.Module):
         self.future = Branch(cfg, cfg.future_scales, attends=True)
         self.latent = cfg.latent_size
 
-    def _f32(self, frames: Tensor) -> Tensor:
+    def _as_weights(self, frames: Tensor) -> Tensor:
+        """Frames in the encoders' precision."""
         return frames.to(self.context.encoder.conv_in.weight.dtype)
 
     def forward(self, frames: Tensor, context_frames: int, replace: Optional[list[Tensor]] = None) -> TokenizerOutput:
@@ -272,7 +273,7 @@ class AsymmetricTokenizer(nn.Module):
 
         Shapes: `frames: [batch, T, 3, H, W]` in `[-1, 1]`; `replace[si]: [batch·Tf, pn²]`
         """
-        frames = self._f32(frames)
+        frames = self._as_weights(frames)
         b, t, c, h, w = frames.shape
         tf = t - context_frames
         ctx, fut = frames[:, :context_frames], frames[:, context_frames:]
@@ -306,7 +307,7 @@ class AsymmetricTokenizer(nn.Module):
     def _context_latent(self, ctx: Tensor) -> tuple[Tensor, list[Tensor]]:
         """The context `f_hat` `[batch·Tc, e, latent, latent]` and the context encoder's taps,
         without gradients."""
-        z_ctx, taps = self.context.encoder(_frames_to_batch(self._f32(ctx)))
+        z_ctx, taps = self.context.encoder(_frames_to_batch(self._as_weights(ctx)))
         f_hat = self.context.quantize(z_ctx).f_hat.detach()
         return f_hat, [t.detach() for t in taps]
 
@@ -326,7 +327,7 @@ class AsymmetricTokenizer(nn.Module):
         e = self.future.quantize.embedding.embedding_dim
         f_hat, encoder_taps = self._context_latent(frames[:, :context_frames])
         context_f_hat = self._as_tokens(f_hat, b)
-        z_fut, _ = self.future.encoder(_frames_to_batch(self._f32(frames[:, context_frames:])), _as_memory(encoder_taps, b))
+        z_fut, _ = self.future.encoder(_frames_to_batch(self._as_weights(frames[:, context_frames:])), _as_memory(encoder_taps, b))
         future_indices = self.future.quantize(z_fut).indices
         tf_inputs = torch.cat(self.future.quantize.teacher_forcing_inputs(future_indices, self.latent), 1)
         n_tf = tf_inputs.shape[1]

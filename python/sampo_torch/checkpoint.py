@@ -1,13 +1,15 @@
-"""Finding and loading SAMPO checkpoints: a run dir (`config.json`, `checkpoints/latest` naming
-the newest `step_XXXXXXXX/`), a checkpoint folder, or its `model.safetensors` (bf16 tensors
-with PyTorch names and layouts; the header's metadata holds `stage`, `step`,
+"""Finding and loading SAMPO checkpoints: a run dir (`config.json`, `checkpoints/step_XXXXXXXX/`
+folders, of which the newest whose manifest checks out is used), a checkpoint folder, or its
+`model.safetensors` (bf16 tensors with PyTorch names and layouts; the header's metadata holds `stage`, `step`,
 `tokenizer_config` and, for a transformer, `transformer_config`, from which the module is
 rebuilt: the file alone is enough).
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Union
@@ -21,6 +23,7 @@ from .tokenizer import AsymmetricTokenizer
 from .transformer import SampoTransformer
 
 MODEL_FILE = "model.safetensors"
+MANIFEST = "manifest.json"
 PathLike = Union[str, os.PathLike]
 
 
@@ -47,29 +50,50 @@ class CheckpointMeta:
 
 def resolve(path: PathLike) -> Path:
     """The `model.safetensors` that `path` names: the file itself, a checkpoint folder's, or a
-    run dir's newest (the folder `checkpoints/latest` names; without that file, the highest
-    `step_*` folder that holds weights)."""
+    run dir's newest valid one. A folder's `manifest.json` (the trainer writes it last) must
+    list the file with its size and sha256, as the trainer checks before it resumes or
+    evaluates: a torn or damaged checkpoint is refused, and in a run dir skipped for the
+    next newest, with a warning."""
     p = Path(path)
     if p.is_file():
+        if (p.parent / MANIFEST).is_file():
+            _verify(p.parent)
         return p
     if not p.is_dir():
         raise SampoCheckpointError(f"{p}: no such checkpoint file, checkpoint folder or run dir")
     if (p / MODEL_FILE).is_file():
+        _verify(p)
         return p / MODEL_FILE
     checkpoints = p / "checkpoints"
     if not checkpoints.is_dir():
         raise SampoCheckpointError(f"{p}: neither a checkpoint folder (no {MODEL_FILE}) nor a run dir (no checkpoints/)")
-    latest = checkpoints / "latest"
-    if latest.is_file():
-        name = latest.read_text().strip()
-        file = checkpoints / name / MODEL_FILE
-        if not file.is_file():
-            raise SampoCheckpointError(f"{latest} names {name!r}, but {file} does not exist")
-        return file
-    steps = sorted(d for d in checkpoints.glob("step_*") if (d / MODEL_FILE).is_file())
-    if not steps:
-        raise SampoCheckpointError(f"{p}: no checkpoint in {checkpoints} (no latest, no step_*/{MODEL_FILE})")
-    return steps[-1] / MODEL_FILE
+    steps = sorted((d for d in checkpoints.glob("step_*") if d.is_dir() and not d.name.endswith(".tmp")), reverse=True)
+    for d in steps:
+        try:
+            _verify(d)
+            return d / MODEL_FILE
+        except SampoCheckpointError as e:
+            warnings.warn(f"skipping checkpoint: {e}")
+    raise SampoCheckpointError(f"{p}: no valid checkpoint in {checkpoints}")
+
+
+def _verify(folder: Path) -> None:
+    """Checks the folder's `model.safetensors` against its `manifest.json`."""
+    try:
+        manifest = json.loads((folder / MANIFEST).read_text())
+        entry = next(e for e in manifest["files"] if e["file"] == MODEL_FILE)
+    except (OSError, ValueError, KeyError, TypeError, StopIteration) as e:
+        raise SampoCheckpointError(f"{folder}: no valid {MANIFEST} listing {MODEL_FILE} ({e!r}); the checkpoint is incomplete") from e
+    file = folder / MODEL_FILE
+    size = file.stat().st_size if file.is_file() else None
+    if size != entry["size"]:
+        raise SampoCheckpointError(f"{file}: size differs from {MANIFEST} (expected {entry['size']}, found {size})")
+    digest = hashlib.sha256()
+    with open(file, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    if digest.hexdigest() != entry["sha256"]:
+        raise SampoCheckpointError(f"{file}: sha256 differs from {MANIFEST} (expected {entry['sha256']}, found {digest.hexdigest()})")
 
 
 def read_meta(path: PathLike) -> CheckpointMeta:

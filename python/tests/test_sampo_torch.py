@@ -217,6 +217,33 @@ def test_weights_load_in_another_dtype():
         assert r.frames.dtype == torch.float32 and torch.isfinite(r.frames).all(), dtype
 
 
+def test_a_damaged_checkpoint_is_skipped_for_the_next_newest():
+    import hashlib, json, tempfile, warnings
+    from safetensors.torch import save_file
+    run = Path(tempfile.mkdtemp()) / "run"
+    for step in (1, 2):
+        folder = run / "checkpoints" / f"step_{step:08}"
+        folder.mkdir(parents=True)
+        save_file({"w": torch.full([4], float(step))}, str(folder / "model.safetensors"))
+        data = (folder / "model.safetensors").read_bytes()
+        entry = {"file": "model.safetensors", "size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+        (folder / "manifest.json").write_text(json.dumps({"step": step, "files": [entry]}))
+    assert sampo_torch.resolve(run) == run / "checkpoints/step_00000002/model.safetensors"
+    newest = run / "checkpoints/step_00000002/model.safetensors"
+    damaged = bytearray(newest.read_bytes())
+    damaged[-1] ^= 1
+    newest.write_bytes(bytes(damaged))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert sampo_torch.resolve(run) == run / "checkpoints/step_00000001/model.safetensors"
+    assert "sha256 differs" in str(caught[0].message)
+    try:
+        sampo_torch.resolve(newest.parent)
+        raise AssertionError("a damaged checkpoint folder named outright loads")
+    except sampo_torch.SampoCheckpointError as e:
+        assert "sha256 differs" in str(e)
+
+
 if __name__ == "__main__":
     tests = [(name, f) for name, f in sorted(globals().items()) if name.startswith("test_") and callable(f)]
     failed = 0

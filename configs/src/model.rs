@@ -268,6 +268,11 @@ impl TokenizerConfig {
             "context_scales",
             format!("the last context scale must equal the latent size {latent}, found {:?}", self.context_scales.last()),
         );
+        c.require(
+            self.future_scales.first().is_none_or(|&pn| pn == 1),
+            "future_scales",
+            "must start at 1: a future frame's start token, which carries its action, predicts the first scale's single code",
+        );
         c.require(self.phi_count >= 1, "phi_count", "must be >= 1");
         c.require((0.0..=1.0).contains(&self.phi_ratio), "phi_ratio", "must be in [0, 1]");
         c.require(

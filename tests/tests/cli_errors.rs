@@ -38,6 +38,11 @@ fn scale_larger_than_latent() {
 }
 
 #[test]
+fn future_scales_not_starting_at_one() {
+    assert_refused(&["tokenizer.future_scales=[2,3,4]"], "future_scales: must start at 1");
+}
+
+#[test]
 fn context_not_shorter_than_sequence() {
     assert_refused(&["data.context_frames=5"], "data.context_frames: must be in [1, sequence_length = 4)");
 }

@@ -44,10 +44,14 @@ pub struct SweepRow {
     pub val_ce: Option<f64>,
     /// The last validation cross-entropy of each scale.
     pub val_ce_scale: Vec<f64>,
-    /// Wall time of the size's training, seconds.
+    /// Training time, seconds: the logged windows' steps times their seconds per step, so a
+    /// size trained over several calls counts each part once.
     pub wall_s: f64,
     /// Mean training throughput over the logged windows.
     pub tokens_per_s: f64,
+    /// Training FLOPs: 6 per parameter per token, plus attention's (`sampo_launch::sweep`).
+    #[serde(default)]
+    pub flops: f64,
 }
 
 /// A run-dir file that cannot be written or read back.
@@ -228,6 +232,7 @@ mod tests {
             val_ce_scale: vec![0.25, 1.5],
             wall_s: 2.0,
             tokens_per_s: 48.0,
+            flops: 6.0e9,
         };
         run.write_sweep_row(&row).unwrap();
         assert_eq!(run.read_sweep_row().unwrap(), Some(row));

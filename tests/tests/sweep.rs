@@ -26,8 +26,9 @@ fn sweep_args(sweep_dir: &Path, data: &Path, tok: &Path) -> Vec<String> {
     args
 }
 
-/// Three sizes → sweep.csv with three rows, fit.json, a PNG; interrupting
-/// and rerunning finishes only what was missing.
+/// Three sizes → sweep.csv with three rows, fit.json, a PNG; interrupting (a kill mid-size,
+/// or the sweep's own time limit) and rerunning finishes only what was missing, bitwise
+/// where an uninterrupted sweep ends.
 #[test]
 fn sweep_over_three_tiny_depths_resumes_what_is_missing() {
     let dir = tempfile::tempdir().unwrap();
@@ -69,6 +70,33 @@ fn sweep_over_three_tiny_depths_resumes_what_is_missing() {
     let png = std::fs::read(sweep.join("sweep.png")).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
     let fit: serde_json::Value = serde_json::from_slice(&std::fs::read(sweep.join("fit.json")).unwrap()).unwrap();
-    assert!(fit["alpha"].is_number() || fit["note"].is_string(), "{fit}");
+    for against in ["parameters", "compute"] {
+        let law = &fit[against]["power_law"];
+        let (alpha, [lo, hi]) = (law["alpha"].as_f64().unwrap(), [0, 1].map(|i| law["alpha_ci90"][i].as_f64().unwrap()));
+        assert!(lo <= alpha && alpha <= hi, "{fit}");
+    }
+    let flops: Vec<f64> = lines[1..].iter().map(|l| l.split(',').next_back().unwrap().parse().unwrap()).collect();
+    assert!(flops[0] < flops[1] && flops[1] < flops[2], "{flops:?}");
+
+    // The same sweep, once uninterrupted and once stopped by its time limit (each size gets
+    // what is left of it: here nothing, so one step) and rerun: every size ends bitwise alike.
+    let straight = dir.path().join("straight");
+    let out = run_args("sampo-launch", &sweep_args(&straight, &data, &tok), dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let sliced = dir.path().join("sliced");
+    let first_slice = [sweep_args(&sliced, &data, &tok), vec!["--time-limit".into(), "0.001".into()]].concat();
+    let out = run_args("sampo-launch", &first_slice, dir.path());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(75), "{stderr}");
+    assert!(stderr.contains("sweep: tiny-1 stopped at step 1 of 8 (--time-limit): rerun the same command to continue"), "{stderr}");
+    assert!(!sliced.join("sweep.csv").exists());
+    let out = run_args("sampo-launch", &sweep_args(&sliced, &data, &tok), dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for size in ["tiny-1", "tiny-2", "tiny-3"] {
+        let newest = |sweep: &Path| sampo_checkpoint::newest_valid(&sweep.join(size)).unwrap();
+        for other in [&sweep, &sliced] {
+            sampo_tests::assert_bitwise(&newest(&straight), &newest(other));
+        }
+    }
     let _ = repo();
 }

@@ -68,6 +68,10 @@ struct SweepArgs {
     /// Folder of the sweep (one run dir per size, sweep.csv, fit.json, sweep.png).
     #[arg(long, default_value = "runs/sweep")]
     sweep_dir: PathBuf,
+    /// Seconds this call may train for (a GPU lent in slices): each size gets what is left as
+    /// its train.time_limit_s; out of time, the sweep exits 75 and the same command continues it.
+    #[arg(long)]
+    time_limit: Option<f64>,
     #[command(flatten)]
     supervision: SupervisionArgs,
 }
@@ -122,6 +126,7 @@ fn sweep_main(cli: SweepArgs) -> ! {
         steps: cli.steps,
         tokens: cli.tokens,
         sweep_dir: cli.sweep_dir,
+        time_limit_s: cli.time_limit,
     };
     // Each size resumes its own run dir, so a rerun sweep continues where it stopped.
     let sup = cli.supervision.supervision(Resume::Newest);

@@ -26,26 +26,40 @@ def scale_offset(scales: list[int], k: int) -> int:
     return scale_tokens(scales[:k])
 
 
-def _from_dict(cls, data: dict[str, Any], what: str):
-    if not isinstance(data, dict):
-        raise ConfigError(f"{what}: expected a JSON object, found {type(data).__name__}")
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError(f"{what}: unknown keys {unknown} (a newer SAMPO model than this package knows?)")
-    required = [f.name for f in dataclasses.fields(cls)
-                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
-    missing = [n for n in required if n not in data]
-    if missing:
-        raise ConfigError(f"{what}: missing keys {missing}")
-    cfg = cls(**data)
-    cfg.check(what)
-    return cfg
+class _FromHeader:
+    """Reading a config from a checkpoint header's JSON: every key known, every required one
+    present, then the config's own checks. `HEADER_KEY` names it in errors."""
+
+    HEADER_KEY = "config"
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], what: Optional[str] = None):
+        what = what or cls.HEADER_KEY
+        if not isinstance(data, dict):
+            raise ConfigError(f"{what}: expected a JSON object, found {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ConfigError(f"{what}: unknown keys {unknown} (a newer SAMPO model than this package knows?)")
+        required = [f.name for f in dataclasses.fields(cls)
+                    if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+        missing = [n for n in required if n not in data]
+        if missing:
+            raise ConfigError(f"{what}: missing keys {missing}")
+        cfg = cls(**data)
+        cfg.check(what)
+        return cfg
+
+    @classmethod
+    def from_json(cls, text: str, what: Optional[str] = None):
+        return cls.from_dict(json.loads(text), what)
 
 
 @dataclass(frozen=True)
-class TokenizerConfig:
+class TokenizerConfig(_FromHeader):
     """The asymmetric multi-scale VQ tokenizer (paper table A); defaults as in model.rs."""
+
+    HEADER_KEY = "tokenizer_config"
 
     image_size: int
     channels: list[int]
@@ -60,14 +74,6 @@ class TokenizerConfig:
     phi_ratio: float = 0.5
     cross_attn_heads: int = 8
     cross_attn_max_resolution: int = 32
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], what: str = "tokenizer_config") -> "TokenizerConfig":
-        return _from_dict(cls, data, what)
-
-    @classmethod
-    def from_json(cls, text: str, what: str = "tokenizer_config") -> "TokenizerConfig":
-        return cls.from_dict(json.loads(text), what)
 
     @property
     def latent_size(self) -> int:
@@ -106,8 +112,10 @@ class TokenizerConfig:
 
 
 @dataclass(frozen=True)
-class TransformerConfig:
+class TransformerConfig(_FromHeader):
     """The scale-wise autoregressive transformer (paper table B); `w = 64·d, h = d` unless set."""
+
+    HEADER_KEY = "transformer_config"
 
     depth: int
     width: Optional[int] = None
@@ -118,14 +126,6 @@ class TransformerConfig:
     reward_head: bool = False
     motion_prompt: bool = False
     attention_chunk_frames: Optional[int] = None
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any], what: str = "transformer_config") -> "TransformerConfig":
-        return _from_dict(cls, data, what)
-
-    @classmethod
-    def from_json(cls, text: str, what: str = "transformer_config") -> "TransformerConfig":
-        return cls.from_dict(json.loads(text), what)
 
     @property
     def resolved_width(self) -> int:

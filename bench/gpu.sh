@@ -363,6 +363,7 @@ recipe)
             extra=(--set "data.root=$data" --set data.mixture=configs/mixtures/metaworld_plate_slide.toml --set "run_dir=runs/finetune_$arm"
                 --set "train.steps=$steps" --set "optim.warmup_steps=$((steps / 10))" --set "train.eval_every=$((steps / 4))" --set "train.checkpoint_every=$steps")
             if [ "$arm" = tuned ]; then extra+=(--set train.init_from=runs/metaworld_transformer); fi
+            for kv in ${RECIPE_SET:-}; do extra+=(--set "$kv"); done
             bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml "${extra[@]}" --resume > "$out/finetune_$arm.log" 2>&1
             tail -3 "$out/finetune_$arm.log"
             bench/bin/sampo-eval --device cuda --checkpoint "runs/finetune_$arm" --context 2 --horizon 10 --samples 8 \

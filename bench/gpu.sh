@@ -98,9 +98,10 @@ build)
     tests=$(cargo test --release --no-default-features --features tch -p sampo-ops --lib --no-run 2>&1 \
         | sed -n 's/.*Executable .*(\(.*\))$/\1/p')
     cp "$tests" bench/bin/ops-tests && strip bench/bin/ops-tests
-    # sampo-data is CPU-only and links no MPI: the workspace's own build runs there as it is.
-    (unset CARGO_TARGET_DIR; cargo build --release -p sampo-data --bin sampo-data)
-    cp target/release/sampo-data bench/bin/ && strip bench/bin/sampo-data
+    # sampo-data and sampo-launch link neither LibTorch nor MPI: the workspace's own builds run
+    # there as they are (one worker is started without mpirun, which that machine lacks).
+    (unset CARGO_TARGET_DIR; cargo build --release -p sampo-data --bin sampo-data -p sampo-launch --bin sampo-launch)
+    for b in sampo-data sampo-launch; do cp "target/release/$b" bench/bin/ && strip "bench/bin/$b"; done
     ls -la bench/bin
     ;;
 cpu)

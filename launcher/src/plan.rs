@@ -110,7 +110,7 @@ pub fn resolve_world(workers: Option<usize>, hostfile: Option<&Path>, env: &BTre
 /// A command ready to spawn.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct LaunchCommand {
-    /// `mpirun` or `srun`.
+    /// `mpirun` or `srun` (or the worker itself, alone).
     pub program: String,
     /// Its arguments, the worker's program and arguments last.
     pub args: Vec<String>,
@@ -136,8 +136,13 @@ pub fn env_contract(log_dir: &Path, world: &World, restart: usize, threads: usiz
     WorkerEnv { log_dir: Some(log_dir.to_path_buf()), world_size: Some(world.workers()), restart_count: restart, threads: Some(threads) }.to_vars()
 }
 
-/// The `mpirun` or `srun` command that starts `worker` with `worker_args` on every rank.
+/// The `mpirun` or `srun` command that starts `worker` with `worker_args` on every rank; one
+/// local worker is started as it is, rank 0 of 1, so that a machine without Open MPI (a lent
+/// GPU, say) can launch and sweep.
 pub fn command(world: &World, worker: &Path, worker_args: &[String], env: BTreeMap<String, String>, as_root: bool) -> LaunchCommand {
+    if *world == (World::Local { workers: 1 }) {
+        return LaunchCommand { program: worker.display().to_string(), args: worker_args.to_vec(), env };
+    }
     let mut args: Vec<String> = Vec::new();
     let program = match world {
         World::Slurm { workers, mpi, .. } => {
@@ -228,6 +233,11 @@ mod tests {
         assert_eq!(&cmd.args[..6], ["--allow-run-as-root", "--oversubscribe", "--bind-to", "none", "-np", "2"]);
         assert!(cmd.args.windows(2).any(|w| w == ["-x", "SAMPO_LOG_DIR"]));
         assert_eq!(cmd.args.last().unwrap(), "sampo-train");
+
+        let alone = resolve_world(Some(1), None, &BTreeMap::new()).unwrap();
+        let cmd = command(&alone, Path::new("sampo-train"), &["--resume".into()], env_contract(Path::new("logs"), &alone, 0, 2), true);
+        assert_eq!((cmd.program.as_str(), &cmd.args[..]), ("sampo-train", &["--resume".to_string()][..]), "one worker needs no mpirun");
+        assert_eq!(cmd.env["SAMPO_WORLD_SIZE"], "1");
     }
 
     #[test]

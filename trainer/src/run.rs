@@ -51,10 +51,11 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
     }
     // Checked on every rank before anything moves, so that all refuse alike.
     let resume_point = match resume {
-        Resume::From(chosen) => {
-            ensure!(cfg.train.checkpoint_url.is_none(), "--resume-from with train.checkpoint_url: the mirror keeps the newer checkpoints, which a restart would continue; resume with --resume, or unset the mirror");
-            Some(ckpt::resume_point(&cfg.run_dir, chosen)?)
+        Resume::From(chosen) if cfg.train.checkpoint_url.is_some() => {
+            let message = "with train.checkpoint_url the mirror keeps the newer checkpoints, which a restart would continue: resume with --resume, or unset the mirror";
+            return Err(ckpt::CheckpointError::NotAResumePoint { path: chosen.clone(), message: message.into() }.into());
         }
+        Resume::From(chosen) => Some(ckpt::resume_point(&cfg.run_dir, chosen)?),
         _ => None,
     };
     let resuming = resume_point.is_some() || (*resume == Resume::Newest && ckpt::newest_valid(&cfg.run_dir).is_some());

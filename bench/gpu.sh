@@ -13,7 +13,8 @@
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
 #   bash bench/gpu.sh all [OUT_DIR]    # on the GPU machine: test, train and run in one go, OUT_DIR.tar.gz
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
-#   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all)
+#   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all, finetune)
+#   bash bench/gpu.sh sweep OUT S TOKENS  # on the GPU machine: SAMPO-S/B/L over the recipe's tokenizer, S seconds a call
 #   bash bench/gpu.sh rollout          # on the GPU machine: BAIR-protocol rollouts, ours against PyTorch
 #   bash bench/gpu.sh scale [OUT_DIR]  # on a GPU host: SAMPO-B data-parallel on 1, 2, 4, 8 GPUs
 #
@@ -374,6 +375,33 @@ recipe)
         done
         ;;
     esac
+    ;;
+sweep)
+    # SAMPO-S, -B and -L over the recipe's tokenizer (bash bench/gpu.sh recipe tokenizer first,
+    # on the same machine), on the same data stream and TOKENS per size; resumable in slices:
+    # a call trains for at most SECONDS and exits 75 until every size is done, the same call
+    # continuing it. Then each size scored as the recipe's eval scores.
+    #   bash bench/gpu.sh sweep [OUT_DIR] [SECONDS] TOKENS
+    out="${2:-runs/gpu_sweep}"
+    secs="${3:-540}"
+    tokens="${4:?the token budget per size (measure the tokens per second of each size with bench/gpu.sh run first)}"
+    mkdir -p "$out"
+    torch_libs
+    nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+    data="$(recipe_data)"
+    sweep_dir=runs/metaworld_sweep
+    rc=0
+    bench/bin/sampo-launch sweep --config configs/runs/metaworld_transformer.toml --set "data.root=$data" \
+        --sizes S,B,L --tokens "$tokens" --workers 1 --sweep-dir "$sweep_dir" --time-limit "$secs" >> "$out/sweep.log" 2>&1 || rc=$?
+    tail -4 "$out/sweep.log"
+    for f in sweep.csv fit.json sweep.png; do if [ -f "$sweep_dir/$f" ]; then cp "$sweep_dir/$f" "$out/"; fi; done
+    for size in S B L; do if [ -f "$sweep_dir/$size/metrics.jsonl" ]; then cp "$sweep_dir/$size/metrics.jsonl" "$out/${size}_metrics.jsonl"; fi; done
+    [ "$rc" = 0 ] || exit "$rc"
+    for size in S B L; do
+        bench/bin/sampo-eval --device cuda --checkpoint "$sweep_dir/$size" --context 2 --horizon 10 --samples 8 \
+            --out "runs/metaworld_sweep_eval/$size" 2>&1 | tee "$out/${size}_eval.log" | tail -8
+        cp "runs/metaworld_sweep_eval/$size/report.json" "$out/${size}_report.json"
+    done
     ;;
 run)
     out="${2:-runs/gpu_bench}"

@@ -368,7 +368,9 @@ recipe)
             for kv in ${RECIPE_SET:-}; do extra+=(--set "$kv"); done
             bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml "${extra[@]}" --resume > "$out/finetune_$arm.log" 2>&1
             tail -3 "$out/finetune_$arm.log"
-            bench/bin/sampo-eval --device cuda --checkpoint "runs/finetune_$arm" --context 2 --horizon 10 --samples 8 \
+            # EVAL_ARGS: more sampo-eval flags (say --lpips-net alexnet where only those weights travelled).
+            # shellcheck disable=SC2086
+            bench/bin/sampo-eval --device cuda --checkpoint "runs/finetune_$arm" --context 2 --horizon 10 --samples 8 ${EVAL_ARGS:-} \
                 --out "runs/finetune_${arm}_eval" 2>&1 | tee "$out/finetune_${arm}_eval.log" | tail -12
             cp "runs/finetune_${arm}_eval/report.json" "$out/finetune_${arm}_report.json"
             rm -rf "${out:?}/finetune_$arm" && cp -r "runs/finetune_$arm" "$out/finetune_$arm" && rm -rf "$out/finetune_$arm/checkpoints"

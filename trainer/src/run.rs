@@ -52,7 +52,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
     // Checked on every rank before anything moves, so that all refuse alike.
     let resume_point = match resume {
         Resume::From(chosen) if cfg.train.checkpoint_url.is_some() => {
-            let message = "with train.checkpoint_url the mirror keeps the newer checkpoints, which a restart would continue: resume with --resume, or unset the mirror";
+            let message =
+                "with train.checkpoint_url the mirror keeps the newer checkpoints, which a restart would continue: resume with --resume, or unset the mirror";
             return Err(ckpt::CheckpointError::NotAResumePoint { path: chosen.clone(), message: message.into() }.into());
         }
         Resume::From(chosen) => Some(ckpt::resume_point(&cfg.run_dir, chosen)?),

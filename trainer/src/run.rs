@@ -59,6 +59,8 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
         Resume::From(chosen) => Some(ckpt::resume_point(&cfg.run_dir, chosen)?),
         _ => None,
     };
+    // Whether the run continues a checkpoint of its own here (one only in the mirror is
+    // restored over the initial weights, whatever they were).
     let resuming = resume_point.is_some() || (*resume == Resume::Newest && ckpt::newest_valid(&cfg.run_dir).is_some());
     let local_rank = collective.local_rank();
     let chosen = cfg.device.gpu_index(local_rank).map_or(cfg.device, |gpu| DeviceSpec::Cuda(Some(gpu)));
@@ -88,13 +90,13 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
             let model = initial_weights(cfg, tokenizer(&cfg.tokenizer, &device), resuming)?;
             let perceptual = TokenizerObjective::perceptual(cfg, &device);
             let objective = TokenizerObjective { shape, device: base.clone(), perceptual, code_noise: TokenizerObjective::code_noise(cfg) };
-            run_loop(cfg, &objective, model, index, collective, resume_point.as_deref(), resuming, &base, micro)
+            run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
         }
         StageConfig::Transformer { model, tokenizer_checkpoint } => {
             let tok = load_tokenizer(cfg, tokenizer_checkpoint, &base)?;
             let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resuming)?;
             let objective = TransformerObjective { tokenizer: tok, shape, device: base.clone(), dtype: float_dtype(cfg.train.precision) };
-            run_loop(cfg, &objective, model, index, collective, resume_point.as_deref(), resuming, &base, micro)
+            run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
         }
     }
 }
@@ -164,17 +166,16 @@ fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: Cli
     StreamSpec { split, seed: cfg.seed, slots, seq_len: shape.frames, image_size: shape.size, action_dim: shape.action_dim }
 }
 
-/// The run on this rank: the model trained by `objective` from step 0 or, `resuming`, from
-/// `resume_point` or else the newest checkpoint, `micro` clips (see [`micro_batch`]) to a
-/// micro-step.
+/// The run on this rank: the model trained by `objective` from where `resume` says (its
+/// `resume_point` checked and resolved), `micro` clips (see [`micro_batch`]) to a micro-step.
 fn run_loop<O: Objective>(
     cfg: &RunConfig,
     objective: &O,
     model: O::Model,
     index: Arc<MixtureIndex>,
     collective: &dyn Collective,
+    resume: &Resume,
     resume_point: Option<&Path>,
-    resuming: bool,
     base: &Device,
     micro: usize,
 ) -> anyhow::Result<TrainOutcome> {
@@ -183,10 +184,11 @@ fn run_loop<O: Objective>(
     let mut trainer = Trainer::new(model, &cfg.optim, settings, collective, base);
     trainer.profile = cfg.train.profile;
     let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
-    let state = match resume_point {
-        Some(dir) => Some(rewound_state(cfg, collective, dir, trainer.layout())?),
-        None if resuming => resume_state(cfg, collective, mirror.as_ref(), trainer.layout())?,
-        None => None,
+    let state = match (resume_point, resume) {
+        (Some(dir), _) => Some(rewound_state(cfg, collective, dir, trainer.layout())?),
+        // The mirror may hold a newer checkpoint than the run dir, or the only one.
+        (None, Resume::Newest) => resume_state(cfg, collective, mirror.as_ref(), trainer.layout())?,
+        (None, _) => None,
     };
     let start = match state {
         Some(state) => {

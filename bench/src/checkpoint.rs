@@ -38,7 +38,7 @@ fn main() -> anyhow::Result<()> {
     let files = |step: u64| {
         let meta = TrainMeta { step, adam_t: step, world_size: 1, global_batch: 8, layout: layout.clone(), config: run.clone() };
         let state = TrainState { meta, master: master.clone(), adam_m: m.clone(), adam_v: v.clone() };
-        let model_meta = ModelMeta { stage: Stage::Transformer, step, tokenizer: tok.clone(), transformer: Some(cfg.clone()) };
+        let model_meta = ModelMeta { stage: Stage::Transformer, step, tokenizer: tok.clone(), transformer: Some(cfg.clone()), tokenizer_sha256: None };
         move || ckpt::checkpoint_files(model_meta, state)
     };
 

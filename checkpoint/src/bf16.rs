@@ -118,7 +118,7 @@ mod tests {
         let mut cfg: TransformerConfig = load("model/tiny.toml");
         cfg.reward_head = true;
         cfg.motion_prompt = true;
-        let meta = ModelMeta { stage: Stage::Transformer, step: 3, tokenizer: tok.clone(), transformer: Some(cfg.clone()) };
+        let meta = ModelMeta { stage: Stage::Transformer, step: 3, tokenizer: tok.clone(), transformer: Some(cfg.clone()), tokenizer_sha256: None };
         let transformer = sampo_model::transformer::transformer(&cfg, &tok, &device);
         let (layout, values) = flat(&transformer);
         same_as_burn(transformer, layout, values, &meta);

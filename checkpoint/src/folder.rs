@@ -123,6 +123,14 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_path_buf(), source }
 }
 
+/// The hex sha256 of a file's bytes.
+pub fn file_sha256(path: &Path) -> Result<String, CheckpointError> {
+    let mut hasher = Sha256::new();
+    let mut file = std::fs::File::open(path).map_err(io(path))?;
+    std::io::copy(&mut file, &mut hasher).map_err(io(path))?;
+    Ok(hex(&hasher.finalize()))
+}
+
 pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }

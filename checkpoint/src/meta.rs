@@ -21,12 +21,17 @@ pub struct ModelMeta {
     pub tokenizer: TokenizerConfig,
     /// The transformer, for a transformer checkpoint.
     pub transformer: Option<TransformerConfig>,
+    /// For a transformer, the sha256 of the tokenizer weights (`model.safetensors`) it was
+    /// trained over: a tokenizer retrained with the same config gives other codes, which
+    /// only this tells apart.
+    pub tokenizer_sha256: Option<String>,
 }
 
 const STAGE: &str = "stage";
 const STEP: &str = "step";
 const TOKENIZER: &str = "tokenizer_config";
 const TRANSFORMER: &str = "transformer_config";
+const TOKENIZER_SHA256: &str = "tokenizer_sha256";
 
 impl ModelMeta {
     /// As safetensors header strings (Python reads them with `safe_open(...).metadata()`).
@@ -38,6 +43,9 @@ impl ModelMeta {
         ]);
         if let Some(t) = &self.transformer {
             header.insert(TRANSFORMER.to_string(), json(t));
+        }
+        if let Some(sha) = &self.tokenizer_sha256 {
+            header.insert(TOKENIZER_SHA256.to_string(), sha.clone());
         }
         header
     }
@@ -59,6 +67,7 @@ impl ModelMeta {
             step: field(STEP).and_then(|s| s.parse().ok()).unwrap_or(0),
             tokenizer: typed(required(TOKENIZER)?, TOKENIZER, path)?,
             transformer: parse(TRANSFORMER)?.map(|v| typed(v, TRANSFORMER, path)).transpose()?,
+            tokenizer_sha256: field(TOKENIZER_SHA256).map(str::to_string),
         })
     }
 
@@ -68,6 +77,20 @@ impl ModelMeta {
         self.transformer
             .as_ref()
             .ok_or_else(|| CheckpointError::Incompatible { path: path.to_path_buf(), message: "a transformer checkpoint without its config".into() })
+    }
+
+    /// Refuses a tokenizer other than the one this transformer was trained over: `tokenizer`
+    /// is that tokenizer's weights file (a header from before the fingerprint checks nothing).
+    pub fn expect_tokenizer_file(&self, tokenizer: &Path) -> Result<(), CheckpointError> {
+        let Some(want) = &self.tokenizer_sha256 else { return Ok(()) };
+        let found = crate::file_sha256(tokenizer)?;
+        if &found == want {
+            return Ok(());
+        }
+        let message = format!(
+            "not the tokenizer the transformer was trained over (its weights' sha256 {found}, the transformer's header names {want}): retrained since?"
+        );
+        Err(CheckpointError::Incompatible { path: tokenizer.to_path_buf(), message })
     }
 
     /// Refuses a checkpoint of another stage than `stage`, naming both.

@@ -40,6 +40,8 @@ class CheckpointMeta:
     step: int
     tokenizer: TokenizerConfig
     transformer: Optional[TransformerConfig]
+    tokenizer_sha256: Optional[str] = None
+    """For a transformer: the sha256 of the tokenizer weights it was trained over."""
 
     @property
     def run_dir(self) -> Optional[Path]:
@@ -88,12 +90,17 @@ def _verify(folder: Path) -> None:
     size = file.stat().st_size if file.is_file() else None
     if size != entry["size"]:
         raise SampoCheckpointError(f"{file}: size differs from {MANIFEST} (expected {entry['size']}, found {size})")
+    found = _sha256(file)
+    if found != entry["sha256"]:
+        raise SampoCheckpointError(f"{file}: sha256 differs from {MANIFEST} (expected {entry['sha256']}, found {found})")
+
+
+def _sha256(file: Path) -> str:
     digest = hashlib.sha256()
     with open(file, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
-    if digest.hexdigest() != entry["sha256"]:
-        raise SampoCheckpointError(f"{file}: sha256 differs from {MANIFEST} (expected {entry['sha256']}, found {digest.hexdigest()})")
+    return digest.hexdigest()
 
 
 def read_meta(path: PathLike) -> CheckpointMeta:
@@ -120,7 +127,8 @@ def read_meta(path: PathLike) -> CheckpointMeta:
     except (ConfigError, json.JSONDecodeError, TypeError) as e:
         raise SampoCheckpointError(f"{file}: metadata: {e}") from e
     step = int(header["step"]) if header.get("step", "").isdigit() else 0
-    return CheckpointMeta(file=file, stage=stage, step=step, tokenizer=tokenizer, transformer=transformer)
+    return CheckpointMeta(file=file, stage=stage, step=step, tokenizer=tokenizer, transformer=transformer,
+                          tokenizer_sha256=header.get("tokenizer_sha256"))
 
 
 def _count_and_first_three(names: list[str]) -> str:
@@ -198,6 +206,10 @@ def load(path: PathLike, tokenizer: Union[None, PathLike, AsymmetricTokenizer] =
         if tok_meta.stage != "tokenizer":
             raise SampoCheckpointError(f"{tok_meta.file}: a {tok_meta.stage} checkpoint, where {meta.file} needs its tokenizer")
         tok, where, tok_cfg = None, tok_meta.file, tok_meta.tokenizer
+        # The same config retrained gives other codes: the header names the weights it means.
+        if meta.tokenizer_sha256 is not None and _sha256(tok_meta.file) != meta.tokenizer_sha256:
+            raise SampoCheckpointError(f"{tok_meta.file}: not the tokenizer {meta.file} was trained over (its header names "
+                                       f"weights of sha256 {meta.tokenizer_sha256}): retrained since?")
     if tok_cfg != meta.tokenizer:
         raise SampoCheckpointError(f"{meta.file} was trained over another tokenizer than {where}: "
                                    f"{_config_difference(meta.tokenizer, tok_cfg)}")

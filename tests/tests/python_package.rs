@@ -52,6 +52,22 @@ fn python_package_computes_what_we_compute() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+
+    // A tokenizer of the same config trained again (another seed) gives other codes: the
+    // transformer's header names its tokenizer's weights, and both readers refuse the other.
+    let retrained = dir.path().join("retrained");
+    let again = [&short[..], &["train.steps=6", "seed=1"]].concat();
+    assert_ok(&run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &retrained, &data, &again), dir.path()), "retrained tokenizer");
+    let refusal = "not the tokenizer";
+    let eval_out = dir.path().join("eval");
+    let args = ["--checkpoint", tr.to_str().unwrap(), "--tokenizer", retrained.to_str().unwrap(), "--weights", "/none", "--out", eval_out.to_str().unwrap()];
+    let out = sampo_tests::run("sampo-eval", &args, dir.path());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.code() == Some(2) && stderr.contains(refusal), "sampo-eval: {stderr}");
+    let load = format!("import sampo_torch; sampo_torch.load({:?}, tokenizer={:?})", tr.display().to_string(), retrained.display().to_string());
+    let out = std::process::Command::new(torch_python()).args(["-c", &load]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("SampoCheckpointError") && stderr.contains(refusal), "sampo_torch.load: {stderr}");
 }
 
 /// The package's own tests, which need no checkpoint: its operators against torch's, the

@@ -17,12 +17,14 @@ pub(crate) struct Checkpointer<'a> {
     cfg: &'a RunConfig,
     writer: Option<ckpt::BackgroundWriter>,
     world: usize,
+    tokenizer_sha256: Option<String>,
 }
 
 impl<'a> Checkpointer<'a> {
-    pub(crate) fn new(cfg: &'a RunConfig, collective: &dyn Collective, mirror: Option<sampo_store::Store>) -> Self {
+    /// `tokenizer_sha256`: the weights a transformer trains over, named in its checkpoints.
+    pub(crate) fn new(cfg: &'a RunConfig, collective: &dyn Collective, mirror: Option<sampo_store::Store>, tokenizer_sha256: Option<String>) -> Self {
         let writer = (collective.rank() == 0).then(|| ckpt::BackgroundWriter::default().with_mirror(mirror));
-        Checkpointer { cfg, writer, world: collective.world_size() }
+        Checkpointer { cfg, writer, world: collective.world_size(), tokenizer_sha256 }
     }
 
     /// Saves after step `done` when it is the run's `last` or falls on `train.checkpoint_every`.
@@ -47,7 +49,13 @@ impl<'a> Checkpointer<'a> {
             config: cfg.clone(),
         };
         let state = TrainState { meta, master, adam_m, adam_v };
-        let model_meta = ModelMeta { stage: O::STAGE, step, tokenizer: cfg.tokenizer.clone(), transformer: cfg.stage.model().cloned() };
+        let model_meta = ModelMeta {
+            stage: O::STAGE,
+            step,
+            tokenizer: cfg.tokenizer.clone(),
+            transformer: cfg.stage.model().cloned(),
+            tokenizer_sha256: self.tokenizer_sha256.clone(),
+        };
         // Only the copy off the device happens here; the bf16 conversion and every write run
         // on the writer's thread.
         let files = move || ckpt::checkpoint_files(model_meta, state);

@@ -93,9 +93,10 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
         }
         StageConfig::Transformer { model, tokenizer_checkpoint } => {
-            let tok = load_tokenizer(cfg, tokenizer_checkpoint, &base)?;
+            let (tok, tokenizer_sha256) = load_tokenizer(cfg, tokenizer_checkpoint, &base)?;
             let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resuming)?;
-            let objective = TransformerObjective { tokenizer: tok, shape, device: base.clone(), dtype: float_dtype(cfg.train.precision) };
+            let dtype = float_dtype(cfg.train.precision);
+            let objective = TransformerObjective { tokenizer: tok, tokenizer_sha256, shape, device: base.clone(), dtype };
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
         }
     }
@@ -150,7 +151,9 @@ fn index_options(cfg: &RunConfig) -> IndexOptions {
     }
 }
 
-fn load_tokenizer(cfg: &RunConfig, source: &Path, device: &Device) -> anyhow::Result<AsymmetricTokenizer> {
+/// The frozen tokenizer a transformer trains over, and its weights' sha256 (which the
+/// transformer's checkpoints record).
+fn load_tokenizer(cfg: &RunConfig, source: &Path, device: &Device) -> anyhow::Result<(AsymmetricTokenizer, String)> {
     let located = ckpt::resolve(&source.to_string_lossy(), &ckpt::RunDir::new(&cfg.run_dir).downloads())
         .context("the tokenizer checkpoint (train the tokenizer first)")?;
     let file = located.model_file();
@@ -159,7 +162,7 @@ fn load_tokenizer(cfg: &RunConfig, source: &Path, device: &Device) -> anyhow::Re
     let stored = meta.tokenizer;
     ensure!(stored == cfg.tokenizer, "{}: trained with a different tokenizer config than the run's `tokenizer` ({stored:?})", file.display());
     tracing::info!("tokenizer from {}", located.dir.display());
-    Ok(ckpt::load_model(tokenizer(&cfg.tokenizer, device), &file)?)
+    Ok((ckpt::load_model(tokenizer(&cfg.tokenizer, device), &file)?, ckpt::file_sha256(&file)?))
 }
 
 fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: ClipShape) -> StreamSpec {
@@ -210,7 +213,7 @@ fn run_loop<O: Objective>(
     let loader = Prefetcher::spawn(index, stream(cfg, Split::Train, rank_slots(global_batch, rank, world), shape), start..steps, loader_threads(cfg));
     let ahead = cfg.data.prepare_ahead.unwrap_or(matches!(cfg.device, DeviceSpec::Cuda(_)));
     let mut batches = BatchStream::new(objective.clone(), loader, micro, start..steps, base.clone(), ahead);
-    let mut checkpoints = Checkpointer::new(cfg, collective, mirror);
+    let mut checkpoints = Checkpointer::new(cfg, collective, mirror, objective.tokenizer_sha256());
     let heartbeat = Heartbeat::new(&cfg.run_dir, rank)?;
     log.start(start);
     let started = Instant::now();
@@ -366,7 +369,7 @@ mod tests {
         let device = Device::flex();
         device.seed(1);
         let source = tokenizer(&cfg.tokenizer, &device);
-        let meta = ModelMeta { stage: Stage::Tokenizer, step: 7, tokenizer: cfg.tokenizer.clone(), transformer: None };
+        let meta = ModelMeta { stage: Stage::Tokenizer, step: 7, tokenizer: cfg.tokenizer.clone(), transformer: None, tokenizer_sha256: None };
         let bytes = ckpt::model_safetensors(&source, &meta).unwrap();
         ckpt::publish(&source_dir, 7, &[(ckpt::MODEL_FILE, &bytes)]).unwrap();
 

@@ -25,6 +25,10 @@ pub trait Objective: Clone + Send + 'static {
     type Batch: Send + 'static;
     /// The stage it trains.
     const STAGE: Stage;
+    /// The sha256 of the tokenizer weights it trains over, for a stage that has one.
+    fn tokenizer_sha256(&self) -> Option<String> {
+        None
+    }
     /// Uploads `clips` (and tokenizes them, for the transformer). On a GPU the trainer calls
     /// it up to two steps ahead on a stream of its own, elsewhere as the step asks for the
     /// batch; either way it reads nothing back from the device, since a read waits for all
@@ -198,6 +202,8 @@ impl Objective for TokenizerObjective {
 pub struct TransformerObjective {
     /// The frozen tokenizer (inner backend, no gradients).
     pub tokenizer: AsymmetricTokenizer,
+    /// Its weights' sha256, recorded in every checkpoint.
+    pub tokenizer_sha256: String,
     /// Clip layout.
     pub shape: ClipShape,
     /// Where the tokenizer runs (the training device without autodiff).
@@ -226,6 +232,10 @@ impl Objective for TransformerObjective {
     type Model = SampoTransformer;
     type Batch = TransformerBatch;
     const STAGE: Stage = Stage::Transformer;
+
+    fn tokenizer_sha256(&self) -> Option<String> {
+        Some(self.tokenizer_sha256.clone())
+    }
 
     /// Tokenizes clips on the inner backend and lays them out for the transformer.
     fn prepare(&self, clips: &[Clip]) -> TransformerBatch {
@@ -331,7 +341,13 @@ mod tests {
         let _rng = crate::lock_backend_rng();
         let device = Device::flex();
         device.seed(7);
-        let objective = TransformerObjective { tokenizer: tokenizer(&tok_cfg, &device), shape: SHAPE, device: device.clone(), dtype: FloatDType::F32 };
+        let objective = TransformerObjective {
+            tokenizer: tokenizer(&tok_cfg, &device),
+            tokenizer_sha256: String::new(),
+            shape: SHAPE,
+            device: device.clone(),
+            dtype: FloatDType::F32,
+        };
         let model = transformer(&model_cfg, &tok_cfg, &device.clone().autodiff());
         let settings = StepSettings { grad_clip: 0.0, dtype: FloatDType::F32, seed: 7 };
         let mut trainer = Trainer::new(model, &optim, settings, &crate::SingleProcess, &device);

@@ -157,7 +157,7 @@ fn locate(cli: &Cli) -> anyhow::Result<TrainedPair> {
     let model_path = model.model_file();
     let meta = ckpt::ModelMeta::read(&model_path)?;
     let model_cfg = meta.transformer(&model_path)?.clone();
-    let tok_cfg = meta.tokenizer;
+    let tok_cfg = meta.tokenizer.clone();
     let run_config = match &model.run_dir {
         Some(dir) => ckpt::RunDir::new(dir).read_config()?,
         None => None,
@@ -175,6 +175,7 @@ fn locate(cli: &Cli) -> anyhow::Result<TrainedPair> {
     tok_meta.expect_stage(sampo_config::Stage::Tokenizer, &tok_path)?;
     let tok_stored = tok_meta.tokenizer;
     ensure!(tok_stored == tok_cfg, "{}: a different tokenizer than the one {} was trained on", tok_path.display(), model_path.display());
+    meta.expect_tokenizer_file(&tok_path)?;
     Ok(TrainedPair { model_path, tok_path, tok_cfg, model_cfg, run_config })
 }
 

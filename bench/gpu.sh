@@ -55,6 +55,14 @@ torch_libs() {
     fi
 }
 
+# The start of a stage on the GPU machine: its output folder OUT, torch's libraries, and the
+# card's name in OUT/gpu.txt for the record.
+on_gpu() {
+    mkdir -p "$1"
+    torch_libs
+    nvidia-smi --query-gpu=name --format=csv,noheader | tee "$1/gpu.txt"
+}
+
 # fetch_libtorch (the GPU build's libtorch) and cpu_libtorch (the CPU build's).
 source scripts/libtorch.sh
 
@@ -316,9 +324,7 @@ recipe)
     # The data: $SAMPO_DATA, else runs/data/metaworld64 (scripts/metaworld.sh renders it).
     stage="${2:?tokenizer, transformer, eval, all or finetune}"
     out="${3:-runs/gpu_recipe}"
-    mkdir -p "$out"
-    torch_libs
-    nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+    on_gpu "$out"
     data="$(recipe_data)"
     case "$stage" in
     tokenizer | tokenizer-contiguous | transformer)
@@ -387,9 +393,7 @@ sweep)
     out="${2:-runs/gpu_sweep}"
     secs="${3:-540}"
     tokens="${4:?the token budget per size (measure the tokens per second of each size with bench/gpu.sh run first)}"
-    mkdir -p "$out"
-    torch_libs
-    nvidia-smi --query-gpu=name --format=csv,noheader | tee "$out/gpu.txt"
+    on_gpu "$out"
     data="$(recipe_data)"
     sweep_dir=runs/metaworld_sweep
     rc=0

@@ -99,13 +99,13 @@ pub fn table(s: &Summaries) -> String {
         lines.push(format!("model FVD over all {n} samples per video (the paper's count): {}", all.show(0)));
     }
     let show = |values: &[f64], digits: usize| values.iter().map(|p| format!("{p:.digits$}")).collect::<Vec<_>>().join(" ");
-    for (metric, by_offset, digits) in
-        [("PSNR (dB)", (|s: &Summary| &s.first_sample_psnr_by_offset) as fn(&Summary) -> &Vec<f64>, 1), ("SSIM", |s| &s.first_sample_ssim_by_offset, 3)]
-    {
+    let rows = [&s.model, &s.copy_last, &s.tokenizer_ceiling];
+    let by_offset = [("PSNR (dB)", 1, rows.map(|r| &r.first_sample_psnr_by_offset)), ("SSIM", 3, rows.map(|r| &r.first_sample_ssim_by_offset))];
+    for (metric, digits, [model, copy_last, tokenizer]) in by_offset {
         lines.push(format!("first-sample {metric} at offsets 1…horizon:"));
-        lines.push(format!("  model      {}", show(by_offset(&s.model), digits)));
-        lines.push(format!("  copy last  {}", show(by_offset(&s.copy_last), digits)));
-        lines.push(format!("  tokenizer  {}", show(by_offset(&s.tokenizer_ceiling), digits)));
+        lines.push(format!("  model      {}", show(model, digits)));
+        lines.push(format!("  copy last  {}", show(copy_last, digits)));
+        lines.push(format!("  tokenizer  {}", show(tokenizer, digits)));
     }
     if let Some(r) = &s.model.reward_mse {
         lines.push(format!("model reward MSE: first sample {}, mean of {n} {}", r.first_sample.show(4), r.mean_over_samples.show(4)));

@@ -123,14 +123,6 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> CheckpointError + '_ {
     move |source| CheckpointError::Io { path: path.to_path_buf(), source }
 }
 
-/// The hex sha256 of a file's bytes.
-pub fn file_sha256(path: &Path) -> Result<String, CheckpointError> {
-    let mut hasher = Sha256::new();
-    let mut file = std::fs::File::open(path).map_err(io(path))?;
-    std::io::copy(&mut file, &mut hasher).map_err(io(path))?;
-    Ok(hex(&hasher.finalize()))
-}
-
 pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
 }
@@ -357,18 +349,19 @@ pub fn verify(dir: &Path) -> Result<Manifest, CheckpointError> {
 }
 
 /// Checks one file of a checkpoint folder against its manifest (an evaluator reads only
-/// the model weights, not the much larger train state).
-pub fn verify_file(dir: &Path, file: &str) -> Result<PathBuf, CheckpointError> {
+/// the model weights, not the much larger train state); returns its entry, whose sha256 the
+/// file now has.
+pub fn verify_file(dir: &Path, file: &str) -> Result<ManifestEntry, CheckpointError> {
     let manifest = read_manifest(dir)?;
     let entry = manifest
         .files
-        .iter()
+        .into_iter()
         .find(|e| e.file == file)
         .ok_or_else(|| CheckpointError::NoManifest { path: dir.to_path_buf(), message: format!("the manifest lists no {file}") })?;
     let path = dir.join(file);
     let bytes = std::fs::read(&path).map_err(io(&path))?;
-    check_entry(path.clone(), &bytes, entry)?;
-    Ok(path)
+    check_entry(path, &bytes, &entry)?;
+    Ok(entry)
 }
 
 /// The checkpoint folder of `run_dir` that `chosen` names (its path, or its folder name

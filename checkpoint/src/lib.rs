@@ -38,8 +38,8 @@ mod weights;
 
 pub use background::BackgroundWriter;
 pub use folder::{
-    ensure_unused, file_sha256, newest_valid, prune, publish, publish_files, resume_point, step_dir, supersede_newer, verify, verify_file, CheckpointError,
-    CheckpointFile, Manifest, ManifestEntry, WriteFn,
+    ensure_unused, newest_valid, prune, publish, publish_files, resume_point, step_dir, supersede_newer, verify, verify_file, CheckpointError, CheckpointFile,
+    Manifest, ManifestEntry, WriteFn,
 };
 pub use layout::{ParamLayout, ParamSpec};
 pub use meta::{read_metadata, ModelMeta};

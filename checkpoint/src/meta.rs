@@ -80,17 +80,18 @@ impl ModelMeta {
     }
 
     /// Refuses a tokenizer other than the one this transformer was trained over: `tokenizer`
-    /// is that tokenizer's weights file (a header from before the fingerprint checks nothing).
-    pub fn expect_tokenizer_file(&self, tokenizer: &Path) -> Result<(), CheckpointError> {
+    /// located, its weights checked against their manifest (a header from before the
+    /// fingerprint checks nothing).
+    pub fn expect_tokenizer(&self, tokenizer: &crate::Located) -> Result<(), CheckpointError> {
         let Some(want) = &self.tokenizer_sha256 else { return Ok(()) };
-        let found = crate::file_sha256(tokenizer)?;
-        if &found == want {
+        let found = &tokenizer.model_sha256;
+        if found == want {
             return Ok(());
         }
         let message = format!(
             "not the tokenizer the transformer was trained over (its weights' sha256 {found}, the transformer's header names {want}): retrained since?"
         );
-        Err(CheckpointError::Incompatible { path: tokenizer.to_path_buf(), message })
+        Err(CheckpointError::Incompatible { path: tokenizer.model_file(), message })
     }
 
     /// Refuses a checkpoint of another stage than `stage`, naming both.

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use sampo_store::Store;
 
-use crate::folder::{check_entry, CheckpointError, Manifest};
+use crate::folder::{check_entry, CheckpointError, Manifest, ManifestEntry};
 use crate::{newest_valid, publish, verify};
 
 /// Uploads a published checkpoint folder to `store/step_XXXXXXXX/`.
@@ -69,8 +69,8 @@ fn remote_steps(store: &Store) -> Result<Vec<(u64, String)>, CheckpointError> {
 
 /// Downloads only `model.safetensors` of a remote checkpoint into `local/<step>/`, checked
 /// against its manifest: of the step folder `store` names, or of its newest step when it
-/// names a mirror of a whole run.
-pub fn fetch_model(store: &Store, local: &Path) -> Result<PathBuf, CheckpointError> {
+/// names a mirror of a whole run. Returns the local file and its manifest entry.
+pub fn fetch_model(store: &Store, local: &Path) -> Result<(PathBuf, ManifestEntry), CheckpointError> {
     let (prefix, name) = match store.get("manifest.json") {
         Ok(_) => (String::new(), store.url().rsplit('/').next().unwrap_or("step").to_string()),
         Err(_) => {
@@ -84,12 +84,12 @@ pub fn fetch_model(store: &Store, local: &Path) -> Result<PathBuf, CheckpointErr
         .map_err(|e| CheckpointError::NoManifest { path: store.url().into(), message: e.to_string() })?;
     let entry = manifest
         .files
-        .iter()
+        .into_iter()
         .find(|e| e.file == crate::MODEL_FILE)
         .ok_or_else(|| CheckpointError::NoManifest { path: store.url().into(), message: format!("the manifest lists no {}", crate::MODEL_FILE) })?;
     let bytes = store.get(&format!("{prefix}{}", crate::MODEL_FILE))?;
     let url = PathBuf::from(format!("{}/{prefix}{}", store.url(), crate::MODEL_FILE));
-    check_entry(url, &bytes, entry)?;
+    check_entry(url, &bytes, &entry)?;
     let dir = local.join(name);
     std::fs::create_dir_all(&dir).map_err(|source| CheckpointError::Io { path: dir.clone(), source })?;
     // Written under a temporary name and renamed: ranks that fetch the same checkpoint into
@@ -99,7 +99,7 @@ pub fn fetch_model(store: &Store, local: &Path) -> Result<PathBuf, CheckpointErr
     let io = |source| CheckpointError::Io { path: path.clone(), source };
     std::fs::write(&partial, bytes).map_err(io)?;
     std::fs::rename(&partial, &path).map_err(io)?;
-    Ok(path)
+    Ok((path, entry))
 }
 
 /// Downloads one remote step and checks it against its manifest.

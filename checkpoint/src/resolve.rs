@@ -12,6 +12,9 @@ pub struct Located {
     pub dir: PathBuf,
     /// The run dir it belongs to, when it is a local run's checkpoint.
     pub run_dir: Option<PathBuf>,
+    /// The sha256 of its `model.safetensors`, as its manifest lists it and the file was
+    /// checked to have.
+    pub model_sha256: String,
 }
 
 impl Located {
@@ -27,8 +30,8 @@ impl Located {
 pub fn resolve(source: &str, scratch: &Path) -> Result<Located, CheckpointError> {
     if sampo_store::is_url(source) && !source.starts_with("file://") {
         let store = sampo_store::Store::open(source)?;
-        let file = mirror::fetch_model(&store, scratch)?;
-        return Ok(Located { dir: file.parent().expect("a folder per step").to_path_buf(), run_dir: None });
+        let (file, entry) = mirror::fetch_model(&store, scratch)?;
+        return Ok(Located { dir: file.parent().expect("a folder per step").to_path_buf(), run_dir: None, model_sha256: entry.sha256 });
     }
     let path = Path::new(source.strip_prefix("file://").unwrap_or(source));
     let missing = |message: &str| CheckpointError::Missing { path: path.to_path_buf(), message: message.to_string() };
@@ -40,9 +43,9 @@ pub fn resolve(source: &str, scratch: &Path) -> Result<Located, CheckpointError>
     } else {
         newest_valid(path).ok_or_else(|| missing("no valid checkpoint in this run dir"))?
     };
-    verify_file(&dir, MODEL_FILE)?;
+    let entry = verify_file(&dir, MODEL_FILE)?;
     let run_dir = dir.parent().and_then(Path::parent).filter(|r| crate::RunDir::new(r).checkpoints().is_dir()).map(Path::to_path_buf);
-    Ok(Located { dir, run_dir })
+    Ok(Located { dir, run_dir, model_sha256: entry.sha256 })
 }
 
 #[cfg(test)]
@@ -58,7 +61,8 @@ mod tests {
         publish(run.path(), 3, &[(MODEL_FILE, b"w3")]).unwrap();
         let newest = publish(run.path(), 5, &[(MODEL_FILE, b"w5")]).unwrap();
         let scratch = run.path().join("scratch");
-        let expected = Located { dir: newest.clone(), run_dir: Some(run.path().to_path_buf()) };
+        let model_sha256 = crate::folder::sha256_hex(b"w5");
+        let expected = Located { dir: newest.clone(), run_dir: Some(run.path().to_path_buf()), model_sha256 };
         assert_eq!(resolve(run.path().to_str().unwrap(), &scratch).unwrap(), expected);
         assert_eq!(resolve(newest.to_str().unwrap(), &scratch).unwrap(), expected);
         assert_eq!(resolve(&format!("file://{}", newest.display()), &scratch).unwrap(), expected);

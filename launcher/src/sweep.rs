@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{bail, Context};
 use sampo_checkpoint::metrics::{self, Metric};
-use sampo_checkpoint::{RunDir, SweepRow};
+use sampo_checkpoint::{RunDir, SweepRow, TrainState};
 use sampo_config::cli::Resume;
 use sampo_config::RunConfig;
 use serde_json::json;
@@ -90,19 +90,19 @@ pub fn training_flops(cfg: &RunConfig, parameters: u64, steps: u64) -> f64 {
     dense + 12.0 * (model.depth * model.width()) as f64 * keys * clips
 }
 
-fn parameters(run_dir: &Path) -> anyhow::Result<u64> {
-    let dir = sampo_checkpoint::newest_valid(run_dir).context("no valid checkpoint after training")?;
-    let state = sampo_checkpoint::TrainState::read(&dir.join(sampo_checkpoint::STATE_FILE))?;
-    Ok(state.meta.layout.total as u64)
+/// The train state of the size's newest valid checkpoint, `None` before its first.
+fn newest_state(run_dir: &Path) -> anyhow::Result<Option<TrainState>> {
+    let Some(dir) = sampo_checkpoint::newest_valid(run_dir) else { return Ok(None) };
+    Ok(Some(TrainState::read(&dir.join(sampo_checkpoint::STATE_FILE))?))
 }
 
-/// One row of `sweep.csv`, from the size's metrics log and newest checkpoint.
-fn result_row(size: &str, run_dir: &Path, cfg: &RunConfig, steps: u64) -> anyhow::Result<SweepRow> {
+/// One row of `sweep.csv`, from the size's metrics log and the train state of its last step.
+fn result_row(size: &str, run_dir: &Path, cfg: &RunConfig, steps: u64, last: &TrainState) -> anyhow::Result<SweepRow> {
     let train = metrics::train_lines(run_dir).unwrap_or_default();
     let val = metrics::val_lines(run_dir).unwrap_or_default();
     let last_val = &val.last().context("no validation line in the metrics log")?.metrics;
     let tokens_per_s: Vec<f64> = train.iter().map(|t| t.tokens_per_s).collect();
-    let parameters = parameters(run_dir)?;
+    let parameters = last.meta.layout.total as u64;
     Ok(SweepRow {
         size: size.to_string(),
         parameters,
@@ -160,14 +160,15 @@ pub fn run_sweep(spec: &SweepSpec, world: &World, worker: &Path, sup: &Supervisi
             eprintln!("sweep: {size} failed; rerun the same command to continue");
             return Ok(code);
         }
-        let reached =
-            sampo_checkpoint::newest_valid(&run_dir).map(|dir| sampo_checkpoint::TrainState::read(&dir.join(sampo_checkpoint::STATE_FILE))).transpose()?;
-        let reached = reached.map_or(0, |state| state.meta.step);
-        if reached < steps {
-            eprintln!("sweep: {size} stopped at step {reached} of {steps} (--time-limit): rerun the same command to continue");
-            return Ok(UNFINISHED);
-        }
-        let row = result_row(size, &run_dir, &cfg, steps)?;
+        let last = match newest_state(&run_dir)? {
+            Some(state) if state.meta.step >= steps => state,
+            reached => {
+                let reached = reached.map_or(0, |state| state.meta.step);
+                eprintln!("sweep: {size} stopped at step {reached} of {steps} (--time-limit): rerun the same command to continue");
+                return Ok(UNFINISHED);
+            }
+        };
+        let row = result_row(size, &run_dir, &cfg, steps, &last)?;
         run.write_sweep_row(&row)?;
         rows.push(row);
     }

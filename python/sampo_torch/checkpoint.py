@@ -42,6 +42,8 @@ class CheckpointMeta:
     transformer: Optional[TransformerConfig]
     tokenizer_sha256: Optional[str] = None
     """For a transformer: the sha256 of the tokenizer weights it was trained over."""
+    model_sha256: Optional[str] = None
+    """The file's own sha256, where its folder's manifest vouched for it."""
 
     @property
     def run_dir(self) -> Optional[Path]:
@@ -56,31 +58,32 @@ def resolve(path: PathLike) -> Path:
     list the file with its size and sha256, as the trainer checks before it resumes or
     evaluates: a torn or damaged checkpoint is refused, and in a run dir skipped for the
     next newest, with a warning."""
+    return _resolve(path)[0]
+
+
+def _resolve(path: PathLike) -> tuple[Path, Optional[str]]:
+    """`resolve`, and the file's sha256 where a manifest vouched for it."""
     p = Path(path)
     if p.is_file():
-        if (p.parent / MANIFEST).is_file():
-            _verify(p.parent)
-        return p
+        return p, _verify(p.parent) if (p.parent / MANIFEST).is_file() else None
     if not p.is_dir():
         raise SampoCheckpointError(f"{p}: no such checkpoint file, checkpoint folder or run dir")
     if (p / MODEL_FILE).is_file():
-        _verify(p)
-        return p / MODEL_FILE
+        return p / MODEL_FILE, _verify(p)
     checkpoints = p / "checkpoints"
     if not checkpoints.is_dir():
         raise SampoCheckpointError(f"{p}: neither a checkpoint folder (no {MODEL_FILE}) nor a run dir (no checkpoints/)")
     steps = sorted((d for d in checkpoints.glob("step_*") if d.is_dir() and not d.name.endswith(".tmp")), reverse=True)
     for d in steps:
         try:
-            _verify(d)
-            return d / MODEL_FILE
+            return d / MODEL_FILE, _verify(d)
         except SampoCheckpointError as e:
             warnings.warn(f"skipping checkpoint: {e}")
     raise SampoCheckpointError(f"{p}: no valid checkpoint in {checkpoints}")
 
 
-def _verify(folder: Path) -> None:
-    """Checks the folder's `model.safetensors` against its `manifest.json`."""
+def _verify(folder: Path) -> str:
+    """Checks the folder's `model.safetensors` against its `manifest.json`; its sha256."""
     try:
         manifest = json.loads((folder / MANIFEST).read_text())
         entry = next(e for e in manifest["files"] if e["file"] == MODEL_FILE)
@@ -93,6 +96,7 @@ def _verify(folder: Path) -> None:
     found = _sha256(file)
     if found != entry["sha256"]:
         raise SampoCheckpointError(f"{file}: sha256 differs from {MANIFEST} (expected {entry['sha256']}, found {found})")
+    return found
 
 
 def _sha256(file: Path) -> str:
@@ -105,7 +109,7 @@ def _sha256(file: Path) -> str:
 
 def read_meta(path: PathLike) -> CheckpointMeta:
     """The header of the checkpoint `path` names (its tensors are not read)."""
-    file = resolve(path)
+    file, sha256 = _resolve(path)
     try:
         with safe_open(str(file), framework="pt") as f:
             header = f.metadata() or {}
@@ -128,7 +132,7 @@ def read_meta(path: PathLike) -> CheckpointMeta:
         raise SampoCheckpointError(f"{file}: metadata: {e}") from e
     step = int(header["step"]) if header.get("step", "").isdigit() else 0
     return CheckpointMeta(file=file, stage=stage, step=step, tokenizer=tokenizer, transformer=transformer,
-                          tokenizer_sha256=header.get("tokenizer_sha256"))
+                          tokenizer_sha256=header.get("tokenizer_sha256"), model_sha256=sha256)
 
 
 def _count_and_first_three(names: list[str]) -> str:
@@ -207,7 +211,7 @@ def load(path: PathLike, tokenizer: Union[None, PathLike, AsymmetricTokenizer] =
             raise SampoCheckpointError(f"{tok_meta.file}: a {tok_meta.stage} checkpoint, where {meta.file} needs its tokenizer")
         tok, where, tok_cfg = None, tok_meta.file, tok_meta.tokenizer
         # The same config retrained gives other codes: the header names the weights it means.
-        if meta.tokenizer_sha256 is not None and _sha256(tok_meta.file) != meta.tokenizer_sha256:
+        if meta.tokenizer_sha256 is not None and (tok_meta.model_sha256 or _sha256(tok_meta.file)) != meta.tokenizer_sha256:
             raise SampoCheckpointError(f"{tok_meta.file}: not the tokenizer {meta.file} was trained over (its header names "
                                        f"weights of sha256 {meta.tokenizer_sha256}): retrained since?")
     if tok_cfg != meta.tokenizer:

@@ -59,9 +59,6 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
         Resume::From(chosen) => Some(ckpt::resume_point(&cfg.run_dir, chosen)?),
         _ => None,
     };
-    // Whether the run continues a checkpoint of its own here (one only in the mirror is
-    // restored over the initial weights, whatever they were).
-    let resuming = resume_point.is_some() || (*resume == Resume::Newest && ckpt::newest_valid(&cfg.run_dir).is_some());
     let local_rank = collective.local_rank();
     let chosen = cfg.device.gpu_index(local_rank).map_or(cfg.device, |gpu| DeviceSpec::Cuda(Some(gpu)));
     tracing::info!("rank {} of {world}, local rank {local_rank}: device {chosen}", collective.rank());
@@ -87,14 +84,14 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
     let shape = ClipShape::of(cfg);
     match &cfg.stage {
         StageConfig::Tokenizer => {
-            let model = initial_weights(cfg, tokenizer(&cfg.tokenizer, &device), resuming)?;
+            let model = initial_weights(cfg, tokenizer(&cfg.tokenizer, &device), resume)?;
             let perceptual = TokenizerObjective::perceptual(cfg, &device);
             let objective = TokenizerObjective { shape, device: base.clone(), perceptual, code_noise: TokenizerObjective::code_noise(cfg) };
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
         }
         StageConfig::Transformer { model, tokenizer_checkpoint } => {
             let (tok, tokenizer_sha256) = load_tokenizer(cfg, tokenizer_checkpoint, &base)?;
-            let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resuming)?;
+            let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resume)?;
             let dtype = float_dtype(cfg.train.precision);
             let objective = TransformerObjective { tokenizer: tok, tokenizer_sha256, shape, device: base.clone(), dtype };
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
@@ -105,8 +102,11 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
 /// `model`, or at a fresh start with `train.init_from` that checkpoint's weights in it: a
 /// checkpoint of this stage (for a transformer, trained over this run's tokenizer), every
 /// tensor the shape this model wants.
-fn initial_weights<M: burn::module::Module>(cfg: &RunConfig, model: M, resuming: bool) -> anyhow::Result<M> {
+fn initial_weights<M: burn::module::Module>(cfg: &RunConfig, model: M, resume: &Resume) -> anyhow::Result<M> {
     let Some(source) = &cfg.train.init_from else { return Ok(model) };
+    // Whether the run continues a checkpoint of its own here (one only in the mirror is
+    // restored over the initial weights, whatever they were).
+    let resuming = matches!(resume, Resume::From(_)) || (*resume == Resume::Newest && ckpt::newest_valid(&cfg.run_dir).is_some());
     if resuming {
         tracing::info!("resuming: the run's own checkpoint, not train.init_from {source}");
         return Ok(model);
@@ -162,7 +162,7 @@ fn load_tokenizer(cfg: &RunConfig, source: &Path, device: &Device) -> anyhow::Re
     let stored = meta.tokenizer;
     ensure!(stored == cfg.tokenizer, "{}: trained with a different tokenizer config than the run's `tokenizer` ({stored:?})", file.display());
     tracing::info!("tokenizer from {}", located.dir.display());
-    Ok((ckpt::load_model(tokenizer(&cfg.tokenizer, device), &file)?, ckpt::file_sha256(&file)?))
+    Ok((ckpt::load_model(tokenizer(&cfg.tokenizer, device), &file)?, located.model_sha256))
 }
 
 fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: ClipShape) -> StreamSpec {
@@ -379,13 +379,17 @@ mod tests {
         let fresh = tokenizer(&run.tokenizer, &device);
         let own = gather_values(&fresh);
         let want: Vec<u32> = gather_values(&source).into_iter().map(|x| bf16_rounded(x).to_bits()).collect();
-        let loaded: Vec<u32> = gather_values(&initial_weights(&run, fresh.clone(), false).unwrap()).into_iter().map(f32::to_bits).collect();
+        let loaded: Vec<u32> = gather_values(&initial_weights(&run, fresh.clone(), &Resume::Fresh).unwrap()).into_iter().map(f32::to_bits).collect();
         assert_eq!(loaded.len(), want.len());
         assert_eq!(loaded.iter().zip(&want).filter(|(a, b)| a != b).count(), 0, "every weight is the checkpoint's");
-        assert_eq!(gather_values(&initial_weights(&run, fresh, true).unwrap()), own, "a resumed run keeps its own weights");
+        assert_eq!(
+            gather_values(&initial_weights(&run, fresh, &Resume::From(PathBuf::from("step_00000001"))).unwrap()),
+            own,
+            "a resumed run keeps its own weights"
+        );
 
         let narrower = tiny_tokenizer_run(&dir.path().join("narrower"), &[&init, "tokenizer.embed_dim=4"]);
-        let err = initial_weights(&narrower, tokenizer(&narrower.tokenizer, &device), false).unwrap_err();
+        let err = initial_weights(&narrower, tokenizer(&narrower.tokenizer, &device), &Resume::Fresh).unwrap_err();
         let message = format!("{err:#}");
         let checkpoint_error = err.downcast_ref::<ckpt::CheckpointError>().expect("a checkpoint error");
         assert!(checkpoint_error.is_bad_input(), "{message}");

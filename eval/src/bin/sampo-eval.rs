@@ -170,12 +170,13 @@ fn locate(cli: &Cli) -> anyhow::Result<TrainedPair> {
         },
         (None, None) => anyhow::bail!("{}: no run config beside it; pass --tokenizer", cli.checkpoint),
     };
-    let tok_path = ckpt::resolve(&tok_source, &scratch)?.model_file();
+    let tok_located = ckpt::resolve(&tok_source, &scratch)?;
+    let tok_path = tok_located.model_file();
     let tok_meta = ckpt::ModelMeta::read(&tok_path)?;
     tok_meta.expect_stage(sampo_config::Stage::Tokenizer, &tok_path)?;
     let tok_stored = tok_meta.tokenizer;
     ensure!(tok_stored == tok_cfg, "{}: a different tokenizer than the one {} was trained on", tok_path.display(), model_path.display());
-    meta.expect_tokenizer_file(&tok_path)?;
+    meta.expect_tokenizer(&tok_located)?;
     Ok(TrainedPair { model_path, tok_path, tok_cfg, model_cfg, run_config })
 }
 

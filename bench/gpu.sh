@@ -14,7 +14,8 @@
 #   bash bench/gpu.sh all [OUT_DIR]    # on the GPU machine: test, train and run in one go, OUT_DIR.tar.gz
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
 #   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all, finetune)
-#   bash bench/gpu.sh sweep OUT S TOKENS  # on the GPU machine: SAMPO-S/B/L over the recipe's tokenizer, S seconds a call
+#   bash bench/gpu.sh sweep-budget OUT S  # on the GPU machine: each size's tokens/s, the budget S seconds allow
+#   bash bench/gpu.sh sweep OUT S [TOKENS]  # on the GPU machine: SAMPO-S/B/L over the recipe's tokenizer, S seconds a call
 #   bash bench/gpu.sh rollout          # on the GPU machine: BAIR-protocol rollouts, ours against PyTorch
 #   bash bench/gpu.sh scale [OUT_DIR]  # on a GPU host: SAMPO-B data-parallel on 1, 2, 4, 8 GPUs
 #
@@ -152,7 +153,8 @@ dry-run)
     out="${2:-runs/dry_run}"
     data="$(recipe_data)"
     rm -rf "$out" && mkdir -p "$out"
-    short=(--set device=libtorch-cpu --set "data.root=$data" --set train.steps=2 --set train.batch_size=2
+    # f32: LibTorch's bf16 matmuls on this CPU take minutes a step.
+    short=(--set device=libtorch-cpu --set train.precision=f32 --set "data.root=$data" --set train.steps=2 --set train.batch_size=2
         --set train.eval_batches=1 --set train.log_every=1)
     bench/bin/sampo-train --config configs/runs/metaworld_tokenizer.toml "${short[@]}" --set "run_dir=$out/tokenizer" 2>&1 | tail -2
     bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml "${short[@]}" --set "run_dir=$out/transformer" \
@@ -384,27 +386,76 @@ recipe)
         ;;
     esac
     ;;
+sweep-budget)
+    # On the GPU machine, after `recipe tokenizer`: the training rate of each size (sampo-train
+    # itself, data loading included: 40 steps, the median of the last three 10-step windows)
+    # and the token budget per size that SECONDS of sweep training allow, 90 % of them (the
+    # rest for start-up, validation and checkpoints), rounded down to whole steps. The
+    # arithmetic goes to OUT_DIR/budget.json, the budget to runs/metaworld_sweep_tokens.txt,
+    # which `sweep` reads.
+    #   bash bench/gpu.sh sweep-budget [OUT_DIR] [SECONDS]
+    out="${2:-runs/gpu_sweep}"
+    secs="${3:-700}"
+    on_gpu "$out"
+    data="$(recipe_data)"
+    # RECIPE_SET="key=value …": overrides for every size, as the sweep itself gets them.
+    sets=()
+    for kv in ${RECIPE_SET:-}; do sets+=(--set "$kv"); done
+    for size in S B L; do
+        depth=$(sed -n 's/^depth *= *//p' "configs/model/$size.toml")
+        rm -rf "runs/sweep_rate_$size"
+        bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml --set "data.root=$data" --set "model.depth=$depth" \
+            --set "run_dir=runs/sweep_rate_$size" --set train.steps=40 --set train.log_every=10 --set train.eval_every=1000 \
+            --set train.checkpoint_every=1000 "${sets[@]}" > "$out/rate_$size.log" 2>&1
+        cp "runs/sweep_rate_$size/metrics.jsonl" "$out/rate_${size}_metrics.jsonl"
+        rm -rf "runs/sweep_rate_$size"
+    done
+    "$py" - "$out" "$secs" <<'PY' | tee runs/metaworld_sweep_tokens.txt
+import json, statistics, sys
+out, secs = sys.argv[1], float(sys.argv[2])
+rates, step_tokens = {}, None
+for size in "SBL":
+    windows = [r for r in map(json.loads, open(f"{out}/rate_{size}_metrics.jsonl")) if r.get("split") == "train" and "tokens_per_s" in r]
+    rates[size] = statistics.median(r["tokens_per_s"] for r in windows[-3:])
+    step_tokens = round(windows[-1]["tokens_per_s"] * windows[-1]["step_s"])
+seconds_per_token = sum(1 / r for r in rates.values())
+steps = int(0.9 * secs / seconds_per_token / step_tokens)
+if steps < 1:
+    sys.exit(f"sweep-budget: {secs:.0f} s allow no whole step of every size ({seconds_per_token * step_tokens:.1f} s for one)")
+tokens = steps * step_tokens
+json.dump({"seconds": secs, "share_training": 0.9, "tokens_per_s": rates, "tokens_per_step": step_tokens,
+           "seconds_per_token_all_sizes": seconds_per_token, "steps": steps, "tokens": tokens,
+           "predicted_s": {s: tokens / r for s, r in rates.items()}}, open(f"{out}/budget.json", "w"), indent=1)
+print(tokens)
+PY
+    ;;
 sweep)
     # SAMPO-S, -B and -L over the recipe's tokenizer (bash bench/gpu.sh recipe tokenizer first,
-    # on the same machine), on the same data stream and TOKENS per size; resumable in slices:
-    # a call trains for at most SECONDS and exits 75 until every size is done, the same call
-    # continuing it. Then each size scored as the recipe's eval scores.
-    #   bash bench/gpu.sh sweep [OUT_DIR] [SECONDS] TOKENS
+    # on the same machine), on the same data stream and TOKENS per size (default: what
+    # sweep-budget chose); resumable in slices: a call trains for at most SECONDS and exits 75
+    # until every size is done, the same call continuing it. Then each size scored as the
+    # recipe's eval scores. RECIPE_SET="key=value …" overrides the training config of every
+    # size, EVAL_ARGS adds sampo-eval flags, EVAL_DEVICE replaces cuda (a dry run here).
+    #   bash bench/gpu.sh sweep [OUT_DIR] [SECONDS] [TOKENS]
     out="${2:-runs/gpu_sweep}"
     secs="${3:-540}"
-    tokens="${4:?the token budget per size (measure the tokens per second of each size with bench/gpu.sh run first)}"
+    tokens="${4:-$(cat runs/metaworld_sweep_tokens.txt 2>/dev/null || true)}"
+    [ -n "$tokens" ] || { echo "sweep: no token budget: give TOKENS, or run bash bench/gpu.sh sweep-budget first" >&2; exit 2; }
     on_gpu "$out"
     data="$(recipe_data)"
     sweep_dir=runs/metaworld_sweep
+    sets=()
+    for kv in ${RECIPE_SET:-}; do sets+=(--set "$kv"); done
     rc=0
-    bench/bin/sampo-launch sweep --config configs/runs/metaworld_transformer.toml --set "data.root=$data" \
+    bench/bin/sampo-launch sweep --config configs/runs/metaworld_transformer.toml --set "data.root=$data" "${sets[@]}" \
         --sizes S,B,L --tokens "$tokens" --workers 1 --sweep-dir "$sweep_dir" --time-limit "$secs" >> "$out/sweep.log" 2>&1 || rc=$?
     tail -4 "$out/sweep.log"
     for f in sweep.csv fit.json sweep.png; do if [ -f "$sweep_dir/$f" ]; then cp "$sweep_dir/$f" "$out/"; fi; done
     for size in S B L; do if [ -f "$sweep_dir/$size/metrics.jsonl" ]; then cp "$sweep_dir/$size/metrics.jsonl" "$out/${size}_metrics.jsonl"; fi; done
     [ "$rc" = 0 ] || exit "$rc"
     for size in S B L; do
-        bench/bin/sampo-eval --device cuda --checkpoint "$sweep_dir/$size" --context 2 --horizon 10 --samples 8 \
+        # shellcheck disable=SC2086
+        bench/bin/sampo-eval --device "${EVAL_DEVICE:-cuda}" --checkpoint "$sweep_dir/$size" --context 2 --horizon 10 --samples 8 ${EVAL_ARGS:-} \
             --out "runs/metaworld_sweep_eval/$size" 2>&1 | tee "$out/${size}_eval.log" | tail -8
         cp "runs/metaworld_sweep_eval/$size/report.json" "$out/${size}_report.json"
     done

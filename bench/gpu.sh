@@ -388,7 +388,7 @@ recipe)
     ;;
 sweep-budget)
     # On the GPU machine, after `recipe tokenizer`: the training rate of each size (sampo-train
-    # itself, data loading included: 40 steps, the median of the last three 10-step windows)
+    # itself, data loading included: 30 steps, the median of the last three 5-step windows)
     # and the token budget per size that SECONDS of sweep training allow, 90 % of them (the
     # rest for start-up, validation and checkpoints), rounded down to whole steps. The
     # arithmetic goes to OUT_DIR/budget.json, the budget to runs/metaworld_sweep_tokens.txt,
@@ -405,8 +405,8 @@ sweep-budget)
         depth=$(sed -n 's/^depth *= *//p' "configs/model/$size.toml")
         rm -rf "runs/sweep_rate_$size"
         bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml --set "data.root=$data" --set "model.depth=$depth" \
-            --set "run_dir=runs/sweep_rate_$size" --set train.steps=40 --set train.log_every=10 --set train.eval_every=1000 \
-            --set train.checkpoint_every=1000 "${sets[@]}" > "$out/rate_$size.log" 2>&1
+            --set "run_dir=runs/sweep_rate_$size" --set train.steps=30 --set train.log_every=5 --set train.eval_every=1000 \
+            --set train.eval_batches=1 --set train.checkpoint_every=1000 "${sets[@]}" > "$out/rate_$size.log" 2>&1
         cp "runs/sweep_rate_$size/metrics.jsonl" "$out/rate_${size}_metrics.jsonl"
         rm -rf "runs/sweep_rate_$size"
     done

@@ -43,6 +43,8 @@ pub struct Chart {
     pub y_label: String,
     /// A logarithmic x axis (every x must be > 0); ticks still read in x's own units.
     pub log_x: bool,
+    /// A logarithmic y axis, likewise: a power law is a straight line on two of them.
+    pub log_y: bool,
     /// The series, each in its own colour.
     pub series: Vec<Series>,
 }
@@ -104,9 +106,10 @@ pub(crate) fn register_font() -> anyhow::Result<()> {
 type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
 
 fn draw(chart: &Chart, area: &Area<'_>) -> Result<(), Box<dyn std::error::Error>> {
-    let x = |v: f64| if chart.log_x { v.log10() } else { v };
-    let points: Vec<(f64, f64)> =
-        chart.series.iter().flat_map(|s| s.points.iter().map(|&(px, py)| (x(px), py))).filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+    let axis = |log: bool| move |v: f64| if log { v.log10() } else { v };
+    let (x, y) = (axis(chart.log_x), axis(chart.log_y));
+    let placed = |s: &Series| -> Vec<(f64, f64)> { s.points.iter().map(|&(px, py)| (x(px), y(py))).filter(|p| p.0.is_finite() && p.1.is_finite()).collect() };
+    let points: Vec<(f64, f64)> = chart.series.iter().flat_map(placed).collect();
     let (x_range, y_range) = (padded(points.iter().map(|p| p.0)), padded(points.iter().map(|p| p.1)));
     let mut cc = ChartBuilder::on(area)
         .caption(&chart.title, ("sans-serif", 18))
@@ -114,19 +117,24 @@ fn draw(chart: &Chart, area: &Area<'_>) -> Result<(), Box<dyn std::error::Error>
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(x_range, y_range)?;
-    let log_tick = |v: &f64| format!("{:.2e}", 10f64.powf(*v));
+    let log_tick = |v: &f64| tick(10f64.powf(*v));
     let linear_tick = |v: &f64| tick(*v);
-    let mut mesh = cc.configure_mesh();
-    mesh.x_desc(chart.x_label.as_str()).y_desc(chart.y_label.as_str()).y_label_formatter(&linear_tick);
-    if chart.log_x {
-        mesh.x_label_formatter(&log_tick);
-    } else {
-        mesh.x_label_formatter(&linear_tick);
-    }
-    mesh.draw()?;
+    let formatter = |log: bool| -> &dyn Fn(&f64) -> String {
+        if log {
+            &log_tick
+        } else {
+            &linear_tick
+        }
+    };
+    cc.configure_mesh()
+        .x_desc(chart.x_label.as_str())
+        .y_desc(chart.y_label.as_str())
+        .x_label_formatter(formatter(chart.log_x))
+        .y_label_formatter(formatter(chart.log_y))
+        .draw()?;
     for (i, s) in chart.series.iter().enumerate() {
         let color = Palette99::pick(i).to_rgba();
-        let pts: Vec<(f64, f64)> = s.points.iter().map(|&(px, py)| (x(px), py)).filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+        let pts = placed(s);
         let legend = move |(lx, ly): (i32, i32)| PathElement::new(vec![(lx, ly), (lx + 20, ly)], color.stroke_width(2));
         match s.style {
             Style::Line => cc.draw_series(LineSeries::new(pts, color.stroke_width(2)))?.label(s.name.as_str()).legend(legend),

@@ -19,7 +19,7 @@ pub use runs::{curve_charts, RunCurves};
 pub use sheet::{FrameRow, FrameSheet};
 
 /// A sweep's chart: each size's validation loss against `quantity` (parameters, FLOPs) on a
-/// log axis, and `laws` (legend name, function) drawn across them.
+/// log-log axes, and `laws` (legend name, function) drawn across them.
 pub fn law_chart(points: &[(f64, f64)], quantity: &str, laws: &[(String, &dyn Fn(f64) -> f64)]) -> Chart {
     let mut series = vec![Series { name: "model sizes".into(), points: points.to_vec(), style: Style::Points }];
     let (lo, hi) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
@@ -31,8 +31,9 @@ pub fn law_chart(points: &[(f64, f64)], quantity: &str, laws: &[(String, &dyn Fn
     Chart {
         title: format!("validation loss against {quantity}"),
         x_label: format!("{quantity} (log scale)"),
-        y_label: "validation loss".into(),
+        y_label: "validation loss (log scale)".into(),
         log_x: true,
+        log_y: true,
         series,
     }
 }

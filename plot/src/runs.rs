@@ -82,6 +82,7 @@ pub fn curve_charts(runs: &[RunCurves]) -> Vec<Chart> {
             x_label: "step".into(),
             y_label: "training loss".into(),
             log_x: false,
+            log_y: false,
             series: of_stage.iter().map(|r| line(r, r.train.iter().map(|t| (t.step as f64, t.loss)).collect())).collect(),
         });
         charts.push(Chart {
@@ -89,6 +90,7 @@ pub fn curve_charts(runs: &[RunCurves]) -> Vec<Chart> {
             x_label: "step".into(),
             y_label: y_label.into(),
             log_x: false,
+            log_y: false,
             series: of_stage.iter().map(|r| line(r, r.val.iter().filter_map(|v| Some((v.step as f64, v.metrics.get(key)?.one()?))).collect())).collect(),
         });
     }

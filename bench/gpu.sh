@@ -118,7 +118,8 @@ cpu)
     # Here: the tiny transformer step on this machine's CPU, ours on flex and on LibTorch's CPU
     # device (the CPU build's `device = "cpu"`, which scripts/demo.sh and scripts/test.sh build)
     # against bench/python/torch_step.py on PyTorch's CPU, all on the same threads (PYTHON: a
-    # python with torch). Batches 4 and 8.
+    # python with torch) and all in f32 (bf16 autocast on a CPU without bf16 arithmetic is
+    # emulated, many times slower: no peer would train so). Batches 4 and 8.
     out="${2:-runs/cpu_bench}"
     mkdir -p "$out"
     cpu_libtorch
@@ -130,7 +131,7 @@ cpu)
             RAYON_NUM_THREADS=$threads target/release/bench-gpu --device $dev --sizes tiny --precision f32 --frames 4 --batch $batch --steps 20 \
                 | sed "s/^{/{\"backend\": \"$dev\", /" >> "$out/results.jsonl"
         done
-        OMP_NUM_THREADS=$threads "${PYTHON:-python3}" bench/python/torch_step.py --depth 2 --frames 4 --device cpu --batch $batch --steps 20 \
+        OMP_NUM_THREADS=$threads "${PYTHON:-python3}" bench/python/torch_step.py --depth 2 --frames 4 --device cpu --precision f32 --batch $batch --steps 20 \
             | sed 's/^{/{"backend": "pytorch", /' >> "$out/results.jsonl"
     done
     python3 - "$out/results.jsonl" "$threads" <<'PY'

@@ -6,7 +6,7 @@ sine-cosine time embedding, block-causal mask), the same shapes and loss (scale-
 cross-entropy, lambda_l = K * L_l^2 / sum L_k^2), as a researcher would write it: bf16
 autocast, f32 master weights, fused AdamW, SDPA with the boolean block mask.
 
-usage: python3 torch_step.py --depth 12 --batch 16 [--steps 20] [--compile]
+usage: python3 torch_step.py --depth 12 --batch 16 [--steps 20] [--compile] [--precision bf16|f32]
 prints one JSON line: tokens/s, step time, peak memory, FLOPs per step.
 """
 
@@ -30,6 +30,8 @@ p.add_argument("--steps", type=int, default=20)
 p.add_argument("--warmup", type=int, default=5)
 p.add_argument("--compile", action="store_true")
 p.add_argument("--device", default="cuda")
+# f32 for a CPU without bf16 arithmetic, where autocast emulates it (and ours runs f32).
+p.add_argument("--precision", choices=["bf16", "f32"], default="bf16")
 args = p.parse_args()
 
 # The 64 px tokenizer (configs/tokenizer/64px.toml): latent 16x16, embed 64, codebook 8192,
@@ -99,7 +101,7 @@ def step(phases=None):
     the backward and the clip + AdamW update, and adds each phase's seconds."""
     t = [time.perf_counter()]
     mark = (lambda: (sync(), t.append(time.perf_counter()))) if phases is not None else (lambda: None)
-    with torch.autocast(dev.split(":")[0], dtype=torch.bfloat16):
+    with torch.autocast(dev.split(":")[0], dtype=torch.bfloat16, enabled=args.precision == "bf16"):
         logits = step_model(ctx, tf, actions, allowed)
     nll = F.cross_entropy(logits.float().reshape(-1, VOCAB), targets.reshape(-1), reduction="none").view(B, TF * N)
     per_scale = torch.zeros(len(SCALES), device=dev).index_add_(0, scale_of, nll.mean(0)) / torch.tensor([TF * s * s for s in SCALES], device=dev)
@@ -137,5 +139,5 @@ flops = 6 * matmul_params * B * L + 3 * 4 * D * B * L * L * W
 print(json.dumps({
     "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name() if dev.startswith("cuda") else dev, "depth": D, "batch": B,
     "seq_len": L, "params": params, "step_s": dt, "forward_s": phases[0], "backward_s": phases[1], "update_s": phases[2], "tokens_per_s": B * L / dt, "flops_per_step": flops,
-    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss.item(), "compile": args.compile,
+    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss.item(), "compile": args.compile, "precision": args.precision,
 }))

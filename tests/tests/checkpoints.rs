@@ -66,12 +66,13 @@ fn kill_and_resume_is_bitwise() {
     let args = short_run_args("tiny_tokenizer.toml", &crashed, &data, &[CFG, &["train.log_every=1"]].concat());
     let mut child = command("sampo-train").args(&args).current_dir(dir.path()).stderr(std::process::Stdio::null()).spawn().unwrap();
     let start = Instant::now();
-    // Kill somewhere after the step-2 checkpoint and before the end.
-    while !step(&crashed, 2).join("manifest.json").exists() {
+    // Kill after the step-2 checkpoint and before the end: once step 3 is logged, which
+    // leaves five steps of margin however fast the machine (a fixed sleep did not).
+    let logged_step_3 = || sampo_checkpoint::metrics::train_lines(&crashed).is_ok_and(|lines| lines.iter().any(|t| t.step >= 3));
+    while !(step(&crashed, 2).join("manifest.json").exists() && logged_step_3()) {
         assert!(start.elapsed() < Duration::from_secs(120), "no checkpoint appeared");
-        std::thread::sleep(Duration::from_millis(50));
+        std::thread::sleep(Duration::from_millis(10));
     }
-    std::thread::sleep(Duration::from_millis(700));
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
     assert!(!step(&crashed, 8).exists(), "the run should have been killed before its end");

@@ -42,6 +42,10 @@ recipe_data() {
 }
 cd "$(dirname "$0")/.."
 
+# RECIPE_SET="key=value …": --set overrides that every training stage below appends to its own.
+recipe_sets=()
+for kv in ${RECIPE_SET:-}; do recipe_sets+=(--set "$kv"); done
+
 # The GPU machine's PyTorch: its python for the reference, its libtorch for our binaries, and
 # the NCCL its wheel brought (as libnccl.so, the name cudarc opens).
 torch_libs() {
@@ -343,11 +347,10 @@ recipe)
         if [ "$stage" = tokenizer-contiguous ]; then
             extra=(--set data.frame_selection=contiguous --set data.sequence_length=6 --set run_dir=runs/metaworld_tokenizer-contiguous)
         fi
-        for kv in ${RECIPE_SET:-}; do extra+=(--set "$kv"); done
         # timeout is the backstop should a step or the final checkpoint hang.
         rc=0
         timeout --signal=KILL $((${secs%.*} + 120)) bench/bin/sampo-train --config "$config" \
-            --set "data.root=$data" --set "train.time_limit_s=$secs" "${extra[@]}" --resume > "$out/$stage.log" 2>&1 || rc=$?
+            --set "data.root=$data" --set "train.time_limit_s=$secs" "${extra[@]}" "${recipe_sets[@]}" --resume > "$out/$stage.log" 2>&1 || rc=$?
         tail -5 "$out/$stage.log"
         # The run's logs for the record: its run dir without the checkpoints.
         rm -rf "${out:?}/$stage" && cp -r "runs/metaworld_$stage" "$out/$stage" && rm -rf "$out/$stage/checkpoints"
@@ -374,8 +377,7 @@ recipe)
             extra=(--set "data.root=$data" --set data.mixture=configs/mixtures/metaworld_plate_slide.toml --set "run_dir=runs/finetune_$arm"
                 --set "train.steps=$steps" --set "optim.warmup_steps=$((steps / 10))" --set "train.eval_every=$((steps / 4))" --set "train.checkpoint_every=$steps")
             if [ "$arm" = tuned ]; then extra+=(--set train.init_from=runs/metaworld_transformer); fi
-            for kv in ${RECIPE_SET:-}; do extra+=(--set "$kv"); done
-            bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml "${extra[@]}" --resume > "$out/finetune_$arm.log" 2>&1
+            bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml "${extra[@]}" "${recipe_sets[@]}" --resume > "$out/finetune_$arm.log" 2>&1
             tail -3 "$out/finetune_$arm.log"
             # EVAL_ARGS: more sampo-eval flags (say --lpips-net alexnet where only those weights travelled).
             # shellcheck disable=SC2086
@@ -399,15 +401,12 @@ sweep-budget)
     secs="${3:-700}"
     on_gpu "$out"
     data="$(recipe_data)"
-    # RECIPE_SET="key=value …": overrides for every size, as the sweep itself gets them.
-    sets=()
-    for kv in ${RECIPE_SET:-}; do sets+=(--set "$kv"); done
     for size in S B L; do
         depth=$(sed -n 's/^depth *= *//p' "configs/model/$size.toml")
         rm -rf "runs/sweep_rate_$size"
         bench/bin/sampo-train --config configs/runs/metaworld_transformer.toml --set "data.root=$data" --set "model.depth=$depth" \
             --set "run_dir=runs/sweep_rate_$size" --set train.steps=30 --set train.log_every=5 --set train.eval_every=1000 \
-            --set train.eval_batches=1 --set train.checkpoint_every=1000 "${sets[@]}" > "$out/rate_$size.log" 2>&1
+            --set train.eval_batches=1 --set train.checkpoint_every=1000 "${recipe_sets[@]}" > "$out/rate_$size.log" 2>&1
         cp "runs/sweep_rate_$size/metrics.jsonl" "$out/rate_${size}_metrics.jsonl"
         rm -rf "runs/sweep_rate_$size"
     done
@@ -445,10 +444,8 @@ sweep)
     on_gpu "$out"
     data="$(recipe_data)"
     sweep_dir=runs/metaworld_sweep
-    sets=()
-    for kv in ${RECIPE_SET:-}; do sets+=(--set "$kv"); done
     rc=0
-    bench/bin/sampo-launch sweep --config configs/runs/metaworld_transformer.toml --set "data.root=$data" "${sets[@]}" \
+    bench/bin/sampo-launch sweep --config configs/runs/metaworld_transformer.toml --set "data.root=$data" "${recipe_sets[@]}" \
         --sizes S,B,L --tokens "$tokens" --workers 1 --sweep-dir "$sweep_dir" --time-limit "$secs" >> "$out/sweep.log" 2>&1 || rc=$?
     tail -4 "$out/sweep.log"
     for f in sweep.csv fit.json sweep.png; do if [ -f "$sweep_dir/$f" ]; then cp "$sweep_dir/$f" "$out/"; fi; done

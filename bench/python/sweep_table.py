@@ -16,18 +16,18 @@ fit = json.load(open(os.path.join(out, "fit.json")))
 reports = {r["size"]: json.load(open(os.path.join(out, f"{r['size']}_report.json"))) for r in rows}
 
 
-def score(entry, metric, reduction, digits):
-    s = entry[metric][reduction]
+def interval(s, digits):
     lo, hi = s["ci90"]
     return f"{s['value']:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
 
 
+def score(entry, metric, reduction, digits):
+    return interval(entry[metric][reduction], digits)
+
+
 def fvd(entry):
     f = entry.get("fvd")
-    if not f:
-        return "—"
-    s = f["single_sample"]
-    return f"{s['value']:.0f} [{s['ci90'][0]:.0f}, {s['ci90'][1]:.0f}]"
+    return interval(f["single_sample"], 0) if f else "—"
 
 
 def scores(entry):

@@ -52,8 +52,11 @@ print(f"Scores: {len(any_report['per_video'])} test videos, {samples} samples ea
 for quantity in ("parameters", "compute"):
     law = fit[quantity]["power_law"]
     lo, hi = law["alpha_ci90"]
-    print(f"- validation CE against {quantity}: L = {law['a']:.3g} · x^(−{law['alpha']:.4f}), "
-          f"α standard error {law['alpha_se']:.4f}, 90 % interval [{lo:.4f}, {hi:.4f}]")
+    # The exponent as printed is −α, so a loss that rises with x (α < 0) reads right too.
+    trend = "falls" if law["alpha"] > 0 else "rises"
+    print(f"- validation CE against {quantity}: L = {law['a']:.3g} · x^({-law['alpha']:.4f}), "
+          f"α = {law['alpha']:.4f}, standard error {law['alpha_se']:.4f}, 90 % interval [{lo:.4f}, {hi:.4f}]: "
+          f"the loss {trend} with {quantity}")
 budget = os.path.join(out, "budget.json")
 if os.path.exists(budget):
     b = json.load(open(budget))

@@ -104,6 +104,15 @@ pub fn use_side_stream(device: &Device) {
     let _ = device;
 }
 
+/// Seeds the generator `device` draws from (dropout masks, tensors drawn on it). On a LibTorch
+/// GPU, CUDA's generators are seeded directly as well: after burn's seed alone (torch's
+/// `manual_seed`), two dropouts on an H200 drew independent masks (BENCHMARKS, 2026-12-24).
+pub fn seed(device: &Device, seed: u64) {
+    device.seed(seed);
+    #[cfg(feature = "tch")]
+    crate::torch::seed_gpu(&device.clone().inner(), seed);
+}
+
 /// Waits until `device` has run everything this thread queued on it: on a LibTorch GPU the
 /// thread's current stream (other streams keep running); elsewhere a no-op.
 pub fn sync_queued(device: &Device) {

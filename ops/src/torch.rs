@@ -289,6 +289,13 @@ pub(crate) fn use_side_stream(device: &Device) {
     }
 }
 
+/// [`crate::device::seed`]'s own part on a LibTorch GPU: every CUDA generator seeded.
+pub(crate) fn seed_gpu(device: &Device, seed: u64) {
+    if cuda_index(device).is_some() {
+        tch::Cuda::manual_seed_all(seed);
+    }
+}
+
 /// [`crate::device::sync_queued`] on a LibTorch GPU without autodiff; nothing elsewhere.
 pub(crate) fn sync_queued(device: &Device) {
     if let Some(index) = cuda_index(device) {

@@ -64,7 +64,7 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
     tracing::info!("rank {} of {world}, local rank {local_rank}: device {chosen}", collective.rank());
     let base = crate::device::select(cfg.device, local_rank)?;
     let device = base.clone().autodiff();
-    device.seed(cfg.seed);
+    crate::device::seed(&device, cfg.seed);
     // The data is checked before anything is written: a bad episode leaves no run dir behind.
     let index = Arc::new(MixtureIndex::build_with(&cfg.data.root, &cfg.data.mixture, index_options(cfg))?);
     ensure!(

@@ -142,7 +142,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         for (i, batch) in micro_batches.iter().enumerate() {
             let model = self.model();
             // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
-            self.device.seed(step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
+            crate::device::seed(&self.device, step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
             let forward = tracing::debug_span!("forward", micro_batch = i).entered();
             let (value, batch_parts) = loss(model, batch);
             let loss_now = readable(value.clone());

@@ -226,7 +226,7 @@ fn torch_dropout_keeps_scales_and_drops_as_defined() {
             let x = random([4, 8, 32, 64], 2.0, 0, &device, dtype);
             let w = random([4, 8, 32, 64], 1.0, 1, &device, dtype);
             let run = |seed| {
-                device.seed(seed);
+                crate::device::seed(&device, seed);
                 let x = x.clone().autodiff().require_grad();
                 let y = dropout(&x, p).expect("LibTorch tensors take the node");
                 let grads = (y.clone() * w.clone()).sum().backward();

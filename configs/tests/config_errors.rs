@@ -160,6 +160,23 @@ fn format_and_layout_agree_and_channels_are_listed() {
     assert!(err.contains("tokenizer/tiny.toml: channels: must list at least one stage"), "{err}");
 }
 
+/// `train.decoders_only` keeps a tokenizer's codes: it needs the weights to keep, no weight
+/// decay, and the tokenizer stage.
+#[test]
+fn decoders_only_is_a_tokenizer_fine_tune_without_decay() {
+    let init = "train.init_from=\"runs/tok\"";
+    load("tiny_tokenizer.toml", &["train.decoders_only=true", init]).unwrap();
+    let refusals: [(&str, &[&str], &str); 3] = [
+        ("tiny_tokenizer.toml", &[], "needs train.init_from"),
+        ("tiny_tokenizer.toml", &[init, "optim.weight_decay=0.01"], "needs optim.weight_decay = 0"),
+        ("tiny_transformer.toml", &[init, "optim.weight_decay=0"], "is for the tokenizer stage"),
+    ];
+    for (run, overrides, says) in refusals {
+        let err = load(run, &[&["train.decoders_only=true"][..], overrides].concat()).unwrap_err();
+        assert!(err.contains(&format!("{run}: train.decoders_only: {says}")), "{err}");
+    }
+}
+
 /// `--print-config`'s TOML loads back to the config it was printed from, for every shipped run.
 #[test]
 fn a_printed_config_loads_back_to_itself() {

@@ -284,6 +284,52 @@ fn resume_from_an_older_checkpoint_is_the_run_that_stopped_there() {
     }
 }
 
+/// The bf16 bytes of every tensor in a checkpoint's `model.safetensors`, by name.
+fn model_tensors(checkpoint: &Path) -> Vec<(String, Vec<u8>)> {
+    let bytes = std::fs::read(checkpoint.join(sampo_checkpoint::MODEL_FILE)).unwrap();
+    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
+    let data = &bytes[8 + header_len..];
+    let mut tensors: Vec<(String, Vec<u8>)> = header
+        .iter()
+        .filter(|(name, _)| *name != "__metadata__")
+        .map(|(name, info)| {
+            let [start, end] = [0, 1].map(|i| info["data_offsets"][i].as_u64().unwrap() as usize);
+            (name.clone(), data[start..end].to_vec())
+        })
+        .collect();
+    tensors.sort();
+    tensors
+}
+
+/// `train.decoders_only` from a tokenizer checkpoint: both encoders and both codebooks keep
+/// its weights bit for bit, so every code stays what it was, while both decoders train.
+#[test]
+fn decoders_only_keeps_the_codes_and_trains_the_decoders() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = synth_data(dir.path());
+    let source = straight_run(dir.path(), &data);
+    let init = format!("train.init_from={}", source.display());
+    let tuned = dir.path().join("decoders");
+    let set = [CFG, &["train.steps=2", "train.decoders_only=true", &init]].concat();
+    ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &tuned, &data, &set), dir.path()), "decoders only");
+    let (before, after) = (model_tensors(&step(&source, 8)), model_tensors(&step(&tuned, 2)));
+    assert_eq!(before.iter().map(|t| &t.0).collect::<Vec<_>>(), after.iter().map(|t| &t.0).collect::<Vec<_>>());
+    for part in ["context.encoder.", "context.quantize.", "future.encoder.", "future.quantize.", "context.decoder.", "future.decoder."] {
+        let (tensors, moved) = before
+            .iter()
+            .zip(&after)
+            .filter(|((name, _), _)| name.starts_with(part))
+            .fold((0, 0), |(n, moved), ((_, a), (_, b))| (n + 1, moved + usize::from(a != b)));
+        assert!(tensors > 0, "no tensor under {part}");
+        if part.ends_with("decoder.") {
+            assert!(2 * moved > tensors, "{part}: {moved} of {tensors} tensors trained");
+        } else {
+            assert_eq!(moved, 0, "{part}: {moved} of {tensors} tensors moved");
+        }
+    }
+}
+
 /// `train.init_from` a tokenizer checkpoint: the new run starts where that one ended (its
 /// step-0 validation is the source's last, up to the bf16 weights), at step 0 of its own
 /// schedule; a model of another shape is refused, exit 2, naming a tensor.

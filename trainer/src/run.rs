@@ -85,6 +85,7 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
     match &cfg.stage {
         StageConfig::Tokenizer => {
             let model = initial_weights(cfg, tokenizer(&cfg.tokenizer, &device), resume)?;
+            let model = if cfg.train.decoders_only { model.with_codes_frozen() } else { model };
             let perceptual = TokenizerObjective::perceptual(cfg, &device);
             let objective = TokenizerObjective { shape, device: base.clone(), perceptual, code_noise: TokenizerObjective::code_noise(cfg) };
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)

@@ -115,6 +115,13 @@ impl AsymmetricTokenizer {
         self.latent
     }
 
+    /// This tokenizer with its encoders and codebooks out of the autodiff graph: no gradient
+    /// reaches them, so the codes it gives stay what they are while its decoders train.
+    pub fn with_codes_frozen(self) -> Self {
+        let freeze = |branch: Branch| Branch { encoder: branch.encoder.no_grad(), quantize: branch.quantize.no_grad(), decoder: branch.decoder };
+        Self { context: freeze(self.context), future: freeze(self.future), latent: self.latent }
+    }
+
     /// Encodes, quantises and decodes a clip whose first `context_frames` frames are observed.
     ///
     /// # Shapes

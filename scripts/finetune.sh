@@ -16,10 +16,11 @@ if [ ! -e runs/demo_tokenizer/checkpoints/latest ] || [ ! -d runs/data/metaworld
 fi
 
 launch() { ./target/release/sampo-launch --workers 2 --max-restarts 2 --resume "$@"; }
-# Pre-training: the demo's transformer on five tasks, at the 900 steps the README's "Fine-tuning"
-# comparison was measured with (the demo itself now trains 1800).
+# Pre-training: the demo's transformer on five tasks, as the README's "Fine-tuning" comparison
+# was measured: 900 steps over runs/demo_tokenizer (the demo itself now trains 1800 steps
+# over the decoders trained on from it).
 launch --config configs/runs/demo_transformer.toml --set run_dir=runs/finetune_pretrain \
-    --set data.mixture=configs/mixtures/metaworld_five_tasks.toml \
+    --set data.mixture=configs/mixtures/metaworld_five_tasks.toml --set tokenizer_checkpoint=runs/demo_tokenizer \
     --set train.steps=900 --set train.eval_every=300 --set train.checkpoint_every=300
 launch --config configs/runs/demo_finetune.toml --set run_dir=runs/finetune_scratch
 launch --config configs/runs/demo_finetune.toml --set run_dir=runs/finetune_tuned --set train.init_from=runs/finetune_pretrain

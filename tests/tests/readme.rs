@@ -41,7 +41,7 @@ fn stand_in_episodes(root: &Path) {
     }
 }
 
-/// A folder laid out like the checkout, holding the demo's two runs trained for two steps each.
+/// A folder laid out like the checkout, holding the demo's three runs trained for two steps each.
 fn shrunk_demo() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     for shared in ["target", "configs", "weights"] {
@@ -49,10 +49,11 @@ fn shrunk_demo() -> tempfile::TempDir {
     }
     stand_in_episodes(&dir.path().join("runs/data/metaworld32"));
     let short = ["train.steps=2", "train.eval_every=2", "train.eval_batches=1", "train.checkpoint_every=0", "optim.warmup_steps=1"];
-    for stage in ["demo_tokenizer", "demo_transformer"] {
-        let mut args = vec!["--config".to_string(), format!("configs/runs/{stage}.toml")];
-        args.extend(short.iter().flat_map(|s| ["--set".to_string(), s.to_string()]));
-        assert_ok(&run_args("sampo-train", &args, dir.path()), stage);
+    let decoders = ["run_dir=runs/demo_decoders", "train.init_from=runs/demo_tokenizer", "train.decoders_only=true"];
+    for (config, extra) in [("demo_tokenizer", &[][..]), ("demo_tokenizer", &decoders[..]), ("demo_transformer", &[][..])] {
+        let mut args = vec!["--config".to_string(), format!("configs/runs/{config}.toml")];
+        args.extend(short.iter().chain(extra).flat_map(|s| ["--set".to_string(), s.to_string()]));
+        assert_ok(&run_args("sampo-train", &args, dir.path()), config);
     }
     dir
 }

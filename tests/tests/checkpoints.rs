@@ -1,6 +1,6 @@
 //! Checkpoints as a Python user and a crashed run see them.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use sampo_tests::checkpoint_at as step;
@@ -23,10 +23,19 @@ fn ok(out: std::process::Output, what: &str) -> String {
 }
 
 /// The uninterrupted reference run of `CFG`, in `dir/straight`.
-fn straight_run(dir: &Path, data: &Path) -> std::path::PathBuf {
+fn straight_run(dir: &Path, data: &Path) -> PathBuf {
     let straight = dir.join("straight");
     ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &straight, data, CFG), dir), "straight");
     straight
+}
+
+/// Synthetic episodes and the straight run in `dir`, with the `--set` that starts another
+/// run from its weights.
+fn straight_source(dir: &Path) -> (PathBuf, PathBuf, String) {
+    let data = synth_data(dir);
+    let source = straight_run(dir, &data);
+    let init = format!("train.init_from={}", source.display());
+    (data, source, init)
 }
 
 /// Python's `safetensors` opens model.safetensors; bf16, PyTorch names and
@@ -307,9 +316,7 @@ fn model_tensors(checkpoint: &Path) -> Vec<(String, Vec<u8>)> {
 #[test]
 fn decoders_only_keeps_the_codes_and_trains_the_decoders() {
     let dir = tempfile::tempdir().unwrap();
-    let data = synth_data(dir.path());
-    let source = straight_run(dir.path(), &data);
-    let init = format!("train.init_from={}", source.display());
+    let (data, source, init) = straight_source(dir.path());
     let tuned = dir.path().join("decoders");
     let set = [CFG, &["train.steps=2", "train.decoders_only=true", &init]].concat();
     ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &tuned, &data, &set), dir.path()), "decoders only");
@@ -336,9 +343,7 @@ fn decoders_only_keeps_the_codes_and_trains_the_decoders() {
 #[test]
 fn init_from_starts_a_new_run_from_the_weights() {
     let dir = tempfile::tempdir().unwrap();
-    let data = synth_data(dir.path());
-    let source = straight_run(dir.path(), &data);
-    let init = format!("train.init_from={}", source.display());
+    let (data, source, init) = straight_source(dir.path());
     let tuned = dir.path().join("tuned");
     let stderr =
         ok(run_args("sampo-train", &short_run_args("tiny_tokenizer.toml", &tuned, &data, &[CFG, &["train.steps=2", &init]].concat()), dir.path()), "init");

@@ -296,17 +296,8 @@ fn resume_from_an_older_checkpoint_is_the_run_that_stopped_there() {
 /// The bf16 bytes of every tensor in a checkpoint's `model.safetensors`, by name.
 fn model_tensors(checkpoint: &Path) -> Vec<(String, Vec<u8>)> {
     let bytes = std::fs::read(checkpoint.join(sampo_checkpoint::MODEL_FILE)).unwrap();
-    let header_len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + header_len]).unwrap();
-    let data = &bytes[8 + header_len..];
-    let mut tensors: Vec<(String, Vec<u8>)> = header
-        .iter()
-        .filter(|(name, _)| *name != "__metadata__")
-        .map(|(name, info)| {
-            let [start, end] = [0, 1].map(|i| info["data_offsets"][i].as_u64().unwrap() as usize);
-            (name.clone(), data[start..end].to_vec())
-        })
-        .collect();
+    let file = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let mut tensors: Vec<(String, Vec<u8>)> = file.tensors().into_iter().map(|(name, view)| (name, view.data().to_vec())).collect();
     tensors.sort();
     tensors
 }

@@ -16,6 +16,7 @@
 #   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all, finetune)
 #   bash bench/gpu.sh sweep-budget OUT S  # on the GPU machine: each size's tokens/s, the budget S seconds allow
 #   bash bench/gpu.sh sweep OUT S [TOKENS]  # on the GPU machine: SAMPO-S/B/L over the recipe's tokenizer, S seconds a call
+#   bash bench/gpu.sh tokenizer [OUT]  # on the GPU machine: the tokenizer's training step, ours against PyTorch
 #   bash bench/gpu.sh rollout          # on the GPU machine: BAIR-protocol rollouts, ours against PyTorch
 #   bash bench/gpu.sh scale [OUT_DIR]  # on a GPU host: SAMPO-B data-parallel on 1, 2, 4, 8 GPUs
 #
@@ -294,13 +295,51 @@ for r in map(json.loads, open(sys.argv[1])):
           f"{1e3 * r['forward_s']:.1f} | {1e3 * r['backward_s']:.1f} |")
 PY
     ;;
+tokenizer)
+    # The tokenizer's training step (the paper's 64 px tokenizer, the Meta-World recipe's 16
+    # clips x 8 frames with 2 observed, L1 + VQ + LPIPS): ours in f32 and bf16 against
+    # bench/python/torch_tokenizer_step.py eager and compiled, in f32 and under bf16 autocast,
+    # on the same GPU. A run that fails leaves its error in OUT and no row.
+    out="${2:-runs/gpu_tokenizer}"
+    on_gpu "$out"
+    : > "$out/results.jsonl"
+    shape=(--batch 16 --frames 8 --context 2 --steps 10)
+    bench/bin/bench-gpu --device cuda:0 --stage tokenizer "${shape[@]}" --precision f32,bf16 >> "$out/results.jsonl" 2> "$out/sampo.err" \
+        || echo "bench-gpu --stage tokenizer failed: $out/sampo.err"
+    for precision in f32 bf16; do
+        for compile in "" --compile; do
+            "$py" bench/python/torch_tokenizer_step.py "${shape[@]}" --precision $precision $compile >> "$out/results.jsonl" \
+                2> "$out/torch_$precision${compile}.err" || echo "torch_tokenizer_step.py $precision $compile failed: $out/torch_$precision${compile}.err"
+        done
+    done
+    "$py" - "$out/results.jsonl" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+name = lambda r: "sampo" if r["impl"] == "sampo" else ("PyTorch compiled" if r["compile"] else "PyTorch eager")
+print("| impl | precision | frames/s | step s | forward s | backward s | peak GB | ratio to PyTorch eager | ratio to PyTorch compiled |")
+print("|---|---|---|---|---|---|---|---|---|")
+for r in rows:
+    peers = {name(p): p for p in rows if p["impl"] == "pytorch" and p["precision"] == r["precision"]}
+    ratio = lambda k: f"{r['frames_per_s'] / peers[k]['frames_per_s']:.2f}" if k in peers else "-"
+    peak = f"{r['peak_mem_gb']:.1f}" if r.get("peak_mem_gb") else "-"
+    print(f"| {name(r)} | {r['precision']} | {r['frames_per_s']:.0f} | {r['step_s']:.3f} | {r['forward_s']:.3f} | {r['backward_s']:.3f} | {peak} | "
+          f"{ratio('PyTorch eager')} | {ratio('PyTorch compiled')} |")
+PY
+    ;;
 rollout)
     # The BAIR protocol (1 observed + 15 predicted frames, batch 16, SAMPO-S over the 64 px
-    # tokenizer, KV cache, tokenize + generate + decode): ours against PyTorch eager, same GPU.
+    # tokenizer, KV cache, tokenize + generate + decode): ours against PyTorch eager and
+    # compiled (with and without CUDA graphs), same GPU. A compiled run that fails leaves
+    # its error in OUT and no row.
     out="${2:-runs/gpu_rollout}"
     mkdir -p "$out"
     torch_libs
-    "$py" bench/python/torch_rollout.py --depth 12 --batch 16 --context 1 --horizon 15 > "$out/rollout_torch.json"
+    bair=(--depth 12 --batch 16 --context 1 --horizon 15)
+    "$py" bench/python/torch_rollout.py "${bair[@]}" > "$out/rollout_torch.json"
+    for mode in default reduce-overhead; do
+        "$py" bench/python/torch_rollout.py "${bair[@]}" --compile $mode > "$out/rollout_torch_$mode.json" 2> "$out/rollout_torch_$mode.err" \
+            || echo "torch.compile $mode failed: $out/rollout_torch_$mode.err"
+    done
     bench/bin/bench-rollout --device cuda:0 --batch 16 --context 1 --horizon 15 > "$out/rollout_sampo.json"
     bench/bin/bench-rollout --device cuda:0 --batch 16 --context 1 --horizon 15 --precision f32 > "$out/rollout_sampo_f32.json"
     "$py" - "$out" <<'PY'
@@ -310,11 +349,22 @@ torch_run, ours, ours_f32 = (json.load(open(f"{d}/rollout_{k}.json")) for k in (
 print("| impl | s/batch of 16 | s/video | ratio (PyTorch time / ours) |")
 print("|---|---|---|---|")
 print(f"| PyTorch eager, bf16 autocast | {torch_run['s_per_batch']:.3f} | {torch_run['s_per_video']:.4f} | 1.00 |")
+compiled = {}
+for mode in ("default", "reduce-overhead"):
+    try:
+        compiled[mode] = run = json.load(open(f"{d}/rollout_torch_{mode}.json"))
+    except (OSError, ValueError):
+        continue
+    print(f"| PyTorch torch.compile {mode}, bf16 autocast (warm-up {run['warmup_s']:.0f} s) | {run['s_per_batch']:.3f} | {run['s_per_video']:.4f} | "
+          f"{torch_run['s_per_batch'] / run['s_per_batch']:.2f} |")
 for name, run in (("sampo, bf16 weights", ours), ("sampo, f32 weights", ours_f32)):
     print(f"| {name} | {run['s_per_batch']:.3f} | {run['s_per_video']:.4f} | {torch_run['s_per_batch'] / run['s_per_batch']:.2f} |")
 print(f"the tokenizer's share (encode the context, decode {ours['horizon']} frames; decoders in bf16): ours {ours['tokenizer_s']:.3f} s, "
       f"PyTorch {torch_run['tokenizer_s']:.3f} s; the rest, transformer and sampling: "
       f"ours {ours['s_per_batch'] - ours['tokenizer_s']:.3f} s, PyTorch {torch_run['s_per_batch'] - torch_run['tokenizer_s']:.3f} s")
+if compiled:
+    mode, best = min(compiled.items(), key=lambda kv: kv[1]["s_per_batch"])
+    print(f"ours (bf16 weights) against the fastest compiled PyTorch ({mode}): {best['s_per_batch'] / ours['s_per_batch']:.2f}x")
 PY
     ;;
 recipe)

@@ -21,6 +21,12 @@
 //!
 //! `bf16`: bf16 weights (cast from the f32 master weights at every update), activations and
 //! gradients, f32 master weights, moments, gradient sum and softmax — mixed precision.
+//!
+//! `--stage tokenizer` times the tokenizer's step instead (frames/s): the tokenizer of
+//! `--tokenizer` (the paper's 64 px one by default) on `--batch` clips of `--frames` frames,
+//! `--context` observed (the Meta-World recipe's 16 × 8, 2 observed), with `sampo-train`'s
+//! objective: L1, both VQ losses, LPIPS (`--lpips`). `bench/gpu.sh tokenizer` runs it beside
+//! `bench/python/torch_tokenizer_step.py`.
 
 use std::path::Path;
 use std::time::Instant;
@@ -29,7 +35,11 @@ use anyhow::Context;
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use sampo_config::{load_toml, DeviceSpec, OptimConfig, TokenizerConfig, TransformerConfig};
+use sampo_model::pretrained::lpips::Lpips;
+use sampo_model::tokenizer::tokenizer;
 use sampo_model::transformer::{transformer, TransformerBatch};
+use sampo_trainer::stage::{ClipShape, Objective, TokenizerBatch, TokenizerObjective};
+use sampo_trainer::tensors::ClipTensors;
 use sampo_trainer::{Collective, LossParts, Phases, SingleProcess, StepSettings, Trainer};
 
 #[derive(clap::Parser)]
@@ -65,11 +75,28 @@ struct Cli {
     /// Dropout rate, or `config` for the model config's own.
     #[arg(long, default_value = "0")]
     dropout: String,
+    /// Which stage's step: `transformer` (the sizes of `--sizes`), or `tokenizer` (the
+    /// tokenizer of `--tokenizer` with the recipe's losses: L1, both VQ losses and LPIPS).
+    #[arg(long, value_enum, default_value_t = Stage::Transformer)]
+    stage: Stage,
+    /// The LPIPS weights of the tokenizer's perceptual term (`--stage tokenizer`).
+    #[arg(long, default_value = "weights/lpips_alexnet.safetensors")]
+    lpips: std::path::PathBuf,
+    /// Observed frames per clip (`--stage tokenizer`; the transformer's sequences have 2).
+    #[arg(long, default_value_t = 2)]
+    context: usize,
     /// A `sampo-train` run dir whose training windows to report beside the step (`train_run`:
     /// the median tokens/s and data-wait share of its windows after the first, which holds
     /// start-up), for the ratio of the trainer's throughput to the bare step's.
     #[arg(long)]
     train_run: Option<std::path::PathBuf>,
+}
+
+/// The training stage whose step is timed.
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Stage {
+    Transformer,
+    Tokenizer,
 }
 
 /// How gradients are summed across ranks in the benchmarked step.
@@ -93,6 +120,12 @@ fn main() -> anyhow::Result<()> {
     let (batch, frames, steps) = (cli.batch, cli.frames, cli.steps);
     let tok: TokenizerConfig = load_toml(Path::new(&cli.tokenizer))?;
     let optim: OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
+    if cli.stage == Stage::Tokenizer {
+        for precision in cli.precision.split(',') {
+            tokenizer_step(&cli, &tok, &optim, precision, collective, &base)?;
+        }
+        return Ok(());
+    }
     let (dropout, sizes, precisions) = (&cli.dropout, &cli.sizes, &cli.precision);
     let runs = sizes.split(',').flat_map(|s| precisions.split(',').map(move |p| (s.to_string(), p.to_string())));
     for (size, precision) in runs {
@@ -122,41 +155,8 @@ fn main() -> anyhow::Result<()> {
             rewards: None,
             prompt: None,
         };
-        // `sampo-train`'s own step. The timed steps sync only where it does (once: the
-        // gradient norm and the loss read back together for the finiteness check); a
-        // second, profiled pass ends each phase on a one-element read-back, so its time is
-        // the GPU's, not the launch queue's: forward (to the loss), backward (to the flat
-        // gradient), all-reduce (with `--reduce`), clipping and AdamW. torch_step.py times
-        // its steps the same two ways.
         let loss = |model: &sampo_model::transformer::SampoTransformer, b: &TransformerBatch| (model.loss(b).total(), LossParts::default());
-        let batches = [b];
-        let mut step = 0u64;
-        let mut run = |trainer: &mut Trainer<'_, _>| -> anyhow::Result<sampo_trainer::StepStats> {
-            step += 1;
-            trainer.step(step, 1e-4, &batches, loss)
-        };
-        for _ in 0..3 {
-            run(&mut trainer)?;
-        }
-        // Peak memory over the timed and profiled passes, as torch_step.py measures it.
-        sampo_ops::device::take_memory_peak(gpu_spec, local_rank);
-        let sync = |t: &Tensor<1>| {
-            let _: f32 = t.clone().slice(0..1).into_scalar();
-        };
-        let start = Instant::now();
-        let mut last_loss = 0.0;
-        for _ in 0..steps {
-            last_loss = run(&mut trainer)?.loss;
-        }
-        sync(&trainer.optimizer().master);
-        let dt = start.elapsed().as_secs_f64() / steps as f64;
-        trainer.profile = true;
-        let mut phases = Phases::default();
-        for _ in 0..steps {
-            phases += run(&mut trainer)?.phases;
-        }
-        let per_step = |p: f64| p / steps as f64;
-        let peak_mem_gb = sampo_ops::device::take_memory_peak(gpu_spec, local_rank).map(|b| b as f64 / 1e9);
+        let timing = time_steps(&mut trainer, &[b], loss, steps, gpu_spec, local_rank)?;
         let world = collective.world_size();
         let params_equal = reduction.as_ref().map(|c| same_on_every_rank(c.as_ref(), &trainer.optimizer().master));
         if collective.rank() != 0 {
@@ -175,10 +175,100 @@ fn main() -> anyhow::Result<()> {
             "{}",
             serde_json::json!({
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
-                "ranks": world, "step_s": dt, "forward_s": per_step(phases.forward_s), "backward_s": per_step(phases.backward_s),
-                "reduce_s": per_step(phases.reduce_s), "update_s": per_step(phases.update_s),
-                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "tokens_per_s": (batch * len) as f64 / dt, "flops_per_step": flops, "peak_mem_gb": peak_mem_gb, "loss": last_loss,
+                "ranks": world, "step_s": timing.step_s, "forward_s": timing.phases.forward_s, "backward_s": timing.phases.backward_s,
+                "reduce_s": timing.phases.reduce_s, "update_s": timing.phases.update_s,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
                 "train_run": train_run,
+            })
+        );
+    }
+    Ok(())
+}
+
+/// What [`time_steps`] measured.
+struct Timing {
+    /// Seconds a step, synced only where `sampo-train` syncs.
+    step_s: f64,
+    /// Each phase's seconds a step, from the profiled pass.
+    phases: Phases,
+    /// Peak device memory over both passes (a GPU's).
+    peak_mem_gb: Option<f64>,
+    last_loss: f64,
+}
+
+/// `sampo-train`'s own step, timed: 3 warm-up steps, then `steps` that sync only where it
+/// does (once: the gradient norm and the loss read back together for the finiteness check),
+/// then `steps` profiled ones, each phase ending on a one-element read-back, so its time is
+/// the GPU's, not the launch queue's: forward (to the loss), backward (to the flat gradient),
+/// all-reduce (with `--reduce`), clipping and AdamW. The PyTorch references time their steps
+/// the same two ways.
+fn time_steps<M: burn::module::Module + Clone, B>(
+    trainer: &mut Trainer<'_, M>,
+    batches: &[B],
+    loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts),
+    steps: usize,
+    gpu_spec: DeviceSpec,
+    local_rank: usize,
+) -> anyhow::Result<Timing> {
+    let mut step = 0u64;
+    let mut run = |trainer: &mut Trainer<'_, M>| -> anyhow::Result<sampo_trainer::StepStats> {
+        step += 1;
+        trainer.step(step, 1e-4, batches, &loss)
+    };
+    for _ in 0..3 {
+        run(trainer)?;
+    }
+    sampo_ops::device::take_memory_peak(gpu_spec, local_rank);
+    let start = Instant::now();
+    let mut last_loss = 0.0;
+    for _ in 0..steps {
+        last_loss = run(trainer)?.loss;
+    }
+    let _: f32 = trainer.optimizer().master.clone().slice(0..1).into_scalar();
+    let step_s = start.elapsed().as_secs_f64() / steps as f64;
+    trainer.profile = true;
+    let mut phases = Phases::default();
+    for _ in 0..steps {
+        phases += run(trainer)?.phases;
+    }
+    trainer.profile = false;
+    let per_step = |p: f64| p / steps as f64;
+    let phases = Phases {
+        forward_s: per_step(phases.forward_s),
+        backward_s: per_step(phases.backward_s),
+        reduce_s: per_step(phases.reduce_s),
+        update_s: per_step(phases.update_s),
+    };
+    let peak_mem_gb = sampo_ops::device::take_memory_peak(gpu_spec, local_rank).map(|b| b as f64 / 1e9);
+    Ok(Timing { step_s, phases, peak_mem_gb, last_loss })
+}
+
+/// The tokenizer's training step at `precision`: `--batch` clips of `--frames` frames
+/// (`--context` observed), random frames in `[-1, 1]`, the objective `sampo-train` trains
+/// with (L1, both VQ losses, LPIPS at weight 1), as one JSON line.
+fn tokenizer_step(cli: &Cli, tok: &TokenizerConfig, optim: &OptimConfig, precision: &str, collective: &dyn Collective, base: &Device) -> anyhow::Result<()> {
+    let dtype = sampo_ops::device::float_dtype(precision.parse().map_err(anyhow::Error::msg)?);
+    let device = base.clone().autodiff();
+    let (batch, frames, context) = (cli.batch, cli.frames, cli.context);
+    anyhow::ensure!(context >= 1 && context < frames, "--context {context}: at least 1 and fewer than --frames {frames}");
+    let perceptual = Lpips::load(&cli.lpips, &device).with_context(|| format!("--lpips {}", cli.lpips.display()))?;
+    let shape = ClipShape { frames, context, size: tok.image_size, action_dim: 1, future_window: frames - context };
+    let objective = TokenizerObjective { shape, device: base.clone(), perceptual: Some((perceptual, 1.0)), code_noise: None };
+    let settings = StepSettings { grad_clip: 1.0, dtype, seed: 0 };
+    let mut trainer = Trainer::new(tokenizer(tok, &device), optim, settings, collective, base);
+    let size = tok.image_size;
+    let clip = ClipTensors { frames: Tensor::<5>::random([batch, frames, 3, size, size], Distribution::Uniform(-1.0, 1.0), &device), prompts: None };
+    let b = TokenizerBatch { clips: clip, replaced_codes: None };
+    let timing = time_steps(&mut trainer, &[b], |m, b| objective.loss(m, b), cli.steps, cli.device, collective.local_rank())?;
+    if collective.rank() == 0 {
+        let p = &timing.phases;
+        println!(
+            "{}",
+            serde_json::json!({
+                "impl": "sampo", "stage": "tokenizer", "precision": precision, "batch": batch, "frames": frames, "context": context,
+                "image_size": size, "params": trainer.layout().total, "step_s": timing.step_s, "forward_s": p.forward_s,
+                "backward_s": p.backward_s, "update_s": p.update_s, "frames_per_s": (batch * frames) as f64 / timing.step_s,
+                "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
             })
         );
     }

@@ -238,7 +238,8 @@ pub struct TrainConfig {
     #[serde(default)]
     pub checkpoint_url: Option<String>,
     /// `f32`, or `bf16`: bf16 weights, activations and gradients over f32 master weights,
-    /// moments and gradient reduction (transformer stage on a GPU).
+    /// moments and gradient reduction (either stage, on a GPU; the tokenizer keeps its
+    /// quantisers and losses in f32).
     #[serde(default)]
     pub precision: Precision,
     /// How several GPU ranks sum gradients: `nccl` (in GPU memory; the default) or `host`
@@ -385,9 +386,9 @@ impl RunConfig {
             format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
         );
         c.require(
-            self.train.precision == Precision::F32 || (!self.device.is_host() && self.stage.kind() == Stage::Transformer),
+            self.train.precision == Precision::F32 || !self.device.is_host(),
             "train.precision",
-            "bf16 is for the transformer stage on a GPU (device = \"cuda\")",
+            "bf16 is for a GPU (device = \"cuda\")",
         );
         c.require(self.train.perceptual_weight >= 0.0, "train.perceptual_weight", "must be >= 0");
         let noise = self.train.future_code_noise;

@@ -102,8 +102,12 @@ fn device_and_precision_are_checked() {
     let err = load("tiny_tokenizer.toml", &["device=\"gpu0\""]).unwrap_err();
     assert!(err.contains("device: `gpu0`: expected cpu, flex, cuda, cuda:N or libtorch-cpu"), "{err}");
     let err = load("tiny_transformer.toml", &["train.precision=\"bf16\""]).unwrap_err();
-    assert!(err.contains("train.precision: bf16 is for the transformer stage on a GPU"), "{err}");
-    assert!(load("tiny_transformer.toml", &["device=\"cuda:1\"", "train.precision=\"bf16\""]).is_ok());
+    assert!(err.contains("train.precision: bf16 is for a GPU"), "{err}");
+    let err = load("tiny_tokenizer.toml", &["train.precision=\"bf16\""]).unwrap_err();
+    assert!(err.contains("train.precision: bf16 is for a GPU"), "{err}");
+    for run in ["tiny_transformer.toml", "tiny_tokenizer.toml"] {
+        assert!(load(run, &["device=\"cuda:1\"", "train.precision=\"bf16\""]).is_ok(), "{run}");
+    }
     let err = load("tiny_transformer.toml", &["train.gpu_reduce=\"gloo\""]).unwrap_err();
     assert!(err.contains("train.gpu_reduce: `gloo`: expected nccl or host"), "{err}");
 }

@@ -10,7 +10,7 @@
 //!   training sequence's mask by query chunks.
 //! - [`mask`]: token levels, the block-causal attention mask and [`mask::SequenceMask`], its
 //!   query chunks.
-//! - [`norm`]: layer normalisation.
+//! - [`norm`]: layer and group normalisation, and SiLU.
 //! - [`linear`]: linear layers.
 //! - [`dropout`]: the dropout layer.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
@@ -21,8 +21,8 @@
 //!   and host data uploaded to it without draining a GPU's queue.
 //!
 //! With the `tch` feature, attention, layer norm, linear layers and dropout run as torch's fused
-//! kernels on the LibTorch backend (`torch`: each one node of burn's graph, differentiated by
-//! torch's engine), the cross-entropy as torch's log-softmax with a backward of its own, and
+//! kernels on the LibTorch backend, group norm and SiLU on its GPU (`torch`: each one node of
+//! burn's graph, differentiated by torch's engine), the cross-entropy as torch's log-softmax with a backward of its own, and
 //! the AdamW update as torch's fused optimiser kernel, and uploads to a GPU go through torch's
 //! pinned host memory.
 //!

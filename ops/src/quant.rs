@@ -18,6 +18,7 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Embedding, EmbeddingConfig, Initializer, PaddingConfig2d};
 use burn::prelude::*;
+use burn::tensor::FloatDType;
 
 use crate::resize::{area_resize, bicubic_resize};
 
@@ -97,7 +98,9 @@ impl MultiScaleQuantizer {
     fn phi(&self, h: Tensor<4>, si: usize, sn: usize) -> Tensor<4> {
         let nearest = phi_index(si, sn, self.quant_resi.len());
         let r = self.phi_ratio;
-        h.clone().mul_scalar(1.0 - r) + self.quant_resi[nearest].forward(h).mul_scalar(r)
+        let conv = &self.quant_resi[nearest];
+        let refined = conv.forward(h.clone().cast(conv.weight.val().dtype())).cast(FloatDType::F32);
+        h.mul_scalar(1.0 - r) + refined.mul_scalar(r)
     }
 
     /// `h` of one scale: codes looked up, bicubic-upsampled to the latent, refined by Phi.
@@ -108,16 +111,21 @@ impl MultiScaleQuantizer {
         let pn = self.scales[si];
         let [b, _] = idx.dims();
         let c = self.embedding.weight.dims()[1];
-        let h = self.embedding.forward(idx); // [b, pn·pn, C]
+        let h = self.embedding.forward(idx).cast(FloatDType::F32); // [b, pn·pn, C]
         let h = h.swap_dims(1, 2).reshape([b, c, pn, pn]);
         self.phi(bicubic_resize(h, latent), si, self.scales.len())
     }
 
     /// Quantises `f` over all scales.
     ///
+    /// In f32 whatever the weights' precision (bf16 in mixed-precision training): the code
+    /// a latent is given, the residuals and the VQ losses are all f32, and so are the
+    /// outputs.
+    ///
     /// # Shapes
     /// `f: [batch, C, H, H]` with `H` ≥ every scale.
     pub fn forward(&self, f: Tensor<4>) -> Quantized {
+        let f = f.cast(FloatDType::F32);
         let [b, c, h, w] = f.dims();
         assert_eq!(h, w, "quantiser needs a square latent, got {h}×{w}");
         let sn = self.scales.len();
@@ -130,7 +138,7 @@ impl MultiScaleQuantizer {
             // from small to large
             let z = area_resize(f_rest.clone(), pn); // [b, C, pn, pn]
             let z_nc = z.permute([0, 2, 3, 1]).reshape([b * pn * pn, c]);
-            let idx = nearest_code(z_nc, self.embedding.weight.val().detach()).reshape([b, pn * pn]);
+            let idx = nearest_code(z_nc, self.embedding.weight.val().detach().cast(FloatDType::F32)).reshape([b, pn * pn]);
             let h_bchw = self.scale_residual(idx.clone(), si, h);
             f_hat = f_hat + h_bchw.clone();
             f_rest = f_rest - h_bchw.detach();

@@ -83,6 +83,26 @@ pub(crate) fn layer_norm<const D: usize>(x: &Tensor<D>, gamma: Tensor<1>, beta: 
     Some(Tensor::from_dispatch(out))
 }
 
+/// Torch's fused group norm of `x: [batch, channels, …]` over `groups` channel groups: one
+/// kernel each way, with the statistics in f32 whatever the input's precision, where burn
+/// composes eight ops and keeps their intermediates until backward.
+pub(crate) fn group_norm<const D: usize>(x: &Tensor<D>, groups: usize, gamma: Tensor<1>, beta: Tensor<1>, epsilon: f64) -> Option<Tensor<D>> {
+    let inputs = [x.clone().into_dispatch(), gamma.into_dispatch(), beta.into_dispatch()];
+    let out = island(inputs, Output::NotSaved, |[x, gamma, beta]| x.group_norm(groups as i64, Some(*gamma), Some(*beta), epsilon, true))?;
+    Some(Tensor::from_dispatch(out))
+}
+
+/// Torch's SiLU, `x·σ(x)`, in one kernel each way (burn's is a sigmoid and a product).
+pub(crate) fn silu<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
+    let out = island([x.clone().into_dispatch()], Output::NotSaved, |[x]| x.silu())?;
+    Some(Tensor::from_dispatch(out))
+}
+
+/// Whether `t` lives on a LibTorch GPU (tracked or not).
+pub(crate) fn on_gpu<const D: usize>(t: &Tensor<D>) -> bool {
+    cuda_index(&t.device().inner()).is_some()
+}
+
 /// `x·weight + bias` over the last axis of `x` by torch's `linear`, which adds the bias in the
 /// matmul's epilogue (burn's `Linear` adds it in a pass of its own); `weight: [d_in, d_out]`,
 /// burn's layout, the transpose of torch's.

@@ -4,10 +4,9 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
-use burn::tensor::activation::silu;
 use burn::tensor::FloatDType;
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
-use sampo_ops::norm::layer_norm;
+use sampo_ops::norm::{group_norm, layer_norm, silu};
 
 pub(crate) fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([c_in, c_out], [3, 3]).with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1)).init(device)
@@ -17,7 +16,7 @@ pub(crate) fn conv1x1(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
     Conv2dConfig::new([c_in, c_out], [1, 1]).init(device)
 }
 
-pub(crate) fn group_norm(groups: usize, channels: usize, device: &Device) -> GroupNorm {
+pub(crate) fn group_norm_layer(groups: usize, channels: usize, device: &Device) -> GroupNorm {
     GroupNormConfig::new(groups, channels).with_epsilon(1e-6).init(device)
 }
 
@@ -34,9 +33,9 @@ pub struct ResBlock {
 impl ResBlock {
     pub(crate) fn new(c_in: usize, c_out: usize, groups: usize, device: &Device) -> Self {
         ResBlock {
-            norm1: group_norm(groups, c_in, device),
+            norm1: group_norm_layer(groups, c_in, device),
             conv1: conv3x3(c_in, c_out, device),
-            norm2: group_norm(groups, c_out, device),
+            norm2: group_norm_layer(groups, c_out, device),
             conv2: conv3x3(c_out, c_out, device),
             nin_shortcut: (c_in != c_out).then(|| conv1x1(c_in, c_out, device)),
         }
@@ -45,8 +44,8 @@ impl ResBlock {
     /// # Shapes
     /// `[batch, c_in, h, w]` → `[batch, c_out, h, w]`
     pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = self.conv1.forward(silu(self.norm1.forward(x.clone())));
-        let h = self.conv2.forward(silu(self.norm2.forward(h)));
+        let h = self.conv1.forward(silu(group_norm(&self.norm1, x.clone())));
+        let h = self.conv2.forward(silu(group_norm(&self.norm2, h)));
         let skip = match &self.nin_shortcut {
             Some(conv) => conv.forward(x),
             None => x,
@@ -75,7 +74,7 @@ impl AttnBlock {
     pub(crate) fn new(channels: usize, heads: usize, groups: usize, cross: bool, device: &Device) -> Self {
         let lin = || LinearConfig::new(channels, channels).init(device);
         AttnBlock {
-            norm: group_norm(groups, channels, device),
+            norm: group_norm_layer(groups, channels, device),
             norm_ctx: cross.then(|| LayerNormConfig::new(channels).init(device)),
             q: lin(),
             k: lin(),
@@ -93,7 +92,7 @@ impl AttnBlock {
     /// `x: [batch·g, C, h, w]`, `memory: [batch, Tc·h·w, C]` → `[batch·g, C, h, w]`
     pub(crate) fn forward(&self, x: Tensor<4>, memory: Option<Tensor<3>>) -> Tensor<4> {
         let [n, c, h, w] = x.dims();
-        let tokens = self.norm.forward(x.clone()).reshape([n, c, h * w]).swap_dims(1, 2); // [n, hw, C]
+        let tokens = group_norm(&self.norm, x.clone()).reshape([n, c, h * w]).swap_dims(1, 2); // [n, hw, C]
         let (q_in, k_in, v_in) = match (&self.norm_ctx, memory) {
             (None, None) => (tokens.clone(), tokens.clone(), tokens),
             (Some(norm), Some(memory)) => {

@@ -5,8 +5,9 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, PaddingConfig2d};
 use burn::prelude::*;
-use burn::tensor::activation::silu;
+use burn::tensor::FloatDType;
 use sampo_config::TokenizerConfig;
+use sampo_ops::norm::{group_norm, silu};
 use sampo_ops::{MultiScaleQuantizer, QuantizerConfig};
 
 use super::blocks::*;
@@ -150,7 +151,7 @@ impl Encoder {
             conv_in: conv3x3(3, cfg.channels[0], device),
             down,
             mid: Mid::new(cfg, cross.attends, device),
-            norm_out: group_norm(g, top, device),
+            norm_out: group_norm_layer(g, top, device),
             conv_out: conv3x3(top, cfg.embed_dim, device),
             quant_conv: conv1x1(cfg.embed_dim, cfg.embed_dim, device),
             max_resolution: cfg.cross_attn_max_resolution,
@@ -166,7 +167,8 @@ impl Encoder {
     /// (`[batch·T, embed_dim, h, w]`, `taps[i]: [batch·T, C_i, h_i, w_i]`)
     pub(crate) fn forward(&self, x: Tensor<4>, memory: Option<&[Tensor<3>]>) -> (Tensor<4>, Vec<Tensor<4>>) {
         let mut meeting = Meeting::new(self.max_resolution, memory);
-        let mut h = self.conv_in.forward(x);
+        // Frames come in f32; an encoder cast to bf16 takes them in its own precision.
+        let mut h = self.conv_in.forward(x.cast(self.conv_in.weight.val().dtype()));
         for stage in &self.down {
             for block in &stage.block {
                 h = block.forward(h);
@@ -177,7 +179,7 @@ impl Encoder {
             h = meeting.meet(h, stage.cross_attn.as_ref());
         }
         let mid = self.mid.forward(h, meeting.mid_memory());
-        let z = self.conv_out.forward(silu(self.norm_out.forward(mid.clone())));
+        let z = self.conv_out.forward(silu(group_norm(&self.norm_out, mid.clone())));
         let mut taps = meeting.taps;
         if memory.is_none() {
             taps.push(mid);
@@ -186,11 +188,11 @@ impl Encoder {
     }
 }
 
-/// Latent → image in `[-1, 1]` (not clamped).
+/// Latent → image in `[-1, 1]` (not clamped), in f32 whatever the weights' precision.
 #[derive(Module, Debug)]
 pub struct Decoder {
     post_quant_conv: Conv2d,
-    conv_in: Conv2d,
+    pub(crate) conv_in: Conv2d,
     mid: Mid,
     up: Vec<DecoderStage>,
     norm_out: GroupNorm,
@@ -223,7 +225,7 @@ impl Decoder {
             conv_in: conv3x3(cfg.embed_dim, top, device),
             mid: Mid::new(cfg, cross.attends, device),
             up,
-            norm_out: group_norm(g, cfg.channels[0], device),
+            norm_out: group_norm_layer(g, cfg.channels[0], device),
             conv_out: conv3x3(cfg.channels[0], 3, device),
             max_resolution: cfg.cross_attn_max_resolution,
         }
@@ -253,7 +255,8 @@ impl Decoder {
             }
             h = meeting.meet(h, stage.cross_attn.as_ref());
         }
-        (self.conv_out.forward(silu(self.norm_out.forward(h))), meeting.taps)
+        let frames = self.conv_out.forward(silu(group_norm(&self.norm_out, h))).cast(FloatDType::F32);
+        (frames, meeting.taps)
     }
 }
 

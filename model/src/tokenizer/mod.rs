@@ -248,7 +248,7 @@ impl AsymmetricTokenizer {
         let f_hat = self.future.quantize.f_hat_from_indices(indices, self.latent);
         let (x, _) = self.future.decoder.forward(f_hat, Some(&memory.0));
         let [_, c, h, w] = x.dims();
-        x.reshape([b, bt / b, c, h, w]).cast(FloatDType::F32)
+        x.reshape([b, bt / b, c, h, w])
     }
 
     /// The tokenizer with both decoders' weights in `dtype` (bf16 for a GPU rollout, where
@@ -343,6 +343,48 @@ mod tests {
         assert_eq!(blocks, 2, "the two stages ending at 16×16");
         assert_eq!(config(16).cross_attn_widths().len(), 2 + 2);
         assert_eq!(config(32).cross_attn_widths(), vec![8, 16, 32, 32, 32, 32]);
+    }
+
+    /// Every weight in bf16 (mixed-precision training's forward): reconstructions and losses
+    /// come out f32 and close to the f32 tokenizer's, and the gradient reaches both branches'
+    /// encoders and decoders in the weights' precision.
+    #[test]
+    fn bf16_tokenizer_trains_as_the_f32_one_does() {
+        let device = Device::flex().autodiff();
+        device.seed(7);
+        let tok = tokenizer(&config(32), &device);
+        let frames = Tensor::<5>::random([2, 3, 3, 64, 64], Distribution::Uniform(-1.0, 1.0), &device);
+        let want = tok.forward(frames.clone(), 2);
+        // bf16 leaves, as the trainer's scatter of the f32 master weights makes them.
+        struct Leaves;
+        impl burn::module::ModuleMapper for Leaves {
+            fn map_float<const D: usize>(&mut self, p: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+                p.map(|t| t.detach().require_grad())
+            }
+        }
+        let bf16 = crate::cast_weights(tok, FloatDType::BF16).map(&mut Leaves);
+        let got = bf16.forward(frames, 2);
+        for t in [&got.recon_context.clone().reshape([-1]), &got.recon_future.clone().reshape([-1]), &got.l1, &got.vq_context, &got.vq_future] {
+            assert_eq!(t.dtype(), burn::tensor::DType::F32);
+        }
+        let mse: f32 = (got.recon_future.clone() - want.recon_future.clone()).square().mean().into_scalar();
+        let psnr = 10.0 * (4.0 / mse as f64).log10();
+        assert!(psnr >= 30.0, "bf16 against f32 future frames: {psnr:.1} dB");
+        let (l1, l1_f32): (f32, f32) = (got.l1.clone().into_scalar(), want.l1.clone().into_scalar());
+        assert!((l1 - l1_f32).abs() <= 0.02 * l1_f32, "l1 {l1} against {l1_f32}");
+        let grads = got.loss().backward();
+        let weights = [
+            ("context encoder", bf16.context.encoder.conv_in.weight.val()),
+            ("future encoder", bf16.future.encoder.conv_in.weight.val()),
+            ("context decoder", bf16.context.decoder.conv_in.weight.val()),
+            ("future decoder", bf16.future.decoder.conv_in.weight.val()),
+        ];
+        for (name, w) in weights {
+            let g = w.grad(&grads).unwrap_or_else(|| panic!("{name}: no gradient"));
+            assert_eq!(g.dtype(), burn::tensor::DType::BF16, "{name}");
+            let size: f32 = g.cast(FloatDType::F32).abs().sum().into_scalar();
+            assert!(size.is_finite() && size > 0.0, "{name}: gradient size {size}");
+        }
     }
 
     /// bf16 decoders (a GPU rollout's) leave the codes alone and decode the same frames as f32

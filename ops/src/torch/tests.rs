@@ -122,6 +122,40 @@ fn fused_layer_norm_matches_burns() {
     }
 }
 
+/// Torch's group norm (4 groups of 3 channels) and SiLU against burn's `GroupNorm` and
+/// `silu`, called directly: the public wrappers take them on a GPU only.
+#[test]
+fn fused_group_norm_and_silu_match_burns() {
+    for device in devices() {
+        for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+            let x = random([2, 12, 5, 6], 3.0, 0, &device, dtype);
+            let w = random([2, 12, 5, 6], 1.0, 1, &device, dtype);
+            let mut gn = burn::nn::GroupNormConfig::new(4, 12).with_epsilon(1e-6).init(&device.clone().autodiff());
+            gn.gamma = gn.gamma.map(|g| g.map(|_| random([1, 1, 1, 12], 1.0, 2, &device, DType::F32).reshape([12]).add_scalar(1.0).autodiff().require_grad()));
+            gn.beta = gn.beta.map(|b| b.map(|_| random([1, 1, 1, 12], 1.0, 3, &device, DType::F32).reshape([12]).autodiff().require_grad()));
+            let run = |fused: bool| {
+                let x = x.clone().autodiff().require_grad();
+                let (gamma, beta) = (gn.gamma.as_ref().unwrap().val(), gn.beta.as_ref().unwrap().val());
+                let out = if fused {
+                    let normed = group_norm(&x, 4, gamma.clone().cast(dtype), beta.clone().cast(dtype), 1e-6).expect("LibTorch tensors take the island");
+                    silu(&normed).expect("LibTorch tensors take the island")
+                } else {
+                    let mut cast = gn.clone();
+                    cast.gamma = cast.gamma.map(|g| g.map(|g| g.cast(dtype)));
+                    cast.beta = cast.beta.map(|b| b.map(|b| b.cast(dtype)));
+                    burn::tensor::activation::silu(cast.forward(x.clone()))
+                };
+                let grads = loss_of(out.clone(), w.clone()).backward();
+                [out.detach(), x.grad(&grads).unwrap(), flat(gamma.grad(&grads).unwrap()), flat(beta.grad(&grads).unwrap())]
+            };
+            for (name, (got, want)) in ["out", "dx", "dgamma", "dbeta"].iter().zip(run(true).into_iter().zip(run(false))) {
+                let err = max_rel(got, want);
+                assert!(err <= tol, "{device:?} {dtype:?} {name}: {err:.2e}");
+            }
+        }
+    }
+}
+
 /// The loss and its gradient against burn's log-softmax on the same values (bf16 logits
 /// against the f32 reference of their values: torch takes the log-softmax in f32 either
 /// way), tracked and, for the loss, untracked.

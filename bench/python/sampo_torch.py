@@ -1,5 +1,8 @@
-"""What both PyTorch references (torch_step.py, torch_rollout.py) share: SAMPO's fixed 1-D
-sine-cosine time embedding and its transformer block."""
+"""What the PyTorch references (torch_step.py, torch_rollout.py, torch_tokenizer_step.py)
+share: SAMPO's fixed 1-D sine-cosine time embedding, its transformer block, and how a training
+step is timed."""
+
+import time
 
 import torch
 import torch.nn as nn
@@ -36,3 +39,32 @@ class Block(nn.Module):
         a = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed)
         x = x + self.proj(a.transpose(1, 2).reshape(b, l, w))
         return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
+
+
+def time_training_step(step, steps, warmup, dev):
+    """Times `step(mark)`, a training step that calls `mark()` after its forward (to the loss),
+    its backward and its clip + AdamW update, and returns its loss, as bench-gpu times ours:
+    `warmup` steps, then `steps` that never sync, then `steps` more whose `mark` syncs and
+    adds each phase's seconds. Returns (seconds a step, [forward, backward, update] seconds a
+    step, the last loss, the warm-up's seconds); peak memory is counted from after the warm-up.
+    """
+    sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
+    warm_start = time.perf_counter()
+    for _ in range(warmup):
+        step(lambda: None)
+    sync()
+    warmup_s = time.perf_counter() - warm_start
+    if dev.startswith("cuda"):
+        torch.cuda.reset_peak_memory_stats()
+    start = time.perf_counter()
+    for _ in range(steps):
+        loss = step(lambda: None)
+    sync()
+    dt = (time.perf_counter() - start) / steps
+    phases = [0.0, 0.0, 0.0]
+    for _ in range(steps):
+        t = [time.perf_counter()]
+        step(lambda: (sync(), t.append(time.perf_counter())))
+        for i in range(3):
+            phases[i] += (t[i + 1] - t[i]) / steps
+    return dt, phases, loss.item(), warmup_s

@@ -12,14 +12,12 @@ prints one JSON line: tokens/s, step time, peak memory, FLOPs per step.
 
 import argparse
 import json
-import math
-import time
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from sampo_torch import Block, sincos
+from sampo_torch import Block, sincos, time_training_step
 
 p = argparse.ArgumentParser()
 p.add_argument("--depth", type=int, default=12)
@@ -93,14 +91,8 @@ actions = torch.randn(B, TF, ACTION, device=dev, generator=g)
 targets = torch.randint(0, VOCAB, (B, TF * N), device=dev, generator=g)
 
 
-sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
-
-
-def step(phases=None):
-    """One training step; with `phases` (a list of 3) it syncs after the forward (to the loss),
-    the backward and the clip + AdamW update, and adds each phase's seconds."""
-    t = [time.perf_counter()]
-    mark = (lambda: (sync(), t.append(time.perf_counter()))) if phases is not None else (lambda: None)
+def step(mark):
+    """One training step (see time_training_step)."""
     with torch.autocast(dev.split(":")[0], dtype=torch.bfloat16, enabled=args.precision == "bf16"):
         logits = step_model(ctx, tf, actions, allowed)
     nll = F.cross_entropy(logits.float().reshape(-1, VOCAB), targets.reshape(-1), reduction="none").view(B, TF * N)
@@ -113,31 +105,15 @@ def step(phases=None):
     torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
     opt.step()
     mark()
-    if phases is not None:
-        for i in range(3):
-            phases[i] += (t[i + 1] - t[i]) / args.steps
     return loss
 
 
-for _ in range(args.warmup):
-    step()
-sync()
-if dev.startswith("cuda"):
-    torch.cuda.reset_peak_memory_stats()
-start = time.perf_counter()
-for _ in range(args.steps):
-    loss = step()
-sync()
-dt = (time.perf_counter() - start) / args.steps
-# The same steps again, synced between phases (apart from the timing above, which never syncs).
-phases = [0.0, 0.0, 0.0]
-for _ in range(args.steps):
-    step(phases)
+dt, phases, loss, _ = time_training_step(step, args.steps, args.warmup, dev)
 # Training FLOPs: 6 per weight per token (matmuls) + attention (QK^T and AV, x3 for backward).
 matmul_params = params - model.level.weight.numel() - model.pos_context.numel() - model.pos_future.numel() - model.start.numel()
 flops = 6 * matmul_params * B * L + 3 * 4 * D * B * L * L * W
 print(json.dumps({
     "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name() if dev.startswith("cuda") else dev, "depth": D, "batch": B,
     "seq_len": L, "params": params, "step_s": dt, "forward_s": phases[0], "backward_s": phases[1], "update_s": phases[2], "tokens_per_s": B * L / dt, "flops_per_step": flops,
-    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss.item(), "compile": args.compile, "precision": args.precision,
+    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss, "compile": args.compile, "precision": args.precision,
 }))

@@ -14,12 +14,12 @@ prints one JSON line: frames/s, step time, peak memory.
 
 import argparse
 import json
-import time
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from sampo_torch import time_training_step
 from torch_tokenizer import CTX_SCALES, FUT_SCALES, IMAGE, Decoder, Encoder, LpipsAlex, Quantizer, as_memory
 
 p = argparse.ArgumentParser()
@@ -62,14 +62,10 @@ step_model, step_lpips = (torch.compile(model), torch.compile(lpips)) if args.co
 B, T = args.batch, args.frames
 g = torch.Generator(device=dev).manual_seed(0)
 frames = torch.rand(B, T, 3, IMAGE, IMAGE, device=dev, generator=g) * 2 - 1
-sync = torch.cuda.synchronize if dev.startswith("cuda") else (lambda: None)
 
 
-def step(phases=None):
-    """One training step; with `phases` (a list of 3) it syncs after the forward (to the loss),
-    the backward and the clip + AdamW update, and adds each phase's seconds."""
-    t = [time.perf_counter()]
-    mark = (lambda: (sync(), t.append(time.perf_counter()))) if phases is not None else (lambda: None)
+def step(mark):
+    """One training step (see time_training_step)."""
     with torch.autocast(dev.split(":")[0], dtype=torch.bfloat16, enabled=args.precision == "bf16"):
         recon, vq_ctx, vq_fut = step_model(frames, args.context)
         perceptual = step_lpips(recon.flatten(0, 1), frames.flatten(0, 1)).float().mean()
@@ -81,32 +77,14 @@ def step(phases=None):
     torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
     opt.step()
     mark()
-    if phases is not None:
-        for i in range(3):
-            phases[i] += (t[i + 1] - t[i]) / args.steps
     return loss
 
 
-warm_start = time.perf_counter()
-for _ in range(args.warmup):
-    step()
-sync()
-warmup_s = time.perf_counter() - warm_start
-if dev.startswith("cuda"):
-    torch.cuda.reset_peak_memory_stats()
-start = time.perf_counter()
-for _ in range(args.steps):
-    loss = step()
-sync()
-dt = (time.perf_counter() - start) / args.steps
-# The same steps again, synced between phases (apart from the timing above, which never syncs).
-phases = [0.0, 0.0, 0.0]
-for _ in range(args.steps):
-    step(phases)
+dt, phases, loss, warmup_s = time_training_step(step, args.steps, args.warmup, dev)
 print(json.dumps({
     "impl": "pytorch", "stage": "tokenizer", "torch": torch.__version__, "gpu": torch.cuda.get_device_name() if dev.startswith("cuda") else dev,
     "batch": B, "frames": T, "context": args.context, "image_size": IMAGE, "params": params, "step_s": dt, "forward_s": phases[0],
     "backward_s": phases[1], "update_s": phases[2], "frames_per_s": B * T / dt, "warmup_s": warmup_s,
-    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss.item(),
+    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss,
     "compile": args.compile, "precision": args.precision,
 }))

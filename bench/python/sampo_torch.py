@@ -41,6 +41,19 @@ class Block(nn.Module):
         return x + self.fc2(F.gelu(self.fc1(self.ln2(x))))
 
 
+def backward_and_update(loss, model, opt, mark):
+    """The step after its loss, as bench-gpu's: backward, then clipping at 1 and AdamW, with
+    `mark()` after the loss, the backward and the update."""
+    mark()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    mark()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+    opt.step()
+    mark()
+    return loss
+
+
 def time_training_step(step, steps, warmup, dev):
     """Times `step(mark)`, a training step that calls `mark()` after its forward (to the loss),
     its backward and its clip + AdamW update, and returns its loss, as bench-gpu times ours:

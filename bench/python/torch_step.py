@@ -17,7 +17,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from sampo_torch import Block, sincos, time_training_step
+from sampo_torch import Block, sincos, backward_and_update, time_training_step
 
 p = argparse.ArgumentParser()
 p.add_argument("--depth", type=int, default=12)
@@ -98,14 +98,7 @@ def step(mark):
     nll = F.cross_entropy(logits.float().reshape(-1, VOCAB), targets.reshape(-1), reduction="none").view(B, TF * N)
     per_scale = torch.zeros(len(SCALES), device=dev).index_add_(0, scale_of, nll.mean(0)) / torch.tensor([TF * s * s for s in SCALES], device=dev)
     loss = (lam * per_scale).sum()
-    mark()
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    mark()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-    opt.step()
-    mark()
-    return loss
+    return backward_and_update(loss, model, opt, mark)
 
 
 dt, phases, loss, _ = time_training_step(step, args.steps, args.warmup, dev)

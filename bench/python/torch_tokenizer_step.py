@@ -19,7 +19,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from sampo_torch import time_training_step
+from sampo_torch import backward_and_update, time_training_step
 from torch_tokenizer import CTX_SCALES, FUT_SCALES, IMAGE, Decoder, Encoder, LpipsAlex, Quantizer, as_memory
 
 p = argparse.ArgumentParser()
@@ -70,14 +70,7 @@ def step(mark):
         recon, vq_ctx, vq_fut = step_model(frames, args.context)
         perceptual = step_lpips(recon.flatten(0, 1), frames.flatten(0, 1)).float().mean()
     loss = F.l1_loss(recon, frames) + vq_ctx + vq_fut + perceptual
-    mark()
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    mark()
-    torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-    opt.step()
-    mark()
-    return loss
+    return backward_and_update(loss, model, opt, mark)
 
 
 dt, phases, loss, warmup_s = time_training_step(step, args.steps, args.warmup, dev)

@@ -11,6 +11,7 @@
 //! - [`mask`]: token levels, the block-causal attention mask and [`mask::SequenceMask`], its
 //!   query chunks.
 //! - [`norm`]: layer and group normalisation, and SiLU.
+//! - [`conv`]: 2-D convolution.
 //! - [`linear`]: linear layers.
 //! - [`dropout`]: the dropout layer.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
@@ -21,7 +22,7 @@
 //!   and host data uploaded to it without draining a GPU's queue.
 //!
 //! With the `tch` feature, attention, layer norm, linear layers and dropout run as torch's fused
-//! kernels on the LibTorch backend, group norm and SiLU on its GPU (`torch`: each one node of
+//! kernels on the LibTorch backend, group norm, SiLU and 2-D convolution on its GPU (`torch`: each one node of
 //! burn's graph, differentiated by torch's engine), the cross-entropy as torch's log-softmax with a backward of its own, and
 //! the AdamW update as torch's fused optimiser kernel, and uploads to a GPU go through torch's
 //! pinned host memory.
@@ -34,6 +35,7 @@
 
 pub mod adamw;
 pub mod attention;
+pub mod conv;
 pub mod device;
 pub mod dropout;
 pub mod linear;

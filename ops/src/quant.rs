@@ -99,7 +99,7 @@ impl MultiScaleQuantizer {
         let nearest = phi_index(si, sn, self.quant_resi.len());
         let r = self.phi_ratio;
         let conv = &self.quant_resi[nearest];
-        let refined = conv.forward(h.clone().cast(conv.weight.val().dtype())).cast(FloatDType::F32);
+        let refined = crate::conv::conv2d(conv, h.clone().cast(conv.weight.val().dtype())).cast(FloatDType::F32);
         h.mul_scalar(1.0 - r) + refined.mul_scalar(r)
     }
 

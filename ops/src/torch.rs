@@ -92,6 +92,28 @@ pub(crate) fn group_norm<const D: usize>(x: &Tensor<D>, groups: usize, gamma: Te
     Some(Tensor::from_dispatch(out))
 }
 
+/// Torch's `conv2d` of `x` (`weight: [c_out, c_in / groups, kh, kw]`, torch's layout and
+/// burn's), padded by `padding` on both sides of each axis; its backward is cuDNN's data and
+/// weight gradients.
+pub(crate) fn conv2d(
+    x: &Tensor<4>,
+    weight: &Tensor<4>,
+    bias: Option<&Tensor<1>>,
+    stride: [usize; 2],
+    padding: [usize; 2],
+    dilation: [usize; 2],
+    groups: usize,
+) -> Option<Tensor<4>> {
+    let ints = |a: [usize; 2]| a.map(|v| v as i64);
+    let (stride, padding, dilation, groups) = (ints(stride), ints(padding), ints(dilation), groups as i64);
+    let (x, weight) = (x.clone().into_dispatch(), weight.clone().into_dispatch());
+    let out = match bias {
+        Some(bias) => island([x, weight, bias.clone().into_dispatch()], Output::NotSaved, |[x, w, b]| x.conv2d(w, Some(*b), stride, padding, dilation, groups))?,
+        None => island([x, weight], Output::NotSaved, |[x, w]| x.conv2d::<&tch::Tensor>(w, None, stride, padding, dilation, groups))?,
+    };
+    Some(Tensor::from_dispatch(out))
+}
+
 /// Torch's SiLU, `x·σ(x)`, in one kernel each way (burn's is a sigmoid and a product).
 pub(crate) fn silu<const D: usize>(x: &Tensor<D>) -> Option<Tensor<D>> {
     let out = island([x.clone().into_dispatch()], Output::NotSaved, |[x]| x.silu())?;

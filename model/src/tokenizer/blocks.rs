@@ -6,6 +6,7 @@ use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, L
 use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
+use sampo_ops::conv::conv2d;
 use sampo_ops::norm::{group_norm, layer_norm, silu};
 
 pub(crate) fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -44,10 +45,10 @@ impl ResBlock {
     /// # Shapes
     /// `[batch, c_in, h, w]` → `[batch, c_out, h, w]`
     pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let h = self.conv1.forward(silu(group_norm(&self.norm1, x.clone())));
-        let h = self.conv2.forward(silu(group_norm(&self.norm2, h)));
+        let h = conv2d(&self.conv1, silu(group_norm(&self.norm1, x.clone())));
+        let h = conv2d(&self.conv2, silu(group_norm(&self.norm2, h)));
         let skip = match &self.nin_shortcut {
-            Some(conv) => conv.forward(x),
+            Some(conv) => conv2d(conv, x),
             None => x,
         };
         skip + h
@@ -169,6 +170,6 @@ impl Upsample {
     pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let [b, c, h, w] = x.dims();
         let x = x.reshape([b, c, h, 1, w, 1]).expand([b, c, h, 2, w, 2]).reshape([b, c, 2 * h, 2 * w]);
-        self.conv.forward(x)
+        conv2d(&self.conv, x)
     }
 }

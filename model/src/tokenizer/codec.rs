@@ -7,6 +7,7 @@ use burn::nn::{GroupNorm, PaddingConfig2d};
 use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_config::TokenizerConfig;
+use sampo_ops::conv::conv2d;
 use sampo_ops::norm::{group_norm, silu};
 use sampo_ops::{MultiScaleQuantizer, QuantizerConfig};
 
@@ -168,23 +169,23 @@ impl Encoder {
     pub(crate) fn forward(&self, x: Tensor<4>, memory: Option<&[Tensor<3>]>) -> (Tensor<4>, Vec<Tensor<4>>) {
         let mut meeting = Meeting::new(self.max_resolution, memory);
         // Frames come in f32; an encoder cast to bf16 takes them in its own precision.
-        let mut h = self.conv_in.forward(x.cast(self.conv_in.weight.val().dtype()));
+        let mut h = conv2d(&self.conv_in, x.cast(self.conv_in.weight.val().dtype()));
         for stage in &self.down {
             for block in &stage.block {
                 h = block.forward(h);
             }
             if let Some(down) = &stage.downsample {
-                h = down.conv.forward(h);
+                h = conv2d(&down.conv, h);
             }
             h = meeting.meet(h, stage.cross_attn.as_ref());
         }
         let mid = self.mid.forward(h, meeting.mid_memory());
-        let z = self.conv_out.forward(silu(group_norm(&self.norm_out, mid.clone())));
+        let z = conv2d(&self.conv_out, silu(group_norm(&self.norm_out, mid.clone())));
         let mut taps = meeting.taps;
         if memory.is_none() {
             taps.push(mid);
         }
-        (self.quant_conv.forward(z), taps)
+        (conv2d(&self.quant_conv, z), taps)
     }
 }
 
@@ -241,7 +242,7 @@ impl Decoder {
         let mut meeting = Meeting::new(self.max_resolution, memory);
         // The quantiser's latent is f32; a decoder cast to bf16 takes it in its own precision.
         let z = z.cast(self.conv_in.weight.val().dtype());
-        let h = self.conv_in.forward(self.post_quant_conv.forward(z));
+        let h = conv2d(&self.conv_in, conv2d(&self.post_quant_conv, z));
         let mut h = self.mid.forward(h, meeting.mid_memory());
         if memory.is_none() {
             meeting.taps.push(h.clone());
@@ -255,7 +256,7 @@ impl Decoder {
             }
             h = meeting.meet(h, stage.cross_attn.as_ref());
         }
-        let frames = self.conv_out.forward(silu(group_norm(&self.norm_out, h))).cast(FloatDType::F32);
+        let frames = conv2d(&self.conv_out, silu(group_norm(&self.norm_out, h))).cast(FloatDType::F32);
         (frames, meeting.taps)
     }
 }

@@ -1,7 +1,8 @@
 //! Tests of `torch.rs`, beside it so that the module itself reads as the code alone.
 
 //! Each island against burn's composed op (`attention::reference`, `LayerNorm::forward`,
-//! `loss::token_nll_reference`, `Linear::forward`) on LibTorch's CPU device and, where there
+//! `GroupNorm::forward` and `silu`, `Conv2d::forward`, `loss::token_nll_reference`,
+//! `Linear::forward`) on LibTorch's CPU device and, where there
 //! is one, its GPU: outputs and the gradients of every input, attention (whole and chunked)
 //! with one mask for the batch and one per sample, f32 and bf16; on the GPU also chunked
 //! attention against SDPA at the training shapes; the fused AdamW against the host loop. `bash scripts/test.sh` runs them on the CPU (CI), `bash
@@ -151,6 +152,46 @@ fn fused_group_norm_and_silu_match_burns() {
             for (name, (got, want)) in ["out", "dx", "dgamma", "dbeta"].iter().zip(run(true).into_iter().zip(run(false))) {
                 let err = max_rel(got, want);
                 assert!(err <= tol, "{device:?} {dtype:?} {name}: {err:.2e}");
+            }
+        }
+    }
+}
+
+/// Torch's `conv2d` against burn's `Conv2d` (3×3 padded by 1 at strides 1 and 2, and a 1×1
+/// without bias), called directly: the public wrapper takes it on a GPU only.
+#[test]
+fn fused_conv2d_matches_burns() {
+    for device in devices() {
+        for (dtype, tol) in [(DType::F32, 1e-4), (DType::BF16, 3e-2)] {
+            for (kernel, stride, pad, bias) in [(3, 1, 1, true), (3, 2, 1, true), (1, 1, 0, false)] {
+                let x = random([2, 6, 9, 8], 1.0, 0, &device, dtype);
+                let conv = burn::nn::conv::Conv2dConfig::new([6, 4], [kernel, kernel])
+                    .with_stride([stride, stride])
+                    .with_padding(burn::nn::PaddingConfig2d::Explicit(pad, pad, pad, pad))
+                    .with_bias(bias)
+                    .init(&device.clone().autodiff());
+                let run = |fused: bool| {
+                    let x = x.clone().autodiff().require_grad();
+                    let (weight, b) = (conv.weight.val(), conv.bias.as_ref().map(|b| b.val()));
+                    let out = if fused {
+                        let cast_bias = b.clone().map(|b| b.cast(dtype));
+                        conv2d(&x, &weight.clone().cast(dtype), cast_bias.as_ref(), [stride; 2], [pad; 2], [1, 1], 1).expect("LibTorch tensors take the island")
+                    } else {
+                        let mut cast = conv.clone();
+                        cast.weight = cast.weight.map(|w| w.cast(dtype));
+                        cast.bias = cast.bias.map(|b| b.map(|b| b.cast(dtype)));
+                        cast.forward(x.clone())
+                    };
+                    let w = random(out.dims(), 1.0, 1, &device, dtype);
+                    let grads = loss_of(out.clone(), w).backward();
+                    let db = b.map(|b| flat(b.grad(&grads).unwrap()));
+                    [Some(out.detach()), Some(x.grad(&grads).unwrap()), Some(weight.grad(&grads).unwrap()), db]
+                };
+                for (name, (got, want)) in ["out", "dx", "dweight", "dbias"].iter().zip(run(true).into_iter().zip(run(false))) {
+                    let (Some(got), Some(want)) = (got, want) else { continue };
+                    let err = max_rel(got, want);
+                    assert!(err <= tol, "{device:?} {dtype:?} {kernel}x{kernel} stride {stride} {name}: {err:.2e}");
+                }
             }
         }
     }

@@ -385,11 +385,7 @@ impl RunConfig {
             "data.image_size",
             format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
         );
-        c.require(
-            self.train.precision == Precision::F32 || !self.device.is_host(),
-            "train.precision",
-            "bf16 is for a GPU (device = \"cuda\")",
-        );
+        c.require(self.train.precision == Precision::F32 || !self.device.is_host(), "train.precision", "bf16 is for a GPU (device = \"cuda\")");
         c.require(self.train.perceptual_weight >= 0.0, "train.perceptual_weight", "must be >= 0");
         let noise = self.train.future_code_noise;
         c.require((0.0..1.0).contains(&noise), "train.future_code_noise", format!("must be in [0, 1), found {noise}"));

@@ -108,7 +108,9 @@ pub(crate) fn conv2d(
     let (stride, padding, dilation, groups) = (ints(stride), ints(padding), ints(dilation), groups as i64);
     let (x, weight) = (x.clone().into_dispatch(), weight.clone().into_dispatch());
     let out = match bias {
-        Some(bias) => island([x, weight, bias.clone().into_dispatch()], Output::NotSaved, |[x, w, b]| x.conv2d(w, Some(*b), stride, padding, dilation, groups))?,
+        Some(bias) => {
+            island([x, weight, bias.clone().into_dispatch()], Output::NotSaved, |[x, w, b]| x.conv2d(w, Some(*b), stride, padding, dilation, groups))?
+        }
         None => island([x, weight], Output::NotSaved, |[x, w]| x.conv2d::<&tch::Tensor>(w, None, stride, padding, dilation, groups))?,
     };
     Some(Tensor::from_dispatch(out))

@@ -12,3 +12,14 @@ pub fn forward<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
     }
     layer.forward(x)
 }
+
+/// [`forward`] on a LibTorch GPU, burn's [`Linear::forward`] elsewhere (the bias added in a
+/// pass of its own): for layers whose CPU arithmetic the Python package (`python/sampo_torch`)
+/// reproduces bit for bit, the tokenizer's attention projections.
+pub fn forward_fused_on_gpu<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    #[cfg(feature = "tch")]
+    if crate::torch::on_gpu(&x) {
+        return forward(layer, x);
+    }
+    layer.forward(x)
+}

@@ -7,6 +7,7 @@ use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
 use sampo_ops::conv::conv2d;
+use sampo_ops::linear::forward_fused_on_gpu;
 use sampo_ops::norm::{group_norm, layer_norm, silu};
 
 pub(crate) fn conv3x3(c_in: usize, c_out: usize, device: &Device) -> Conv2d {
@@ -107,10 +108,10 @@ impl AttnBlock {
             (Some(_), None) => panic!("the future branch needs context features"),
             (None, Some(_)) => panic!("a self-attention block takes no context features"),
         };
-        let q = split_heads(self.q.forward(q_in), self.heads);
-        let k = split_heads(self.k.forward(k_in), self.heads);
-        let v = split_heads(self.v.forward(v_in), self.heads);
-        let out = self.proj_out.forward(merge_heads(scaled_dot_product(q, k, v, None))); // [b, g·hw, C]
+        let q = split_heads(forward_fused_on_gpu(&self.q, q_in), self.heads);
+        let k = split_heads(forward_fused_on_gpu(&self.k, k_in), self.heads);
+        let v = split_heads(forward_fused_on_gpu(&self.v, v_in), self.heads);
+        let out = forward_fused_on_gpu(&self.proj_out, merge_heads(scaled_dot_product(q, k, v, None))); // [b, g·hw, C]
         x + out.reshape([n, h * w, c]).swap_dims(1, 2).reshape([n, c, h, w])
     }
 }

@@ -123,6 +123,18 @@ pub enum Precision {
 
 names!(Precision, "expected f32 or bf16", F32 => "f32", Bf16 => "bf16");
 
+/// Which activations a training step keeps for its backward.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ActivationCheckpointing {
+    /// Every intermediate, kept from the forward.
+    #[default]
+    None,
+    /// Each transformer block's input only: the block runs again in the backward (LibTorch).
+    Blocks,
+}
+
+names!(ActivationCheckpointing, "expected none or blocks", None => "none", Blocks => "blocks");
+
 /// How several GPU ranks sum their gradients.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum GpuReduce {

@@ -35,7 +35,7 @@ mod run;
 mod stage;
 pub mod worker_env;
 
-pub use choice::{DeviceSpec, GpuReduce, Precision};
+pub use choice::{ActivationCheckpointing, DeviceSpec, GpuReduce, Precision};
 pub use error::ConfigError;
 pub use load::load_toml;
 pub use mixture::{DataFormat, DatasetSource, DatasetSpec, MixtureConfig, RldsSpec};

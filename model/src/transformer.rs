@@ -13,6 +13,8 @@
 //! scale `s`'s input predicts scale `s`'s codes; the loss is the scale-weighted cross-entropy
 //! over future frames only.
 
+use std::sync::Arc;
+
 use burn::module::Param;
 use burn::nn::{Dropout, DropoutConfig, Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
@@ -20,6 +22,7 @@ use burn::tensor::activation::gelu;
 use burn::tensor::{DType, FloatDType};
 use sampo_config::{Scales, TokenizerConfig, TransformerConfig};
 use sampo_ops::attention::{masked, merge_heads, scaled_dot_product, split_heads};
+use sampo_ops::checkpoint::{checkpointed, Recompute};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
 use sampo_ops::mask::{token_levels, SequenceMask};
 use sampo_ops::norm::layer_norm;
@@ -205,6 +208,10 @@ pub struct SampoTransformer {
     /// Future frames per query chunk of the training step's attention (`None`: all in one).
     #[module(skip)]
     attention_chunk_frames: Option<usize>,
+    /// Whether a tracked forward recomputes each block in the backward instead of keeping its
+    /// intermediates (`train.activation_checkpointing = "blocks"`).
+    #[module(skip)]
+    checkpoint_blocks: bool,
 }
 
 /// Builds the transformer for a model config over a tokenizer's code layout.
@@ -230,6 +237,7 @@ pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Devi
         scales: tok.future_scales.clone(),
         width: w,
         attention_chunk_frames: cfg.attention_chunk_frames,
+        checkpoint_blocks: false,
     }
 }
 
@@ -387,10 +395,25 @@ impl SampoTransformer {
 
     /// Runs the blocks over an embedded sequence.
     pub fn blocks_forward(&self, mut x: Tensor<3>, mask: &SequenceMask) -> Tensor<3> {
+        if self.checkpoint_blocks {
+            let mask = mask.clone();
+            let recompute: Recompute<Block, 3> = Arc::new(move |block: &Block, x| block.forward(x, &mask));
+            for block in &self.blocks {
+                x = checkpointed(block, x, &recompute);
+            }
+            return x;
+        }
         for block in &self.blocks {
             x = block.forward(x, mask);
         }
         x
+    }
+
+    /// This model with every block checkpointed in a tracked forward (`on`) or kept whole:
+    /// the memory of one block's intermediates instead of all of them, for a second forward
+    /// of each block in the backward.
+    pub fn with_checkpointed_blocks(self, on: bool) -> Self {
+        Self { checkpoint_blocks: on, ..self }
     }
 
     /// The precision of the weights: f32, or bf16 after [`Self::cast_weights`].

@@ -2,6 +2,7 @@
 // nullptr on success or an error message the caller frees with sampo_shim_free_error; no C++
 // exception crosses into Rust. Tensors are tch's handles (`torch::Tensor *`, i.e. `at::Tensor *`).
 
+#include <ATen/Context.h>
 #include <ATen/DeviceAccelerator.h>
 #include <ATen/ops/_fused_adamw.h>
 #include <ATen/ops/cat.h>
@@ -18,6 +19,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <exception>
+#include <mutex>
 #include <vector>
 
 using tensor = at::Tensor *;
@@ -103,6 +105,30 @@ extern "C" char *sampo_shim_upload_pinned(const float *data, const int64_t *size
         auto host = at::from_blob(const_cast<float *>(data), at::IntArrayRef(sizes, ndim), at::kFloat);
         auto device = at::Device(at::kCUDA, static_cast<c10::DeviceIndex>(index));
         *out = new at::Tensor(host.pin_memory().to(device, /*non_blocking=*/true));
+    });
+}
+
+// The default generator of GPU `index`, or the CPU's for a negative index.
+static at::Generator default_generator(int index) {
+    auto device = index < 0 ? c10::Device(c10::DeviceType::CPU) : c10::Device(c10::DeviceType::CUDA, static_cast<c10::DeviceIndex>(index));
+    return at::globalContext().defaultGenerator(device);
+}
+
+// That generator's state (as torch.cuda.get_rng_state returns it): what it draws next.
+extern "C" char *sampo_shim_rng_state(int index, tensor *out) {
+    return guarded([&] {
+        auto generator = default_generator(index);
+        std::lock_guard<std::mutex> lock(generator.mutex());
+        *out = new at::Tensor(generator.get_state());
+    });
+}
+
+// Sets that generator back to a state sampo_shim_rng_state returned.
+extern "C" char *sampo_shim_set_rng_state(int index, tensor state) {
+    return guarded([&] {
+        auto generator = default_generator(index);
+        std::lock_guard<std::mutex> lock(generator.mutex());
+        generator.set_state(*state);
     });
 }
 

@@ -12,6 +12,7 @@
 //!   query chunks.
 //! - [`norm`]: layer and group normalisation, and SiLU.
 //! - [`conv`]: 2-D convolution.
+//! - [`checkpoint`]: activation checkpointing (a block recomputed in the backward).
 //! - [`linear`]: linear layers.
 //! - [`dropout`]: the dropout layer.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
@@ -35,6 +36,7 @@
 
 pub mod adamw;
 pub mod attention;
+pub mod checkpoint;
 pub mod conv;
 pub mod device;
 pub mod dropout;

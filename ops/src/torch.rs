@@ -30,7 +30,9 @@ use crate::adamw::{AdamWStep, DecayMask};
 use crate::mask::QueryChunk;
 use shim::GradEdge;
 
+mod checkpoint;
 mod shim;
+pub(crate) use checkpoint::checkpointed;
 pub(crate) use shim::take_memory_peak;
 
 /// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).
@@ -158,7 +160,9 @@ pub(crate) fn dropout<const D: usize>(x: &Tensor<D>, prob: f64) -> Option<Tensor
             let state = DropoutState { mask: TchTensor::new(mask), scale: 1.0 / (1.0 - prob), kind: input.tensor.kind() };
             prep.finish(state, TchTensor::new(out))
         }
-        OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(tch::no_grad(|| input.tensor.dropout(prob, true)))),
+        // The tracked kind's kernel, so the same generator state draws the same mask either way
+        // (a checkpointed block's forward runs untracked, its recomputation tracked).
+        OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(tch::no_grad(|| input.tensor.native_dropout(prob, true).0))),
     };
     Some(Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(out))))
 }

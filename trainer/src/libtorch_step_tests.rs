@@ -41,11 +41,20 @@ fn batch(tok: &TokenizerConfig, cfg: &TransformerConfig, device: &Device) -> Tra
 
 /// Loss and flat gradient of one step on `device` from the weights `values`.
 fn step(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, base: &Device) -> (f32, Vec<f32>, Vec<f32>) {
+    step_with(tok, cfg, values, base, false)
+}
+
+/// [`step`], with the blocks checkpointed or kept whole.
+fn step_with(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f32]>, base: &Device, checkpoint: bool) -> (f32, Vec<f32>, Vec<f32>) {
     let device = base.clone().autodiff();
-    let mut model = transformer(cfg, tok, &device);
+    let mut model = transformer(cfg, tok, &device).with_checkpointed_blocks(checkpoint);
     if let Some(values) = values {
         model = flat::scatter_values(model, values);
     }
+    // Every weight read once (burn draws a weight when it is first read), so dropout's draws
+    // after the seed are the same in every run.
+    let _ = flat::gather_values(&model);
+    sampo_ops::device::seed(&device, 5);
     let loss = model.loss(&batch(tok, cfg, &device)).total();
     let value: f32 = loss.clone().into_scalar();
     let grads = GradientsParams::from_grads(loss.backward(), &model);
@@ -67,4 +76,22 @@ fn fused_step_matches_the_composed_one() {
     let (i, diff) = fused.iter().zip(&composed).map(|(a, b)| (a - b).abs()).enumerate().fold((0, 0f32), |m, (i, d)| if d > m.1 { (i, d) } else { m });
     assert!(diff <= 1e-4 * scale, "gradient {i}: {} vs {} (largest {scale})", fused[i], composed[i]);
     assert!(scale > 0.0);
+}
+
+/// Checkpointed blocks (`train.activation_checkpointing = "blocks"`) give the step of the
+/// blocks kept whole, dropout included: the same loss and, to rounding, the same gradient.
+#[test]
+fn checkpointed_blocks_give_the_kept_step() {
+    let _rng = crate::lock_backend_rng();
+    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
+    let mut cfg: TransformerConfig = load("model/tiny.toml");
+    cfg.dropout = Some(0.1);
+    cfg.motion_prompt = true;
+    let device = Device::libtorch();
+    let (loss, values, kept) = step(&tok, &cfg, None, &device);
+    let (checkpointed_loss, _, recomputed) = step_with(&tok, &cfg, Some(&values), &device, true);
+    assert_eq!(checkpointed_loss, loss);
+    let scale = kept.iter().fold(0f32, |m, g| m.max(g.abs()));
+    let diff = kept.iter().zip(&recomputed).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(scale > 0.0 && diff <= 1e-5 * scale, "largest gradient gap {diff} (largest gradient {scale})");
 }

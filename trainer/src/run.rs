@@ -11,7 +11,7 @@ use burn::tensor::Device;
 use sampo_checkpoint::metrics::Metrics;
 use sampo_checkpoint::{self as ckpt, ModelMeta, TrainState};
 use sampo_config::cli::Resume;
-use sampo_config::{DeviceSpec, FrameSelection, RunConfig, Stage, StageConfig};
+use sampo_config::{ActivationCheckpointing, DeviceSpec, FrameSelection, RunConfig, Stage, StageConfig};
 use sampo_data::loader::{default_loader_threads, rank_slots, read_step, Prefetcher, StreamSpec};
 use sampo_data::prompt::PromptSpec;
 use sampo_data::{Clip, IndexOptions, MixtureIndex, RandomFrames, Split};
@@ -92,7 +92,14 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
         }
         StageConfig::Transformer { model, tokenizer_checkpoint } => {
             let (tok, tokenizer_sha256) = load_tokenizer(cfg, tokenizer_checkpoint, &base)?;
-            let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resume)?;
+            let checkpoint_blocks = cfg.train.activation_checkpointing == ActivationCheckpointing::Blocks;
+            anyhow::ensure!(
+                !checkpoint_blocks || sampo_ops::device::backend_name(cfg.device) != "flex",
+                "train.activation_checkpointing = \"blocks\" needs the LibTorch backend, and device = \"{}\" is flex in this build \
+                 (scripts/demo.sh and scripts/test.sh build with LibTorch)",
+                cfg.device
+            );
+            let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resume)?.with_checkpointed_blocks(checkpoint_blocks);
             let dtype = float_dtype(cfg.train.precision);
             let objective = TransformerObjective { tokenizer: tok, tokenizer_sha256, shape, device: base.clone(), dtype };
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)

@@ -23,6 +23,8 @@ extern "C" {
     fn sampo_shim_take_memory_peak(index: c_int, peak: *mut i64) -> *mut c_char;
     fn sampo_shim_use_side_stream(index: c_int) -> *mut c_char;
     fn sampo_shim_sync_current_stream(index: c_int) -> *mut c_char;
+    fn sampo_shim_rng_state(index: c_int, out: *mut Handle) -> *mut c_char;
+    fn sampo_shim_set_rng_state(index: c_int, state: Handle) -> *mut c_char;
     fn sampo_shim_upload_pinned(data: *const f32, sizes: *const i64, ndim: c_int, index: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_chunked_attention(q: Handle, k: Handle, v: Handle, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_fused_adamw(
@@ -126,6 +128,24 @@ pub(crate) fn sync_current_stream(index: usize) {
 
 /// `values` as an f32 tensor of `sizes` on GPU `index`, staged in pinned host memory and
 /// copied without waiting for the kernels already queued there.
+/// The state of torch's default generator on GPU `gpu`, or on the CPU for `None`: what its
+/// next draws are (dropout masks among them).
+pub(crate) fn rng_state(gpu: Option<usize>) -> tch::Tensor {
+    let mut out: Handle = std::ptr::null_mut();
+    // SAFETY: a plain index in; on success the shim wrote a new tensor handle into `out`,
+    // which the tch tensor owns.
+    unsafe {
+        check(sampo_shim_rng_state(gpu.map_or(-1, |i| i as c_int), &mut out), "generator state");
+        tch::Tensor::from_ptr(out as *mut _)
+    }
+}
+
+/// Puts that generator back into a state [`rng_state`] returned.
+pub(crate) fn set_rng_state(gpu: Option<usize>, state: &tch::Tensor) {
+    // SAFETY: `state` is a live tensor handle for the duration of the call, which copies it.
+    check(unsafe { sampo_shim_set_rng_state(gpu.map_or(-1, |i| i as c_int), handle(state)) }, "generator state");
+}
+
 pub(crate) fn upload_pinned(values: &[f32], sizes: &[i64], index: usize) -> tch::Tensor {
     assert_eq!(values.len() as i64, sizes.iter().product::<i64>(), "one value per element");
     let mut out: Handle = std::ptr::null_mut();

@@ -17,6 +17,7 @@
 #   bash bench/gpu.sh sweep-budget OUT S  # on the GPU machine: each size's tokens/s, the budget S seconds allow
 #   bash bench/gpu.sh sweep OUT S [TOKENS]  # on the GPU machine: SAMPO-S/B/L over the recipe's tokenizer, S seconds a call
 #   bash bench/gpu.sh tokenizer [OUT]  # on the GPU machine: the tokenizer's training step, ours against PyTorch
+#   bash bench/gpu.sh max-batch [OUT]  # on the GPU machine: the largest batch per size, with and without activation checkpointing
 #   bash bench/gpu.sh rollout          # on the GPU machine: BAIR-protocol rollouts, ours against PyTorch
 #   bash bench/gpu.sh scale [OUT_DIR]  # on a GPU host: SAMPO-B data-parallel on 1, 2, 4, 8 GPUs
 #
@@ -294,6 +295,24 @@ for r in map(json.loads, open(sys.argv[1])):
     print(f"| {r['size']} | {r['attention_chunk_frames'] or 'all'} | {r['tokens_per_s']:.0f} | {1e3 * r['step_s']:.1f} | "
           f"{1e3 * r['forward_s']:.1f} | {1e3 * r['backward_s']:.1f} |")
 PY
+    ;;
+max-batch)
+    # The largest batch of 16-frame clips (1786 tokens) each SAMPO size trains at in bf16 on
+    # this GPU, with every activation kept and with the blocks checkpointed: ours
+    # (train.activation_checkpointing) beside PyTorch's (torch.utils.checkpoint), each try a
+    # process of its own (bench/python/max_batch.py). SIZES picks the sizes (default S B L).
+    out="${2:-runs/gpu_max_batch}"
+    on_gpu "$out"
+    : > "$out/results.jsonl"
+    for size in ${SIZES:-S B L}; do
+        depth=$(sed -n 's/^depth *= *\([0-9]*\).*/\1/p' "configs/model/$size.toml")
+        for ckpt in none blocks; do
+            "$py" bench/python/max_batch.py --label "sampo $size $ckpt" -- bench/bin/bench-gpu --device cuda:0 --sizes "$size" \
+                --precision bf16 --frames 16 --steps 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
+            "$py" bench/python/max_batch.py --label "pytorch $size $ckpt" -- "$py" bench/python/torch_step.py --depth "$depth" \
+                --frames 16 --steps 1 --warmup 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
+        done
+    done
     ;;
 tokenizer)
     # The tokenizer's training step (the paper's 64 px tokenizer, the Meta-World recipe's 16

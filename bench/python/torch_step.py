@@ -6,7 +6,10 @@ sine-cosine time embedding, block-causal mask), the same shapes and loss (scale-
 cross-entropy, lambda_l = K * L_l^2 / sum L_k^2), as a researcher would write it: bf16
 autocast, f32 master weights, fused AdamW, SDPA with the boolean block mask.
 
-usage: python3 torch_step.py --depth 12 --batch 16 [--steps 20] [--compile] [--precision bf16|f32]
+`--checkpointing blocks` wraps each block in torch.utils.checkpoint (non-reentrant), as a
+researcher short of memory would.
+
+usage: python3 torch_step.py --depth 12 --batch 16 [--steps 20] [--compile] [--precision bf16|f32] [--checkpointing none|blocks]
 prints one JSON line: tokens/s, step time, peak memory, FLOPs per step.
 """
 
@@ -16,6 +19,7 @@ import json
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from sampo_torch import Block, sincos, backward_and_update, time_training_step
 
@@ -30,6 +34,7 @@ p.add_argument("--compile", action="store_true")
 p.add_argument("--device", default="cuda")
 # f32 for a CPU without bf16 arithmetic, where autocast emulates it (and ours runs f32).
 p.add_argument("--precision", choices=["bf16", "f32"], default="bf16")
+p.add_argument("--checkpointing", choices=["none", "blocks"], default="none")
 args = p.parse_args()
 
 # The 64 px tokenizer (configs/tokenizer/64px.toml): latent 16x16, embed 64, codebook 8192,
@@ -69,7 +74,7 @@ class Sampo(nn.Module):
         f = f + self.level(self.future_levels) + self.pos_future + self.t_fut[None, :, None]
         x = torch.cat([c.reshape(b, -1, W), f.reshape(b, -1, W)], 1)
         for blk in self.blocks:
-            x = blk(x, allowed)
+            x = checkpoint(blk, x, allowed, use_reentrant=False) if args.checkpointing == "blocks" else blk(x, allowed)
         return self.head(self.head_norm(x[:, PREFIX:]))
 
 
@@ -108,5 +113,5 @@ flops = 6 * matmul_params * B * L + 3 * 4 * D * B * L * L * W
 print(json.dumps({
     "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name() if dev.startswith("cuda") else dev, "depth": D, "batch": B,
     "seq_len": L, "params": params, "step_s": dt, "forward_s": phases[0], "backward_s": phases[1], "update_s": phases[2], "tokens_per_s": B * L / dt, "flops_per_step": flops,
-    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss, "compile": args.compile, "precision": args.precision,
+    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss, "compile": args.compile, "precision": args.precision, "checkpointing": args.checkpointing,
 }))

@@ -11,7 +11,8 @@
 //! `--tokenizer` sets the code layout (`tiny.toml` with `--frames 8`: the sequences of
 //! `configs/runs/gpu_S_transformer.toml`, whose metrics the step is compared with).
 //! `--dropout` is the model's dropout rate: 0 as in the reference, or `config` for the model
-//! config's own (SAMPO-S: 0.05), as a `sampo-train` run trains it.
+//! config's own (SAMPO-S: 0.05), as a `sampo-train` run trains it. `--checkpointing blocks`
+//! recomputes each block in the backward (`train.activation_checkpointing`).
 //!
 //! `--reduce nccl` (feature `nccl`) adds the data-parallel all-reduce to every step, as
 //! `sampo-train` runs it with several GPU ranks: one process per GPU under `mpirun` (`--device
@@ -34,7 +35,7 @@ use std::time::Instant;
 use anyhow::Context;
 use burn::prelude::*;
 use burn::tensor::Distribution;
-use sampo_config::{load_toml, DeviceSpec, OptimConfig, TokenizerConfig, TransformerConfig};
+use sampo_config::{load_toml, ActivationCheckpointing, DeviceSpec, OptimConfig, TokenizerConfig, TransformerConfig};
 use sampo_model::pretrained::lpips::Lpips;
 use sampo_model::tokenizer::tokenizer;
 use sampo_model::transformer::{transformer, TransformerBatch};
@@ -75,6 +76,10 @@ struct Cli {
     /// Dropout rate, or `config` for the model config's own.
     #[arg(long, default_value = "0")]
     dropout: String,
+    /// `none`, or `blocks`: the transformer's blocks recomputed in the backward
+    /// (`train.activation_checkpointing`).
+    #[arg(long, default_value = "none")]
+    checkpointing: ActivationCheckpointing,
     /// Which stage's step: `transformer` (the sizes of `--sizes`), or `tokenizer` (the
     /// tokenizer of `--tokenizer` with the recipe's losses: L1, both VQ losses and LPIPS).
     #[arg(long, value_enum, default_value_t = Stage::Transformer)]
@@ -140,7 +145,7 @@ fn main() -> anyhow::Result<()> {
             Some("all") => cfg.attention_chunk_frames = None,
             Some(n) => cfg.attention_chunk_frames = Some(n.parse().with_context(|| format!("--attention-chunk-frames {n:?}: a count, or `all`"))?),
         }
-        let model = transformer(&cfg, &tok, &device);
+        let model = transformer(&cfg, &tok, &device).with_checkpointed_blocks(cli.checkpointing == ActivationCheckpointing::Blocks);
         let settings = StepSettings { grad_clip: 1.0, dtype, seed: 0 };
         let mut trainer = Trainer::new(model, &optim, settings, collective, &base);
         let (tc, tf) = (2, frames - 2);
@@ -177,7 +182,7 @@ fn main() -> anyhow::Result<()> {
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "ranks": world, "step_s": timing.step_s, "forward_s": timing.phases.forward_s, "backward_s": timing.phases.backward_s,
                 "reduce_s": timing.phases.reduce_s, "update_s": timing.phases.update_s,
-                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "checkpointing": cli.checkpointing.to_string(), "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
                 "train_run": train_run,
             })
         );

@@ -171,7 +171,10 @@ impl ModuleVisitor for WeightIds {
 /// Every weight as a fresh leaf (its buffer, detached, requiring a gradient), and for each,
 /// in visiting order, how to read its gradient from the inner backward.
 #[derive(Default)]
-struct FreshLeaves(Vec<Box<dyn Fn(&burn::tensor::Gradients) -> Option<TchTensor>>>);
+struct FreshLeaves(Vec<GradOf>);
+
+/// A fresh leaf's gradient, read from the inner backward's gradients.
+type GradOf = Box<dyn Fn(&burn::tensor::Gradients) -> Option<TchTensor>>;
 
 impl ModuleMapper for FreshLeaves {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {

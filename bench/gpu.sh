@@ -325,8 +325,9 @@ tokenizer)
     shape=(--batch 16 --frames 8 --context 2 --steps 10)
     bench/bin/bench-gpu --device cuda:0 --stage tokenizer "${shape[@]}" --precision f32,bf16 >> "$out/results.jsonl" 2> "$out/sampo.err" \
         || echo "bench-gpu --stage tokenizer failed: $out/sampo.err"
-    for precision in f32 bf16; do
-        for compile in "" --compile; do
+    # Eager first: the compiled runs, minutes of compilation each, come last.
+    for compile in "" --compile; do
+        for precision in f32 bf16; do
             "$py" bench/python/torch_tokenizer_step.py "${shape[@]}" --precision $precision $compile >> "$out/results.jsonl" \
                 2> "$out/torch_$precision${compile}.err" || echo "torch_tokenizer_step.py $precision $compile failed: $out/torch_$precision${compile}.err"
         done

@@ -129,7 +129,8 @@ pub enum ActivationCheckpointing {
     /// Every intermediate, kept from the forward.
     #[default]
     None,
-    /// Each transformer block's input only: the block runs again in the backward (LibTorch).
+    /// Each block's input only (the transformer's blocks, the tokenizer's residual blocks):
+    /// the block runs again in the backward (LibTorch).
     Blocks,
 }
 

@@ -242,9 +242,9 @@ pub struct TrainConfig {
     /// quantisers and losses in f32).
     #[serde(default)]
     pub precision: Precision,
-    /// `none`, or `blocks`: each transformer block recomputed in the backward instead of its
-    /// intermediates kept (the memory of one block's for a second forward of each; transformer
-    /// stage, LibTorch devices).
+    /// `none`, or `blocks`: each transformer block (the tokenizer's residual blocks) recomputed
+    /// in the backward instead of its intermediates kept, the memory of one block's for a
+    /// second forward of each (LibTorch devices).
     #[serde(default)]
     pub activation_checkpointing: ActivationCheckpointing,
     /// How several GPU ranks sum gradients: `nccl` (in GPU memory; the default) or `host`
@@ -391,11 +391,11 @@ impl RunConfig {
             format!("{} differs from tokenizer.image_size {}", d.image_size, self.tokenizer.image_size),
         );
         c.require(self.train.precision == Precision::F32 || !self.device.is_host(), "train.precision", "bf16 is for a GPU (device = \"cuda\")");
-        if self.train.activation_checkpointing == ActivationCheckpointing::Blocks {
-            let key = "train.activation_checkpointing";
-            c.require(self.stage.kind() == Stage::Transformer, key, "blocks is for the transformer stage");
-            c.require(self.device != DeviceSpec::Flex, key, "blocks needs a LibTorch device (cpu, libtorch-cpu or cuda), not flex");
-        }
+        c.require(
+            self.train.activation_checkpointing == ActivationCheckpointing::None || self.device != DeviceSpec::Flex,
+            "train.activation_checkpointing",
+            "blocks needs a LibTorch device (cpu, libtorch-cpu or cuda), not flex",
+        );
         c.require(self.train.perceptual_weight >= 0.0, "train.perceptual_weight", "must be >= 0");
         let noise = self.train.future_code_noise;
         c.require((0.0..1.0).contains(&noise), "train.future_code_noise", format!("must be in [0, 1), found {noise}"));

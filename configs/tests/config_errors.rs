@@ -108,13 +108,13 @@ fn device_and_precision_are_checked() {
     for run in ["tiny_transformer.toml", "tiny_tokenizer.toml"] {
         assert!(load(run, &["device=\"cuda:1\"", "train.precision=\"bf16\""]).is_ok(), "{run}");
     }
-    let err = load("tiny_tokenizer.toml", &["train.activation_checkpointing=\"blocks\""]).unwrap_err();
-    assert!(err.contains("train.activation_checkpointing: blocks is for the transformer stage"), "{err}");
     let err = load("tiny_transformer.toml", &["device=\"flex\"", "train.activation_checkpointing=\"blocks\""]).unwrap_err();
     assert!(err.contains("train.activation_checkpointing: blocks needs a LibTorch device"), "{err}");
     let err = load("tiny_transformer.toml", &["train.activation_checkpointing=\"layers\""]).unwrap_err();
     assert!(err.contains("`layers`: expected none or blocks"), "{err}");
-    assert!(load("tiny_transformer.toml", &["train.activation_checkpointing=\"blocks\""]).is_ok());
+    for run in ["tiny_transformer.toml", "tiny_tokenizer.toml"] {
+        assert!(load(run, &["train.activation_checkpointing=\"blocks\""]).is_ok(), "{run}");
+    }
     let err = load("tiny_transformer.toml", &["train.gpu_reduce=\"gloo\""]).unwrap_err();
     assert!(err.contains("train.gpu_reduce: `gloo`: expected nccl or host"), "{err}");
 }

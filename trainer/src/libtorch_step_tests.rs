@@ -12,6 +12,7 @@ use burn::optim::GradientsParams;
 use burn::prelude::*;
 use rand::{Rng, SeedableRng};
 use sampo_config::{TokenizerConfig, TransformerConfig};
+use sampo_model::tokenizer::tokenizer;
 use sampo_model::transformer::{transformer, PromptBatch, TransformerBatch};
 
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> T {
@@ -90,6 +91,30 @@ fn checkpointed_blocks_give_the_kept_step() {
     let device = Device::libtorch();
     let (loss, values, kept) = step(&tok, &cfg, None, &device);
     let (checkpointed_loss, _, recomputed) = step_with(&tok, &cfg, Some(&values), &device, true);
+    assert_eq!(checkpointed_loss, loss);
+    let scale = kept.iter().fold(0f32, |m, g| m.max(g.abs()));
+    let diff = kept.iter().zip(&recomputed).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+    assert!(scale > 0.0 && diff <= 1e-5 * scale, "largest gradient gap {diff} (largest gradient {scale})");
+}
+
+/// The tokenizer with its residual blocks checkpointed gives the loss and, to rounding, the
+/// gradients of the blocks kept whole.
+#[test]
+fn checkpointed_tokenizer_blocks_give_the_kept_gradients() {
+    let _rng = crate::lock_backend_rng();
+    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
+    let base = Device::libtorch();
+    let device = base.clone().autodiff();
+    let values = flat::gather_values(&tokenizer(&tok, &device));
+    let frames: Tensor<5> = random([2, 3, 3, 64, 64], &mut rand_chacha::ChaCha8Rng::seed_from_u64(3), &device);
+    let run = |checkpoint: bool| {
+        let model = flat::scatter_values(tokenizer(&tok, &device), &values).with_checkpointed_blocks(checkpoint);
+        let loss = model.forward(frames.clone(), 2).loss();
+        let value: f32 = loss.clone().into_scalar();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        (value, flat::gather_grads(&model, &grads, &base).into_data().convert::<f32>().try_into_vec::<f32>().unwrap())
+    };
+    let ((loss, kept), (checkpointed_loss, recomputed)) = (run(false), run(true));
     assert_eq!(checkpointed_loss, loss);
     let scale = kept.iter().fold(0f32, |m, g| m.max(g.abs()));
     let diff = kept.iter().zip(&recomputed).fold(0f32, |m, (a, b)| m.max((a - b).abs()));

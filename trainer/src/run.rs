@@ -86,25 +86,32 @@ pub fn train(cfg: &RunConfig, collective: &dyn Collective, resume: &Resume) -> a
         StageConfig::Tokenizer => {
             let model = initial_weights(cfg, tokenizer(&cfg.tokenizer, &device), resume)?;
             let model = if cfg.train.decoders_only { model.with_codes_frozen() } else { model };
+            let model = model.with_checkpointed_blocks(checkpoint_blocks(cfg)?);
             let perceptual = TokenizerObjective::perceptual(cfg, &device);
             let objective = TokenizerObjective { shape, device: base.clone(), perceptual, code_noise: TokenizerObjective::code_noise(cfg) };
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
         }
         StageConfig::Transformer { model, tokenizer_checkpoint } => {
             let (tok, tokenizer_sha256) = load_tokenizer(cfg, tokenizer_checkpoint, &base)?;
-            let checkpoint_blocks = cfg.train.activation_checkpointing == ActivationCheckpointing::Blocks;
-            anyhow::ensure!(
-                !checkpoint_blocks || sampo_ops::device::backend_name(cfg.device) != "flex",
-                "train.activation_checkpointing = \"blocks\" needs the LibTorch backend, and device = \"{}\" is flex in this build \
-                 (scripts/demo.sh and scripts/test.sh build with LibTorch)",
-                cfg.device
-            );
-            let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resume)?.with_checkpointed_blocks(checkpoint_blocks);
+            let model = initial_weights(cfg, transformer(model, &cfg.tokenizer, &device), resume)?.with_checkpointed_blocks(checkpoint_blocks(cfg)?);
             let dtype = float_dtype(cfg.train.precision);
             let objective = TransformerObjective { tokenizer: tok, tokenizer_sha256, shape, device: base.clone(), dtype };
             run_loop(cfg, &objective, model, index, collective, resume, resume_point.as_deref(), &base, micro)
         }
     }
+}
+
+/// Whether the run checkpoints its blocks (`train.activation_checkpointing = "blocks"`),
+/// refused on a build where its device is flex (the checkpoint needs LibTorch).
+fn checkpoint_blocks(cfg: &RunConfig) -> anyhow::Result<bool> {
+    let on = cfg.train.activation_checkpointing == ActivationCheckpointing::Blocks;
+    anyhow::ensure!(
+        !on || sampo_ops::device::backend_name(cfg.device) != "flex",
+        "train.activation_checkpointing = \"blocks\" needs the LibTorch backend, and device = \"{}\" is flex in this build \
+         (scripts/demo.sh and scripts/test.sh build with LibTorch)",
+        cfg.device
+    );
+    Ok(on)
 }
 
 /// `model`, or at a fresh start with `train.init_from` that checkpoint's weights in it: a

@@ -1,11 +1,14 @@
 //! The tokenizer's building blocks, VQGAN's: residual blocks, self- and cross-attention (with
 //! the fixed 2-D sine-cosine position cross-attention adds), down- and upsampling.
 
+use std::sync::Arc;
+
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig, PaddingConfig2d};
 use burn::prelude::*;
 use burn::tensor::FloatDType;
 use sampo_ops::attention::{merge_heads, scaled_dot_product, split_heads};
+use sampo_ops::checkpoint::{checkpointed, Recompute};
 use sampo_ops::conv::conv2d;
 use sampo_ops::linear::forward_fused_on_gpu;
 use sampo_ops::norm::{group_norm, layer_norm, silu};
@@ -54,6 +57,16 @@ impl ResBlock {
         };
         skip + h
     }
+}
+
+/// `block` over `x`, recomputed in the backward instead of its intermediates kept when
+/// `checkpoint` (see [`sampo_ops::checkpoint`]).
+pub(crate) fn res_block(block: &ResBlock, x: Tensor<4>, checkpoint: bool) -> Tensor<4> {
+    if checkpoint {
+        let forward: Recompute<ResBlock, 4> = Arc::new(|block: &ResBlock, x| block.forward(x));
+        return checkpointed(block, x, &forward);
+    }
+    block.forward(x)
 }
 
 /// VQGAN's self-attention (`memory = None`), or the future branch's cross-attention to the

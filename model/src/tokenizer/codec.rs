@@ -127,6 +127,9 @@ pub struct Encoder {
     quant_conv: Conv2d,
     #[module(skip)]
     max_resolution: usize,
+    /// Whether a tracked forward recomputes each stage's residual blocks in the backward.
+    #[module(skip)]
+    pub(crate) checkpoint_blocks: bool,
 }
 
 impl Encoder {
@@ -156,6 +159,7 @@ impl Encoder {
             conv_out: conv3x3(top, cfg.embed_dim, device),
             quant_conv: conv1x1(cfg.embed_dim, cfg.embed_dim, device),
             max_resolution: cfg.cross_attn_max_resolution,
+            checkpoint_blocks: false,
         }
     }
 
@@ -172,7 +176,7 @@ impl Encoder {
         let mut h = conv2d(&self.conv_in, x.cast(self.conv_in.weight.val().dtype()));
         for stage in &self.down {
             for block in &stage.block {
-                h = block.forward(h);
+                h = res_block(block, h, self.checkpoint_blocks);
             }
             if let Some(down) = &stage.downsample {
                 h = conv2d(&down.conv, h);
@@ -200,6 +204,9 @@ pub struct Decoder {
     conv_out: Conv2d,
     #[module(skip)]
     max_resolution: usize,
+    /// Whether a tracked forward recomputes each stage's residual blocks in the backward.
+    #[module(skip)]
+    pub(crate) checkpoint_blocks: bool,
 }
 
 impl Decoder {
@@ -229,6 +236,7 @@ impl Decoder {
             norm_out: group_norm_layer(g, cfg.channels[0], device),
             conv_out: conv3x3(cfg.channels[0], 3, device),
             max_resolution: cfg.cross_attn_max_resolution,
+            checkpoint_blocks: false,
         }
     }
 
@@ -249,7 +257,7 @@ impl Decoder {
         }
         for stage in &self.up {
             for block in &stage.block {
-                h = block.forward(h);
+                h = res_block(block, h, self.checkpoint_blocks);
             }
             if let Some(up) = &stage.upsample {
                 h = up.forward(h);

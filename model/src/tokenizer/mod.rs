@@ -115,6 +115,16 @@ impl AsymmetricTokenizer {
         self.latent
     }
 
+    /// This tokenizer with every encoder and decoder stage's residual blocks checkpointed in
+    /// a tracked forward (`on`) or kept whole (`train.activation_checkpointing = "blocks"`).
+    pub fn with_checkpointed_blocks(mut self, on: bool) -> Self {
+        for branch in [&mut self.context, &mut self.future] {
+            branch.encoder.checkpoint_blocks = on;
+            branch.decoder.checkpoint_blocks = on;
+        }
+        self
+    }
+
     /// This tokenizer with its encoders and codebooks out of the autodiff graph: no gradient
     /// reaches them, so the codes it gives stay what they are while its decoders train.
     pub fn with_codes_frozen(self) -> Self {

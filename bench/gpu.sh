@@ -171,7 +171,7 @@ dry-run)
     ;;
 test)
     torch_libs
-    bench/bin/ops-tests torch::
+    bench/bin/ops-tests torch:: checkpoint::
     ;;
 all)
     # The step's whole record in one call, most telling first (each part goes on when one

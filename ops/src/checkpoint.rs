@@ -83,7 +83,22 @@ mod tests {
     /// recomputation draws the forward's masks).
     #[test]
     fn checkpointed_gradients_are_the_kept_graphs() {
-        let device = Device::libtorch().autodiff();
+        for device in devices() {
+            kept_and_checkpointed_agree(&device.autodiff());
+        }
+    }
+
+    /// LibTorch's CPU device and, where there is one, its GPU (`bash bench/gpu.sh test`).
+    fn devices() -> Vec<Device> {
+        let mut devices = vec![Device::libtorch()];
+        if tch::Cuda::is_available() {
+            devices.push(Device::libtorch_cuda(0));
+        }
+        devices
+    }
+
+    fn kept_and_checkpointed_agree(device: &Device) {
+        let device = device.clone();
         for prob in [0.0, 0.3] {
             let m = mlp(prob, &device);
             let x = Tensor::<3>::random([2, 5, 6], Distribution::Normal(0.0, 1.0), &device);
@@ -91,7 +106,7 @@ mod tests {
             let (kept, recomputed) = (gradients(&m, &x, &w, false), gradients(&m, &x, &w, true));
             for (i, (a, b)) in kept.iter().zip(&recomputed).enumerate() {
                 let gap = a.iter().zip(b).fold(0f32, |g, (a, b)| g.max((a - b).abs()));
-                assert!(gap <= 1e-5, "dropout {prob}, gradient {i}: off by {gap}");
+                assert!(gap <= 1e-5, "{device:?}, dropout {prob}, gradient {i}: off by {gap}");
             }
             if prob > 0.0 {
                 let unmasked = gradients(&mlp(0.0, &device).load_record(m.clone().into_record()), &x, &w, false);
@@ -103,7 +118,7 @@ mod tests {
     /// A frozen weight gets no gradient through a checkpointed block; the others still do.
     #[test]
     fn frozen_weights_stay_without_gradients() {
-        let device = Device::libtorch().autodiff();
+        let device = devices().pop().unwrap().autodiff();
         let mut m = mlp(0.0, &device);
         m.fc1 = m.fc1.no_grad();
         let x = Tensor::<3>::random([2, 5, 6], Distribution::Normal(0.0, 1.0), &device).require_grad();

@@ -73,9 +73,15 @@ fn fused_step_matches_the_composed_one() {
     let (loss, values, composed) = step(&tok, &cfg, None, &Device::flex());
     let (fused_loss, _, fused) = step(&tok, &cfg, Some(&values), &Device::libtorch());
     assert!((fused_loss - loss).abs() <= 1e-5 * loss.abs(), "loss {fused_loss} vs {loss}");
-    let scale = composed.iter().fold(0f32, |m, g| m.max(g.abs()));
-    let (i, diff) = fused.iter().zip(&composed).map(|(a, b)| (a - b).abs()).enumerate().fold((0, 0f32), |m, (i, d)| if d > m.1 { (i, d) } else { m });
-    assert!(diff <= 1e-4 * scale, "gradient {i}: {} vs {} (largest {scale})", fused[i], composed[i]);
+    assert_gradients_close(&fused, &composed, 1e-4);
+}
+
+/// Every element of `got` within `rel` of the largest of `want` from `want`'s, which is not
+/// all zeros.
+fn assert_gradients_close(got: &[f32], want: &[f32], rel: f32) {
+    let scale = want.iter().fold(0f32, |m, g| m.max(g.abs()));
+    let (i, diff) = got.iter().zip(want).map(|(a, b)| (a - b).abs()).enumerate().fold((0, 0f32), |m, (i, d)| if d > m.1 { (i, d) } else { m });
+    assert!(diff <= rel * scale, "gradient {i}: {} vs {} (largest {scale})", got[i], want[i]);
     assert!(scale > 0.0);
 }
 
@@ -92,9 +98,7 @@ fn checkpointed_blocks_give_the_kept_step() {
     let (loss, values, kept) = step(&tok, &cfg, None, &device);
     let (checkpointed_loss, _, recomputed) = step_with(&tok, &cfg, Some(&values), &device, true);
     assert_eq!(checkpointed_loss, loss);
-    let scale = kept.iter().fold(0f32, |m, g| m.max(g.abs()));
-    let diff = kept.iter().zip(&recomputed).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    assert!(scale > 0.0 && diff <= 1e-5 * scale, "largest gradient gap {diff} (largest gradient {scale})");
+    assert_gradients_close(&recomputed, &kept, 1e-5);
 }
 
 /// The tokenizer with its residual blocks checkpointed gives the loss and, to rounding, the
@@ -116,7 +120,5 @@ fn checkpointed_tokenizer_blocks_give_the_kept_gradients() {
     };
     let ((loss, kept), (checkpointed_loss, recomputed)) = (run(false), run(true));
     assert_eq!(checkpointed_loss, loss);
-    let scale = kept.iter().fold(0f32, |m, g| m.max(g.abs()));
-    let diff = kept.iter().zip(&recomputed).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-    assert!(scale > 0.0 && diff <= 1e-5 * scale, "largest gradient gap {diff} (largest gradient {scale})");
+    assert_gradients_close(&recomputed, &kept, 1e-5);
 }

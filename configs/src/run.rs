@@ -243,8 +243,9 @@ pub struct TrainConfig {
     #[serde(default)]
     pub precision: Precision,
     /// `none`, or `blocks`: each transformer block (the tokenizer's residual blocks) recomputed
-    /// in the backward instead of its intermediates kept, the memory of one block's for a
-    /// second forward of each (LibTorch devices).
+    /// in the backward instead of its intermediates kept. Memory for one block's
+    /// intermediates instead of all of them, at the cost of a second forward of each block
+    /// (LibTorch devices).
     #[serde(default)]
     pub activation_checkpointing: ActivationCheckpointing,
     /// How several GPU ranks sum gradients: `nccl` (in GPU memory; the default) or `host`

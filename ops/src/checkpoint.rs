@@ -7,13 +7,15 @@ use std::sync::Arc;
 use burn::module::Module;
 use burn::prelude::*;
 
-/// What a checkpointed block computes from its module and its input.
+/// What a checkpointed block computes from its module and its input. It must not capture a
+/// tracked tensor: the backward runs it again inside the outer graph's backward, where such a
+/// tensor would get no gradient (and its graph's lock is held).
 pub type Recompute<M, const D: usize> = Arc<dyn Fn(&M, Tensor<D>) -> Tensor<D> + Send + Sync>;
 
 /// `f(module, x)`, keeping only `x` until the backward, which runs `f` again (torch's generator
 /// set back first, so dropout draws the masks of the forward) and takes the gradients of `x`
 /// and of every weight of `module` from that. On the LibTorch backend with `x` tracked;
-/// anywhere else `f(module, x)`, kept whole.
+/// otherwise `f(module, x)`, kept whole.
 pub fn checkpointed<M, const D: usize>(module: &M, x: Tensor<D>, f: &Recompute<M, D>) -> Tensor<D>
 where
     M: Module + Clone + Send + Sync + std::fmt::Debug + 'static,
@@ -127,5 +129,17 @@ mod tests {
         assert!(m.fc1.weight.val().grad(&grads).is_none());
         assert!(m.fc2.weight.val().grad(&grads).is_some());
         assert!(x.grad(&grads).is_some());
+    }
+
+    /// An input that needs no gradient (a first block's, say): the block runs kept whole, and
+    /// its weights still get theirs.
+    #[test]
+    fn an_untracked_input_still_trains_the_weights() {
+        let device = devices().pop().unwrap().autodiff();
+        let m = mlp(0.0, &device);
+        let x = Tensor::<3>::random([2, 5, 6], Distribution::Normal(0.0, 1.0), &device);
+        let grads = checkpointed(&m, x, &block()).sum().backward();
+        assert!(m.fc1.weight.val().grad(&grads).is_some());
+        assert!(m.fc2.bias.as_ref().unwrap().val().grad(&grads).is_some());
     }
 }

@@ -23,10 +23,10 @@
 //!   and host data uploaded to it without draining a GPU's queue.
 //!
 //! With the `tch` feature, attention, layer norm, linear layers and dropout run as torch's fused
-//! kernels on the LibTorch backend, group norm, SiLU and 2-D convolution on its GPU (`torch`: each one node of
-//! burn's graph, differentiated by torch's engine), the cross-entropy as torch's log-softmax with a backward of its own, and
-//! the AdamW update as torch's fused optimiser kernel, and uploads to a GPU go through torch's
-//! pinned host memory.
+//! kernels on the LibTorch backend, and group norm, SiLU and 2-D convolution on its GPU
+//! (`torch`: each one node of burn's graph, differentiated by torch's engine). The
+//! cross-entropy runs as torch's log-softmax with a backward of its own, the AdamW update as
+//! torch's fused optimiser kernel, and uploads to a GPU go through torch's pinned host memory.
 //!
 //! ```
 //! use sampo_ops::loss::scale_weights;

@@ -3,13 +3,15 @@
 //! burn's autodiff records an operator as the primitives it is built from: attention becomes
 //! matmul → mask → softmax → matmul, and the `[batch, heads, len, len]` scores stay alive until
 //! backward. On the LibTorch backend an island runs one torch function instead (torch's fused
-//! scaled-dot-product attention, layer norm, `linear`), lets torch's autograd record it, and
+//! scaled-dot-product attention, layer norm, `linear`, and on a GPU group norm, SiLU and
+//! `conv2d`), lets torch's autograd record it, and
 //! burn's backward step for the island hands the incoming gradient to torch's engine (through
 //! `shim`, which tch lacks). The cross-entropy is a node with a backward of its own instead
 //! (an island would hold its input, the f32 logits, until backward). Tensors of any other
 //! backend (the flex CPU backend) give `None`, and the caller takes its burn path. Outside the
 //! graph, the flat AdamW update runs torch's fused kernel, the gradient gather one `cat`, and
-//! host data goes to the GPU through pinned memory without draining its queue.
+//! host data goes to the GPU through pinned memory without draining its queue. `checkpoint`
+//! makes a whole block one node that recomputes it in the backward.
 
 // burn marks its LibTorch backend deprecated in favour of CubeCL, whose CUDA build cannot be
 // made offline (it downloads an LLVM bundle); LibTorch is our GPU backend.

@@ -38,15 +38,17 @@ where
             // so the clones below hold the tensors the caller will ask the gradients of.
             let weights = WeightIds::of(module);
             let rng = TchTensor::new(shim::rng_state(gpu));
-            // The weights and the input untracked: the function's ops record nothing.
-            let out = f(&module.clone().no_grad(), x.clone().detach());
-            let state = CheckpointState { input: input.into_primitive(), module: module.clone(), weights, f: f.clone().into(), rng, gpu };
+            // The weights and the input untracked (the input rebuilt from its buffer: a
+            // detached leaf would still require a gradient), so the function's ops record
+            // nothing.
+            let input = input.into_primitive();
+            let out = f(&module.clone().no_grad(), untracked::<D>(input.clone()));
+            let state = CheckpointState { input, module: module.clone(), weights, f: f.clone().into(), rng, gpu };
             Some(from_tracked(prep.finish(state, primitive(out)?)))
         }
-        OpsKind::UnTracked(prep) => {
-            let out = f(module, x.clone().detach());
-            Some(from_tracked(prep.finish(primitive(out)?)))
-        }
+        // An untracked input: the caller runs `f` as it is, so trainable weights still get
+        // their graph.
+        OpsKind::UnTracked(_) => None,
     }
 }
 
@@ -126,6 +128,8 @@ where
         let mut fresh = FreshLeaves::default();
         let leaves = module.map(&mut fresh);
         let x = untracked::<D>(input).require_grad();
+        // Between the save and the restore no other thread may draw from this generator (the
+        // batch thread draws nothing from torch's): the recomputation would take other masks.
         let after_forward = shim::rng_state(gpu);
         shim::set_rng_state(gpu, &rng.tensor);
         let out = (f.0)(&leaves, x.clone());
@@ -168,7 +172,8 @@ impl ModuleVisitor for WeightIds {
     }
 }
 
-/// Every weight as a fresh leaf (its buffer, detached, requiring a gradient), and for each,
+/// Every weight as a fresh leaf (its buffer, detached, requiring a gradient if the weight
+/// does), and for each,
 /// in visiting order, how to read its gradient from the inner backward.
 #[derive(Default)]
 struct FreshLeaves(Vec<GradOf>);
@@ -179,7 +184,8 @@ type GradOf = Box<dyn Fn(&burn::tensor::Gradients) -> Option<TchTensor>>;
 impl ModuleMapper for FreshLeaves {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         param.map(|t| {
-            let leaf = t.detach().require_grad();
+            // A frozen weight stays without a gradient, and the inner backward computes none.
+            let leaf = if t.is_require_grad() { t.detach().require_grad() } else { t.detach() };
             let handle = leaf.clone();
             self.0.push(Box::new(move |grads| handle.grad(grads).and_then(|g| plain_float(g.into_dispatch()))));
             leaf

@@ -126,8 +126,6 @@ pub(crate) fn sync_current_stream(index: usize) {
     check(unsafe { sampo_shim_sync_current_stream(index as c_int) }, "stream sync");
 }
 
-/// `values` as an f32 tensor of `sizes` on GPU `index`, staged in pinned host memory and
-/// copied without waiting for the kernels already queued there.
 /// The state of torch's default generator on GPU `gpu`, or on the CPU for `None`: what its
 /// next draws are (dropout masks among them).
 pub(crate) fn rng_state(gpu: Option<usize>) -> tch::Tensor {
@@ -146,6 +144,8 @@ pub(crate) fn set_rng_state(gpu: Option<usize>, state: &tch::Tensor) {
     check(unsafe { sampo_shim_set_rng_state(gpu.map_or(-1, |i| i as c_int), handle(state)) }, "generator state");
 }
 
+/// `values` as an f32 tensor of `sizes` on GPU `index`, staged in pinned host memory and
+/// copied without waiting for the kernels already queued there.
 pub(crate) fn upload_pinned(values: &[f32], sizes: &[i64], index: usize) -> tch::Tensor {
     assert_eq!(values.len() as i64, sizes.iter().product::<i64>(), "one value per element");
     let mut out: Handle = std::ptr::null_mut();

@@ -395,16 +395,16 @@ impl SampoTransformer {
 
     /// Runs the blocks over an embedded sequence.
     pub fn blocks_forward(&self, mut x: Tensor<3>, mask: &SequenceMask) -> Tensor<3> {
-        if self.checkpoint_blocks {
+        let recompute = self.checkpoint_blocks.then(|| {
             let mask = mask.clone();
-            let recompute: Recompute<Block, 3> = Arc::new(move |block: &Block, x| block.forward(x, &mask));
-            for block in &self.blocks {
-                x = checkpointed(block, x, &recompute);
-            }
-            return x;
-        }
+            let forward: Recompute<Block, 3> = Arc::new(move |block: &Block, x| block.forward(x, &mask));
+            forward
+        });
         for block in &self.blocks {
-            x = block.forward(x, mask);
+            x = match &recompute {
+                Some(forward) => checkpointed(block, x, forward),
+                None => block.forward(x, mask),
+            };
         }
         x
     }

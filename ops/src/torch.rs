@@ -166,7 +166,7 @@ pub(crate) fn dropout<const D: usize>(x: &Tensor<D>, prob: f64) -> Option<Tensor
         // (a checkpointed block's forward runs untracked, its recomputation tracked).
         OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(tch::no_grad(|| input.tensor.native_dropout(prob, true).0))),
     };
-    Some(Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(out))))
+    Some(from_tracked(out))
 }
 
 /// What [`dropout`]'s backward needs: the kept elements' mask (bool), the scale of the kept
@@ -223,7 +223,7 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
         }
         OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(untracked(&logits.tensor))),
     };
-    Some(Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(out))))
+    Some(from_tracked(out))
 }
 
 /// What [`token_nll`]'s backward needs: the log-probabilities `[tokens, vocab]` (f32), the
@@ -379,6 +379,11 @@ fn plain_float(t: DispatchTensor) -> Option<TchTensor> {
 
 fn from_plain(t: tch::Tensor) -> DispatchTensor {
     <DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(BackendTensor::Float(TchTensor::new(t)))
+}
+
+/// A node's output (or any tracked float primitive) as a burn tensor again.
+fn from_tracked<const D: usize>(t: TrackedTensor) -> Tensor<D> {
+    Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(t)))
 }
 
 /// Whether torch's backward of an island reads the island's output: burn must then not write

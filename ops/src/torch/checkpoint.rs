@@ -20,7 +20,7 @@ use burn::backend::{BackendTensor, DispatchKindConversion, DispatchTensor, LibTo
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::tensor::Tensor;
 
-use super::{cuda_index, plain_float, shim, tracked, Tracked, TrackedTensor};
+use super::{cuda_index, from_tracked, plain_float, shim, tracked};
 use crate::checkpoint::Recompute;
 
 /// `f(module, x)` as one node that keeps only `x`; `None` unless `x` is a tracked LibTorch
@@ -60,11 +60,9 @@ fn primitive<const D: usize>(t: Tensor<D>) -> Option<TchTensor> {
     }
 }
 
-fn from_tracked<const D: usize>(t: TrackedTensor) -> Tensor<D> {
-    Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(BackendTensor::Float(t)))
-}
-
-/// A plain LibTorch tensor as an untracked autodiff one.
+/// A plain LibTorch tensor as an untracked autodiff one. The `TchTensor` itself, not a new
+/// one around its torch tensor: burn writes in place into a buffer it thinks only one tensor
+/// holds, and the state's copy of the input is what keeps the forward's input from that.
 fn untracked<const D: usize>(t: TchTensor) -> Tensor<D> {
     Tensor::<D>::from_dispatch(<DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(BackendTensor::Float(t))).autodiff()
 }

@@ -6,6 +6,7 @@
 #include <ATen/DeviceAccelerator.h>
 #include <ATen/ops/_fused_adamw.h>
 #include <ATen/ops/cat.h>
+#include <ATen/ops/empty.h>
 #include <ATen/ops/from_blob.h>
 #include <ATen/ops/scaled_dot_product_attention.h>
 #include <ATen/ops/zeros_like.h>
@@ -25,6 +26,8 @@
 #include <mutex>
 #include <set>
 #include <string>
+#include <tuple>
+#include <utility>
 #include <vector>
 
 using tensor = at::Tensor *;
@@ -166,39 +169,55 @@ extern "C" char *sampo_shim_fused_adamw(tensor *params, tensor *grads, tensor *e
 // Attention under a block-causal mask by query chunks: chunk i (the next sizes[i] queries)
 // attends to the keys up to its own end, under its mask allowed[i] (SDPA's boolean attn_mask,
 // or undefined for none). Each chunk is torch's SDPA on its own leaves (views of q, k, v), so
-// the backward adds each chunk's key and value gradients into the one full-length buffer where
-// they belong, where narrow's backward would pad every chunk's to the whole length with zeros.
-struct ChunkedAttention : torch::autograd::Function<ChunkedAttention> {
-    static at::Tensor forward(torch::autograd::AutogradContext *ctx, const at::Tensor &q, const at::Tensor &k,
-                              const at::Tensor &v, std::vector<int64_t> sizes, std::vector<at::Tensor> allowed,
-                              bool track) {
-        std::vector<at::Tensor> outs, leaves;
-        {
-            at::AutoGradMode recording(track);
-            int64_t start = 0;
-            for (size_t i = 0; i < sizes.size(); ++i) {
-                int64_t end = start + sizes[i];
-                auto leaf = [&](const at::Tensor &t, int64_t from, int64_t len) {
-                    auto view = t.detach().narrow(2, from, len);
-                    if (track) view.requires_grad_(true);
-                    leaves.push_back(view);
-                    return view;
-                };
-                auto qi = leaf(q, start, sizes[i]), ki = leaf(k, 0, end), vi = leaf(v, 0, end);
-                std::optional<at::Tensor> mask;
-                if (allowed[i].defined()) mask = allowed[i];
-                outs.push_back(at::scaled_dot_product_attention(qi, ki, vi, mask));
-                start = end;
-            }
+// the backward writes each chunk's query gradient into its rows of one buffer and adds its key
+// and value gradients into one buffer of the whole length, where narrow's backward would pad
+// every chunk's to the whole length with zeros.
+struct Chunks {
+    std::vector<at::Tensor> outs, leaves;
+
+    static Chunks attend(const at::Tensor &q, const at::Tensor &k, const at::Tensor &v, const std::vector<int64_t> &sizes,
+                         const std::vector<at::Tensor> &allowed, bool track) {
+        Chunks chunks;
+        at::AutoGradMode recording(track);
+        int64_t start = 0;
+        for (size_t i = 0; i < sizes.size(); ++i) {
+            int64_t end = start + sizes[i];
+            auto leaf = [&](const at::Tensor &t, int64_t from, int64_t len) {
+                auto view = t.detach().narrow(2, from, len);
+                if (track) view.requires_grad_(true);
+                chunks.leaves.push_back(view);
+                return view;
+            };
+            auto qi = leaf(q, start, sizes[i]), ki = leaf(k, 0, end), vi = leaf(v, 0, end);
+            std::optional<at::Tensor> mask;
+            if (allowed[i].defined()) mask = allowed[i];
+            chunks.outs.push_back(at::scaled_dot_product_attention(qi, ki, vi, mask));
+            start = end;
         }
+        return chunks;
+    }
+
+    // The outputs as [batch, len, heads, d]. Torch's fused kernels write each chunk's output
+    // as [batch, chunk, heads, d] behind its [batch, heads, chunk, d] view, so joining along
+    // that layout's length leaves the merge of the heads a view where a join of the views
+    // would need a copy after it. One chunk's output is SDPA's own (which save() keeps).
+    at::Tensor joined() const {
+        if (outs.size() == 1) return outs[0].transpose(1, 2);
+        std::vector<at::Tensor> parts;
+        for (const auto &out : outs) parts.push_back(out.transpose(1, 2));
+        return at::cat(parts, 1);
+    }
+
+    void save(torch::autograd::AutogradContext *ctx, const std::vector<int64_t> &sizes) const {
         ctx->saved_data["outs"] = outs;
         ctx->saved_data["leaves"] = leaves;
         ctx->saved_data["sizes"] = sizes;
-        return at::cat(outs, 2);
     }
 
-    static torch::autograd::variable_list backward(torch::autograd::AutogradContext *ctx,
-                                                   torch::autograd::variable_list grad_outputs) {
+    // The gradients for q, k, v ([batch, heads, len, d] each) from `grad` (the same shape) into
+    // dq, dk, dv: views of buffers the caller lays out, so they land where its input lies.
+    static void backward(torch::autograd::AutogradContext *ctx, const at::Tensor &grad, at::Tensor dq, at::Tensor dk,
+                         at::Tensor dv) {
         TORCH_CHECK(ctx->saved_data.count("outs") > 0, "chunked attention's backward runs once (retain_graph is not supported)");
         TORCH_CHECK(!at::GradMode::is_enabled(), "chunked attention has no double backward (create_graph)");
         auto outs = ctx->saved_data["outs"].toTensorVector();
@@ -207,32 +226,102 @@ struct ChunkedAttention : torch::autograd::Function<ChunkedAttention> {
         // The engine frees a node's saved variables after its backward but not its saved_data,
         // which holds the chunks' graphs and outputs until the node itself goes.
         ctx->saved_data.clear();
-        auto grads = grad_outputs[0].split_with_sizes(sizes, 2);
-        std::vector<at::Tensor> dq(sizes.size());
-        at::Tensor dk, dv;
-        // From the last chunk, which spans every key: its key and value gradients become the
-        // buffers the others add into.
+        auto grads = grad.split_with_sizes(sizes, 2);
+        int64_t end = dq.size(2);
+        // From the last chunk, which spans every key (the entry checked that the chunks cover
+        // them all): its key and value gradients fill the buffers the others add into.
         for (size_t i = sizes.size(); i-- > 0;) {
-            auto &ki = leaves[3 * i + 1];
-            auto d = torch::autograd::grad({outs[i]}, {leaves[3 * i], ki, leaves[3 * i + 2]}, {grads[i]},
+            auto d = torch::autograd::grad({outs[i]}, {leaves[3 * i], leaves[3 * i + 1], leaves[3 * i + 2]}, {grads[i]},
                                            /*retain_graph=*/false, /*create_graph=*/false, /*allow_unused=*/false);
-            dq[i] = d[0];
-            int64_t end = ki.size(2);
-            // The entry checked that the chunks cover every key, so the first chunk here (the
-            // last) spans them all.
-            if (!dk.defined()) {
-                // Added into in place below: a buffer of its own, whatever its strides.
-                auto owned = [](const at::Tensor &g) { return g.is_non_overlapping_and_dense() ? g : g.contiguous(); };
-                dk = owned(d[1]);
-                dv = owned(d[2]);
+            dq.narrow(2, end - sizes[i], sizes[i]).copy_(d[0]);
+            int64_t keys = d[1].size(2);
+            if (i + 1 == sizes.size()) {
+                dk.copy_(d[1]);
+                dv.copy_(d[2]);
             } else {
-                dk.narrow(2, 0, end).add_(d[1]);
-                dv.narrow(2, 0, end).add_(d[2]);
+                dk.narrow(2, 0, keys).add_(d[1]);
+                dv.narrow(2, 0, keys).add_(d[2]);
             }
+            end -= sizes[i];
         }
-        return {at::cat(dq, 2), dk, dv, at::Tensor(), at::Tensor(), at::Tensor()};
     }
 };
+
+// A [batch, heads, len, d] gradient buffer laid out as [batch, len, heads, d], as the fused
+// kernels lay out their own.
+static at::Tensor heads_buffer(const at::Tensor &like) {
+    return at::empty({like.size(0), like.size(2), like.size(1), like.size(3)}, like.options()).transpose(1, 2);
+}
+
+// Chunks over separate q, k, v ([batch, heads, len, d]) → [batch, heads, len, d].
+struct ChunkedAttention : torch::autograd::Function<ChunkedAttention> {
+    static at::Tensor forward(torch::autograd::AutogradContext *ctx, const at::Tensor &q, const at::Tensor &k,
+                              const at::Tensor &v, std::vector<int64_t> sizes, std::vector<at::Tensor> allowed,
+                              bool track) {
+        auto chunks = Chunks::attend(q, k, v, sizes, allowed, track);
+        chunks.save(ctx, sizes);
+        return chunks.joined().transpose(1, 2);
+    }
+
+    static torch::autograd::variable_list backward(torch::autograd::AutogradContext *ctx,
+                                                   torch::autograd::variable_list grad_outputs) {
+        const auto &grad = grad_outputs[0];
+        auto dq = heads_buffer(grad), dk = heads_buffer(grad), dv = heads_buffer(grad);
+        Chunks::backward(ctx, grad, dq, dk, dv);
+        return {dq, dk, dv, at::Tensor(), at::Tensor(), at::Tensor()};
+    }
+};
+
+// Chunks straight from the fused projection: qkv [batch, len, 3·width] holds each position's
+// queries, keys and values side by side, heads in order within each → [batch, len, width].
+// The heads are views of qkv, and the backward writes their gradients into one buffer of
+// qkv's layout, where splitting the heads in autograd would stack the three gradients and
+// then copy the stack back into that layout.
+struct QkvAttention : torch::autograd::Function<QkvAttention> {
+    static at::Tensor forward(torch::autograd::AutogradContext *ctx, const at::Tensor &qkv, int64_t heads,
+                              std::vector<int64_t> sizes, std::vector<at::Tensor> allowed, bool track) {
+        auto [b, len, width] = packed_shape(qkv, heads);
+        auto parts = qkv.reshape({b, len, 3, heads, width / heads}).permute({2, 0, 3, 1, 4}); // [3, b, h, len, d]
+        auto chunks = Chunks::attend(parts[0], parts[1], parts[2], sizes, allowed, track);
+        chunks.save(ctx, sizes);
+        ctx->saved_data["heads"] = heads;
+        return chunks.joined().reshape({b, len, width});
+    }
+
+    static torch::autograd::variable_list backward(torch::autograd::AutogradContext *ctx,
+                                                   torch::autograd::variable_list grad_outputs) {
+        int64_t heads = ctx->saved_data["heads"].toInt();
+        const auto &grad = grad_outputs[0];
+        int64_t b = grad.size(0), len = grad.size(1), width = grad.size(2), d = width / heads;
+        auto dqkv = at::empty({b, len, 3, heads, d}, grad.options());
+        auto part = [&](int64_t i) { return dqkv.select(2, i).transpose(1, 2); }; // [b, h, len, d]
+        Chunks::backward(ctx, grad.reshape({b, len, heads, d}).transpose(1, 2), part(0), part(1), part(2));
+        return {dqkv.view({b, len, 3 * width}), at::Tensor(), at::Tensor(), at::Tensor(), at::Tensor()};
+    }
+
+    static std::tuple<int64_t, int64_t, int64_t> packed_shape(const at::Tensor &qkv, int64_t heads) {
+        TORCH_CHECK(qkv.dim() == 3, "qkv is [batch, len, 3·width]");
+        TORCH_CHECK(heads > 0 && qkv.size(2) % (3 * heads) == 0, "qkv's ", qkv.size(2), " features are not 3 × ", heads, " heads");
+        return {qkv.size(0), qkv.size(1), qkv.size(2) / 3};
+    }
+};
+
+// The chunks' lengths and masks (null for none) as the autograd functions take them, checked
+// to be positive and to cover `len` queries.
+static std::pair<std::vector<int64_t>, std::vector<at::Tensor>> chunk_args(const int64_t *sizes, tensor *allowed, int n,
+                                                                          int64_t len) {
+    TORCH_CHECK(n > 0, "chunked attention needs at least one chunk");
+    std::vector<int64_t> chunk_sizes(sizes, sizes + n);
+    int64_t total = 0;
+    for (auto s : chunk_sizes) {
+        TORCH_CHECK(s > 0, "a query chunk of ", s, " tokens");
+        total += s;
+    }
+    TORCH_CHECK(total == len, "the chunks cover ", total, " tokens of ", len);
+    std::vector<at::Tensor> masks;
+    for (int i = 0; i < n; ++i) masks.push_back(allowed[i] ? *allowed[i] : at::Tensor());
+    return {chunk_sizes, masks};
+}
 
 // ChunkedAttention over q, k, v ([batch, heads, len, d], one kind and device) with n chunks;
 // allowed[i] may be null (no mask). Records the backward when grad mode is on and an input
@@ -240,21 +329,24 @@ struct ChunkedAttention : torch::autograd::Function<ChunkedAttention> {
 extern "C" char *sampo_shim_chunked_attention(tensor q, tensor k, tensor v, const int64_t *sizes, tensor *allowed,
                                               int n, tensor *out) {
     return guarded([&] {
-        TORCH_CHECK(n > 0, "chunked attention needs at least one chunk");
-        std::vector<int64_t> chunk_sizes(sizes, sizes + n);
-        int64_t total = 0;
-        for (auto s : chunk_sizes) {
-            TORCH_CHECK(s > 0, "a query chunk of ", s, " tokens");
-            total += s;
-        }
         TORCH_CHECK(q->dim() == 4 && k->dim() == 4 && v->dim() == 4, "q, k, v are [batch, heads, len, d]");
-        TORCH_CHECK(total == q->size(2) && total == k->size(2) && total == v->size(2), "the chunks cover ", total,
-                    " tokens of ", q->size(2), " queries and ", k->size(2), " keys");
-        std::vector<at::Tensor> masks;
-        for (int i = 0; i < n; ++i) masks.push_back(allowed[i] ? *allowed[i] : at::Tensor());
+        TORCH_CHECK(k->size(2) == q->size(2) && v->size(2) == q->size(2), q->size(2), " queries, ", k->size(2), " keys and ",
+                    v->size(2), " values");
+        auto [chunk_sizes, masks] = chunk_args(sizes, allowed, n, q->size(2));
         bool track = at::GradMode::is_enabled() && (q->requires_grad() || k->requires_grad() || v->requires_grad());
-        auto result = ChunkedAttention::apply(*q, *k, *v, chunk_sizes, masks, track);
-        *out = new at::Tensor(std::move(result));
+        *out = new at::Tensor(ChunkedAttention::apply(*q, *k, *v, chunk_sizes, masks, track));
+    });
+}
+
+// QkvAttention over qkv ([batch, len, 3·width]) with `heads` heads and n chunks, as
+// sampo_shim_chunked_attention.
+extern "C" char *sampo_shim_qkv_attention(tensor qkv, int64_t heads, const int64_t *sizes, tensor *allowed, int n,
+                                          tensor *out) {
+    return guarded([&] {
+        QkvAttention::packed_shape(*qkv, heads);
+        auto [chunk_sizes, masks] = chunk_args(sizes, allowed, n, qkv->size(1));
+        bool track = at::GradMode::is_enabled() && qkv->requires_grad();
+        *out = new at::Tensor(QkvAttention::apply(*qkv, heads, chunk_sizes, masks, track));
     });
 }
 

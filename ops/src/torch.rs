@@ -57,35 +57,26 @@ pub(crate) fn attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, blocked: Op
 
 /// [`crate::attention::masked`] as one island: torch splits the queries into `chunks`, runs
 /// its fused attention on each over the keys before the chunk's end (no mask where the
-/// chunk's corner blocks nothing, which lets torch pick its flash kernel), and concatenates
-/// the outputs (see [`shim::chunked_attention`]: its backward adds each chunk's key and value
+/// chunk's corner blocks nothing, which lets torch pick its flash kernel), and joins the
+/// outputs (see [`shim::chunked_attention`]: its backward adds each chunk's key and value
 /// gradients into one buffer of the whole length).
 pub(crate) fn chunked_attention(q: &Tensor<4>, k: &Tensor<4>, v: &Tensor<4>, chunks: &[QueryChunk]) -> Option<Tensor<4>> {
     let (sizes, allowed) = chunk_masks(chunks)?;
     let inputs = [q, k, v].map(|t| t.clone().into_dispatch());
-    let out = island(inputs, Output::NotSaved, |[q, k, v]| shim::chunked_attention(q, k, v, &sizes, &allowed))?;
+    // Under one chunk the output is SDPA's own, which the node saved.
+    let out = island(inputs, Output::SavedByTorch, |[q, k, v]| shim::chunked_attention(q, k, v, &sizes, &allowed))?;
     Some(Tensor::from_dispatch(out))
 }
 
-/// [`crate::attention::from_qkv`] as one island: the heads of `qkv: [batch, len, 3·width]` are
-/// views torch's attention reads in place, and the way back is torch's too, where burn's
-/// backward of each of the three slices would write a zero tensor the size of `qkv` and then
-/// add the three up. Under one chunk it is torch's SDPA with that chunk's mask, under several
-/// [`chunked_attention`]'s split.
+/// [`crate::attention::from_qkv`] as one island (see [`shim::qkv_attention`]): the heads of
+/// `qkv: [batch, len, 3·width]` are views torch's attention reads in place, the output comes
+/// out with its heads merged, and the backward writes straight into one buffer laid out as
+/// `qkv`, where burn's backward of each of three slices would write a zero tensor the size of
+/// `qkv` and then add the three up.
 pub(crate) fn qkv_attention(qkv: &Tensor<3>, heads: usize, chunks: &[QueryChunk]) -> Option<Tensor<3>> {
     let (sizes, allowed) = chunk_masks(chunks)?;
-    let [b, l, w3] = qkv.dims().map(|d| d as i64);
-    let (h, w) = (heads as i64, w3 / 3);
-    let out = island([qkv.clone().into_dispatch()], Output::SavedByTorch, |[qkv]| {
-        // [b, l, 3w] → [b, l, 3, h, d] → [3, b, h, l, d]: views, no copy.
-        let parts = qkv.reshape([b, l, 3, h, w / h]).permute([2, 0, 3, 1, 4]).unbind(0);
-        let [q, k, v] = [&parts[0], &parts[1], &parts[2]];
-        let out = match allowed.as_slice() {
-            [mask] => tch::Tensor::scaled_dot_product_attention(q, k, v, mask.as_ref(), 0.0, false, None, false),
-            _ => shim::chunked_attention(q, k, v, &sizes, &allowed),
-        };
-        out.transpose(1, 2).reshape([b, l, w]) // [b, h, l, d] → [b, l, w]
-    })?;
+    // Under one chunk the output is SDPA's own, which the node saved.
+    let out = island([qkv.clone().into_dispatch()], Output::SavedByTorch, |[qkv]| shim::qkv_attention(qkv, heads as i64, &sizes, &allowed))?;
     Some(Tensor::from_dispatch(out))
 }
 

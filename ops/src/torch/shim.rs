@@ -29,6 +29,7 @@ extern "C" {
     fn sampo_shim_set_rng_state(index: c_int, state: Handle) -> *mut c_char;
     fn sampo_shim_upload_pinned(data: *const f32, sizes: *const i64, ndim: c_int, index: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_chunked_attention(q: Handle, k: Handle, v: Handle, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
+    fn sampo_shim_qkv_attention(qkv: Handle, heads: i64, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_fused_adamw(
         params: *const Handle,
         grads: *const Handle,
@@ -188,16 +189,33 @@ pub(crate) fn upload_pinned(values: &[f32], sizes: &[i64], index: usize) -> tch:
 /// (a composition of `narrow`s would pad each to the whole length with zeros first). The last
 /// chunk ends at `len`.
 pub(crate) fn chunked_attention(q: &tch::Tensor, k: &tch::Tensor, v: &tch::Tensor, sizes: &[i64], allowed: &[Option<tch::Tensor>]) -> tch::Tensor {
+    with_chunk_masks(sizes, allowed, "chunked attention", |masks, out| {
+        // SAFETY: the tensors and the masks' handles outlive the call.
+        unsafe { sampo_shim_chunked_attention(handle(q), handle(k), handle(v), sizes.as_ptr(), masks, sizes.len() as c_int, out) }
+    })
+}
+
+/// [`chunked_attention`] straight from the fused projection `qkv: [batch, len, 3·width]`
+/// (each position's queries, keys and values side by side, `heads` heads in order within each)
+/// → `[batch, len, width]`: the heads are views of `qkv`, the output comes out with its heads
+/// merged, and the backward writes the three gradients into one buffer of `qkv`'s layout.
+pub(crate) fn qkv_attention(qkv: &tch::Tensor, heads: i64, sizes: &[i64], allowed: &[Option<tch::Tensor>]) -> tch::Tensor {
+    with_chunk_masks(sizes, allowed, "qkv attention", |masks, out| {
+        // SAFETY: the tensors and the masks' handles outlive the call.
+        unsafe { sampo_shim_qkv_attention(handle(qkv), heads, sizes.as_ptr(), masks, sizes.len() as c_int, out) }
+    })
+}
+
+/// Runs `call` with the chunks' masks as handles (null for none) and a slot for the output
+/// handle, and takes ownership of the tensor the shim wrote there.
+fn with_chunk_masks(sizes: &[i64], allowed: &[Option<tch::Tensor>], what: &str, call: impl FnOnce(*const Handle, *mut Handle) -> *mut c_char) -> tch::Tensor {
     assert_eq!(sizes.len(), allowed.len(), "one mask (or none) per chunk");
     let masks: Vec<Handle> = allowed.iter().map(|m| m.as_ref().map_or(std::ptr::null_mut(), handle)).collect();
     let mut out: Handle = std::ptr::null_mut();
-    // SAFETY: live tensors (null masks are none) for the call's duration; on success the shim
-    // wrote a new tensor handle into `out`, which the tch tensor now owns.
-    unsafe {
-        let error = sampo_shim_chunked_attention(handle(q), handle(k), handle(v), sizes.as_ptr(), masks.as_ptr(), sizes.len() as c_int, &mut out);
-        check(error, "chunked attention");
-        tch::Tensor::from_ptr(out as *mut _)
-    }
+    check(call(masks.as_ptr(), &mut out), what);
+    // SAFETY: on success the shim wrote a new tensor handle into `out`, which the tch tensor
+    // now owns.
+    unsafe { tch::Tensor::from_ptr(out as *mut _) }
 }
 
 /// The scalars of one fused AdamW step (torch's `_fused_adamw_` arguments).

@@ -324,15 +324,28 @@ pub(crate) fn l2_norm(t: &Tensor<1>) -> Option<Tensor<1>> {
     Some(Tensor::from_dispatch(from_plain(tch::no_grad(|| t.tensor.norm().reshape([1])))))
 }
 
-/// `parts` concatenated into a new f32 buffer by one `cat` (each part converted as it is
-/// copied); `None` unless all are plain LibTorch float tensors.
+/// `parts` concatenated into a new f32 buffer; `None` unless all are plain LibTorch float
+/// tensors. Each run of parts of one kind is one batched `cat` in that kind and, unless it is
+/// f32, one conversion into its place: torch's `cat` of mixed kinds copies part by part, one
+/// kernel each (a model's bf16 gradients would be one launch per parameter).
 pub(crate) fn cat_f32(parts: &[Tensor<1>]) -> Option<Tensor<1>> {
-    let parts: Vec<TchTensor> = parts.iter().map(|p| plain_float(p.clone().into_dispatch())).collect::<Option<_>>()?;
+    let parts: Vec<tch::Tensor> = parts.iter().map(|p| plain_float(p.clone().into_dispatch()).map(|t| t.tensor)).collect::<Option<_>>()?;
     let first = parts.first()?;
-    let total: i64 = parts.iter().map(|p| p.tensor.numel() as i64).sum();
-    let out = tch::Tensor::empty([total], (tch::Kind::Float, first.tensor.device()));
-    let parts: Vec<&tch::Tensor> = parts.iter().map(|p| &p.tensor).collect();
-    let out = tch::no_grad(|| tch::Tensor::cat_out(&out, &parts, 0));
+    let total: i64 = parts.iter().map(|p| p.numel() as i64).sum();
+    let out = tch::Tensor::empty([total], (tch::Kind::Float, first.device()));
+    tch::no_grad(|| {
+        let mut offset = 0;
+        for run in parts.chunk_by(|a, b| a.kind() == b.kind()) {
+            let len: i64 = run.iter().map(|p| p.numel() as i64).sum();
+            let mut place = out.narrow(0, offset, len);
+            if run[0].kind() == tch::Kind::Float {
+                let _ = tch::Tensor::cat_out(&place, run, 0);
+            } else {
+                place.copy_(&tch::Tensor::cat(run, 0));
+            }
+            offset += len;
+        }
+    });
     Some(Tensor::from_dispatch(from_plain(out)))
 }
 

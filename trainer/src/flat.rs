@@ -120,18 +120,18 @@ pub fn gather_grads<M: Module>(module: &M, grads: &GradientsParams, device: &Dev
     sampo_ops::adamw::flat_f32(g.parts)
 }
 
-struct FlatScatter<'a> {
-    values: &'a Tensor<1>,
+struct FlatScatter {
+    /// The flat buffer already in the parameters' precision.
+    values: Tensor<1>,
     offset: usize,
-    dtype: FloatDType,
 }
 
-impl ModuleMapper for FlatScatter<'_> {
+impl ModuleMapper for FlatScatter {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let (id, tensor, mapper) = param.consume();
         let shape = tensor.shape();
         let n = shape.num_elements();
-        let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape).cast(self.dtype);
+        let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape);
         self.offset += n;
         if tensor.is_require_grad() {
             // The flat buffer lives outside the autodiff graph; each parameter re-enters it.
@@ -142,9 +142,11 @@ impl ModuleMapper for FlatScatter<'_> {
 }
 
 /// [`scatter_values`] from a flat tensor on the parameters' device (no host round trip), the
-/// parameters cast to `dtype` (bf16 weights over f32 master weights: mixed precision).
+/// parameters cast to `dtype` (bf16 weights over f32 master weights: mixed precision). The
+/// buffer is cast whole, one kernel where a cast per parameter would be one launch each, and
+/// the parameters are views of it.
 pub fn scatter_as<M: Module>(module: M, values: &Tensor<1>, dtype: FloatDType) -> M {
-    module.map(&mut FlatScatter { values, offset: 0, dtype })
+    module.map(&mut FlatScatter { values: values.clone().cast(dtype), offset: 0 })
 }
 
 #[cfg(test)]
@@ -173,6 +175,17 @@ mod tests {
         let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &Device::flex());
         let moved = scatter_as(model.clone(), &flat, FloatDType::F32);
         assert_eq!(gather_values(&moved), values);
-        assert_eq!(gather_values(&scatter_values(model, &values)), values);
+        assert_eq!(gather_values(&scatter_values(model.clone(), &values)), values);
+        // In bf16 each parameter holds its slice of the buffer rounded to the nearest bf16
+        // (ties to even), wherever the whole buffer's one cast puts it.
+        let values: Vec<f32> = (0..8).map(|i| 0.1 + i as f32 * 0.37).collect();
+        let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &Device::flex());
+        let rounded = |x: f32| {
+            let bits = x.to_bits();
+            f32::from_bits((bits + 0x7fff + ((bits >> 16) & 1)) & 0xffff_0000)
+        };
+        let want: Vec<f32> = values.iter().map(|&x| rounded(x)).collect();
+        assert_ne!(want, values, "values bf16 does not hold exactly");
+        assert_eq!(gather_values(&scatter_as(model, &flat, FloatDType::BF16)), want);
     }
 }

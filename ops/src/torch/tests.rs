@@ -460,14 +460,16 @@ fn chunked_attention_matches_sdpa_at_training_shapes() {
     }
 }
 
-/// The one-pass gather of bf16 and f32 parts into an f32 buffer equals casting each and
+/// The gather of bf16 and f32 parts (runs of each) into an f32 buffer equals casting each and
 /// concatenating.
 #[test]
 fn cat_f32_converts_as_it_copies() {
     for device in devices() {
         let parts = vec![
             random([1, 1, 1, 7], 1.0, 0, &device, DType::BF16).reshape([7]),
+            random([1, 1, 1, 4], 1.0, 4, &device, DType::BF16).reshape([4]),
             random([1, 1, 1, 5], 1.0, 1, &device, DType::F32).reshape([5]),
+            random([1, 1, 1, 6], 1.0, 5, &device, DType::F32).reshape([6]),
             random([1, 1, 1, 3], 1.0, 2, &device, DType::BF16).reshape([3]),
         ];
         let want = Tensor::cat(parts.iter().map(|p| p.clone().cast(DType::F32)).collect(), 0);

@@ -90,6 +90,19 @@ pub fn download<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("a float tensor converts to f32")
 }
 
+/// Copies `src`'s values into `dst`'s buffer in place, converting to `dst`'s precision, where
+/// both are LibTorch tensors outside autodiff of one shape: every view of `dst` then reads the
+/// new values, and nothing new is allocated. `false`, and nothing done, anywhere else.
+pub fn refill<const D: usize>(dst: &Tensor<D>, src: &Tensor<D>) -> bool {
+    #[cfg(feature = "tch")]
+    return crate::torch::copy_into(dst, src);
+    #[cfg(not(feature = "tch"))]
+    {
+        let _ = (dst, src);
+        false
+    }
+}
+
 /// Moves what this thread queues on `device` from here on to a stream of its own, so it runs
 /// beside what other threads queue on theirs (batches tokenized while the step before trains)
 /// instead of after it. On a LibTorch GPU; elsewhere a no-op, since every CPU backend computes

@@ -126,8 +126,7 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
 /// # Panics
 /// Unless both are LibTorch float tensors of one shape outside autodiff (what a graph's inputs are).
 pub fn copy_into<const D: usize>(dst: &Tensor<D>, src: &Tensor<D>) {
-    #[cfg(feature = "tch")]
-    if crate::torch::copy_into(dst, src) {
+    if crate::device::refill(dst, src) {
         return;
     }
     panic!("copy_into: a graph's input is a LibTorch float tensor of {:?}, given {:?}", dst.dims(), src.dims());

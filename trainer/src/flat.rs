@@ -6,7 +6,6 @@
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
-use burn::tensor::FloatDType;
 
 pub use sampo_checkpoint::{ParamLayout, ParamSpec};
 
@@ -120,18 +119,17 @@ pub fn gather_grads<M: Module>(module: &M, grads: &GradientsParams, device: &Dev
     sampo_ops::adamw::flat_f32(g.parts)
 }
 
-struct FlatScatter {
-    /// The flat buffer already in the parameters' precision.
-    values: Tensor<1>,
+struct ViewScatter {
+    weights: Tensor<1>,
     offset: usize,
 }
 
-impl ModuleMapper for FlatScatter {
+impl ModuleMapper for ViewScatter {
     fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
         let (id, tensor, mapper) = param.consume();
         let shape = tensor.shape();
         let n = shape.num_elements();
-        let mut value = self.values.clone().slice(self.offset..self.offset + n).reshape(shape);
+        let mut value = self.weights.clone().slice(self.offset..self.offset + n).reshape(shape);
         self.offset += n;
         if tensor.is_require_grad() {
             // The flat buffer lives outside the autodiff graph; each parameter re-enters it.
@@ -141,18 +139,19 @@ impl ModuleMapper for FlatScatter {
     }
 }
 
-/// [`scatter_values`] from a flat tensor on the parameters' device (no host round trip), the
-/// parameters cast to `dtype` (bf16 weights over f32 master weights: mixed precision). The
-/// buffer is cast whole, one kernel where a cast per parameter would be one launch each, and
-/// the parameters are views of it.
-pub fn scatter_as<M: Module>(module: M, values: &Tensor<1>, dtype: FloatDType) -> M {
-    module.map(&mut FlatScatter { values: values.clone().cast(dtype), offset: 0 })
+/// The module's parameters as views of `weights` (a flat buffer on their device, in their
+/// precision and [`layout`]'s order), so that refilling `weights` in place updates them all
+/// (see `sampo_ops::device::refill`). Cast once from f32 master weights, it makes bf16 weights
+/// in one kernel where a cast per parameter would be one launch each.
+pub fn scatter_views<M: Module>(module: M, weights: &Tensor<1>) -> M {
+    module.map(&mut ViewScatter { weights: weights.clone(), offset: 0 })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use burn::nn::{Linear, LinearConfig};
+    use burn::tensor::FloatDType;
 
     /// The flat gather holds each parameter's gradient at its offset; both scatters write the
     /// values back where the gather of values reads them.
@@ -173,11 +172,11 @@ mod tests {
         let values: Vec<f32> = (0..8).map(|i| i as f32 * 0.25).collect();
         // The optimiser's flat buffer lives on the device without autodiff.
         let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &Device::flex());
-        let moved = scatter_as(model.clone(), &flat, FloatDType::F32);
+        let moved = scatter_views(model.clone(), &flat);
         assert_eq!(gather_values(&moved), values);
         assert_eq!(gather_values(&scatter_values(model.clone(), &values)), values);
-        // In bf16 each parameter holds its slice of the buffer rounded to the nearest bf16
-        // (ties to even), wherever the whole buffer's one cast puts it.
+        // Cast to bf16 as a whole, each parameter holds its slice rounded to the nearest bf16
+        // (ties to even).
         let values: Vec<f32> = (0..8).map(|i| 0.1 + i as f32 * 0.37).collect();
         let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &Device::flex());
         let rounded = |x: f32| {
@@ -186,6 +185,26 @@ mod tests {
         };
         let want: Vec<f32> = values.iter().map(|&x| rounded(x)).collect();
         assert_ne!(want, values, "values bf16 does not hold exactly");
-        assert_eq!(gather_values(&scatter_as(model, &flat, FloatDType::BF16)), want);
+        assert_eq!(gather_values(&scatter_views(model, &flat.cast(FloatDType::BF16))), want);
+    }
+
+    /// Parameters scattered as views of a LibTorch buffer read whatever is refilled into it,
+    /// converted to their precision.
+    #[cfg(feature = "tch")]
+    #[allow(deprecated)] // burn's LibTorch backend (see the trainer's `tch` feature)
+    #[test]
+    fn refilled_weights_reach_the_parameters() {
+        let _rng = crate::lock_backend_rng();
+        let device = Device::libtorch();
+        let model: Linear = LinearConfig::new(3, 2).init(&device.clone().autodiff());
+        let flat = |x: f32| Tensor::<1>::from_data(TensorData::new((0..8).map(|i| x + i as f32 * 0.37).collect::<Vec<f32>>(), [8]), &device);
+        for dtype in [FloatDType::F32, FloatDType::BF16] {
+            let weights = flat(0.1).cast(dtype);
+            let model = scatter_views(model.clone(), &weights);
+            let next = flat(-2.3);
+            assert!(sampo_ops::device::refill(&weights, &next), "LibTorch refills in place");
+            let want: Vec<f32> = next.cast(dtype).into_data().convert::<f32>().try_into_vec().unwrap();
+            assert_eq!(gather_values(&model), want, "{dtype:?}");
+        }
     }
 }

@@ -73,6 +73,9 @@ pub struct StepStats {
 pub struct Trainer<'c, M> {
     /// `None` only while the update rewrites its parameters.
     model: Option<M>,
+    /// The master weights in the forward's precision, the buffer the model's parameters are
+    /// views of.
+    weights: Tensor<1>,
     layout: ParamLayout,
     optimizer: FlatAdamW,
     collective: &'c dyn Collective,
@@ -92,14 +95,15 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         let mut master = flat::gather_values(&model);
         collective.broadcast(&mut master);
         let optimizer = FlatAdamW::new(optim, &layout, &master, device);
-        let model = flat::scatter_as(model, &optimizer.master, settings.dtype);
-        Trainer { model: Some(model), layout, optimizer, collective, settings, device: device.clone().autodiff(), profile: false }
+        let weights = optimizer.master.clone().cast(settings.dtype);
+        let model = flat::scatter_views(model, &weights);
+        Trainer { model: Some(model), weights, layout, optimizer, collective, settings, device: device.clone().autodiff(), profile: false }
     }
 
     /// Continues from a checkpoint's master weights and moments.
     pub fn restore(&mut self, state: &TrainState) {
         self.optimizer.restore(&state.master, &state.adam_m, &state.adam_v, state.meta.adam_t);
-        self.write_back();
+        self.rescatter();
     }
 
     /// The model with the current weights.
@@ -117,9 +121,20 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         &self.optimizer
     }
 
+    /// The updated master weights into the model: refilled in place where the backend can
+    /// (one cast-copy, and no parameter for the host to rebuild while the GPU waits for the
+    /// next step's work), scattered anew elsewhere.
     fn write_back(&mut self) {
+        if !sampo_ops::device::refill(&self.weights, &self.optimizer.master) {
+            self.rescatter();
+        }
+    }
+
+    /// The model's parameters as views of a new cast of the master weights.
+    fn rescatter(&mut self) {
         let model = self.model.take().expect("a model between steps");
-        self.model = Some(flat::scatter_as(model, &self.optimizer.master, self.settings.dtype));
+        self.weights = self.optimizer.master.clone().cast(self.settings.dtype);
+        self.model = Some(flat::scatter_views(model, &self.weights));
     }
 
     /// One optimiser step of global step `step` at learning rate `lr`: `loss` of each of this

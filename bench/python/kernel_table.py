@@ -8,8 +8,11 @@ normalisation, the loss's softmax, the optimiser, copies and casts, reductions, 
 elementwise kernels, Triton's fused kernels), per step; on a CPU trace (no kernels) it sums
 the top-level operators the host ran, by name. Then the wall time a step and, on a GPU, the
 share of it a kernel ran (well below 100 %: the GPU waits for the host's launches), the peak of
-the allocator, and the costliest entries of each trace.
+the allocator, and the costliest entries of each trace. On a GPU, last, where the GPU waited:
+each stretch with no kernel running is charged to the host's top-level operator (per thread)
+that launched the kernel ending it, the launch being what the GPU waited for.
 """
+import bisect
 import argparse
 import collections
 import json
@@ -51,6 +54,39 @@ def top_level_ops(evs):
             out.append(e)
             end[e["tid"]] = e["ts"] + e["dur"]
     return out
+
+
+def launching_ops(evs):
+    """Kernel correlation id → the top-level operator whose thread launched it then."""
+    by_tid = collections.defaultdict(list)
+    for op in top_level_ops(evs):
+        by_tid[op["tid"]].append(op)
+    starts = {tid: [op["ts"] for op in ops] for tid, ops in by_tid.items()}
+    out = {}
+    for e in evs:
+        if e.get("cat") not in ("cuda_runtime", "cuda_driver") or "correlation" not in e.get("args", {}):
+            continue
+        ops = by_tid.get(e["tid"], [])
+        i = bisect.bisect_right(starts.get(e["tid"], []), e["ts"]) - 1
+        if i >= 0 and e["ts"] <= ops[i]["ts"] + ops[i]["dur"]:
+            out[e["args"]["correlation"]] = ops[i]["name"]
+    return out
+
+
+def idle_by_launcher(evs, steps, min_us=5.0):
+    """(idle ms a step, stretches a step, {operator: idle ms a step}): the stretches of at least
+    `min_us` with no kernel on the GPU, each charged to what launched the kernel ending it."""
+    ks = sorted(kernels(evs), key=lambda e: e["ts"])
+    launcher = launching_ops(evs)
+    charged, total, count, busy_until = collections.defaultdict(float), 0.0, 0, None
+    for k in ks:
+        if busy_until is not None and k["ts"] - busy_until >= min_us:
+            gap = (k["ts"] - busy_until) / 1e3 / steps
+            total, count = total + gap, count + 1 / steps
+            charged[launcher.get(k.get("args", {}).get("correlation"), "(no host operator)")] += gap
+        end = k["ts"] + k["dur"]
+        busy_until = end if busy_until is None else max(busy_until, end)
+    return total, count, charged
 
 
 def memory_peak_mb(path, on_gpu):
@@ -114,6 +150,13 @@ def main():
         print(f"\n{name}: the {args.top} costliest, ms a step (count)")
         for n, (ms, count) in sorted(by_name.items(), key=lambda kv: -kv[1][0])[: args.top]:
             print(f"  {ms:8.2f} ({count:4.0f})  {n[:140]}")
+    if not runs[0][1][0]:
+        return
+    for (name, _), t in zip(runs, args.traces):
+        idle, stretches, charged = idle_by_launcher(events(t.split("=", 1)[1]), args.steps)
+        print(f"\n{name}: the GPU idle {idle:.2f} ms a step ({stretches:.0f} stretches of 5 µs or more), by the operator whose launch ended them")
+        for op, ms in sorted(charged.items(), key=lambda kv: -kv[1])[: args.top]:
+            print(f"  {ms:8.2f}  {op[:140]}")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,8 @@
 #include <ATen/ops/empty.h>
 #include <ATen/ops/from_blob.h>
 #include <ATen/ops/scaled_dot_product_attention.h>
+#include <ATen/ops/ones_like.h>
+#include <ATen/ops/zeros.h>
 #include <ATen/ops/zeros_like.h>
 #include <torch/csrc/autograd/autograd.h>
 #include <torch/csrc/autograd/custom_function.h>
@@ -347,6 +349,41 @@ extern "C" char *sampo_shim_qkv_attention(tensor qkv, int64_t heads, const int64
         auto [chunk_sizes, masks] = chunk_args(sizes, allowed, n, qkv->size(1));
         bool track = at::GradMode::is_enabled() && qkv->requires_grad();
         *out = new at::Tensor(QkvAttention::apply(*qkv, heads, chunk_sizes, masks, track));
+    });
+}
+
+// Runs work(context) as the backward of a node of torch's own graph on GPU `gpu`, so on
+// torch's autograd thread for that GPU, and returns when it has run. torch::autograd::grad
+// called from any other thread queues its GPU work for that thread and sleeps until it is
+// handed back, two thread switches per call; called from within a backward there, it runs
+// in line (re-entrant). Work that runs many small torch backward passes in a row (burn's
+// backward through torch's islands) then launches their kernels without the switches.
+// work returns 0 when it ran to its end; its own failures it keeps to itself.
+struct OnAutogradThread : torch::autograd::Function<OnAutogradThread> {
+    static at::Tensor forward(torch::autograd::AutogradContext *ctx, const at::Tensor &seed, int64_t work, int64_t context) {
+        ctx->saved_data["work"] = work;
+        ctx->saved_data["context"] = context;
+        return seed.clone();
+    }
+
+    static torch::autograd::variable_list backward(torch::autograd::AutogradContext *ctx,
+                                                   torch::autograd::variable_list grad_outputs) {
+        auto work = reinterpret_cast<int (*)(void *)>(ctx->saved_data["work"].toInt());
+        auto context = reinterpret_cast<void *>(ctx->saved_data["context"].toInt());
+        TORCH_CHECK(work(context) == 0, "the work run on the autograd thread failed");
+        return {grad_outputs[0], at::Tensor(), at::Tensor()};
+    }
+};
+
+// gpu -1 is the CPU, whose backward passes run on the calling thread: the same call, in line.
+extern "C" char *sampo_shim_on_autograd_thread(int gpu, int (*work)(void *), void *context) {
+    return guarded([&] {
+        at::AutoGradMode recording(true);
+        auto device = gpu < 0 ? at::Device(at::kCPU) : at::Device(at::kCUDA, static_cast<c10::DeviceIndex>(gpu));
+        auto seed = at::zeros({1}, at::TensorOptions().device(device)).requires_grad_(true);
+        auto out = OnAutogradThread::apply(seed, reinterpret_cast<int64_t>(work), reinterpret_cast<int64_t>(context));
+        // grad, not backward: nothing accumulates into the seed.
+        torch::autograd::grad({out}, {seed}, {at::ones_like(out)}, /*retain_graph=*/false, /*create_graph=*/false);
     });
 }
 

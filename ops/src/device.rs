@@ -90,6 +90,19 @@ pub fn download<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("a float tensor converts to f32")
 }
 
+/// `loss.backward()`. On a LibTorch GPU it runs on torch's autograd thread for that GPU,
+/// where the torch backward of each island it meets runs in line: from any other thread each
+/// would be queued for that thread and handed back, two thread switches while the GPU may sit
+/// idle (see the shim's `OnAutogradThread`). Elsewhere it runs here.
+pub fn backward(loss: &Tensor<1>) -> burn::tensor::Gradients {
+    #[cfg(feature = "tch")]
+    if let Some(gpu) = crate::torch::gpu_of(&loss.device()) {
+        let loss = loss.clone();
+        return crate::torch::on_autograd_thread(Some(gpu), move || loss.backward());
+    }
+    loss.backward()
+}
+
 /// Copies `src`'s values into `dst`'s buffer in place, converting to `dst`'s precision, where
 /// both are LibTorch tensors outside autodiff of one shape: every view of `dst` then reads the
 /// new values, and nothing new is allocated. `false`, and nothing done, anywhere else.

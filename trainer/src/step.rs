@@ -85,6 +85,9 @@ pub struct Trainer<'c, M> {
     /// End each phase on a one-element read-back, so [`Phases`] are the device's times
     /// rather than the launch queue's (benchmarks only: it adds syncs).
     pub profile: bool,
+    /// Run the backward on this thread even on a GPU, where `sampo_ops::device::backward`
+    /// moves it to torch's autograd thread (benchmarks only: the comparison).
+    pub backward_in_caller: bool,
 }
 
 impl<'c, M: Module + Clone> Trainer<'c, M> {
@@ -97,7 +100,17 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         let optimizer = FlatAdamW::new(optim, &layout, &master, device);
         let weights = optimizer.master.clone().cast(settings.dtype);
         let model = flat::scatter_views(model, &weights);
-        Trainer { model: Some(model), weights, layout, optimizer, collective, settings, device: device.clone().autodiff(), profile: false }
+        Trainer {
+            model: Some(model),
+            weights,
+            layout,
+            optimizer,
+            collective,
+            settings,
+            device: device.clone().autodiff(),
+            profile: false,
+            backward_in_caller: false,
+        }
     }
 
     /// Continues from a checkpoint's master weights and moments.
@@ -165,7 +178,8 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
             drop(forward);
             loss_sum = Some(add(loss_sum, loss_now));
             let backward = tracing::debug_span!("backward", micro_batch = i).entered();
-            let grads = GradientsParams::from_grads(value.backward(), model);
+            let grads = if self.backward_in_caller { value.backward() } else { sampo_ops::device::backward(&value) };
+            let grads = GradientsParams::from_grads(grads, model);
             let grad = flat::gather_grads(model, &grads, &self.optimizer.master.device());
             let grad = add(grad_sum, grad);
             phases.backward_s += clock.lap(Some(&grad));

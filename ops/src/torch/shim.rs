@@ -29,6 +29,7 @@ extern "C" {
     fn sampo_shim_set_rng_state(index: c_int, state: Handle) -> *mut c_char;
     fn sampo_shim_upload_pinned(data: *const f32, sizes: *const i64, ndim: c_int, index: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_chunked_attention(q: Handle, k: Handle, v: Handle, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
+    fn sampo_shim_on_autograd_thread(gpu: c_int, work: extern "C" fn(*mut c_void) -> c_int, context: *mut c_void) -> *mut c_char;
     fn sampo_shim_qkv_attention(qkv: Handle, heads: i64, sizes: *const i64, allowed: *const Handle, n: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_fused_adamw(
         params: *const Handle,
@@ -134,6 +135,39 @@ pub(crate) fn use_side_stream(index: usize) {
 pub(crate) fn sync_current_stream(index: usize) {
     // SAFETY: plain values in, an error message or null out.
     check(unsafe { sampo_shim_sync_current_stream(index as c_int) }, "stream sync");
+}
+
+/// Runs `work` on torch's autograd thread for GPU `gpu` (for `None`, the CPU's: this thread),
+/// as the backward of a node of torch's graph, and returns its result; a panic in `work`
+/// resumes here. See the shim's `OnAutogradThread`: torch backward passes `work` runs there
+/// run in line.
+pub(crate) fn on_autograd_thread<T: Send, F: FnOnce() -> T + Send>(gpu: Option<usize>, work: F) -> T {
+    struct Slot<F, T> {
+        work: Option<F>,
+        result: Option<std::thread::Result<T>>,
+    }
+    extern "C" fn run<F: FnOnce() -> T, T>(context: *mut c_void) -> c_int {
+        // SAFETY: `context` is the `Slot` below, alive and not otherwise touched until the shim
+        // returns, which is after this ran.
+        let slot = unsafe { &mut *(context as *mut Slot<F, T>) };
+        let work = slot.work.take().expect("the work runs once");
+        slot.result = Some(std::panic::catch_unwind(std::panic::AssertUnwindSafe(work)));
+        0
+    }
+    let mut slot: Slot<F, T> = Slot { work: Some(work), result: None };
+    // SAFETY: `run::<F, T>` reads `slot` through the pointer only while the shim runs.
+    let error = unsafe { sampo_shim_on_autograd_thread(gpu.map_or(-1, |g| g as c_int), run::<F, T>, &mut slot as *mut Slot<F, T> as *mut c_void) };
+    match slot.result {
+        Some(Ok(value)) => {
+            check(error, "backward on the autograd thread");
+            value
+        }
+        Some(Err(panic)) => std::panic::resume_unwind(panic),
+        None => {
+            check(error, "backward on the autograd thread");
+            unreachable!("torch's autograd thread returned without running the work")
+        }
+    }
 }
 
 /// Starts torch's profiler: the operators this thread runs, and with `cuda` the GPU's kernels

@@ -554,3 +554,42 @@ fn other_backends_are_left_to_burn() {
     let [q, k, v] = [0, 1, 2].map(|s| random([1, 1, 9, 4], 1.0, s, &device, DType::F32));
     assert!(attention(&q, &k, &v, None).is_none());
 }
+
+/// Work handed to torch's autograd thread gives its value back and a panic in it resumes in
+/// the caller; on a GPU it runs on another thread, and a backward through islands (the fused
+/// qkv attention, torch's linear) run there gives the caller's own gradients. On the CPU,
+/// whose autograd runs on the calling thread, it runs here, through the same calls.
+#[test]
+fn backward_on_the_autograd_thread_is_the_callers() {
+    let _rng = crate::testing::lock_backend_rng();
+    let gpus: &[Option<usize>] = if tch::Cuda::is_available() { &[None, Some(0)] } else { &[None] };
+    for &gpu in gpus {
+        let here = std::thread::current().id();
+        assert_eq!(on_autograd_thread(gpu, || std::thread::current().id()) == here, gpu.is_none(), "{gpu:?}");
+        assert_eq!(on_autograd_thread(gpu, || 6 * 7), 42);
+        let panic = std::panic::catch_unwind(|| on_autograd_thread(gpu, || panic!("inside the work"))).expect_err("the panic resumes");
+        assert_eq!(panic.downcast_ref::<&str>(), Some(&"inside the work"), "{gpu:?}");
+    }
+    use crate::mask::{token_levels, SequenceMask};
+    for device in devices() {
+        let levels = token_levels(4, &[1, 2, 3], 3);
+        let len = levels.len();
+        let mask = SequenceMask::block_causal(&levels, &[4, 4 + 14, 4 + 28], &device);
+        let qkv = random([1, 2, len, 3 * 48], 2.0, 5, &device, DType::F32).reshape([2, len, 3 * 48]);
+        let proj = random([1, 1, 48, 48], 0.5, 6, &device, DType::F32).reshape([48, 48]);
+        let w = random([1, 2, len, 48], 1.0, 7, &device, DType::F32).reshape([2, len, 48]);
+        let run = |handed_over: bool| {
+            let (qkv, proj) = (qkv.clone().autodiff().require_grad(), proj.clone().autodiff().require_grad());
+            let attended = qkv_attention(&qkv, 3, &mask.chunks).expect("LibTorch tensors take the island");
+            let out = linear(&attended, &proj, None).expect("LibTorch tensors take the island");
+            let loss = loss_of(out, w.clone());
+            // On the CPU through the shim too (`device::backward` takes it on a GPU only).
+            let grads = if handed_over { on_autograd_thread(gpu_of(&device), move || loss.backward()) } else { loss.backward() };
+            [flat(qkv.grad(&grads).unwrap()), flat(proj.grad(&grads).unwrap())]
+        };
+        for (name, (got, want)) in ["dqkv", "dproj"].iter().zip(run(true).into_iter().zip(run(false))) {
+            let err = max_rel(got, want);
+            assert!(err <= 1e-6, "{device:?} {name}: {err:.2e}");
+        }
+    }
+}

@@ -218,10 +218,15 @@ struct Chunks {
 
     // The gradients for q, k, v ([batch, heads, len, d] each) from `grad` (the same shape) into
     // dq, dk, dv: views of buffers the caller lays out, so they land where its input lies.
-    static void backward(torch::autograd::AutogradContext *ctx, const at::Tensor &grad, at::Tensor dq, at::Tensor dk,
-                         at::Tensor dv) {
+    // Refuses a second backward (saved_data is cleared by the first) and a double one.
+    static void check_backward(torch::autograd::AutogradContext *ctx) {
         TORCH_CHECK(ctx->saved_data.count("outs") > 0, "chunked attention's backward runs once (retain_graph is not supported)");
         TORCH_CHECK(!at::GradMode::is_enabled(), "chunked attention has no double backward (create_graph)");
+    }
+
+    static void backward(torch::autograd::AutogradContext *ctx, const at::Tensor &grad, at::Tensor dq, at::Tensor dk,
+                         at::Tensor dv) {
+        check_backward(ctx);
         auto outs = ctx->saved_data["outs"].toTensorVector();
         auto leaves = ctx->saved_data["leaves"].toTensorVector();
         auto sizes = ctx->saved_data["sizes"].toIntVector();
@@ -233,7 +238,13 @@ struct Chunks {
         // From the last chunk, which spans every key (the entry checked that the chunks cover
         // them all): its key and value gradients fill the buffers the others add into.
         for (size_t i = sizes.size(); i-- > 0;) {
-            auto d = torch::autograd::grad({outs[i]}, {leaves[3 * i], leaves[3 * i + 1], leaves[3 * i + 2]}, {grads[i]},
+            // Laid out as the chunk's output. torch caches cuDNN's backward graph by the
+            // shapes and strides of q, k, v and the mask, but builds the incoming gradient's
+            // strides into it: a gradient laid out otherwise under the same key would be read
+            // wrongly, without an error. (The flash and memory-efficient kernels copy it
+            // anyway.)
+            auto g = grads[i].strides() == outs[i].strides() ? grads[i] : at::empty_like(outs[i]).copy_(grads[i]);
+            auto d = torch::autograd::grad({outs[i]}, {leaves[3 * i], leaves[3 * i + 1], leaves[3 * i + 2]}, {g},
                                            /*retain_graph=*/false, /*create_graph=*/false, /*allow_unused=*/false);
             dq.narrow(2, end - sizes[i], sizes[i]).copy_(d[0]);
             int64_t keys = d[1].size(2);
@@ -292,6 +303,7 @@ struct QkvAttention : torch::autograd::Function<QkvAttention> {
 
     static torch::autograd::variable_list backward(torch::autograd::AutogradContext *ctx,
                                                    torch::autograd::variable_list grad_outputs) {
+        Chunks::check_backward(ctx);
         int64_t heads = ctx->saved_data["heads"].toInt();
         const auto &grad = grad_outputs[0];
         int64_t b = grad.size(0), len = grad.size(1), width = grad.size(2), d = width / heads;

@@ -93,7 +93,8 @@ pub fn download<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 /// `loss.backward()`. On a LibTorch GPU it runs on torch's autograd thread for that GPU,
 /// where the torch backward of each island it meets runs in line: from any other thread each
 /// would be queued for that thread and handed back, two thread switches while the GPU may sit
-/// idle (see the shim's `OnAutogradThread`). Elsewhere it runs here.
+/// idle (see the shim's `OnAutogradThread`). That thread is then held for the whole backward:
+/// another thread's torch backward on the same GPU waits for it. Elsewhere it runs here.
 pub fn backward(loss: &Tensor<1>) -> burn::tensor::Gradients {
     #[cfg(feature = "tch")]
     if let Some(gpu) = crate::torch::gpu_of(&loss.device()) {

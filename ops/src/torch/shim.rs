@@ -162,7 +162,11 @@ pub(crate) fn on_autograd_thread<T: Send, F: FnOnce() -> T + Send>(gpu: Option<u
             check(error, "backward on the autograd thread");
             value
         }
-        Some(Err(panic)) => std::panic::resume_unwind(panic),
+        Some(Err(panic)) => {
+            // The shim's message, if any, says no more than the panic does; it is freed.
+            let _ = shim_result(error);
+            std::panic::resume_unwind(panic)
+        }
         None => {
             check(error, "backward on the autograd thread");
             unreachable!("torch's autograd thread returned without running the work")

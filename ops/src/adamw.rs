@@ -50,6 +50,9 @@ pub struct DecayMask {
     /// The buffer in order as runs of elements that all decay or all do not.
     #[cfg_attr(not(feature = "tch"), allow(dead_code))] // read by torch's fused kernel only
     pub(crate) runs: Vec<DecayRun>,
+    /// Torch's views of the state buffers by run, kept from one update to the next.
+    #[cfg(feature = "tch")]
+    pub(crate) views: crate::torch::RunViews,
 }
 
 /// Elements `start..start + len` of a flat buffer, all decaying or all not.
@@ -71,7 +74,12 @@ impl DecayMask {
             }
         }
         let mask = Tensor::from_data(TensorData::new(flags.to_vec(), [flags.len()]), device);
-        DecayMask { mask, runs }
+        DecayMask {
+            mask,
+            runs,
+            #[cfg(feature = "tch")]
+            views: Default::default(),
+        }
     }
 }
 

@@ -28,7 +28,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, BackendTensor, DispatchDevice, DispatchKindConversion, DispatchTensor, LibTorch, LibTorchDevice};
 use burn::tensor::{Bool, Device, Int, Tensor};
 
-use crate::adamw::{AdamWStep, DecayMask};
+use crate::adamw::{AdamWStep, DecayMask, DecayRun};
 use crate::mask::QueryChunk;
 use shim::GradEdge;
 
@@ -303,18 +303,57 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s
         true => (tch::no_grad(|| &g.tensor * s.grad_factor), None),
     };
     tch::no_grad(|| {
-        for decays in [true, false] {
-            let runs: Vec<_> = decay.runs.iter().filter(|r| r.decays == decays).collect();
-            if runs.is_empty() {
+        let mut kept = decay.views.0.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let state = [&p, &m, &v];
+        let buffers = state.map(|t| t.data_ptr() as usize);
+        if kept.as_ref().is_none_or(|k| k.buffers != buffers) {
+            *kept = Some(KeptViews { buffers, groups: [true, false].map(|decays| state.map(|t| run_views(t, &decay.runs, decays))) });
+        }
+        let kept = kept.as_ref().expect("just kept");
+        for (decays, [pv, mv, vv]) in [true, false].into_iter().zip(&kept.groups) {
+            if pv.is_empty() {
                 continue;
             }
-            let views = |t: &tch::Tensor| runs.iter().map(|r| t.narrow(0, r.start as i64, r.len as i64)).collect::<Vec<_>>();
             let weight_decay = if decays { s.weight_decay } else { 0.0 };
             let group = shim::FusedAdamW { lr: s.lr, beta1: s.beta1, beta2: s.beta2, weight_decay, eps: s.eps };
-            shim::fused_adamw(&views(&p), &views(&g), &views(&m), &views(&v), &step, grad_scale.as_ref(), group);
+            shim::fused_adamw(pv, &run_views(&g, &decay.runs, decays), mv, vv, &step, grad_scale.as_ref(), group);
         }
     });
     Ok([p, m, v].map(|t| Tensor::from_dispatch(from_plain(t))))
+}
+
+/// `t`'s views, one per run of `runs` that decays (or does not, as `decays` says).
+fn run_views(t: &tch::Tensor, runs: &[DecayRun], decays: bool) -> Vec<tch::Tensor> {
+    runs.iter().filter(|r| r.decays == decays).map(|r| t.narrow(0, r.start as i64, r.len as i64)).collect()
+}
+
+/// The views of the master weights and moments by decay run that [`adamw`] hands torch's
+/// kernel, kept between updates. Updated in place (bf16 weights over f32 masters), the buffers
+/// stay where they are, and making four views per run again every step (about 400 for
+/// SAMPO-S) was host work the GPU waited for. A buffer that moved (a restored checkpoint; a
+/// master copied because the weights share it) gets new views; the kept ones hold the old
+/// buffers alive, so an address seen again is the same buffer.
+#[derive(Default)]
+pub(crate) struct RunViews(std::sync::Mutex<Option<KeptViews>>);
+
+struct KeptViews {
+    /// The data pointers of the master weights and the two moments the views are of.
+    buffers: [usize; 3],
+    /// For the decaying runs, then the others: the views of each buffer.
+    groups: [[Vec<tch::Tensor>; 3]; 2],
+}
+
+impl Clone for RunViews {
+    /// None kept: a clone's buffers are not known to be these.
+    fn clone(&self) -> Self {
+        RunViews::default()
+    }
+}
+
+impl std::fmt::Debug for RunViews {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("RunViews")
+    }
 }
 
 /// The L2 norm of a plain LibTorch float tensor as a one-element tensor on its device:

@@ -252,8 +252,9 @@ fn untracked_tensors_take_the_island_too() {
 #[test]
 fn torch_adamw_matches_the_host_update() {
     // The second step's gradient clipped (torch's kernel unscales it), the third's clipped
-    // while another tensor shares its buffer (scaled into a new one first), the fourth's
-    // scaled up (a factor above 1 is applied too, not taken for "no factor").
+    // while another tensor shares its buffer (scaled into a new one first) and the state in
+    // new buffers, the fourth's scaled up (a factor above 1 is applied too, not taken for "no
+    // factor"). The steps in between update the same buffers through the views kept.
     let factor = |t| match t {
         1 => 1.0,
         4 => 2.0,
@@ -274,6 +275,11 @@ fn torch_adamw_matches_the_host_update() {
             let g = buffer(t, 0.5);
             let on_host = on_flex(&g);
             let sharer = (t == 3).then(|| g.clone());
+            if t == 3 {
+                // As from a checkpoint: the same values in new buffers, which the views kept
+                // from the updates before are not views of.
+                fused = fused.map(|b| Tensor::<1>::from_data(b.to_data(), &device));
+            }
             let Ok(updated) = adamw(fused, g, &decay, step(t)) else { panic!("LibTorch tensors take torch's update") };
             drop(sharer);
             fused = updated;

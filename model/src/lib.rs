@@ -14,6 +14,7 @@
 //!   loader of pretrained weight files.
 #![deny(missing_docs)]
 
+pub mod constants;
 pub mod params;
 pub mod pretrained;
 pub mod rollout;

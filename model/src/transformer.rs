@@ -28,6 +28,8 @@ use sampo_ops::mask::{token_levels, SequenceMask};
 use sampo_ops::norm::layer_norm;
 use sampo_ops::{dropout, linear};
 
+use crate::constants::{Constants, IdRow};
+
 const INIT_STD: f64 = 0.02;
 
 fn init_linear(d_in: usize, d_out: usize, device: &Device) -> Linear {
@@ -205,6 +207,9 @@ pub struct SampoTransformer {
     /// intermediates (`train.activation_checkpointing = "blocks"`).
     #[module(skip)]
     checkpoint_blocks: bool,
+    /// The time embeddings, level ids and masks its forward has made.
+    #[module(skip)]
+    constants: Constants,
 }
 
 /// Builds the transformer for a model config over a tokenizer's code layout.
@@ -231,21 +236,8 @@ pub fn transformer(cfg: &TransformerConfig, tok: &TokenizerConfig, device: &Devi
         width: w,
         attention_chunk_frames: cfg.attention_chunk_frames,
         checkpoint_blocks: false,
+        constants: Constants::default(),
     }
-}
-
-/// Fixed 1-D sine-cosine embedding of frame indices `frames`, `[len, width]`.
-pub fn sincos_time_embedding(frames: &[usize], width: usize, device: &Device) -> Tensor<2> {
-    let half = width / 2;
-    let mut data = vec![0f32; frames.len() * width];
-    for (r, &t) in frames.iter().enumerate() {
-        for i in 0..half {
-            let freq = 1.0 / 10000f64.powf(i as f64 / half as f64);
-            data[r * width + i] = (t as f64 * freq).sin() as f32;
-            data[r * width + half + i] = (t as f64 * freq).cos() as f32;
-        }
-    }
-    sampo_ops::device::upload(&data, [frames.len(), width], device)
 }
 
 impl SampoTransformer {
@@ -266,10 +258,12 @@ impl SampoTransformer {
 
     /// Level id (1 + scale) of each position within a future frame, `[N]`.
     fn future_level_ids(&self, device: &Device) -> Tensor<2, Int> {
-        // Uploaded as floats (exact) and cast on the device: see `sampo_ops::device::upload`.
-        let ids: Vec<f32> = self.scales.iter().enumerate().flat_map(|(s, &pn)| std::iter::repeat_n(1.0 + s as f32, pn * pn)).collect();
-        let n = ids.len();
-        sampo_ops::device::upload(&ids, [1, n], device).int()
+        self.constants.ids(IdRow::FutureFrame, device, || {
+            // Uploaded as floats (exact) and cast on the device: see `sampo_ops::device::upload`.
+            let ids: Vec<f32> = self.scales.iter().enumerate().flat_map(|(s, &pn)| std::iter::repeat_n(1.0 + s as f32, pn * pn)).collect();
+            let n = ids.len();
+            sampo_ops::device::upload(&ids, [1, n], device).int()
+        })
     }
 
     /// Embeds the context prefix.
@@ -284,7 +278,7 @@ impl SampoTransformer {
         let level = self.level_embed.weight.val().slice(0..1).reshape([1, 1, 1, w]);
         let pos = self.pos_context.val().reshape([1, 1, n, w]);
         let frames: Vec<usize> = (0..tc).collect();
-        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tc, 1, w]).cast(x.dtype());
+        let time = self.constants.time(&frames, w, &device).reshape([1, tc, 1, w]).cast(x.dtype());
         (x + level + pos + time).reshape([b, tc * n, w])
     }
 
@@ -307,7 +301,7 @@ impl SampoTransformer {
         let device = f_hat.device();
         let w = self.width;
         let level = self.level_embed.weight.val().slice(0..1).reshape([1, 1, w]);
-        let time = sincos_time_embedding(&[context_frames - 1], w, &device).reshape([1, 1, w]).cast(level.dtype());
+        let time = self.constants.time(&[context_frames - 1], w, &device).reshape([1, 1, w]).cast(level.dtype());
         let sep = (separator.reshape([1, 1, w]) + level.clone() + time.clone()).expand([b, 1, w]);
         let pos = self.pos_context.val().reshape([1, n, w]);
         let tokens = linear::forward(&self.context_embed, f_hat) + level + pos + time + marker.reshape([1, 1, w]);
@@ -341,7 +335,7 @@ impl SampoTransformer {
         let level = self.level_embed.forward(self.future_level_ids(&device)).reshape([1, 1, n, w]);
         let pos = self.pos_future.val().reshape([1, 1, n, w]);
         let frames: Vec<usize> = (first_frame..first_frame + tf).collect();
-        let time = sincos_time_embedding(&frames, w, &device).reshape([1, tf, 1, w]).cast(x.dtype());
+        let time = self.constants.time(&frames, w, &device).reshape([1, tf, 1, w]).cast(x.dtype());
         (x + level + pos + time).reshape([b, tf * n, w])
     }
 
@@ -361,10 +355,10 @@ impl SampoTransformer {
             Some(z) if si > 0 => linear::forward(&self.word_embed, z),
             _ => self.start_token.val().reshape([1, 1, w]) + linear::forward(&self.action_embed, action).reshape([b, 1, w]),
         };
-        let ids = Tensor::<2, Int>::full([1, 1], 1 + si as i64, &device);
+        let ids = self.constants.ids(IdRow::Scale(si), &device, || Tensor::full([1, 1], 1 + si as i64, &device));
         let level = self.level_embed.forward(ids).reshape([1, 1, w]);
         let pos = self.pos_future.val().slice(offset..offset + n).reshape([1, n, w]);
-        let time = sincos_time_embedding(&[frame], w, &device).reshape([1, 1, w]).cast(x.dtype());
+        let time = self.constants.time(&[frame], w, &device).reshape([1, 1, w]).cast(x.dtype());
         x + level + pos + time
     }
 
@@ -438,7 +432,9 @@ impl SampoTransformer {
         let prefix = ctx.dims()[1];
         let x = Tensor::cat(vec![ctx, fut], 1);
         let [b, l, w] = x.dims();
-        let mask = SequenceMask::block_causal(&token_levels(prefix, &self.scales, tf), &self.chunk_cuts(prefix, tf), &device);
+        let mask = self
+            .constants
+            .mask(prefix, tf, &device, || SequenceMask::block_causal(&token_levels(prefix, &self.scales, tf), &self.chunk_cuts(prefix, tf), &device));
         // Withheld prompts (no prompt at all: every sample's): nobody attends to their slot's keys.
         let keep = batch.prompt.as_ref().map_or_else(|| vec![false; b], |p| p.keep.clone());
         let mask = mask.hide_keys(slot, &keep);

@@ -18,12 +18,15 @@ pub struct Constants(Arc<Mutex<Kept>>);
 #[derive(Default)]
 struct Kept {
     /// By the frames' indices, the width and the device.
-    times: Vec<((Vec<usize>, usize, On), Tensor<2>)>,
+    times: Shelf<(Vec<usize>, usize, On), Tensor<2>>,
     /// By the id row's name and the device.
-    ids: Vec<((IdRow, On), Tensor<2, Int>)>,
+    ids: Shelf<(IdRow, On), Tensor<2, Int>>,
     /// By the prefix length, the future frames and the device.
-    masks: Vec<((usize, usize, On), SequenceMask)>,
+    masks: Shelf<(usize, usize, On), SequenceMask>,
 }
+
+/// Values by key, looked up in order (a model keeps a handful).
+type Shelf<K, V> = Vec<(K, V)>;
 
 /// A device, and whether tensors on it are autodiff's.
 #[derive(Clone, PartialEq)]
@@ -67,7 +70,7 @@ impl Constants {
 
     /// How many constants are kept (tests).
     #[cfg(test)]
-    pub fn len(&self) -> usize {
+    fn count(&self) -> usize {
         let kept = self.lock();
         kept.times.len() + kept.ids.len() + kept.masks.len()
     }
@@ -80,7 +83,7 @@ impl std::fmt::Debug for Constants {
 }
 
 /// The value kept under `key`, made by `make` and kept if there is none yet.
-fn kept<K: PartialEq, V: Clone>(list: &mut Vec<(K, V)>, key: K, make: impl FnOnce() -> V) -> V {
+fn kept<K: PartialEq, V: Clone>(list: &mut Shelf<K, V>, key: K, make: impl FnOnce() -> V) -> V {
     if let Some((_, value)) = list.iter().find(|(k, _)| *k == key) {
         return value.clone();
     }
@@ -116,7 +119,7 @@ mod tests {
         let first = constants.time(&[0, 1], 4, &device);
         let again = constants.clone().time(&[0, 1], 4, &device);
         assert_eq!(first.to_data(), again.to_data());
-        assert_eq!(constants.len(), 1, "a clone shares what is kept");
+        assert_eq!(constants.count(), 1, "a clone shares what is kept");
         constants.time(&[1], 4, &device);
         let mut made = 0;
         for _ in 0..2 {
@@ -125,9 +128,9 @@ mod tests {
                 Tensor::full([1, 1], 3, &device)
             });
         }
-        assert_eq!((made, constants.len()), (1, 3));
+        assert_eq!((made, constants.count()), (1, 3));
         let on_autodiff = constants.time(&[0, 1], 4, &device.clone().autodiff());
         assert_eq!(on_autodiff.to_data(), first.to_data());
-        assert_eq!(constants.len(), 4, "another device, another constant");
+        assert_eq!(constants.count(), 4, "another device, another constant");
     }
 }

@@ -71,6 +71,16 @@ pub struct QueryChunk {
     pub end: usize,
     /// `blocked[.., start..end, ..end]`, or `None` where that corner blocks nothing.
     pub blocked: Option<Tensor<3, Bool>>,
+    /// `blocked` negated (`true` = may attend), the convention of torch's fused attention:
+    /// made once with the mask, where each attention layer would negate it again.
+    pub allowed: Option<Tensor<3, Bool>>,
+}
+
+impl QueryChunk {
+    fn new(start: usize, end: usize, blocked: Option<Tensor<3, Bool>>) -> Self {
+        let allowed = blocked.clone().map(Tensor::bool_not);
+        QueryChunk { start, end, blocked, allowed }
+    }
 }
 
 impl SequenceMask {
@@ -88,7 +98,7 @@ impl SequenceMask {
                 let (start, end) = (w[0], w[1]);
                 assert!(end == n || levels[end - 1] < levels[end], "query chunk cut at {end} inside a level");
                 let one_level = levels[start] == levels[end - 1];
-                QueryChunk { start, end, blocked: (!one_level).then(|| corner(&blocked, start, end)) }
+                QueryChunk::new(start, end, (!one_level).then(|| corner(&blocked, start, end)))
             })
             .collect();
         SequenceMask { blocked, chunks }
@@ -113,7 +123,7 @@ impl SequenceMask {
             .into_iter()
             .map(|c| {
                 let untouched = c.blocked.is_none() && hidden.start >= c.end;
-                QueryChunk { blocked: if untouched { None } else { Some(corner(&blocked, c.start, c.end)) }, ..c }
+                QueryChunk::new(c.start, c.end, if untouched { None } else { Some(corner(&blocked, c.start, c.end)) })
             })
             .collect();
         SequenceMask { blocked, chunks }

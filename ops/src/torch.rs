@@ -80,13 +80,13 @@ pub(crate) fn qkv_attention(qkv: &Tensor<3>, heads: usize, chunks: &[QueryChunk]
     Some(Tensor::from_dispatch(out))
 }
 
-/// Each chunk's length, and its SDPA mask where it has one; `None` unless the masks are
-/// LibTorch tensors.
+/// Each chunk's length, and its SDPA mask where it has one (its `allowed`, with a head axis
+/// of 1: a view); `None` unless the masks are LibTorch tensors.
 fn chunk_masks(chunks: &[QueryChunk]) -> Option<(Vec<i64>, Vec<Option<tch::Tensor>>)> {
     let allowed = chunks
         .iter()
-        .map(|c| match &c.blocked {
-            Some(m) => allowed_mask(m).map(Some),
+        .map(|c| match &c.allowed {
+            Some(m) => torch_untracked(m.clone().into_dispatch()).map(|t| Some(t.unsqueeze(1))),
             None => Some(None),
         })
         .collect::<Option<_>>()?;

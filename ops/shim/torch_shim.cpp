@@ -216,14 +216,14 @@ struct Chunks {
         ctx->saved_data["sizes"] = sizes;
     }
 
-    // The gradients for q, k, v ([batch, heads, len, d] each) from `grad` (the same shape) into
-    // dq, dk, dv: views of buffers the caller lays out, so they land where its input lies.
     // Refuses a second backward (saved_data is cleared by the first) and a double one.
     static void check_backward(torch::autograd::AutogradContext *ctx) {
         TORCH_CHECK(ctx->saved_data.count("outs") > 0, "chunked attention's backward runs once (retain_graph is not supported)");
         TORCH_CHECK(!at::GradMode::is_enabled(), "chunked attention has no double backward (create_graph)");
     }
 
+    // The gradients for q, k, v ([batch, heads, len, d] each) from `grad` (the same shape) into
+    // dq, dk, dv: views of buffers the caller lays out, so they land where its input lies.
     static void backward(torch::autograd::AutogradContext *ctx, const at::Tensor &grad, at::Tensor dq, at::Tensor dk,
                          at::Tensor dv) {
         check_backward(ctx);

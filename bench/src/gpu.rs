@@ -212,9 +212,10 @@ struct Timing {
     last_loss: f64,
 }
 
-/// `sampo-train`'s own step, timed: 3 warm-up steps, then `steps` that sync only where it
-/// does (once: the gradient norm and the loss read back together for the finiteness check),
-/// then `steps` profiled ones, each phase ending on a one-element read-back, so its time is
+/// `sampo-train`'s own step, timed: as many warm-up steps as timed ones, 3 at most (one
+/// before a single timed step, as `max-batch` runs it and PyTorch's side with `--warmup 1`),
+/// then `steps` that sync only where it does (once: the gradient norm and the loss read back
+/// together for the finiteness check), then `steps` profiled ones, each phase ending on a one-element read-back, so its time is
 /// the GPU's, not the launch queue's: forward (to the loss), backward (to the flat gradient),
 /// all-reduce (with `--reduce`), clipping and AdamW. The PyTorch references time their steps
 /// the same two ways. With `trace`, [`TRACED_STEPS`] more steps run under torch's profiler,
@@ -233,7 +234,7 @@ fn time_steps<M: burn::module::Module + Clone, B>(
         step += 1;
         trainer.step(step, 1e-4, batches, &loss)
     };
-    for _ in 0..3 {
+    for _ in 0..steps.clamp(1, 3) {
         run(trainer)?;
     }
     sampo_ops::device::take_memory_peak(gpu_spec, local_rank);

@@ -215,11 +215,11 @@ struct Timing {
 /// `sampo-train`'s own step, timed: as many warm-up steps as timed ones, 3 at most (one
 /// before a single timed step, as `max-batch` runs it and PyTorch's side with `--warmup 1`),
 /// then `steps` that sync only where it does (once: the gradient norm and the loss read back
-/// together for the finiteness check), then `steps` profiled ones, each phase ending on a one-element read-back, so its time is
-/// the GPU's, not the launch queue's: forward (to the loss), backward (to the flat gradient),
-/// all-reduce (with `--reduce`), clipping and AdamW. The PyTorch references time their steps
-/// the same two ways. With `trace`, [`TRACED_STEPS`] more steps run under torch's profiler,
-/// whose trace goes there.
+/// together for the finiteness check), then `steps` profiled ones, each phase ending on a
+/// one-element read-back, so its time is the GPU's, not the launch queue's: forward (to the
+/// loss), backward (to the flat gradient), all-reduce (with `--reduce`), clipping and AdamW.
+/// The PyTorch references time their steps the same two ways. With `trace`, [`TRACED_STEPS`]
+/// more steps run under torch's profiler, whose trace goes there.
 fn time_steps<M: burn::module::Module + Clone, B>(
     trainer: &mut Trainer<'_, M>,
     batches: &[B],

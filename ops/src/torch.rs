@@ -290,7 +290,7 @@ pub(crate) fn adamw(state: [Tensor<1>; 3], grad: Tensor<1>, decay: &DecayMask, s
     let Some(g) = plain_float(grad.clone().into_dispatch()) else { return Err((state, grad)) };
     let Some(tensors) = all(&state.each_ref().map(|t| t.clone().into_dispatch()), plain_float) else { return Err((state, grad)) };
     drop((state, grad));
-    let [p, m, v] = tensors.map(|t| if t.can_mut() { t.tensor } else { t.tensor.copy() });
+    let [p, m, v] = tensors.map(|t| if t.can_mut() { t.tensor } else { copied(&t.tensor) });
     // Made on the device by a fill (an upload from host memory would wait for the GPU's queue).
     let scalar = |x: f64| tch::Tensor::full([1], x, (tch::Kind::Float, p.device()));
     let step = scalar(s.t as f64);
@@ -440,13 +440,16 @@ pub(crate) fn copy_into<const D: usize>(dst: &Tensor<D>, src: &Tensor<D>) -> boo
 /// it); `None` unless `t` is a plain LibTorch float tensor.
 pub(crate) fn deep_copy<const D: usize>(t: &Tensor<D>) -> Option<Tensor<D>> {
     let t = plain_float(t.clone().into_dispatch())?;
-    // `empty_like` and one copy (tch's `copy` fills zeros first).
-    let copy = tch::no_grad(|| {
-        let mut copy = t.tensor.empty_like();
-        copy.copy_(&t.tensor);
+    Some(Tensor::from_dispatch(from_plain(copied(&t.tensor))))
+}
+
+/// `t` in a new buffer, in one pass: `empty_like` and a copy (tch's `copy` fills zeros first).
+fn copied(t: &tch::Tensor) -> tch::Tensor {
+    tch::no_grad(|| {
+        let mut copy = t.empty_like();
+        copy.copy_(t);
         copy
-    });
-    Some(Tensor::from_dispatch(from_plain(copy)))
+    })
 }
 
 /// [`crate::device::use_side_stream`] on a LibTorch GPU without autodiff; nothing elsewhere.

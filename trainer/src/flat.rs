@@ -179,11 +179,7 @@ mod tests {
         // (ties to even).
         let values: Vec<f32> = (0..8).map(|i| 0.1 + i as f32 * 0.37).collect();
         let flat = Tensor::<1>::from_data(TensorData::new(values.clone(), [8]), &Device::flex());
-        let rounded = |x: f32| {
-            let bits = x.to_bits();
-            f32::from_bits((bits + 0x7fff + ((bits >> 16) & 1)) & 0xffff_0000)
-        };
-        let want: Vec<f32> = values.iter().map(|&x| rounded(x)).collect();
+        let want: Vec<f32> = values.iter().map(|&x| crate::bf16_rounded(x)).collect();
         assert_ne!(want, values, "values bf16 does not hold exactly");
         assert_eq!(gather_values(&scatter_views(model, &flat.cast(FloatDType::BF16))), want);
     }

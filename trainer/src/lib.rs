@@ -59,3 +59,11 @@ fn lock_backend_rng() -> std::sync::MutexGuard<'static, ()> {
     // A test that failed while holding the lock leaves nothing behind that needs undoing.
     LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
+
+/// The nearest bf16 (ties to even) as an f32: what bf16 weights, and a checkpoint's
+/// `model.safetensors`, keep of an f32 value.
+#[cfg(test)]
+fn bf16_rounded(x: f32) -> f32 {
+    let bits = x.to_bits();
+    f32::from_bits((bits + 0x7FFF + ((bits >> 16) & 1)) & 0xFFFF_0000)
+}

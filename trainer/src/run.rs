@@ -359,13 +359,8 @@ fn time_is_up(limit: Option<f64>, started: Instant, collective: &dyn Collective)
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::bf16_rounded;
     use crate::flat::gather_values;
-
-    /// The nearest bf16 (ties to even) as an f32: what a checkpoint's `model.safetensors` keeps.
-    fn bf16_rounded(x: f32) -> f32 {
-        let bits = x.to_bits();
-        f32::from_bits((bits + 0x7FFF + ((bits >> 16) & 1)) & 0xFFFF_0000)
-    }
 
     fn tiny_tokenizer_run(run_dir: &Path, extra: &[&str]) -> RunConfig {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/runs/tiny_tokenizer.toml");

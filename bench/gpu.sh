@@ -117,6 +117,10 @@ build)
     tests=$(cargo test --release --no-default-features --features cuda -p sampo-ops --lib --no-run 2>&1 \
         | sed -n 's/.*Executable .*(\(.*\))$/\1/p')
     cp "$tests" bench/bin/ops-tests && strip bench/bin/ops-tests
+    # The trainer's LibTorch tests (the recorded micro-step against the run one).
+    tests=$(cargo test --release --no-default-features --features cuda -p sampo-trainer --lib --no-run 2>&1 \
+        | sed -n 's/.*Executable .*(\(.*\))$/\1/p')
+    cp "$tests" bench/bin/trainer-tests && strip bench/bin/trainer-tests
     # sampo-data and sampo-launch link neither LibTorch nor MPI: the workspace's own builds run
     # there as they are (one worker is started without mpirun, which that machine lacks).
     (unset CARGO_TARGET_DIR; cargo build --release -p sampo-data --bin sampo-data -p sampo-launch --bin sampo-launch)
@@ -174,7 +178,9 @@ dry-run)
     ;;
 test)
     torch_libs
-    bench/bin/ops-tests torch:: checkpoint:: graph::
+    bench/bin/ops-tests torch:: checkpoint:: graph:: attention::
+    # The trainer's tests read configs/ from the repository they run in.
+    SAMPO_REPO="$PWD" bench/bin/trainer-tests libtorch_step_tests
     ;;
 all)
     # The step's whole record in one call, most telling first (each part goes on when one

@@ -104,6 +104,10 @@ struct Cli {
     /// (the trainer's way), for the comparison of the two.
     #[arg(long)]
     backward_in_caller: bool,
+    /// Record the micro-step as a CUDA graph after the first step and replay it
+    /// (`train.cuda_graphs`).
+    #[arg(long)]
+    cuda_graphs: bool,
 }
 
 /// The training stage whose step is timed.
@@ -158,6 +162,7 @@ fn main() -> anyhow::Result<()> {
         let settings = StepSettings { grad_clip: 1.0, dtype, seed: 0 };
         let mut trainer = Trainer::new(model, &optim, settings, collective, &base);
         trainer.backward_in_caller = cli.backward_in_caller;
+        trainer.use_cuda_graphs(cli.cuda_graphs);
         let (tc, tf) = (2, frames - 2);
         let (n_lat, n) = (tok.latent_size().pow(2), tok.future_tokens());
         let len = tc * n_lat + tf * n;
@@ -193,7 +198,7 @@ fn main() -> anyhow::Result<()> {
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "ranks": world, "step_s": timing.step_s, "forward_s": timing.phases.forward_s, "backward_s": timing.phases.backward_s,
                 "reduce_s": timing.phases.reduce_s, "update_s": timing.phases.update_s,
-                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "checkpointing": cli.checkpointing.to_string(), "backward_in_caller": cli.backward_in_caller, "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "checkpointing": cli.checkpointing.to_string(), "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs, "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
                 "train_run": train_run,
             })
         );
@@ -220,7 +225,7 @@ struct Timing {
 /// loss), backward (to the flat gradient), all-reduce (with `--reduce`), clipping and AdamW.
 /// The PyTorch references time their steps the same two ways. With `trace`, [`TRACED_STEPS`]
 /// more steps run under torch's profiler, whose trace goes there.
-fn time_steps<M: burn::module::Module + Clone, B>(
+fn time_steps<M: burn::module::Module + Clone, B: sampo_trainer::GraphInput + 'static>(
     trainer: &mut Trainer<'_, M>,
     batches: &[B],
     loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts),
@@ -298,6 +303,7 @@ fn tokenizer_step(cli: &Cli, tok: &TokenizerConfig, optim: &OptimConfig, precisi
     let settings = StepSettings { grad_clip: 1.0, dtype, seed: 0 };
     let mut trainer = Trainer::new(tokenizer(tok, &device), optim, settings, collective, base);
     trainer.backward_in_caller = cli.backward_in_caller;
+    trainer.use_cuda_graphs(cli.cuda_graphs);
     let size = tok.image_size;
     let clip = ClipTensors { frames: Tensor::<5>::random([batch, frames, 3, size, size], Distribution::Uniform(-1.0, 1.0), &device), prompts: None };
     let b = TokenizerBatch { clips: clip, replaced_codes: None };
@@ -311,7 +317,7 @@ fn tokenizer_step(cli: &Cli, tok: &TokenizerConfig, optim: &OptimConfig, precisi
                 "impl": "sampo", "stage": "tokenizer", "precision": precision, "batch": batch, "frames": frames, "context": context,
                 "image_size": size, "params": trainer.layout().total, "step_s": timing.step_s, "forward_s": p.forward_s,
                 "backward_s": p.backward_s, "update_s": p.update_s, "frames_per_s": (batch * frames) as f64 / timing.step_s,
-                "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss, "backward_in_caller": cli.backward_in_caller,
+                "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss, "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs,
             })
         );
     }

@@ -284,6 +284,13 @@ pub struct TrainConfig {
     /// the data-wait share): slower, for finding what holds a run back.
     #[serde(default)]
     pub profile: bool,
+    /// Record each micro-step's forward, loss, backward and gradient gathering as a CUDA graph
+    /// once, then replay it on each batch copied into its buffers: one launch instead of the
+    /// host issuing each of the step's kernels. Where a capture is impossible (a batch whose
+    /// shape or prompt masks differ from the recorded one, work that reads back to the host)
+    /// the step runs as without, and the log says why (device = "cuda").
+    #[serde(default)]
+    pub cuda_graphs: bool,
     /// Start from another run's model weights (a checkpoint folder, run dir or URL) instead
     /// of a random initialisation: step 0, a fresh optimiser, this run's data and schedule (a
     /// fine-tune). The checkpoint must be of this stage, every tensor the shape this model
@@ -397,6 +404,7 @@ impl RunConfig {
             "train.activation_checkpointing",
             "blocks needs a LibTorch device (cpu, libtorch-cpu or cuda), not flex",
         );
+        c.require(!self.train.cuda_graphs || matches!(self.device, DeviceSpec::Cuda(_)), "train.cuda_graphs", "is for a GPU (device = \"cuda\")");
         c.require(self.train.perceptual_weight >= 0.0, "train.perceptual_weight", "must be >= 0");
         let noise = self.train.future_code_noise;
         c.require((0.0..1.0).contains(&noise), "train.future_code_noise", format!("must be in [0, 1), found {noise}"));

@@ -107,6 +107,9 @@ fn device_and_precision_are_checked() {
     assert!(err.contains("train.precision: bf16 is for a GPU"), "{err}");
     for run in ["tiny_transformer.toml", "tiny_tokenizer.toml"] {
         assert!(load(run, &["device=\"cuda:1\"", "train.precision=\"bf16\""]).is_ok(), "{run}");
+        assert!(load(run, &["device=\"cuda\"", "train.cuda_graphs=true"]).is_ok(), "{run}");
+        let err = load(run, &["device=\"libtorch-cpu\"", "train.cuda_graphs=true"]).unwrap_err();
+        assert!(err.contains("train.cuda_graphs: is for a GPU (device = \"cuda\")"), "{err}");
     }
     let err = load("tiny_transformer.toml", &["device=\"flex\"", "train.activation_checkpointing=\"blocks\""]).unwrap_err();
     assert!(err.contains("train.activation_checkpointing: blocks needs a LibTorch device"), "{err}");

@@ -7,6 +7,7 @@
 //! [`CudaGraph::capture`] says why not, and the caller runs its work as it is.
 
 use burn::prelude::*;
+use burn::tensor::kind::Basic;
 
 /// Why work runs without a graph.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -124,24 +125,26 @@ fn panic_message(payload: &(dyn std::any::Any + Send)) -> String {
 /// Copies `src` into `dst`'s buffer in place: a graph's input, refilled before a replay.
 ///
 /// # Panics
-/// Unless both are LibTorch float tensors of one shape outside autodiff (what a graph's inputs are).
-pub fn copy_into<const D: usize>(dst: &Tensor<D>, src: &Tensor<D>) {
-    if crate::device::refill(dst, src) {
+/// Unless both are LibTorch tensors of one shape outside autodiff (what a graph's inputs are).
+pub fn copy_into<const D: usize, K: Basic>(dst: &Tensor<D, K>, src: &Tensor<D, K>) {
+    #[cfg(feature = "tch")]
+    if crate::torch::copy_into(dst, src) {
         return;
     }
-    panic!("copy_into: a graph's input is a LibTorch float tensor of {:?}, given {:?}", dst.dims(), src.dims());
+    panic!("copy_into: a graph's input is a LibTorch tensor of {:?}, given {:?}", dst.dims(), src.dims());
 }
 
-/// `t` in a buffer of its own: a graph's output, kept before the next replay writes over it.
+/// `t` in a buffer of its own: a graph's output kept before the next replay writes over it,
+/// or a graph's input buffer made from a first batch.
 ///
 /// # Panics
-/// Unless `t` is a LibTorch float tensor outside autodiff.
-pub fn deep_copy<const D: usize>(t: &Tensor<D>) -> Tensor<D> {
+/// Unless `t` is a LibTorch tensor outside autodiff.
+pub fn deep_copy<const D: usize, K: Basic>(t: &Tensor<D, K>) -> Tensor<D, K> {
     #[cfg(feature = "tch")]
     if let Some(copy) = crate::torch::deep_copy(t) {
         return copy;
     }
-    panic!("deep_copy: a graph's output is a LibTorch float tensor, given one of {:?}", t.dims())
+    panic!("deep_copy: a graph's output is a LibTorch tensor, given one of {:?}", t.dims())
 }
 
 #[cfg(test)]

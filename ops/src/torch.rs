@@ -26,6 +26,7 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::libtorch::TchTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, BackendTensor, DispatchDevice, DispatchKindConversion, DispatchTensor, LibTorch, LibTorchDevice};
+use burn::tensor::kind::Basic;
 use burn::tensor::{Bool, Device, Int, Tensor};
 
 use crate::adamw::{AdamWStep, DecayMask, DecayRun};
@@ -423,24 +424,31 @@ pub(crate) fn gpu_of(device: &Device) -> Option<usize> {
     cuda_index(&device.clone().inner())
 }
 
-/// Copies `src` into `dst`'s buffer in place (a graph's input, refilled before a replay);
-/// `false` unless both are plain LibTorch float tensors of one shape.
-pub(crate) fn copy_into<const D: usize>(dst: &Tensor<D>, src: &Tensor<D>) -> bool {
-    let (Some(dst), Some(src)) = (plain_float(dst.clone().into_dispatch()), plain_float(src.clone().into_dispatch())) else {
+/// Copies `src` into `dst`'s buffer in place, converting to `dst`'s precision (a graph's input
+/// refilled before a replay, the weights after an update); `false` unless both are plain
+/// LibTorch tensors of one shape.
+pub(crate) fn copy_into<const D: usize, K: Basic>(dst: &Tensor<D, K>, src: &Tensor<D, K>) -> bool {
+    let (Some(dst), Some(src)) = (plain_torch(dst.clone().into_dispatch()), plain_torch(src.clone().into_dispatch())) else {
         return false;
     };
-    if dst.tensor.size() != src.tensor.size() {
+    if dst.size() != src.size() {
         return false;
     }
-    tch::no_grad(|| dst.tensor.shallow_clone().copy_(&src.tensor));
+    tch::no_grad(|| dst.shallow_clone().copy_(&src));
     true
 }
 
 /// A copy of `t` in a buffer of its own (a graph's output, before the next replay writes over
-/// it); `None` unless `t` is a plain LibTorch float tensor.
-pub(crate) fn deep_copy<const D: usize>(t: &Tensor<D>) -> Option<Tensor<D>> {
-    let t = plain_float(t.clone().into_dispatch())?;
-    Some(Tensor::from_dispatch(from_plain(copied(&t.tensor))))
+/// it); `None` unless `t` is a plain LibTorch tensor.
+pub(crate) fn deep_copy<const D: usize, K: Basic>(t: &Tensor<D, K>) -> Option<Tensor<D, K>> {
+    let copy = |t: TchTensor| TchTensor::new(copied(&t.tensor));
+    let copy = match plain(t.clone().into_dispatch())? {
+        BackendTensor::Float(t) => BackendTensor::Float(copy(t)),
+        BackendTensor::Int(t) => BackendTensor::Int(copy(t)),
+        BackendTensor::Bool(t) => BackendTensor::Bool(copy(t)),
+        _ => return None,
+    };
+    Some(Tensor::from_dispatch(<DispatchTensor as DispatchKindConversion<LibTorch>>::from_backend(copy)))
 }
 
 /// `t` in a new buffer, in one pass: `empty_like` and a copy (tch's `copy` fills zeros first).
@@ -488,6 +496,14 @@ fn tracked(t: DispatchTensor) -> Option<BackendTensor<Tracked>> {
 
 fn plain(t: DispatchTensor) -> Option<BackendTensor<LibTorch>> {
     <DispatchTensor as DispatchKindConversion<LibTorch>>::try_into_backend(t).ok()
+}
+
+/// The torch tensor behind a plain LibTorch tensor of any kind.
+fn plain_torch(t: DispatchTensor) -> Option<tch::Tensor> {
+    match plain(t)? {
+        BackendTensor::Float(t) | BackendTensor::Int(t) | BackendTensor::Bool(t) => Some(t.tensor),
+        _ => None,
+    }
 }
 
 fn plain_float(t: DispatchTensor) -> Option<TchTensor> {

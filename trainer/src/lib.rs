@@ -12,6 +12,7 @@
 //! - [`batches`]: the steps' micro-batches; on a GPU prepared up to two steps ahead on a
 //!   thread and stream of their own, so tokenizing the next batches runs beside the step.
 //! - [`flat`]: parameters and gradients as one flat buffer in module visit order.
+//! - `graphed`: the micro-step recorded as a CUDA graph and replayed (`train.cuda_graphs`).
 //! - [`optim`]: AdamW over the flat buffers on the training device; warm-up + cosine schedule.
 //! - [`oom`]: a GPU out of memory as one line naming the batch and what to change.
 //! - [`parts`]: a loss's logged parts, left on the device until the step's one read-back.
@@ -27,6 +28,7 @@ pub mod code_noise;
 pub mod collective;
 pub mod device;
 pub mod flat;
+mod graphed;
 mod heartbeat;
 #[cfg(all(test, feature = "tch"))]
 mod libtorch_step_tests;
@@ -45,6 +47,7 @@ pub mod tally;
 pub mod tensors;
 
 pub use collective::{Collective, SingleProcess};
+pub use graphed::GraphInput;
 pub use parts::LossParts;
 pub use run::{train, TrainOutcome};
 pub use step::{Phases, StepSettings, StepStats, Trainer};

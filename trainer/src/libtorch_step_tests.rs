@@ -15,8 +15,11 @@ use sampo_config::{TokenizerConfig, TransformerConfig};
 use sampo_model::tokenizer::tokenizer;
 use sampo_model::transformer::{transformer, PromptBatch, TransformerBatch};
 
+/// A config from the repository's `configs/`: that of `$SAMPO_REPO` where set (the test
+/// binary carried to a GPU machine), else this checkout's.
 fn load<T: serde::de::DeserializeOwned>(path: &str) -> T {
-    let path = format!("{}/../configs/{path}", env!("CARGO_MANIFEST_DIR"));
+    let repo = std::env::var("SAMPO_REPO").unwrap_or_else(|_| format!("{}/..", env!("CARGO_MANIFEST_DIR")));
+    let path = format!("{repo}/configs/{path}");
     sampo_config::load_toml(std::path::Path::new(&path)).unwrap()
 }
 
@@ -26,8 +29,17 @@ fn random<const D: usize>(shape: [usize; D], rng: &mut impl Rng, device: &Device
 }
 
 fn batch(tok: &TokenizerConfig, cfg: &TransformerConfig, device: &Device) -> TransformerBatch {
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
-    let (b, tc, tf) = (2, 2, 2);
+    let mut batch = random_batch(tok, cfg, 2, 7, device);
+    let [b, _, n_lat, e] = batch.context_f_hat.dims();
+    let f_hat = random([b, n_lat, e], &mut rand_chacha::ChaCha8Rng::seed_from_u64(8), device);
+    batch.prompt = Some(PromptBatch { f_hat, keep: vec![true, false] });
+    batch
+}
+
+/// `b` random clips' codes and actions, without rewards or prompts, drawn from `seed`.
+fn random_batch(tok: &TokenizerConfig, cfg: &TransformerConfig, b: usize, seed: u64, device: &Device) -> TransformerBatch {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (tc, tf) = (2, 2);
     let (n_lat, n, e) = (tok.latent_size().pow(2), tok.future_tokens(), tok.embed_dim);
     let targets: Vec<i64> = (0..b * tf * n).map(|_| rng.random_range(0..tok.codebook_size as i64)).collect();
     TransformerBatch {
@@ -36,7 +48,7 @@ fn batch(tok: &TokenizerConfig, cfg: &TransformerConfig, device: &Device) -> Tra
         actions: random([b, tf, cfg.action_dim], &mut rng, device),
         targets: Tensor::from_data(TensorData::new(targets, [b, tf * n]), device),
         rewards: None,
-        prompt: Some(PromptBatch { f_hat: random([b, n_lat, e], &mut rng, device), keep: vec![true, false] }),
+        prompt: None,
     }
 }
 
@@ -121,4 +133,98 @@ fn checkpointed_tokenizer_blocks_give_the_kept_gradients() {
     let ((loss, kept), (checkpointed_loss, recomputed)) = (run(false), run(true));
     assert_eq!(checkpointed_loss, loss);
     assert_gradients_close(&recomputed, &kept, 1e-5);
+}
+
+/// The float inputs and the targets of `b`, read back.
+fn batch_values(b: &TransformerBatch) -> (Vec<f32>, Vec<i64>) {
+    let floats = [b.context_f_hat.clone().flatten::<1>(0, 3), b.teacher_forcing.clone().flatten(0, 3), b.actions.clone().flatten(0, 2)];
+    let floats = Tensor::cat(floats.to_vec(), 0).cast(burn::tensor::FloatDType::F32).into_data().to_vec().unwrap();
+    (floats, b.targets.clone().into_data().convert::<i64>().to_vec().unwrap())
+}
+
+/// A recorded micro-step's batch buffers are its own; a micro-batch of the same shape is
+/// copied into them, one of another shape is refused with nothing copied, and a batch with
+/// motion prompts (whose mask comes from the host) is never recorded.
+#[test]
+fn a_recorded_batch_is_refilled_only_where_it_fits() {
+    use crate::GraphInput;
+    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
+    let cfg: TransformerConfig = load("model/tiny.toml");
+    let device = Device::libtorch();
+    let first = random_batch(&tok, &cfg, 2, 1, &device);
+    let recorded = first.static_copy().unwrap();
+    let next = random_batch(&tok, &cfg, 2, 2, &device);
+    assert_ne!(batch_values(&next), batch_values(&first));
+    recorded.refill(&next).unwrap();
+    assert_eq!(batch_values(&recorded), batch_values(&next));
+    assert_eq!(batch_values(&first), batch_values(&random_batch(&tok, &cfg, 2, 1, &device)), "the first batch's own buffers are untouched");
+    let wider = random_batch(&tok, &cfg, 3, 3, &device);
+    let why = recorded.refill(&wider).unwrap_err();
+    assert!(why.starts_with("context codes of shape [3,"), "{why}");
+    assert_eq!(batch_values(&recorded), batch_values(&next), "nothing copied");
+    let why = batch(&tok, &cfg, &device).static_copy().map(|_| ()).unwrap_err();
+    assert!(why.starts_with("motion prompts"), "{why}");
+}
+
+/// SAMPO's tiny transformer under the trainer on `device` for `steps` steps of two
+/// micro-batches of two clips each (new values every step, dropout on), in `dtype`, with the
+/// micro-step recorded or not: the master weights and each step's loss.
+fn train_tiny(device: &Device, dtype: burn::tensor::FloatDType, steps: u64, record: bool) -> (Vec<f32>, Vec<f64>, Option<Result<(), String>>) {
+    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
+    let mut cfg: TransformerConfig = load("model/tiny.toml");
+    cfg.dropout = Some(0.1);
+    let optim: sampo_config::OptimConfig = toml::from_str("lr = 1e-3\nweight_decay = 0.1\n").unwrap();
+    let settings = crate::StepSettings { grad_clip: 1.0, dtype, seed: 3 };
+    sampo_ops::device::seed(device, 11);
+    let model = transformer(&cfg, &tok, &device.clone().autodiff());
+    let mut trainer = crate::Trainer::new(model, &optim, settings, &crate::SingleProcess, device);
+    trainer.use_cuda_graphs(record);
+    let loss =
+        |m: &sampo_model::transformer::SampoTransformer, b: &TransformerBatch| (m.loss(&crate::stage::on_autodiff(b)).total(), crate::LossParts::default());
+    let cast = |b: TransformerBatch| TransformerBatch {
+        context_f_hat: b.context_f_hat.cast(dtype),
+        teacher_forcing: b.teacher_forcing.cast(dtype),
+        actions: b.actions.cast(dtype),
+        ..b
+    };
+    let losses = (0..steps)
+        .map(|step| {
+            let micro_batches: Vec<_> = (0..2).map(|i| cast(random_batch(&tok, &cfg, 2, 100 + 2 * step + i, device))).collect();
+            trainer.step(step, 1e-3, &micro_batches, loss).unwrap().loss
+        })
+        .collect();
+    let status = trainer.cuda_graph().map(|s| s.map_err(str::to_string));
+    (trainer.optimizer().download().0, losses, status)
+}
+
+/// Off a GPU `train.cuda_graphs` is refused from the second step, with the reason, and the
+/// steps are those of a trainer that never asked.
+#[test]
+fn cuda_graphs_off_a_gpu_are_refused_and_change_nothing() {
+    let _rng = crate::lock_backend_rng();
+    let device = Device::libtorch();
+    let (weights, losses, status) = train_tiny(&device, burn::tensor::FloatDType::F32, 2, true);
+    let why = status.expect("tried at the second step").unwrap_err();
+    assert!(why.contains("CUDA graphs"), "{why}");
+    let (eager_weights, eager_losses, eager_status) = train_tiny(&device, burn::tensor::FloatDType::F32, 2, false);
+    assert!(eager_status.is_none());
+    assert_eq!((weights, losses), (eager_weights, eager_losses));
+}
+
+/// On a GPU (the GPU build's `bash bench/gpu.sh test`): 20 steps with the micro-step
+/// recorded and replayed leave the master weights bit for bit where the same steps run as they
+/// are leave them, bf16 and dropout included, and report the same losses.
+#[cfg(feature = "cuda")]
+#[test]
+fn recorded_micro_steps_train_bit_for_bit_as_run_ones() {
+    let Ok(device) = sampo_ops::device::select(sampo_config::DeviceSpec::Cuda(Some(0)), 0) else {
+        return;
+    };
+    let _rng = crate::lock_backend_rng();
+    let (weights, losses, status) = train_tiny(&device, burn::tensor::FloatDType::BF16, 20, true);
+    assert_eq!(status, Some(Ok(())), "the micro-step is recorded");
+    let (eager_weights, eager_losses, _) = train_tiny(&device, burn::tensor::FloatDType::BF16, 20, false);
+    assert_eq!(losses, eager_losses);
+    let differing = weights.iter().zip(&eager_weights).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+    assert_eq!(differing, 0, "of {} master weights", weights.len());
 }

@@ -7,13 +7,14 @@ use burn::tensor::FloatDType;
 use sampo_checkpoint::metrics::{Metric, Metrics};
 
 /// One logged field: a single value, or a list (one value per scale).
+#[derive(Clone)]
 enum Field {
     One(Tensor<1>),
     Each(Vec<Tensor<1>>),
 }
 
 /// Named one-element tensors, in the order they are logged.
-#[derive(Default)]
+#[derive(Default, Clone)]
 pub struct LossParts(Vec<(String, Field)>);
 
 impl LossParts {

@@ -201,6 +201,7 @@ fn run_loop<O: Objective>(
     let settings = StepSettings { grad_clip: cfg.optim.grad_clip, dtype: float_dtype(cfg.train.precision), seed: cfg.seed };
     let mut trainer = Trainer::new(model, &cfg.optim, settings, collective, base);
     trainer.profile = cfg.train.profile;
+    trainer.use_cuda_graphs(cfg.train.cuda_graphs);
     let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
     let state = match (resume_point, resume) {
         (Some(dir), _) => Some(rewound_state(cfg, collective, dir, trainer.layout())?),

@@ -22,7 +22,7 @@ pub trait Objective: Clone + Send + 'static {
     type Model: Module + Clone + Send + 'static;
     /// A micro-batch made ready for the loss on the training device: everything about it that
     /// does not depend on the weights under training.
-    type Batch: Send + 'static;
+    type Batch: crate::GraphInput + Send + 'static;
     /// The stage it trains.
     const STAGE: Stage;
     /// The sha256 of the tokenizer weights it trains over, for a stage that has one.
@@ -259,16 +259,7 @@ impl Objective for TransformerObjective {
     }
 
     fn loss(&self, model: &Self::Model, batch: &TransformerBatch) -> (Tensor<1>, LossParts) {
-        let batch = batch.clone();
-        let batch = TransformerBatch {
-            context_f_hat: batch.context_f_hat.autodiff(),
-            teacher_forcing: batch.teacher_forcing.autodiff(),
-            actions: batch.actions.autodiff(),
-            targets: batch.targets.autodiff(),
-            rewards: batch.rewards.map(Tensor::autodiff),
-            prompt: batch.prompt.map(|p| PromptBatch { f_hat: p.f_hat.autodiff(), keep: p.keep }),
-        };
-        let loss = model.loss(&batch);
+        let loss = model.loss(&on_autodiff(batch));
         let mut parts = LossParts::default().one("ce", loss.ce.total.clone()).each("ce_scale", loss.ce.per_scale.clone());
         if let Some(r) = &loss.reward_mse {
             parts = parts.one("reward_mse", r.clone());
@@ -293,6 +284,19 @@ impl Objective for TransformerObjective {
             }
         }
         tally
+    }
+}
+
+/// `batch` on the autodiff device, as the transformer's loss takes it (the same buffers).
+pub(crate) fn on_autodiff(batch: &TransformerBatch) -> TransformerBatch {
+    let batch = batch.clone();
+    TransformerBatch {
+        context_f_hat: batch.context_f_hat.autodiff(),
+        teacher_forcing: batch.teacher_forcing.autodiff(),
+        actions: batch.actions.autodiff(),
+        targets: batch.targets.autodiff(),
+        rewards: batch.rewards.map(Tensor::autodiff),
+        prompt: batch.prompt.map(|p| PromptBatch { f_hat: p.f_hat.autodiff(), keep: p.keep }),
     }
 }
 

@@ -17,6 +17,7 @@ use sampo_ops::adamw::{clip_factor, Clipping};
 
 use crate::collective::Collective;
 use crate::flat::{self, ParamLayout};
+use crate::graphed::{GraphInput, MicroStep, Ran, Recording};
 use crate::optim::FlatAdamW;
 use crate::parts::{readable, LossParts};
 
@@ -34,7 +35,8 @@ pub struct StepSettings {
 /// Seconds spent in each phase of a step, summed over its micro-batches. Unless profiling,
 /// the host waits for a GPU only at the step's first read-back (the gradient norm, or the
 /// all-reduce where it goes through host memory): the forward and backward phases are then
-/// the time to queue them, and the device's time lands in the phase that waits.
+/// the time to queue them, and the device's time lands in the phase that waits. A replayed
+/// micro-step (`train.cuda_graphs`) is one launch for both, and counts as backward.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Phases {
     /// Forward and loss.
@@ -88,6 +90,10 @@ pub struct Trainer<'c, M> {
     /// Run the backward on this thread even on a GPU, where `sampo_ops::device::backward`
     /// moves it to torch's autograd thread (benchmarks only: the comparison).
     pub backward_in_caller: bool,
+    /// The micro-step as a CUDA graph, where asked for ([`Trainer::use_cuda_graphs`]).
+    recording: Recording,
+    /// Steps this trainer has taken.
+    steps_run: u64,
 }
 
 impl<'c, M: Module + Clone> Trainer<'c, M> {
@@ -110,13 +116,28 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
             device: device.clone().autodiff(),
             profile: false,
             backward_in_caller: false,
+            recording: Recording::Off,
+            steps_run: 0,
         }
+    }
+
+    /// Records each micro-step as a CUDA graph from the second step on and replays it for
+    /// every micro-batch that fits (`train.cuda_graphs`); where it cannot be recorded, the
+    /// log says why once and the steps run as they are.
+    pub fn use_cuda_graphs(&mut self, on: bool) {
+        self.recording = if on { Recording::Pending } else { Recording::Off };
     }
 
     /// Continues from a checkpoint's master weights and moments.
     pub fn restore(&mut self, state: &TrainState) {
         self.optimizer.restore(&state.master, &state.adam_m, &state.adam_v, state.meta.adam_t);
         self.rescatter();
+    }
+
+    /// Where [`Trainer::use_cuda_graphs`] stands: `None` while off or not yet tried (the
+    /// first step runs as it is), `Ok` once the micro-step is recorded, why not once refused.
+    pub fn cuda_graph(&self) -> Option<Result<(), &str>> {
+        self.recording.status()
     }
 
     /// The model with the current weights.
@@ -145,6 +166,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
 
     /// The model's parameters as views of a new cast of the master weights.
     fn rescatter(&mut self) {
+        self.recording.invalidate();
         let model = self.model.take().expect("a model between steps");
         self.weights = self.optimizer.master.clone().cast(self.settings.dtype);
         self.model = Some(flat::scatter_views(model, &self.weights));
@@ -159,7 +181,13 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// memory): the loss and its parts come back with the gradient norm, after the
     /// all-reduce, and both are checked before the update. Everything that reads the
     /// micro-batches has run by then, so the caller may drop them once the step returns.
-    pub fn step<B>(&mut self, step: u64, lr: f64, micro_batches: &[B], loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts)) -> anyhow::Result<StepStats> {
+    pub fn step<B: GraphInput + 'static>(
+        &mut self,
+        step: u64,
+        lr: f64,
+        micro_batches: &[B],
+        loss: impl Fn(&M, &B) -> (Tensor<1>, LossParts),
+    ) -> anyhow::Result<StepStats> {
         // Spans for a profile's trace (`train.profile`): with it, each phase ends on the
         // device's end of its work, so the spans show the device's time.
         let _step = tracing::debug_span!("step", step).entered();
@@ -168,24 +196,27 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         let n_local = micro_batches.len();
         let (mut grad_sum, mut loss_sum, mut parts) = (None::<Tensor<1>>, None::<Tensor<1>>, LossParts::default());
         for (i, batch) in micro_batches.iter().enumerate() {
-            let model = self.model();
             // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
             crate::device::seed(&self.device, step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
-            let forward = tracing::debug_span!("forward", micro_batch = i).entered();
-            let (value, batch_parts) = loss(model, batch);
-            let loss_now = readable(value.clone());
-            phases.forward_s += clock.lap(Some(&loss_now));
-            drop(forward);
-            loss_sum = Some(add(loss_sum, loss_now));
-            let backward = tracing::debug_span!("backward", micro_batch = i).entered();
-            let grads = if self.backward_in_caller { value.backward() } else { sampo_ops::device::backward(&value) };
-            let grads = GradientsParams::from_grads(grads, model);
-            let grad = flat::gather_grads(model, &grads, &self.optimizer.master.device());
-            let grad = add(grad_sum, grad);
-            phases.backward_s += clock.lap(Some(&grad));
-            drop(backward);
-            grad_sum = Some(grad);
-            parts = batch_parts;
+            let Ran { step: micro, replayed } = if matches!(self.recording, Recording::Off) {
+                self.profiled_micro_step(&loss, batch, &mut phases, &mut clock)
+            } else {
+                let mut recording = std::mem::replace(&mut self.recording, Recording::Off);
+                let this = &*self;
+                let micro_step = |b: &B| {
+                    let (value, parts, loss) = this.forward(&loss, b);
+                    MicroStep { loss, grad: this.backward(value), parts }
+                };
+                let ran = recording.run(&this.device, this.steps_run, batch, micro_step);
+                self.recording = recording;
+                phases.backward_s += clock.lap(Some(&ran.step.grad));
+                ran
+            };
+            // The next replay writes over a replayed micro-step's buffers.
+            let keep = |t: Tensor<1>| if replayed && i + 1 < n_local { sampo_ops::graph::deep_copy(&t) } else { t };
+            loss_sum = Some(add(loss_sum, keep(micro.loss)));
+            grad_sum = Some(add(grad_sum, keep(micro.grad)));
+            parts = micro.parts;
         }
         let (Some(grad), Some(loss_sum)) = (grad_sum, loss_sum) else { bail!("step {step}: no micro-batch on rank {}", self.collective.rank()) };
         let reduce = tracing::debug_span!("all_reduce").entered();
@@ -208,7 +239,33 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         self.optimizer.step(grad, factor, lr);
         self.write_back();
         phases.update_s = clock.lap(Some(&self.optimizer.master));
+        self.steps_run += 1;
         Ok(StepStats { loss: loss_value, grad_norm, parts, phases })
+    }
+
+    /// The loss of `batch` with its parts, and the loss as the step's read-back takes it.
+    fn forward<B>(&self, loss: &impl Fn(&M, &B) -> (Tensor<1>, LossParts), batch: &B) -> (Tensor<1>, LossParts, Tensor<1>) {
+        let _forward = tracing::debug_span!("forward").entered();
+        let (value, parts) = loss(self.model(), batch);
+        let readable_loss = readable(value.clone());
+        (value, parts, readable_loss)
+    }
+
+    /// The flat f32 gradient of `value`.
+    fn backward(&self, value: Tensor<1>) -> Tensor<1> {
+        let _backward = tracing::debug_span!("backward").entered();
+        let grads = if self.backward_in_caller { value.backward() } else { sampo_ops::device::backward(&value) };
+        let model = self.model();
+        flat::gather_grads(model, &GradientsParams::from_grads(grads, model), &self.optimizer.master.device())
+    }
+
+    /// A micro-step run as it is, with each half's time on the clock.
+    fn profiled_micro_step<B>(&self, loss: &impl Fn(&M, &B) -> (Tensor<1>, LossParts), batch: &B, phases: &mut Phases, clock: &mut Clock) -> Ran {
+        let (value, parts, loss) = self.forward(loss, batch);
+        phases.forward_s += clock.lap(Some(&loss));
+        let grad = self.backward(value);
+        phases.backward_s += clock.lap(Some(&grad));
+        Ran { step: MicroStep { loss, grad, parts }, replayed: false }
     }
 }
 

@@ -76,7 +76,13 @@ pub fn rank_cores() -> usize {
 /// pageable memory drains the GPU's queue first), so batches, tables and weights built on the
 /// host can be uploaded while the GPU still runs the last step. On an autodiff device the
 /// tensor is a constant of the graph, as `from_data` makes it.
+///
+/// # Panics
+/// While this thread records a CUDA graph: the recording would keep the copy from host memory
+/// that is reused once this returns, and every replay would read whatever is there then. The
+/// panic fails the capture instead ([`crate::graph::CudaGraph::capture`]).
 pub fn upload<const D: usize>(values: &[f32], shape: [usize; D], device: &Device) -> Tensor<D> {
+    assert!(!crate::graph::recording(), "a host upload of {shape:?} while a CUDA graph records: each replay would read host memory since reused");
     #[cfg(feature = "tch")]
     if let Some(t) = crate::torch::upload(values, shape, &device.clone().inner()) {
         return if device.is_autodiff() { t.autodiff() } else { t };

@@ -75,7 +75,11 @@ impl CudaGraph {
             if let Err(message) = graph.begin() {
                 return Err(failed(abandon(&graph, message), Some(warm_up)));
             }
-            let output = match run() {
+            let recorded = {
+                let _recording = Recording::on();
+                run()
+            };
+            let output = match recorded {
                 Ok(value) => value,
                 Err(message) => return Err(failed(abandon(&graph, message), Some(warm_up))),
             };
@@ -96,6 +100,37 @@ impl CudaGraph {
     pub fn replay(&self) {
         #[cfg(feature = "cuda")]
         self.graph.replay();
+    }
+}
+
+thread_local! {
+    /// Whether this thread is recording a graph.
+    static RECORDING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Whether this thread is recording a CUDA graph: work that must not be recorded (an upload
+/// from host memory) checks it. Work the recording hands to another thread (a backward on
+/// torch's autograd thread) is not marked.
+pub fn recording() -> bool {
+    RECORDING.with(|r| r.get())
+}
+
+/// This thread marked as recording while the mark lives.
+#[cfg(feature = "cuda")]
+struct Recording;
+
+#[cfg(feature = "cuda")]
+impl Recording {
+    fn on() -> Self {
+        RECORDING.with(|r| r.set(true));
+        Recording
+    }
+}
+
+#[cfg(feature = "cuda")]
+impl Drop for Recording {
+    fn drop(&mut self) {
+        RECORDING.with(|r| r.set(false));
     }
 }
 
@@ -204,5 +239,22 @@ mod tests {
         assert_eq!(x.sum().into_scalar::<f32>(), 8.0);
         let drawn = Tensor::<1>::random([4], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
         assert_eq!(drawn.dims(), [4], "a draw after the failed capture");
+    }
+
+    /// An upload from host memory inside the recording fails the capture (a replay would read
+    /// that memory after it is reused) and leaves this thread free to upload again.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn an_upload_fails_the_capture() {
+        if !tch::Cuda::is_available() {
+            return;
+        }
+        let _rng = crate::testing::lock_backend_rng();
+        #[allow(deprecated)]
+        let device = Device::libtorch_cuda(0);
+        let failed = CudaGraph::capture(&device, || crate::device::upload(&[2.0], [1], &device).sum()).unwrap_err();
+        assert!(failed.reason.to_string().contains("host upload"), "{}", failed.reason);
+        assert!(!recording());
+        assert_eq!(crate::device::upload(&[3.0], [1], &device).into_scalar::<f32>(), 3.0);
     }
 }

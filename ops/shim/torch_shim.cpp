@@ -146,6 +146,12 @@ extern "C" char *sampo_shim_sync_current_stream(int index) {
     return guarded([&] { at::accelerator::getCurrentStream(static_cast<c10::DeviceIndex>(index)).synchronize(); });
 }
 
+// Torch's deterministic algorithms on or off (warnings, not errors, for ops without one):
+// attention's backward, for one, then takes a path without atomic adds.
+extern "C" char *sampo_shim_set_deterministic(int on) {
+    return guarded([&] { at::globalContext().setDeterministicAlgorithms(on != 0, /*warn_only=*/true); });
+}
+
 static std::vector<at::Tensor> list(tensor *ts, int n) {
     std::vector<at::Tensor> out;
     for (int i = 0; i < n; ++i) out.push_back(*ts[i]);

@@ -137,6 +137,16 @@ pub fn use_side_stream(device: &Device) {
     let _ = device;
 }
 
+/// Asks LibTorch for deterministic algorithms (or no longer): a GPU's attention backward and
+/// scatter-adds then run without atomic adds, so a step repeats bit for bit (tests that compare
+/// two ways of running one step). Elsewhere a no-op: burn's CPU backends are deterministic.
+pub fn deterministic(on: bool) {
+    #[cfg(feature = "tch")]
+    crate::torch::set_deterministic(on);
+    #[cfg(not(feature = "tch"))]
+    let _ = on;
+}
+
 /// Seeds the generator `device` draws from (dropout masks, tensors drawn on it). On a LibTorch
 /// GPU, CUDA's generators are seeded directly as well: after burn's seed alone (torch's
 /// `manual_seed`), two dropouts on an H200 drew independent masks (BENCHMARKS, 2026-12-24).

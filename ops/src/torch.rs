@@ -38,7 +38,7 @@ mod checkpoint;
 pub(crate) mod cuda_graph;
 mod shim;
 pub(crate) use checkpoint::checkpointed;
-pub(crate) use shim::{on_autograd_thread, take_memory_peak};
+pub(crate) use shim::{on_autograd_thread, set_deterministic, take_memory_peak};
 
 /// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).
 type Tracked = Autodiff<LibTorch, NoCheckpointing>;

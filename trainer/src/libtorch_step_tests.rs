@@ -213,7 +213,9 @@ fn cuda_graphs_off_a_gpu_are_refused_and_change_nothing() {
 
 /// On a GPU (the GPU build's `bash bench/gpu.sh test`): 20 steps with the micro-step
 /// recorded and replayed leave the master weights bit for bit where the same steps run as they
-/// are leave them, bf16 and dropout included, and report the same losses.
+/// are leave them, bf16 and dropout included, and report the same losses. Under torch's
+/// deterministic algorithms, so that two runs without a recording agree bit for bit to begin
+/// with (attention's backward adds atomically otherwise).
 #[cfg(feature = "cuda")]
 #[test]
 fn recorded_micro_steps_train_bit_for_bit_as_run_ones() {
@@ -221,10 +223,15 @@ fn recorded_micro_steps_train_bit_for_bit_as_run_ones() {
         return;
     };
     let _rng = crate::lock_backend_rng();
-    let (weights, losses, status) = train_tiny(&device, burn::tensor::FloatDType::BF16, 20, true);
+    sampo_ops::device::deterministic(true);
+    let bf16 = burn::tensor::FloatDType::BF16;
+    let (eager_weights, eager_losses, _) = train_tiny(&device, bf16, 20, false);
+    let (weights, losses, status) = train_tiny(&device, bf16, 20, true);
+    let (again_weights, again_losses, _) = train_tiny(&device, bf16, 20, false);
+    sampo_ops::device::deterministic(false);
+    let differing = |a: &[f32], b: &[f32]| a.iter().zip(b).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+    assert_eq!((differing(&again_weights, &eager_weights), &again_losses), (0, &eager_losses), "two runs without a recording");
     assert_eq!(status, Some(Ok(())), "the micro-step is recorded");
-    let (eager_weights, eager_losses, _) = train_tiny(&device, burn::tensor::FloatDType::BF16, 20, false);
     assert_eq!(losses, eager_losses);
-    let differing = weights.iter().zip(&eager_weights).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
-    assert_eq!(differing, 0, "of {} master weights", weights.len());
+    assert_eq!(differing(&weights, &eager_weights), 0, "of {} master weights", weights.len());
 }

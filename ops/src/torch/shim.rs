@@ -23,6 +23,7 @@ extern "C" {
     fn sampo_shim_take_memory_peak(index: c_int, peak: *mut i64) -> *mut c_char;
     fn sampo_shim_use_side_stream(index: c_int) -> *mut c_char;
     fn sampo_shim_sync_current_stream(index: c_int) -> *mut c_char;
+    fn sampo_shim_set_deterministic(on: c_int) -> *mut c_char;
     fn sampo_shim_rng_state(index: c_int, out: *mut Handle) -> *mut c_char;
     fn sampo_shim_trace_start(cuda: c_int) -> *mut c_char;
     fn sampo_shim_trace_save(path: *const c_char) -> *mut c_char;
@@ -135,6 +136,12 @@ pub(crate) fn use_side_stream(index: usize) {
 pub(crate) fn sync_current_stream(index: usize) {
     // SAFETY: plain values in, an error message or null out.
     check(unsafe { sampo_shim_sync_current_stream(index as c_int) }, "stream sync");
+}
+
+/// Torch's deterministic algorithms on or off, for every device (warnings for ops without one).
+pub(crate) fn set_deterministic(on: bool) {
+    // SAFETY: a plain value in, an error message or null out.
+    check(unsafe { sampo_shim_set_deterministic(on as c_int) }, "deterministic algorithms");
 }
 
 /// Runs `work` on torch's autograd thread for GPU `gpu` (for `None`, the CPU's: this thread),

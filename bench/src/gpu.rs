@@ -198,12 +198,17 @@ fn main() -> anyhow::Result<()> {
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "ranks": world, "step_s": timing.step_s, "forward_s": timing.phases.forward_s, "backward_s": timing.phases.backward_s,
                 "reduce_s": timing.phases.reduce_s, "update_s": timing.phases.update_s,
-                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "checkpointing": cli.checkpointing.to_string(), "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs, "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "checkpointing": cli.checkpointing.to_string(), "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs, "cuda_graph": graph_status(&trainer), "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
                 "train_run": train_run,
             })
         );
     }
     Ok(())
+}
+
+/// Where `--cuda-graphs` stands after the timed steps: `recorded`, why not, or null when off.
+fn graph_status<M: burn::module::Module + Clone>(trainer: &Trainer<'_, M>) -> Option<String> {
+    trainer.cuda_graph().map(|status| status.map_or_else(str::to_string, |()| "recorded".to_string()))
 }
 
 /// What [`time_steps`] measured.
@@ -317,7 +322,7 @@ fn tokenizer_step(cli: &Cli, tok: &TokenizerConfig, optim: &OptimConfig, precisi
                 "impl": "sampo", "stage": "tokenizer", "precision": precision, "batch": batch, "frames": frames, "context": context,
                 "image_size": size, "params": trainer.layout().total, "step_s": timing.step_s, "forward_s": p.forward_s,
                 "backward_s": p.backward_s, "update_s": p.update_s, "frames_per_s": (batch * frames) as f64 / timing.step_s,
-                "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss, "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs,
+                "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss, "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs, "cuda_graph": graph_status(&trainer),
             })
         );
     }

@@ -102,6 +102,11 @@ impl Recording {
         }
     }
 
+    /// Whether a micro-step may be recorded or replayed (asked for, and not refused).
+    pub(crate) fn is_on(&self) -> bool {
+        matches!(self, Recording::Pending | Recording::Ready { .. })
+    }
+
     /// `None` while off or not yet tried, `Ok` once recorded, why not once refused.
     pub(crate) fn status(&self) -> Option<Result<(), &str>> {
         match self {

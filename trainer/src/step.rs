@@ -198,7 +198,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         for (i, batch) in micro_batches.iter().enumerate() {
             // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
             crate::device::seed(&self.device, step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
-            let Ran { step: micro, replayed } = if matches!(self.recording, Recording::Off) {
+            let Ran { step: micro, replayed } = if !self.recording.is_on() {
                 self.profiled_micro_step(&loss, batch, &mut phases, &mut clock)
             } else {
                 let mut recording = std::mem::replace(&mut self.recording, Recording::Off);

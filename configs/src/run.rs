@@ -288,7 +288,9 @@ pub struct TrainConfig {
     /// once, then replay it on each batch copied into its buffers: one launch instead of the
     /// host issuing each of the step's kernels. Where a capture is impossible (a batch whose
     /// shape or prompt masks differ from the recorded one, work that reads back to the host)
-    /// the step runs as without, and the log says why (device = "cuda").
+    /// the step runs as without, and the log says why (device = "cuda"). The recording keeps
+    /// one micro-step's intermediates in a memory pool of its own for the rest of the run,
+    /// beside what torch's allocator caches for the steps run without it.
     #[serde(default)]
     pub cuda_graphs: bool,
     /// Start from another run's model weights (a checkpoint folder, run dir or URL) instead

@@ -47,7 +47,11 @@ extern "C" char *sampo_shim_graph_new(int index, void **out) {
         auto device = static_cast<c10::DeviceIndex>(index);
         c10::DeviceGuard guard(cuda_device(device));
         auto caller = c10::cuda::getCurrentCUDAStream(device);
-        auto side = c10::cuda::getStreamFromPool(/*isHighPriority=*/false, device);
+        // From the high-priority pool, which nothing else draws from: the warm-up's outputs
+        // are read on the caller's stream without torch being told (recordStream), so their
+        // memory, once freed, must not go to another thread's side stream (the batches'
+        // preparation takes its stream from the low-priority pool) while those reads queue.
+        auto side = c10::cuda::getStreamFromPool(/*isHighPriority=*/true, device);
         wait_for(caller, side);
         c10::cuda::setCurrentCUDAStream(side);
         *out = new Graph(side, caller);

@@ -104,8 +104,8 @@ pub fn download<const D: usize>(t: Tensor<D>) -> Vec<f32> {
 pub fn backward(loss: &Tensor<1>) -> burn::tensor::Gradients {
     #[cfg(feature = "tch")]
     if let Some(gpu) = crate::torch::gpu_of(&loss.device()) {
-        let loss = loss.clone();
-        return crate::torch::on_autograd_thread(Some(gpu), move || loss.backward());
+        let (loss, recording) = (loss.clone(), crate::graph::recording());
+        return crate::torch::on_autograd_thread(Some(gpu), move || crate::graph::marked(recording, || loss.backward()));
     }
     loss.backward()
 }

@@ -75,11 +75,7 @@ impl CudaGraph {
             if let Err(message) = graph.begin() {
                 return Err(failed(abandon(&graph, message), Some(warm_up)));
             }
-            let recorded = {
-                let _recording = Recording::on();
-                run()
-            };
-            let output = match recorded {
+            let output = match marked(true, run) {
                 Ok(value) => value,
                 Err(message) => return Err(failed(abandon(&graph, message), Some(warm_up))),
             };
@@ -109,29 +105,22 @@ thread_local! {
 }
 
 /// Whether this thread is recording a CUDA graph: work that must not be recorded (an upload
-/// from host memory) checks it. Work the recording hands to another thread (a backward on
-/// torch's autograd thread) is not marked.
+/// from host memory) checks it. A backward the recording hands to torch's autograd thread
+/// carries the mark there ([`crate::device::backward`]).
 pub fn recording() -> bool {
     RECORDING.with(|r| r.get())
 }
 
-/// This thread marked as recording while the mark lives.
-#[cfg(feature = "cuda")]
-struct Recording;
-
-#[cfg(feature = "cuda")]
-impl Recording {
-    fn on() -> Self {
-        RECORDING.with(|r| r.set(true));
-        Recording
+/// `work` with this thread marked as recording a graph, or not, while it runs.
+pub(crate) fn marked<T>(on: bool, work: impl FnOnce() -> T) -> T {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            RECORDING.with(|r| r.set(self.0));
+        }
     }
-}
-
-#[cfg(feature = "cuda")]
-impl Drop for Recording {
-    fn drop(&mut self) {
-        RECORDING.with(|r| r.set(false));
-    }
+    let _restore = Restore(RECORDING.with(|r| r.replace(on)));
+    work()
 }
 
 /// Whether `device` is a LibTorch GPU, where a graph can be captured in the GPU build.

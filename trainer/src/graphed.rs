@@ -24,19 +24,26 @@ pub trait GraphInput: Sized {
     /// The batch in buffers of its own, for a recording to read; why not, where this batch
     /// cannot be recorded.
     fn static_copy(&self) -> Result<Self, String> {
-        Err("this kind of micro-batch has no device buffers to record from".into())
+        Err(NO_BUFFERS.into())
     }
 
     /// Copies `from` into these buffers; why not, with nothing copied, where it does not fit
     /// (another shape, or host-side content the recording baked in).
     fn refill(&self, from: &Self) -> Result<(), String> {
         let _ = from;
-        Err("this kind of micro-batch has no device buffers to record from".into())
+        Err(NO_BUFFERS.into())
     }
 }
 
+/// Why a batch without [`GraphInput`]'s methods cannot be recorded.
+const NO_BUFFERS: &str = "this kind of micro-batch has no device buffers to record from";
+
+// The unit tests' micro-batches: host values, never recorded.
+#[cfg(test)]
 impl GraphInput for () {}
+#[cfg(test)]
 impl GraphInput for f32 {}
+#[cfg(test)]
 impl<T> GraphInput for Vec<T> {}
 
 /// What one micro-step leaves for the step: its loss (f32, one element, outside autodiff), its
@@ -49,7 +56,7 @@ pub(crate) struct MicroStep {
 }
 
 /// The recorded micro-step, or why there is none.
-pub(crate) enum Recording {
+pub(crate) enum StepGraph {
     /// Not asked for.
     Off,
     /// To be recorded at the next micro-batch of a step after the first (the first sets up
@@ -65,30 +72,30 @@ pub(crate) enum Recording {
 /// A micro-step's result and whether it lives in a recording's buffers, which the next replay
 /// writes over.
 pub(crate) struct Ran {
-    pub step: MicroStep,
+    pub micro_step: MicroStep,
     pub replayed: bool,
 }
 
-impl Recording {
+impl StepGraph {
     /// `work` on `batch`: replayed where the recording fits the batch, recorded where one is
     /// pending and `steps_run` says the first step is done, run as it is otherwise. A failure
     /// to record is logged once, and every later micro-step runs as it is.
     pub(crate) fn run<B: GraphInput + 'static>(&mut self, device: &Device, steps_run: u64, batch: &B, work: impl Fn(&B) -> MicroStep) -> Ran {
-        let eager = |step| Ran { step, replayed: false };
+        let eager = |micro_step| Ran { micro_step, replayed: false };
         match self {
-            Recording::Off | Recording::Refused(_) => eager(work(batch)),
-            Recording::Pending if steps_run == 0 => eager(work(batch)),
-            Recording::Pending => {
+            StepGraph::Off | StepGraph::Refused(_) => eager(work(batch)),
+            StepGraph::Pending if steps_run == 0 => eager(work(batch)),
+            StepGraph::Pending => {
                 let (recording, step) = record(device, batch, work);
                 *self = recording;
                 eager(step)
             }
-            Recording::Ready { graph, input, output, misfits } => {
+            StepGraph::Ready { graph, input, output, misfits } => {
                 let fits = input.downcast_ref::<B>().ok_or_else(|| "a micro-batch of another kind".to_string()).and_then(|input| input.refill(batch));
                 match fits {
                     Ok(()) => {
                         graph.replay();
-                        Ran { step: output.clone(), replayed: true }
+                        Ran { micro_step: output.clone(), replayed: true }
                     }
                     Err(why) => {
                         if *misfits == 0 {
@@ -102,24 +109,25 @@ impl Recording {
         }
     }
 
-    /// Whether a micro-step may be recorded or replayed (asked for, and not refused).
-    pub(crate) fn is_on(&self) -> bool {
-        matches!(self, Recording::Pending | Recording::Ready { .. })
+    /// Whether the micro-step after `steps_run` steps may be recorded or replayed: asked for,
+    /// not refused, and past the first step.
+    pub(crate) fn is_on(&self, steps_run: u64) -> bool {
+        matches!(self, StepGraph::Pending if steps_run > 0) || matches!(self, StepGraph::Ready { .. })
     }
 
     /// `None` while off or not yet tried, `Ok` once recorded, why not once refused.
     pub(crate) fn status(&self) -> Option<Result<(), &str>> {
         match self {
-            Recording::Off | Recording::Pending => None,
-            Recording::Ready { .. } => Some(Ok(())),
-            Recording::Refused(why) => Some(Err(why)),
+            StepGraph::Off | StepGraph::Pending => None,
+            StepGraph::Ready { .. } => Some(Ok(())),
+            StepGraph::Refused(why) => Some(Err(why)),
         }
     }
 
     /// Drops a recording (new weight buffers); the next step records again.
     pub(crate) fn invalidate(&mut self) {
-        if matches!(self, Recording::Ready { .. }) {
-            *self = Recording::Pending;
+        if matches!(self, StepGraph::Ready { .. }) {
+            *self = StepGraph::Pending;
         }
     }
 }
@@ -127,10 +135,10 @@ impl Recording {
 /// Records `work` on a copy of `batch`: the recording, or `Refused` with the reason logged;
 /// and the micro-step's result, from the capture's warm-up (the work run as it is) or from
 /// running it where the capture never got that far.
-fn record<B: GraphInput + 'static>(device: &Device, batch: &B, work: impl Fn(&B) -> MicroStep) -> (Recording, MicroStep) {
+fn record<B: GraphInput + 'static>(device: &Device, batch: &B, work: impl Fn(&B) -> MicroStep) -> (StepGraph, MicroStep) {
     let refused = |why: String| {
         tracing::warn!("train.cuda_graphs: micro-steps run without a CUDA graph: {why}");
-        Recording::Refused(why)
+        StepGraph::Refused(why)
     };
     let input = match batch.static_copy() {
         Ok(input) => input,
@@ -139,7 +147,7 @@ fn record<B: GraphInput + 'static>(device: &Device, batch: &B, work: impl Fn(&B)
     match CudaGraph::capture(device, || work(&input)) {
         Ok(captured) => {
             tracing::info!("train.cuda_graphs: the micro-step is recorded; later micro-batches of its shape replay it");
-            let recording = Recording::Ready { graph: captured.graph, input: Box::new(input), output: captured.output, misfits: 0 };
+            let recording = StepGraph::Ready { graph: captured.graph, input: Box::new(input), output: captured.output, misfits: 0 };
             (recording, captured.warm_up)
         }
         Err(failed) => {
@@ -175,37 +183,40 @@ const PROMPT_MASK: &str = "motion prompts: the attention mask that withholds a p
 
 impl GraphInput for TransformerBatch {
     fn static_copy(&self) -> Result<Self, String> {
-        if self.prompt.is_some() {
+        // Every field named, so a new one cannot be left out of the recording's buffers.
+        let TransformerBatch { context_f_hat, teacher_forcing, actions, targets, rewards, prompt } = self;
+        if prompt.is_some() {
             return Err(PROMPT_MASK.into());
         }
         Ok(TransformerBatch {
-            context_f_hat: own(&self.context_f_hat),
-            teacher_forcing: own(&self.teacher_forcing),
-            actions: own(&self.actions),
-            targets: own(&self.targets),
-            rewards: self.rewards.as_ref().map(own),
+            context_f_hat: own(context_f_hat),
+            teacher_forcing: own(teacher_forcing),
+            actions: own(actions),
+            targets: own(targets),
+            rewards: rewards.as_ref().map(own),
             prompt: None,
         })
     }
 
     fn refill(&self, from: &Self) -> Result<(), String> {
+        let TransformerBatch { context_f_hat, teacher_forcing, actions, targets, rewards, prompt: _ } = self;
         if from.prompt.is_some() {
             return Err(PROMPT_MASK.into());
         }
-        same_shape("context codes", &self.context_f_hat, &from.context_f_hat)?;
-        same_shape("teacher-forcing codes", &self.teacher_forcing, &from.teacher_forcing)?;
-        same_shape("actions", &self.actions, &from.actions)?;
-        same_shape("targets", &self.targets, &from.targets)?;
-        match (&self.rewards, &from.rewards) {
+        same_shape("context codes", context_f_hat, &from.context_f_hat)?;
+        same_shape("teacher-forcing codes", teacher_forcing, &from.teacher_forcing)?;
+        same_shape("actions", actions, &from.actions)?;
+        same_shape("targets", targets, &from.targets)?;
+        match (rewards, &from.rewards) {
             (Some(to), Some(from)) => same_shape("rewards", to, from)?,
             (None, None) => {}
             _ => return Err("rewards in one micro-batch and not in the recorded one".into()),
         }
-        fill(&self.context_f_hat, &from.context_f_hat);
-        fill(&self.teacher_forcing, &from.teacher_forcing);
-        fill(&self.actions, &from.actions);
-        fill(&self.targets, &from.targets);
-        if let (Some(to), Some(from)) = (&self.rewards, &from.rewards) {
+        fill(context_f_hat, &from.context_f_hat);
+        fill(teacher_forcing, &from.teacher_forcing);
+        fill(actions, &from.actions);
+        fill(targets, &from.targets);
+        if let (Some(to), Some(from)) = (rewards, &from.rewards) {
             fill(to, from);
         }
         Ok(())
@@ -215,8 +226,9 @@ impl GraphInput for TransformerBatch {
 impl GraphInput for TokenizerBatch {
     /// The frames and any replaced codes (the loss reads no prompt).
     fn static_copy(&self) -> Result<Self, String> {
-        let replaced_codes = self.replaced_codes.as_ref().map(|codes| codes.iter().map(own).collect());
-        Ok(TokenizerBatch { clips: ClipTensors { frames: own(&self.clips.frames), prompts: None }, replaced_codes })
+        let TokenizerBatch { clips: ClipTensors { frames, prompts: _ }, replaced_codes } = self;
+        let replaced_codes = replaced_codes.as_ref().map(|codes| codes.iter().map(own).collect());
+        Ok(TokenizerBatch { clips: ClipTensors { frames: own(frames), prompts: None }, replaced_codes })
     }
 
     fn refill(&self, from: &Self) -> Result<(), String> {

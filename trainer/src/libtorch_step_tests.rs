@@ -223,12 +223,19 @@ fn recorded_micro_steps_train_bit_for_bit_as_run_ones() {
         return;
     };
     let _rng = crate::lock_backend_rng();
+    /// Torch's deterministic algorithms while it lives, whatever the test's outcome.
+    struct Deterministic;
+    impl Drop for Deterministic {
+        fn drop(&mut self) {
+            sampo_ops::device::deterministic(false);
+        }
+    }
     sampo_ops::device::deterministic(true);
+    let _deterministic = Deterministic;
     let bf16 = burn::tensor::FloatDType::BF16;
     let (eager_weights, eager_losses, _) = train_tiny(&device, bf16, 20, false);
     let (weights, losses, status) = train_tiny(&device, bf16, 20, true);
     let (again_weights, again_losses, _) = train_tiny(&device, bf16, 20, false);
-    sampo_ops::device::deterministic(false);
     let differing = |a: &[f32], b: &[f32]| a.iter().zip(b).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
     assert_eq!((differing(&again_weights, &eager_weights), &again_losses), (0, &eager_losses), "two runs without a recording");
     assert_eq!(status, Some(Ok(())), "the micro-step is recorded");

@@ -17,7 +17,7 @@ use sampo_ops::adamw::{clip_factor, Clipping};
 
 use crate::collective::Collective;
 use crate::flat::{self, ParamLayout};
-use crate::graphed::{GraphInput, MicroStep, Ran, Recording};
+use crate::graphed::{GraphInput, MicroStep, Ran, StepGraph};
 use crate::optim::FlatAdamW;
 use crate::parts::{readable, LossParts};
 
@@ -90,8 +90,9 @@ pub struct Trainer<'c, M> {
     /// Run the backward on this thread even on a GPU, where `sampo_ops::device::backward`
     /// moves it to torch's autograd thread (benchmarks only: the comparison).
     pub backward_in_caller: bool,
-    /// The micro-step as a CUDA graph, where asked for ([`Trainer::use_cuda_graphs`]).
-    recording: Recording,
+    /// The micro-step as a CUDA graph, where asked for ([`Trainer::use_cuda_graphs`]); taken
+    /// out while a step records or replays it, which reads the rest of the trainer.
+    graph: StepGraph,
     /// Steps this trainer has taken.
     steps_run: u64,
 }
@@ -116,7 +117,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
             device: device.clone().autodiff(),
             profile: false,
             backward_in_caller: false,
-            recording: Recording::Off,
+            graph: StepGraph::Off,
             steps_run: 0,
         }
     }
@@ -125,7 +126,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// every micro-batch that fits (`train.cuda_graphs`); where it cannot be recorded, the
     /// log says why once and the steps run as they are.
     pub fn use_cuda_graphs(&mut self, on: bool) {
-        self.recording = if on { Recording::Pending } else { Recording::Off };
+        self.graph = if on { StepGraph::Pending } else { StepGraph::Off };
     }
 
     /// Continues from a checkpoint's master weights and moments.
@@ -137,7 +138,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
     /// Where [`Trainer::use_cuda_graphs`] stands: `None` while off or not yet tried (the
     /// first step runs as it is), `Ok` once the micro-step is recorded, why not once refused.
     pub fn cuda_graph(&self) -> Option<Result<(), &str>> {
-        self.recording.status()
+        self.graph.status()
     }
 
     /// The model with the current weights.
@@ -166,7 +167,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
 
     /// The model's parameters as views of a new cast of the master weights.
     fn rescatter(&mut self) {
-        self.recording.invalidate();
+        self.graph.invalidate();
         let model = self.model.take().expect("a model between steps");
         self.weights = self.optimizer.master.clone().cast(self.settings.dtype);
         self.model = Some(flat::scatter_views(model, &self.weights));
@@ -198,18 +199,18 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         for (i, batch) in micro_batches.iter().enumerate() {
             // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
             crate::device::seed(&self.device, step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
-            let Ran { step: micro, replayed } = if !self.recording.is_on() {
+            let Ran { micro_step: micro, replayed } = if !self.graph.is_on(self.steps_run) {
                 self.profiled_micro_step(&loss, batch, &mut phases, &mut clock)
             } else {
-                let mut recording = std::mem::replace(&mut self.recording, Recording::Off);
+                let mut graph = std::mem::replace(&mut self.graph, StepGraph::Off);
                 let this = &*self;
                 let micro_step = |b: &B| {
                     let (value, parts, loss) = this.forward(&loss, b);
                     MicroStep { loss, grad: this.backward(value), parts }
                 };
-                let ran = recording.run(&this.device, this.steps_run, batch, micro_step);
-                self.recording = recording;
-                phases.backward_s += clock.lap(Some(&ran.step.grad));
+                let ran = graph.run(&this.device, this.steps_run, batch, micro_step);
+                self.graph = graph;
+                phases.backward_s += clock.lap(Some(&ran.micro_step.grad));
                 ran
             };
             // The next replay writes over a replayed micro-step's buffers.
@@ -265,7 +266,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         phases.forward_s += clock.lap(Some(&loss));
         let grad = self.backward(value);
         phases.backward_s += clock.lap(Some(&grad));
-        Ran { step: MicroStep { loss, grad, parts }, replayed: false }
+        Ran { micro_step: MicroStep { loss, grad, parts }, replayed: false }
     }
 }
 

@@ -73,6 +73,11 @@ pub struct Lpips {
     trunk: Trunk,
     convs: Vec<(Tensor<4>, Tensor<1>)>,
     heads: Vec<Tensor<4>>,
+    /// The per-channel shift and scale that take `[-1, 1]` images to the trunk's inputs,
+    /// `[1, 3, 1, 1]` each: made once, so a distance uploads nothing (a CUDA graph of a
+    /// tokenizer step cannot record an upload).
+    shift: Tensor<4>,
+    scale: Tensor<4>,
 }
 
 impl Lpips {
@@ -91,7 +96,9 @@ impl Lpips {
             .map(|i| Ok((w.conv_kernel(&format!("{prefix}/Conv_{i}/kernel"), device)?, w.tensor(&format!("{prefix}/Conv_{i}/bias"), device)?)))
             .collect::<Result<_, WeightsError>>()?;
         let heads = (0..5).map(|i| w.conv_kernel(&format!("NetLinLayer_{i}/Conv_0/kernel"), device)).collect::<Result<_, _>>()?;
-        Ok(Lpips { trunk, convs, heads })
+        let shift = upload(&[-0.030, -0.088, -0.188], [1, 3, 1, 1], device);
+        let scale = upload(&[0.458, 0.448, 0.450], [1, 3, 1, 1], device);
+        Ok(Lpips { trunk, convs, heads, shift, scale })
     }
 
     /// The trunk the weights are for.
@@ -122,9 +129,7 @@ impl Lpips {
     /// `a, b: [batch, 3, H, W]` in `[-1, 1]` → `[batch]`
     pub fn distance(&self, a: Tensor<4>, b: Tensor<4>) -> Tensor<1> {
         let device = a.device();
-        let shift = upload(&[-0.030, -0.088, -0.188], [1, 3, 1, 1], &device);
-        let scale = upload(&[0.458, 0.448, 0.450], [1, 3, 1, 1], &device);
-        let prep = |x: Tensor<4>| (x - shift.clone()) / scale.clone();
+        let prep = |x: Tensor<4>| (x - self.shift.clone()) / self.scale.clone();
         let (fa, fb) = (self.features(prep(a)), self.features(prep(b)));
         let batch = fa[0].dims()[0];
         let mut total = Tensor::<1>::zeros([batch], &device);

@@ -4,7 +4,16 @@
 //! Both match PyTorch's `F.interpolate`: `mode="area"` (≡ adaptive average pooling) and
 //! `mode="bicubic", align_corners=False` (Keys kernel, A = −0.75, border taps clamped).
 
+use std::sync::Mutex;
+
 use burn::prelude::*;
+
+/// Which resize a weight matrix is for.
+#[derive(Clone, Copy, PartialEq)]
+enum Kind {
+    Area,
+    Bicubic,
+}
 
 /// Row-major `[out, in]` weights of adaptive average pooling from `n_in` to `n_out` cells:
 /// output `i` averages inputs `floor(i·in/out) .. ceil((i+1)·in/out)`.
@@ -43,15 +52,37 @@ pub(crate) fn bicubic_weights(n_in: usize, n_out: usize) -> Vec<f32> {
     w
 }
 
-/// Applies `[out_h, h]` and `[out_w, w]` weights to the last two axes.
+/// The `[n_out, n_in]` weights of `kind` on `device`, uploaded the first time and kept: a
+/// quantiser resizes at the same few sizes in every forward, so after the first it uploads
+/// nothing (no staging for the host while the GPU waits, and nothing a CUDA graph of the step
+/// could not record). Kept by device and autodiff flag, which burn's `Device` equality does
+/// not tell apart.
+fn weights(kind: Kind, n_in: usize, n_out: usize, device: &Device) -> Tensor<2> {
+    type Key = (Kind, usize, usize, Device, bool);
+    static KEPT: Mutex<Vec<(Key, Tensor<2>)>> = Mutex::new(Vec::new());
+    let key = (kind, n_in, n_out, device.clone(), device.is_autodiff());
+    let mut kept = KEPT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    if let Some((_, w)) = kept.iter().find(|(k, _)| *k == key) {
+        return w.clone();
+    }
+    let values = match kind {
+        Kind::Area => area_weights(n_in, n_out),
+        Kind::Bicubic => bicubic_weights(n_in, n_out),
+    };
+    let w = crate::device::upload(&values, [n_out, n_in], device);
+    kept.push((key, w.clone()));
+    w
+}
+
+/// Applies `kind`'s weights to the last two axes.
 ///
 /// # Shapes
 /// `x: [batch, channels, h, w]` → `[batch, channels, out_h, out_w]`
-fn resize_separable(x: Tensor<4>, w_h: Vec<f32>, w_w: Vec<f32>, out: [usize; 2]) -> Tensor<4> {
+fn resize_separable(x: Tensor<4>, kind: Kind, out: [usize; 2]) -> Tensor<4> {
     let [b, c, h, w] = x.dims();
     let device = x.device();
-    let w_h = crate::device::upload(&w_h, [out[0], h], &device);
-    let w_w = crate::device::upload(&w_w, [out[1], w], &device);
+    let w_h = weights(kind, h, out[0], &device);
+    let w_w = weights(kind, w, out[1], &device);
     let x = x.reshape([b * c * h, w]).matmul(w_w.transpose()); // [b·c·h, out_w]
     let x = x.reshape([b, c, h, out[1]]).swap_dims(2, 3).reshape([b * c * out[1], h]);
     let x = x.matmul(w_h.transpose()); // [b·c·out_w, out_h]
@@ -67,7 +98,7 @@ pub fn area_resize(x: Tensor<4>, size: usize) -> Tensor<4> {
     if h == size && w == size {
         return x;
     }
-    resize_separable(x, area_weights(h, size), area_weights(w, size), [size, size])
+    resize_separable(x, Kind::Area, [size, size])
 }
 
 /// Bicubic resize (A = −0.75, `align_corners=False`) to `size × size`; identity when sizes match.
@@ -79,7 +110,7 @@ pub fn bicubic_resize(x: Tensor<4>, size: usize) -> Tensor<4> {
     if h == size && w == size {
         return x;
     }
-    resize_separable(x, bicubic_weights(h, size), bicubic_weights(w, size), [size, size])
+    resize_separable(x, Kind::Bicubic, [size, size])
 }
 
 #[cfg(test)]
@@ -105,6 +136,19 @@ mod tests {
         }
         let got = bicubic_resize(fx.float::<4>("resize.x"), 5);
         assert_close("bicubic 16->5", got, fx.float::<4>("resize.bicubic_down_5"), 1e-5);
+    }
+
+    /// After the first resize at given sizes on a device, the same resize uploads nothing: it
+    /// runs where an upload would panic (while a CUDA graph records), and a resize at new
+    /// sizes there does panic.
+    #[test]
+    fn a_resize_uploads_its_weights_once() {
+        let x = || Tensor::<4>::ones([1, 1, 7, 7], &Device::flex());
+        let first = area_resize(x(), 3);
+        let again = crate::graph::marked(true, || area_resize(x(), 3));
+        assert_eq!(again.to_data(), first.to_data());
+        let fresh = std::panic::catch_unwind(|| crate::graph::marked(true, || bicubic_resize(x(), 4)));
+        assert!(fresh.is_err(), "a resize at new sizes uploads its weights");
     }
 
     #[test]

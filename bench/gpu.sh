@@ -310,17 +310,20 @@ max-batch)
     # this GPU, with every activation kept and with the blocks checkpointed: ours
     # (train.activation_checkpointing) beside PyTorch's (torch.utils.checkpoint), each try a
     # process of its own (bench/python/max_batch.py: a prediction from the peaks at batch 8 and
-    # 16, then a bracket, bisected to within 2 %). SIZES picks the sizes (default S B L).
+    # 16, then a bracket, bisected to within 2 %). SIZES picks the sizes (default S B L);
+    # LABELS, an extended regex over the searches' labels ("sampo S none", "pytorch L
+    # blocks", ...), picks searches, so a table can be filled over several calls.
     out="${2:-runs/gpu_max_batch}"
     on_gpu "$out"
     : > "$out/results.jsonl"
+    wanted() { [ -z "${LABELS:-}" ] || grep -qxE "$LABELS" <<< "$1"; }
     for size in ${SIZES:-S B L}; do
         depth=$(sed -n 's/^depth *= *\([0-9]*\).*/\1/p' "configs/model/$size.toml")
         for ckpt in none blocks; do
-            "$py" bench/python/max_batch.py --resolution 0.02 --label "sampo $size $ckpt" -- bench/bin/bench-gpu --device cuda:0 --sizes "$size" \
-                --precision bf16 --frames 16 --steps 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
-            "$py" bench/python/max_batch.py --resolution 0.02 --label "pytorch $size $ckpt" -- "$py" bench/python/torch_step.py --depth "$depth" \
-                --frames 16 --steps 1 --warmup 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
+            wanted "sampo $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 --label "sampo $size $ckpt" -- bench/bin/bench-gpu \
+                --device cuda:0 --sizes "$size" --precision bf16 --frames 16 --steps 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
+            wanted "pytorch $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 --label "pytorch $size $ckpt" -- "$py" bench/python/torch_step.py \
+                --depth "$depth" --frames 16 --steps 1 --warmup 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
         done
     done
     ;;

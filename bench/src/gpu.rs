@@ -247,7 +247,11 @@ fn time_steps<M: burn::module::Module + Clone, B: sampo_trainer::GraphInput + 's
     for _ in 0..steps.clamp(1, 3) {
         run(trainer)?;
     }
-    sampo_ops::device::take_memory_peak(gpu_spec, local_rank);
+    // A replay allocates nothing: a recorded step's intermediates were allocated while it
+    // was recorded, in the warm-up, so its peak keeps the warm-up's.
+    if trainer.cuda_graph() != Some(Ok(())) {
+        sampo_ops::device::take_memory_peak(gpu_spec, local_rank);
+    }
     let start = Instant::now();
     let mut last_loss = 0.0;
     for _ in 0..steps {

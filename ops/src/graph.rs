@@ -183,18 +183,21 @@ mod tests {
         assert_eq!(failed.warm_up, None, "nothing ran");
     }
 
+    /// GPU 0 on LibTorch, where the machine has one (the GPU tests pass without one).
+    #[cfg(feature = "cuda")]
+    fn gpu() -> Option<Device> {
+        #[allow(deprecated)]
+        tch::Cuda::is_available().then(|| Device::libtorch_cuda(0))
+    }
+
     /// On a GPU (the GPU build's `bash bench/gpu.sh test`): replaying a captured chain of
     /// kernels on refilled input gives what running it gives, bit for bit, and the warm-up's
     /// result is that of the input at capture time.
     #[cfg(feature = "cuda")]
     #[test]
     fn replays_equal_running_the_work() {
-        if !tch::Cuda::is_available() {
-            return;
-        }
+        let Some(device) = gpu() else { return };
         let _rng = crate::testing::lock_backend_rng();
-        #[allow(deprecated)]
-        let device = Device::libtorch_cuda(0);
         let weight = Tensor::<2>::random([64, 64], burn::tensor::Distribution::Normal(0.0, 0.1), &device);
         let work = |x: &Tensor<2>| burn::tensor::activation::gelu(x.clone().matmul(weight.clone())).exp().sum_dim(1);
         let input = Tensor::<2>::random([32, 64], burn::tensor::Distribution::Normal(0.0, 1.0), &device);
@@ -215,12 +218,8 @@ mod tests {
     #[cfg(feature = "cuda")]
     #[test]
     fn a_read_back_fails_the_capture_cleanly() {
-        if !tch::Cuda::is_available() {
-            return;
-        }
+        let Some(device) = gpu() else { return };
         let _rng = crate::testing::lock_backend_rng();
-        #[allow(deprecated)]
-        let device = Device::libtorch_cuda(0);
         let x = Tensor::<1>::ones([8], &device);
         let failed = CudaGraph::capture(&device, || x.clone().sum().into_scalar::<f32>()).unwrap_err();
         assert!(matches!(failed.reason, GraphError::Capture(_)), "{}", failed.reason);
@@ -235,12 +234,8 @@ mod tests {
     #[cfg(feature = "cuda")]
     #[test]
     fn an_upload_fails_the_capture() {
-        if !tch::Cuda::is_available() {
-            return;
-        }
+        let Some(device) = gpu() else { return };
         let _rng = crate::testing::lock_backend_rng();
-        #[allow(deprecated)]
-        let device = Device::libtorch_cuda(0);
         let failed = CudaGraph::capture(&device, || crate::device::upload(&[2.0], [1], &device).sum()).unwrap_err();
         assert!(failed.reason.to_string().contains("host upload"), "{}", failed.reason);
         assert!(!recording());

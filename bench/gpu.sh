@@ -179,8 +179,9 @@ dry-run)
 test)
     torch_libs
     bench/bin/ops-tests torch:: checkpoint:: graph:: attention::
-    # The trainer's tests read configs/ from the repository they run in.
-    SAMPO_REPO="$PWD" bench/bin/trainer-tests libtorch_step_tests
+    # The trainer's tests read configs/ from the repository they run in; the bit-for-bit one
+    # runs under torch's deterministic algorithms, which want cuBLAS's fixed workspaces.
+    SAMPO_REPO="$PWD" CUBLAS_WORKSPACE_CONFIG=:4096:8 bench/bin/trainer-tests libtorch_step_tests
     ;;
 all)
     # The step's whole record in one call, most telling first (each part goes on when one

@@ -9,7 +9,11 @@ autocast, f32 master weights, fused AdamW, SDPA with the boolean block mask.
 `--checkpointing blocks` wraps each block in torch.utils.checkpoint (non-reentrant), as a
 researcher short of memory would.
 
-usage: python3 torch_step.py --depth 12 --batch 16 [--steps 20] [--compile] [--precision bf16|f32] [--checkpointing none|blocks]
+`--compile-mode reduce-overhead` is torch.compile's CUDA-graph mode (the model's forward and
+backward replayed as graphs), the peer of our `--cuda-graphs`.
+
+usage: python3 torch_step.py --depth 12 --batch 16 [--steps 20] [--compile [--compile-mode default|reduce-overhead]]
+       [--precision bf16|f32] [--checkpointing none|blocks]
 prints one JSON line: tokens/s, step time, peak memory, FLOPs per step.
 """
 
@@ -32,6 +36,7 @@ p.add_argument("--steps", type=int, default=20)
 p.add_argument("--warmup", type=int, default=5)
 p.add_argument("--trace", help="a path: the Chrome trace of 3 more steps under torch.profiler")
 p.add_argument("--compile", action="store_true")
+p.add_argument("--compile-mode", choices=["default", "reduce-overhead"], default="default")
 p.add_argument("--device", default="cuda")
 # f32 for a CPU without bf16 arithmetic, where autocast emulates it (and ours runs f32).
 p.add_argument("--precision", choices=["bf16", "f32"], default="bf16")
@@ -87,7 +92,8 @@ scale_of = torch.cat([torch.full((s * s,), i) for i, s in enumerate(SCALES)]).re
 model = Sampo().to(dev)
 params = sum(p.numel() for p in model.parameters())
 opt = torch.optim.AdamW(model.parameters(), lr=1e-4, betas=(0.9, 0.95), weight_decay=0.05, fused=dev.startswith("cuda"))
-step_model = torch.compile(model) if args.compile else model
+step_model = torch.compile(model, mode=args.compile_mode) if args.compile else model
+graphed = args.compile and args.compile_mode == "reduce-overhead"
 
 B = args.batch
 g = torch.Generator(device=dev).manual_seed(0)
@@ -99,6 +105,9 @@ targets = torch.randint(0, VOCAB, (B, TF * N), device=dev, generator=g)
 
 def step(mark):
     """One training step (see time_training_step)."""
+    if graphed:
+        # A new iteration: the graphs' outputs of the step before may be written over.
+        torch.compiler.cudagraph_mark_step_begin()
     with torch.autocast(dev.split(":")[0], dtype=torch.bfloat16, enabled=args.precision == "bf16"):
         logits = step_model(ctx, tf, actions, allowed)
     nll = F.cross_entropy(logits.float().reshape(-1, VOCAB), targets.reshape(-1), reduction="none").view(B, TF * N)
@@ -114,5 +123,5 @@ flops = 6 * matmul_params * B * L + 3 * 4 * D * B * L * L * W
 print(json.dumps({
     "impl": "pytorch", "torch": torch.__version__, "gpu": torch.cuda.get_device_name() if dev.startswith("cuda") else dev, "depth": D, "batch": B,
     "seq_len": L, "params": params, "step_s": dt, "forward_s": phases[0], "backward_s": phases[1], "update_s": phases[2], "tokens_per_s": B * L / dt, "flops_per_step": flops,
-    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss, "compile": args.compile, "precision": args.precision, "checkpointing": args.checkpointing,
+    "peak_mem_gb": torch.cuda.max_memory_allocated() / 1e9 if dev.startswith("cuda") else None, "loss": loss, "compile": args.compile, "compile_mode": args.compile_mode if args.compile else None, "precision": args.precision, "checkpointing": args.checkpointing,
 }))

@@ -7,11 +7,11 @@
 use std::sync::{Arc, Mutex};
 
 use burn::prelude::*;
+use sampo_ops::kept::{kept, On, Shelf};
 use sampo_ops::mask::SequenceMask;
 
 /// The constants a model has made so far, on each device it ran on (a device and its
-/// autodiff version apart: burn's `Device` equality does not tell them apart); shared by its
-/// clones.
+/// autodiff version apart: [`On`]); shared by its clones.
 #[derive(Clone, Default)]
 pub struct Constants(Arc<Mutex<Kept>>);
 
@@ -23,19 +23,6 @@ struct Kept {
     ids: Shelf<(IdRow, On), Tensor<2, Int>>,
     /// By the prefix length, the future frames and the device.
     masks: Shelf<(usize, usize, On), SequenceMask>,
-}
-
-/// Values by key, looked up in order (a model keeps a handful).
-type Shelf<K, V> = Vec<(K, V)>;
-
-/// A device, and whether tensors on it are autodiff's.
-#[derive(Clone, PartialEq)]
-struct On(Device, bool);
-
-impl On {
-    fn of(device: &Device) -> Self {
-        On(device.clone(), device.is_autodiff())
-    }
 }
 
 /// Which row of level ids.
@@ -80,16 +67,6 @@ impl std::fmt::Debug for Constants {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str("Constants")
     }
-}
-
-/// The value kept under `key`, made by `make` and kept if there is none yet.
-fn kept<K: PartialEq, V: Clone>(list: &mut Shelf<K, V>, key: K, make: impl FnOnce() -> V) -> V {
-    if let Some((_, value)) = list.iter().find(|(k, _)| *k == key) {
-        return value.clone();
-    }
-    let value = make();
-    list.push((key, value.clone()));
-    value
 }
 
 /// Fixed 1-D sine-cosine embedding of frame indices `frames`, `[len, width]`.

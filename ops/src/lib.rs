@@ -23,6 +23,7 @@
 //! - [`trace`]: a Chrome trace of what torch runs (its profiler), to compare steps kernel by kernel.
 //! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`),
 //!   and host data uploaded to it without draining a GPU's queue.
+//! - [`kept`]: device tables made once from host values and kept by a key naming the device.
 //!
 //! With the `tch` feature, attention, layer norm, linear layers and dropout run as torch's fused
 //! kernels on the LibTorch backend, and group norm, SiLU and 2-D convolution on its GPU
@@ -43,6 +44,7 @@ pub mod conv;
 pub mod device;
 pub mod dropout;
 pub mod graph;
+pub mod kept;
 pub mod linear;
 pub mod loss;
 pub mod mask;

@@ -8,6 +8,8 @@ use std::sync::Mutex;
 
 use burn::prelude::*;
 
+use crate::kept::{kept, On, Shelf};
+
 /// Which resize a weight matrix is for.
 #[derive(Clone, Copy, PartialEq)]
 enum Kind {
@@ -55,23 +57,17 @@ pub(crate) fn bicubic_weights(n_in: usize, n_out: usize) -> Vec<f32> {
 /// The `[n_out, n_in]` weights of `kind` on `device`, uploaded the first time and kept: a
 /// quantiser resizes at the same few sizes in every forward, so after the first it uploads
 /// nothing (no staging for the host while the GPU waits, and nothing a CUDA graph of the step
-/// could not record). Kept by device and autodiff flag, which burn's `Device` equality does
-/// not tell apart.
+/// could not record).
 fn weights(kind: Kind, n_in: usize, n_out: usize, device: &Device) -> Tensor<2> {
-    type Key = (Kind, usize, usize, Device, bool);
-    static KEPT: Mutex<Vec<(Key, Tensor<2>)>> = Mutex::new(Vec::new());
-    let key = (kind, n_in, n_out, device.clone(), device.is_autodiff());
-    let mut kept = KEPT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-    if let Some((_, w)) = kept.iter().find(|(k, _)| *k == key) {
-        return w.clone();
-    }
-    let values = match kind {
-        Kind::Area => area_weights(n_in, n_out),
-        Kind::Bicubic => bicubic_weights(n_in, n_out),
-    };
-    let w = crate::device::upload(&values, [n_out, n_in], device);
-    kept.push((key, w.clone()));
-    w
+    static KEPT: Mutex<Shelf<(Kind, usize, usize, On), Tensor<2>>> = Mutex::new(Vec::new());
+    let mut shelf = KEPT.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    kept(&mut shelf, (kind, n_in, n_out, On::of(device)), || {
+        let values = match kind {
+            Kind::Area => area_weights(n_in, n_out),
+            Kind::Bicubic => bicubic_weights(n_in, n_out),
+        };
+        crate::device::upload(&values, [n_out, n_in], device)
+    })
 }
 
 /// Applies `kind`'s weights to the last two axes.

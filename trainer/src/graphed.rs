@@ -62,9 +62,9 @@ pub(crate) enum StepGraph {
     /// To be recorded at the next micro-batch of a step after the first (the first sets up
     /// what a recording must find made: the forward's constants, the libraries' handles).
     Pending,
-    /// Recorded: the graph, the batch buffers it reads (a [`GraphInput`]) and the buffers each
-    /// replay writes.
-    Ready { graph: CudaGraph, input: Box<dyn Any>, output: MicroStep, misfits: usize },
+    /// Recorded: the graph, the batch buffers it reads (a [`GraphInput`]), the buffers each
+    /// replay writes, and whether a micro-batch that does not fit has been logged.
+    Ready { graph: CudaGraph, input: Box<dyn Any>, output: MicroStep, misfit_logged: bool },
     /// Refused, and why: micro-steps run as they are.
     Refused(String),
 }
@@ -78,19 +78,19 @@ pub(crate) struct Ran {
 
 impl StepGraph {
     /// `work` on `batch`: replayed where the recording fits the batch, recorded where one is
-    /// pending and `steps_run` says the first step is done, run as it is otherwise. A failure
-    /// to record is logged once, and every later micro-step runs as it is.
-    pub(crate) fn run<B: GraphInput + 'static>(&mut self, device: &Device, steps_run: u64, batch: &B, work: impl Fn(&B) -> MicroStep) -> Ran {
+    /// pending, run as it is otherwise. A failure to record is logged once, and every later
+    /// micro-step runs as it is. The trainer calls it only where [`StepGraph::is_on`], after
+    /// its first step.
+    pub(crate) fn run<B: GraphInput + 'static>(&mut self, device: &Device, batch: &B, work: impl Fn(&B) -> MicroStep) -> Ran {
         let eager = |micro_step| Ran { micro_step, replayed: false };
         match self {
             StepGraph::Off | StepGraph::Refused(_) => eager(work(batch)),
-            StepGraph::Pending if steps_run == 0 => eager(work(batch)),
             StepGraph::Pending => {
                 let (recording, step) = record(device, batch, work);
                 *self = recording;
                 eager(step)
             }
-            StepGraph::Ready { graph, input, output, misfits } => {
+            StepGraph::Ready { graph, input, output, misfit_logged } => {
                 let fits = input.downcast_ref::<B>().ok_or_else(|| "a micro-batch of another kind".to_string()).and_then(|input| input.refill(batch));
                 match fits {
                     Ok(()) => {
@@ -98,10 +98,10 @@ impl StepGraph {
                         Ran { micro_step: output.clone(), replayed: true }
                     }
                     Err(why) => {
-                        if *misfits == 0 {
+                        if !*misfit_logged {
                             tracing::warn!("train.cuda_graphs: a micro-batch runs without the recording ({why}); so will any other that does not fit");
+                            *misfit_logged = true;
                         }
-                        *misfits += 1;
                         eager(work(batch))
                     }
                 }
@@ -147,7 +147,7 @@ fn record<B: GraphInput + 'static>(device: &Device, batch: &B, work: impl Fn(&B)
     match CudaGraph::capture(device, || work(&input)) {
         Ok(captured) => {
             tracing::info!("train.cuda_graphs: the micro-step is recorded; later micro-batches of its shape replay it");
-            let recording = StepGraph::Ready { graph: captured.graph, input: Box::new(input), output: captured.output, misfits: 0 };
+            let recording = StepGraph::Ready { graph: captured.graph, input: Box::new(input), output: captured.output, misfit_logged: false };
             (recording, captured.warm_up)
         }
         Err(failed) => {

@@ -197,6 +197,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
         let n_local = micro_batches.len();
         let (mut grad_sum, mut loss_sum, mut parts) = (None::<Tensor<1>>, None::<Tensor<1>>, LossParts::default());
         for (i, batch) in micro_batches.iter().enumerate() {
+            let _micro_step = tracing::debug_span!("micro_step", micro_batch = i).entered();
             // Dropout masks depend on (seed, step, global micro-batch), never on the world size.
             crate::device::seed(&self.device, step_seed(self.settings.seed, step, (self.collective.rank() * n_local + i) as u64));
             let Ran { micro_step: micro, replayed } = if !self.graph.is_on(self.steps_run) {
@@ -208,7 +209,7 @@ impl<'c, M: Module + Clone> Trainer<'c, M> {
                     let (value, parts, loss) = this.forward(&loss, b);
                     MicroStep { loss, grad: this.backward(value), parts }
                 };
-                let ran = graph.run(&this.device, this.steps_run, batch, micro_step);
+                let ran = graph.run(&this.device, batch, micro_step);
                 self.graph = graph;
                 phases.backward_s += clock.lap(Some(&ran.micro_step.grad));
                 ran

@@ -432,12 +432,14 @@ impl SampoTransformer {
         let prefix = ctx.dims()[1];
         let x = Tensor::cat(vec![ctx, fut], 1);
         let [b, l, w] = x.dims();
-        let mask = self
-            .constants
-            .mask(prefix, tf, &device, || SequenceMask::block_causal(&token_levels(prefix, &self.scales, tf), &self.chunk_cuts(prefix, tf), &device));
-        // Withheld prompts (no prompt at all: every sample's): nobody attends to their slot's keys.
-        let keep = batch.prompt.as_ref().map_or_else(|| vec![false; b], |p| p.keep.clone());
-        let mask = mask.hide_keys(slot, &keep);
+        let causal = || SequenceMask::block_causal(&token_levels(prefix, &self.scales, tf), &self.chunk_cuts(prefix, tf), &device);
+        // Withheld prompts: nobody attends to their slot's keys. No prompt at all is every
+        // sample's withheld, a mask kept like the causal one.
+        let mask = match &batch.prompt {
+            Some(p) => self.constants.mask(prefix, tf, None, &device, causal).hide_keys(slot, &p.keep),
+            None if slot.is_empty() => self.constants.mask(prefix, tf, None, &device, causal),
+            None => self.constants.mask(prefix, tf, Some(b), &device, || causal().hide_keys(slot, &vec![false; b])),
+        };
         let hidden = self.blocks_forward(x, &mask).slice([0..b, prefix..l, 0..w]);
         (self.logits(hidden.clone()), hidden)
     }

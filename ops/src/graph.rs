@@ -111,8 +111,9 @@ pub fn recording() -> bool {
     RECORDING.with(|r| r.get())
 }
 
-/// `work` with this thread marked as recording a graph, or not, while it runs.
-pub(crate) fn marked<T>(on: bool, work: impl FnOnce() -> T) -> T {
+/// `work` with this thread marked as recording a graph, or not, while it runs (also how a
+/// test shows that some work uploads nothing: marked, an upload panics).
+pub fn marked<T>(on: bool, work: impl FnOnce() -> T) -> T {
     struct Restore(bool);
     impl Drop for Restore {
         fn drop(&mut self) {

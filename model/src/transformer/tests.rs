@@ -70,6 +70,30 @@ fn withheld_prompt_equals_the_model_without_the_slot() {
     assert!((l_kept - l_drop).abs() > 1e-6, "a kept prompt reaches the future tokens");
 }
 
+/// A prompted model given no prompts keeps the mask hiding its slot: a second forward of a
+/// batch that size uploads nothing (what a recorded CUDA graph needs), and a batch of another
+/// size gets its own mask.
+#[test]
+fn a_batch_without_prompts_reuses_its_mask() {
+    let device = Device::flex();
+    let model = prompt_model(&device);
+    let base = batch(&device);
+    let first = logits(&model, &base);
+    let again = sampo_ops::graph::marked(true, || logits(&model, &base));
+    assert_eq!(again, first);
+    let dropped = with_prompt(&base, vec![false], &device);
+    assert!(close(&logits(&model, &dropped), &first), "the kept mask is the withheld prompt's");
+    let two = TransformerBatch {
+        context_f_hat: Tensor::cat(vec![base.context_f_hat.clone(); 2], 0),
+        teacher_forcing: Tensor::cat(vec![base.teacher_forcing.clone(); 2], 0),
+        actions: Tensor::cat(vec![base.actions.clone(); 2], 0),
+        targets: Tensor::cat(vec![base.targets.clone(); 2], 0),
+        ..base.clone()
+    };
+    let both = logits(&model, &two);
+    assert!(close(&both[..first.len()], &first) && close(&both[first.len()..], &first));
+}
+
 /// Dropout is per sample inside one batch (one sequence length for all).
 #[test]
 fn prompt_dropout_is_per_sample() {

@@ -146,10 +146,11 @@ extern "C" char *sampo_shim_sync_current_stream(int index) {
     return guarded([&] { at::accelerator::getCurrentStream(static_cast<c10::DeviceIndex>(index)).synchronize(); });
 }
 
-// Torch's deterministic algorithms on or off (warnings, not errors, for ops without one):
-// attention's backward, for one, then takes a path without atomic adds.
+// Torch's deterministic algorithms on or off, an op without one an error. Not warnings: in
+// warn-only mode torch's fused attention (cuDNN's, flash) keeps its atomic-add backward and
+// merely warns, so two runs of one step still differ.
 extern "C" char *sampo_shim_set_deterministic(int on) {
-    return guarded([&] { at::globalContext().setDeterministicAlgorithms(on != 0, /*warn_only=*/true); });
+    return guarded([&] { at::globalContext().setDeterministicAlgorithms(on != 0, /*warn_only=*/false); });
 }
 
 static std::vector<at::Tensor> list(tensor *ts, int n) {

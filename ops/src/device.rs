@@ -139,7 +139,9 @@ pub fn use_side_stream(device: &Device) {
 
 /// Asks LibTorch for deterministic algorithms (or no longer): a GPU's attention backward and
 /// scatter-adds then run without atomic adds, so a step repeats bit for bit (tests that compare
-/// two ways of running one step). Elsewhere a no-op: burn's CPU backends are deterministic.
+/// two ways of running one step), and an op that has no such algorithm panics with its name.
+/// cuBLAS needs `CUBLAS_WORKSPACE_CONFIG=:4096:8` (or `:16:8`) in the environment first.
+/// Elsewhere a no-op: burn's CPU backends are deterministic.
 pub fn deterministic(on: bool) {
     #[cfg(feature = "tch")]
     crate::torch::set_deterministic(on);

@@ -138,7 +138,7 @@ pub(crate) fn sync_current_stream(index: usize) {
     check(unsafe { sampo_shim_sync_current_stream(index as c_int) }, "stream sync");
 }
 
-/// Torch's deterministic algorithms on or off, for every device (warnings for ops without one).
+/// Torch's deterministic algorithms on or off, for every device (an error from an op without one).
 pub(crate) fn set_deterministic(on: bool) {
     // SAFETY: a plain value in, an error message or null out.
     check(unsafe { sampo_shim_set_deterministic(on as c_int) }, "deterministic algorithms");

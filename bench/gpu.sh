@@ -612,13 +612,22 @@ run)
         mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 "${@:3}" > "$out/sampo_$size.json" 2> "$out/sampo_$size.err"; } 3>&1 )
         [ -s "$out/sampo_$size.json" ] || echo '{"failed": true}' > "$out/sampo_$size.json"
         echo "{\"size\": \"$size\", \"impl\": \"sampo\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/sampo_$size.json")}" >> "$out/results.jsonl"
+        # The same with the micro-step recorded as a CUDA graph (train.cuda_graphs).
+        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 --cuda-graphs "${@:3}" > "$out/graphed_$size.json" 2> "$out/graphed_$size.err"; } 3>&1 )
+        [ -s "$out/graphed_$size.json" ] || echo '{"failed": true}' > "$out/graphed_$size.json"
+        echo "{\"size\": \"$size\", \"impl\": \"graphed\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/graphed_$size.json")}" >> "$out/results.jsonl"
     done
-    # torch.compile of the same model: the strongest thing a PyTorch user would try. It needs
-    # Triton and a C compiler on the machine; a failure is recorded, not fatal.
-    for size in S B; do
-        mib=$( { peak "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 --compile > "$out/compiled_$size.json" 2> "$out/compiled_$size.err" || true; } 3>&1 )
-        [ -s "$out/compiled_$size.json" ] || echo '{"failed": true}' > "$out/compiled_$size.json"
-        echo "{\"size\": \"$size\", \"impl\": \"compiled\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/compiled_$size.json")}" >> "$out/results.jsonl"
+    # torch.compile of the same model: the strongest thing a PyTorch user would try, in its
+    # default mode for both sizes, then in reduce-overhead (its CUDA graphs, the peer of the
+    # recorded micro-step). It needs Triton and a C compiler on the machine; a failure is
+    # recorded, not fatal.
+    for mode in default reduce-overhead; do
+        for size in S B; do
+            name=compiled; [ $mode = default ] || name=compiled-graphed
+            mib=$( { peak "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 --compile --compile-mode $mode > "$out/${name}_$size.json" 2> "$out/${name}_$size.err" || true; } 3>&1 )
+            [ -s "$out/${name}_$size.json" ] || echo '{"failed": true}' > "$out/${name}_$size.json"
+            echo "{\"size\": \"$size\", \"impl\": \"$name\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/${name}_$size.json")}" >> "$out/results.jsonl"
+        done
     done
     "$py" - "$out/results.jsonl" <<'PY'
 import json, sys
@@ -652,6 +661,17 @@ for size in ["S", "B"]:
         continue
     for phase in ["forward_s", "backward_s", "update_s"]:
         print(f"| {size} | {phase[:-2]} | {1e3 * o[phase]:.1f} | {1e3 * t[phase]:.1f} | {o[phase] / t[phase]:.2f} |")
+# CUDA graphs on both sides: our recorded micro-step, torch.compile's reduce-overhead mode.
+print()
+print("| size | ours recorded tokens/s | recorded / ours | reduce-overhead tokens/s | ours / it | ours recorded / it | ours recorded peak GiB, tensors / process |")
+print("|---|---|---|---|---|---|---|")
+failed = {"run": {"failed": True}}
+for size in ["S", "B"]:
+    ours, graphed, overhead = (tokens(by.get((size, i), failed)) for i in ("sampo", "graphed", "compiled-graphed"))
+    value = lambda v: "failed" if v is None else f"{v:.0f}"
+    g = by.get((size, "graphed"), failed)
+    print(f"| {size} | {value(graphed)} | {ratio(graphed, ours)} | {value(overhead)} | {ratio(ours, overhead)} | {ratio(graphed, overhead)} | "
+          f"{'—' if graphed is None else peaks(g)} |")
 PY
     ;;
 *)

@@ -199,7 +199,7 @@ all)
     tail -1 "$out/train.txt"
     pack
     bash "$0" run "$out/run" > "$out/run.txt" 2>&1 || echo "run failed" >> "$out/run.txt"
-    tail -14 "$out/run.txt"
+    tail -21 "$out/run.txt"
     pack
     ;;
 nccl)

@@ -147,8 +147,8 @@ extern "C" char *sampo_shim_sync_current_stream(int index) {
 }
 
 // Torch's deterministic algorithms on or off, an op without one an error. Not warnings: in
-// warn-only mode torch's fused attention (cuDNN's, flash) keeps its atomic-add backward and
-// merely warns, so two runs of one step still differ.
+// warn-only mode torch's cuDNN attention keeps its non-deterministic backward and merely
+// warns, so two runs of one step still differ.
 extern "C" char *sampo_shim_set_deterministic(int on) {
     return guarded([&] { at::globalContext().setDeterministicAlgorithms(on != 0, /*warn_only=*/false); });
 }

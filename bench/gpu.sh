@@ -199,7 +199,7 @@ all)
     tail -1 "$out/train.txt"
     pack
     bash "$0" run "$out/run" > "$out/run.txt" 2>&1 || echo "run failed" >> "$out/run.txt"
-    tail -21 "$out/run.txt"
+    tail -19 "$out/run.txt"
     pack
     ;;
 nccl)
@@ -609,11 +609,11 @@ run)
         echo "{\"size\": \"$size\", \"impl\": \"pytorch\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/torch_$size.json")}" >> "$out/results.jsonl"
         # Ours in bf16 (f32 at batch 16 does not fit: see BENCHMARKS.md); a run that fails
         # (out of memory) is recorded as such.
-        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 "${@:3}" > "$out/sampo_$size.json" 2> "$out/sampo_$size.err"; } 3>&1 )
+        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 "${@:3}" > "$out/sampo_$size.json" 2> "$out/sampo_$size.err" || true; } 3>&1 )
         [ -s "$out/sampo_$size.json" ] || echo '{"failed": true}' > "$out/sampo_$size.json"
         echo "{\"size\": \"$size\", \"impl\": \"sampo\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/sampo_$size.json")}" >> "$out/results.jsonl"
         # The same with the micro-step recorded as a CUDA graph (train.cuda_graphs).
-        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 --cuda-graphs "${@:3}" > "$out/graphed_$size.json" 2> "$out/graphed_$size.err"; } 3>&1 )
+        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 --cuda-graphs "${@:3}" > "$out/graphed_$size.json" 2> "$out/graphed_$size.err" || true; } 3>&1 )
         [ -s "$out/graphed_$size.json" ] || echo '{"failed": true}' > "$out/graphed_$size.json"
         echo "{\"size\": \"$size\", \"impl\": \"graphed\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/graphed_$size.json")}" >> "$out/results.jsonl"
     done

@@ -21,9 +21,9 @@ struct Kept {
     times: Shelf<(Vec<usize>, usize, On), Tensor<2>>,
     /// By the id row's name and the device.
     ids: Shelf<(IdRow, On), Tensor<2, Int>>,
-    /// By the prefix length, the future frames, the batch whose prompts are all withheld
-    /// (if so) and the device.
-    masks: Shelf<(usize, usize, Option<usize>, On), SequenceMask>,
+    /// By the prefix length, the future frames, whether every prompt is withheld and the
+    /// device.
+    masks: Shelf<(usize, usize, bool, On), SequenceMask>,
 }
 
 /// Which row of level ids.
@@ -47,9 +47,9 @@ impl Constants {
     }
 
     /// The training sequence's mask for a `prefix` and `future_frames` (with `withheld`, the
-    /// size of a batch whose motion prompts are all withheld, for the mask hiding its prompt
-    /// slot: the same for every such batch), `make` run the first time on `device`.
-    pub fn mask(&self, prefix: usize, future_frames: usize, withheld: Option<usize>, device: &Device, make: impl FnOnce() -> SequenceMask) -> SequenceMask {
+    /// one hiding the prompt slot from every sample, which serves a batch of any size), `make`
+    /// run the first time on `device`.
+    pub fn mask(&self, prefix: usize, future_frames: usize, withheld: bool, device: &Device, make: impl FnOnce() -> SequenceMask) -> SequenceMask {
         kept(&mut self.lock().masks, (prefix, future_frames, withheld, On::of(device)), make)
     }
 

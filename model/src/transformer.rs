@@ -433,12 +433,13 @@ impl SampoTransformer {
         let x = Tensor::cat(vec![ctx, fut], 1);
         let [b, l, w] = x.dims();
         let causal = || SequenceMask::block_causal(&token_levels(prefix, &self.scales, tf), &self.chunk_cuts(prefix, tf), &device);
-        // Withheld prompts: nobody attends to their slot's keys. No prompt at all is every
-        // sample's withheld, a mask kept like the causal one.
+        // Withheld prompts: nobody attends to their slot's keys. A batch without prompts
+        // withholds every sample's, so its mask is one sample's, broadcast, and kept like the
+        // causal one: a forward that uploads nothing can be recorded as a CUDA graph.
         let mask = match &batch.prompt {
-            Some(p) => self.constants.mask(prefix, tf, None, &device, causal).hide_keys(slot, &p.keep),
-            None if slot.is_empty() => self.constants.mask(prefix, tf, None, &device, causal),
-            None => self.constants.mask(prefix, tf, Some(b), &device, || causal().hide_keys(slot, &vec![false; b])),
+            Some(p) => self.constants.mask(prefix, tf, false, &device, causal).hide_keys(slot, &p.keep),
+            None if slot.is_empty() => self.constants.mask(prefix, tf, false, &device, causal),
+            None => self.constants.mask(prefix, tf, true, &device, || causal().hide_keys(slot, &[false])),
         };
         let hidden = self.blocks_forward(x, &mask).slice([0..b, prefix..l, 0..w]);
         (self.logits(hidden.clone()), hidden)

@@ -111,9 +111,8 @@ pub fn recording() -> bool {
     RECORDING.with(|r| r.get())
 }
 
-/// `work` with this thread marked as recording a graph, or not, while it runs (also how a
-/// test shows that some work uploads nothing: marked, an upload panics).
-pub fn marked<T>(on: bool, work: impl FnOnce() -> T) -> T {
+/// `work` with this thread marked as recording a graph, or not, while it runs.
+pub(crate) fn marked<T>(on: bool, work: impl FnOnce() -> T) -> T {
     struct Restore(bool);
     impl Drop for Restore {
         fn drop(&mut self) {
@@ -122,6 +121,12 @@ pub fn marked<T>(on: bool, work: impl FnOnce() -> T) -> T {
     }
     let _restore = Restore(RECORDING.with(|r| r.replace(on)));
     work()
+}
+
+/// `work` run as a recording would run it, a host upload a panic: how a test shows that some
+/// work uploads nothing.
+pub fn refusing_uploads<T>(work: impl FnOnce() -> T) -> T {
+    marked(true, work)
 }
 
 /// Whether `device` is a LibTorch GPU, where a graph can be captured in the GPU build.

@@ -85,12 +85,29 @@ fn fused_step_matches_the_composed_one() {
     let (loss, values, composed) = step(&tok, &cfg, None, &Device::flex());
     let (fused_loss, _, fused) = step(&tok, &cfg, Some(&values), &Device::libtorch());
     assert!((fused_loss - loss).abs() <= 1e-5 * loss.abs(), "loss {fused_loss} vs {loss}");
-    assert_gradients_close(&fused, &composed, 1e-4);
+    assert_close_at_scale(&fused, &composed, 1e-4);
+}
+
+/// A prompted model given no prompts hides its slot with one sample's mask, broadcast over the
+/// batch: torch's attention island reads it as burn's composed attention does.
+#[test]
+fn a_batch_without_prompts_gives_the_composed_logits() {
+    let _rng = crate::lock_backend_rng();
+    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
+    let mut cfg: TransformerConfig = load("model/tiny.toml");
+    cfg.dropout = Some(0.0);
+    cfg.motion_prompt = true;
+    let values = flat::gather_values(&transformer(&cfg, &tok, &Device::flex()));
+    let logits = |device: &Device| {
+        let model = flat::scatter_values(transformer(&cfg, &tok, device), &values);
+        model.forward(&random_batch(&tok, &cfg, 2, 7, device)).0.into_data().convert::<f32>().to_vec::<f32>().unwrap()
+    };
+    assert_close_at_scale(&logits(&Device::libtorch()), &logits(&Device::flex()), 1e-5);
 }
 
 /// Every element of `got` within `rel` of the largest of `want` from `want`'s, which is not
 /// all zeros.
-fn assert_gradients_close(got: &[f32], want: &[f32], rel: f32) {
+fn assert_close_at_scale(got: &[f32], want: &[f32], rel: f32) {
     let scale = want.iter().fold(0f32, |m, g| m.max(g.abs()));
     let (i, diff) = got.iter().zip(want).map(|(a, b)| (a - b).abs()).enumerate().fold((0, 0f32), |m, (i, d)| if d > m.1 { (i, d) } else { m });
     assert!(diff <= rel * scale, "gradient {i}: {} vs {} (largest {scale})", got[i], want[i]);
@@ -110,7 +127,7 @@ fn checkpointed_blocks_give_the_kept_step() {
     let (loss, values, kept) = step(&tok, &cfg, None, &device);
     let (checkpointed_loss, _, recomputed) = step_with(&tok, &cfg, Some(&values), &device, true);
     assert_eq!(checkpointed_loss, loss);
-    assert_gradients_close(&recomputed, &kept, 1e-5);
+    assert_close_at_scale(&recomputed, &kept, 1e-5);
 }
 
 /// The tokenizer with its residual blocks checkpointed gives the loss and, to rounding, the
@@ -132,7 +149,7 @@ fn checkpointed_tokenizer_blocks_give_the_kept_gradients() {
     };
     let ((loss, kept), (checkpointed_loss, recomputed)) = (run(false), run(true));
     assert_eq!(checkpointed_loss, loss);
-    assert_gradients_close(&recomputed, &kept, 1e-5);
+    assert_close_at_scale(&recomputed, &kept, 1e-5);
 }
 
 /// The float inputs and the targets of `b`, read back.

@@ -70,16 +70,16 @@ fn withheld_prompt_equals_the_model_without_the_slot() {
     assert!((l_kept - l_drop).abs() > 1e-6, "a kept prompt reaches the future tokens");
 }
 
-/// A prompted model given no prompts keeps the mask hiding its slot: a second forward of a
-/// batch that size uploads nothing (what a recorded CUDA graph needs), and a batch of another
-/// size gets its own mask.
+/// A prompted model given no prompts keeps the mask hiding its slot: a second forward
+/// uploads nothing (what a recorded CUDA graph needs), and the kept mask serves a batch of
+/// another size.
 #[test]
 fn a_batch_without_prompts_reuses_its_mask() {
     let device = Device::flex();
     let model = prompt_model(&device);
     let base = batch(&device);
     let first = logits(&model, &base);
-    let again = sampo_ops::graph::marked(true, || logits(&model, &base));
+    let again = sampo_ops::graph::refusing_uploads(|| logits(&model, &base));
     assert_eq!(again, first);
     let dropped = with_prompt(&base, vec![false], &device);
     assert!(close(&logits(&model, &dropped), &first), "the kept mask is the withheld prompt's");
@@ -90,7 +90,7 @@ fn a_batch_without_prompts_reuses_its_mask() {
         targets: Tensor::cat(vec![base.targets.clone(); 2], 0),
         ..base.clone()
     };
-    let both = logits(&model, &two);
+    let both = sampo_ops::graph::refusing_uploads(|| logits(&model, &two));
     assert!(close(&both[..first.len()], &first) && close(&both[first.len()..], &first));
 }
 

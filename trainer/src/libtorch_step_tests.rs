@@ -75,13 +75,18 @@ fn step_with(tok: &TokenizerConfig, cfg: &TransformerConfig, values: Option<&[f3
     (value, flat::gather_values(&model), grads)
 }
 
+/// The tiny tokenizer and transformer, the transformer with the prompt slot and `dropout`.
+fn prompted_tiny(dropout: f64) -> (TokenizerConfig, TransformerConfig) {
+    let mut cfg: TransformerConfig = load("model/tiny.toml");
+    cfg.dropout = Some(dropout);
+    cfg.motion_prompt = true;
+    (load("tokenizer/tiny.toml"), cfg)
+}
+
 #[test]
 fn fused_step_matches_the_composed_one() {
     let _rng = crate::lock_backend_rng();
-    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
-    let mut cfg: TransformerConfig = load("model/tiny.toml");
-    cfg.dropout = Some(0.0);
-    cfg.motion_prompt = true;
+    let (tok, cfg) = prompted_tiny(0.0);
     let (loss, values, composed) = step(&tok, &cfg, None, &Device::flex());
     let (fused_loss, _, fused) = step(&tok, &cfg, Some(&values), &Device::libtorch());
     assert!((fused_loss - loss).abs() <= 1e-5 * loss.abs(), "loss {fused_loss} vs {loss}");
@@ -93,10 +98,7 @@ fn fused_step_matches_the_composed_one() {
 #[test]
 fn a_batch_without_prompts_gives_the_composed_logits() {
     let _rng = crate::lock_backend_rng();
-    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
-    let mut cfg: TransformerConfig = load("model/tiny.toml");
-    cfg.dropout = Some(0.0);
-    cfg.motion_prompt = true;
+    let (tok, cfg) = prompted_tiny(0.0);
     let values = flat::gather_values(&transformer(&cfg, &tok, &Device::flex()));
     let logits = |device: &Device| {
         let model = flat::scatter_values(transformer(&cfg, &tok, device), &values);
@@ -119,10 +121,7 @@ fn assert_close_at_scale(got: &[f32], want: &[f32], rel: f32) {
 #[test]
 fn checkpointed_blocks_give_the_kept_step() {
     let _rng = crate::lock_backend_rng();
-    let tok: TokenizerConfig = load("tokenizer/tiny.toml");
-    let mut cfg: TransformerConfig = load("model/tiny.toml");
-    cfg.dropout = Some(0.1);
-    cfg.motion_prompt = true;
+    let (tok, cfg) = prompted_tiny(0.1);
     let device = Device::libtorch();
     let (loss, values, kept) = step(&tok, &cfg, None, &device);
     let (checkpointed_loss, _, recomputed) = step_with(&tok, &cfg, Some(&values), &device, true);

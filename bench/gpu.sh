@@ -7,7 +7,7 @@
 #   bash bench/gpu.sh check            # CI: the GPU code path compiles, the torch islands pass on CPU
 #   bash bench/gpu.sh dry-run [OUT]    # here, after build: the recipe's stages, 2 steps each, on LibTorch's CPU
 #   bash bench/gpu.sh cpu [OUT]        # here: the tiny step on flex and LibTorch's CPU against PyTorch's
-#   bash bench/gpu.sh run [OUT_DIR] [BENCH_GPU_ARGS…]  # on the GPU machine (no Rust; its PyTorch for the reference)
+#   bash bench/gpu.sh run [OUT_DIR] [BENCH_GPU_ARGS…]  # on the GPU machine (no Rust; its PyTorch for the reference): ours with and without --cuda-graphs, eager, compiled, reduce-overhead
 #   bash bench/gpu.sh chunks [OUT_DIR] # on the GPU machine: our step at each attention_chunk_frames
 #   bash bench/gpu.sh train [OUT_DIR]  # on the GPU machine: configs/runs/gpu_S_transformer.toml, and bench-gpu at its shapes
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)

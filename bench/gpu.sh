@@ -602,32 +602,31 @@ run)
     }
     : > "$out/results.jsonl"
     depth() { [ "$1" = S ] && echo 12 || echo 16; }
+    # row IMPL SIZE COMMAND…: runs the command under `peak` into OUT/IMPL_SIZE.json (its
+    # errors beside it) and adds its results line; a run that fails (out of memory, no
+    # compiler) is recorded as such, not fatal.
+    row() {
+        local impl=$1 size=$2 mib; shift 2
+        mib=$( { peak "$@" > "$out/${impl}_$size.json" 2> "$out/${impl}_$size.err" || true; } 3>&1 )
+        [ -s "$out/${impl}_$size.json" ] || echo '{"failed": true}' > "$out/${impl}_$size.json"
+        echo "{\"size\": \"$size\", \"impl\": \"$impl\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/${impl}_$size.json")}" >> "$out/results.jsonl"
+    }
     # Eager PyTorch and ours first, for both sizes: the comparison that matters most comes
     # back even if the call is cut short while torch.compile compiles.
     for size in S B; do
         mib=$( { peak "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 > "$out/torch_$size.json"; } 3>&1 )
         echo "{\"size\": \"$size\", \"impl\": \"pytorch\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/torch_$size.json")}" >> "$out/results.jsonl"
-        # Ours in bf16 (f32 at batch 16 does not fit: see BENCHMARKS.md); a run that fails
-        # (out of memory) is recorded as such.
-        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 "${@:3}" > "$out/sampo_$size.json" 2> "$out/sampo_$size.err" || true; } 3>&1 )
-        [ -s "$out/sampo_$size.json" ] || echo '{"failed": true}' > "$out/sampo_$size.json"
-        echo "{\"size\": \"$size\", \"impl\": \"sampo\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/sampo_$size.json")}" >> "$out/results.jsonl"
-        # The same with the micro-step recorded as a CUDA graph (train.cuda_graphs).
-        mib=$( { peak bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 --cuda-graphs "${@:3}" > "$out/graphed_$size.json" 2> "$out/graphed_$size.err" || true; } 3>&1 )
-        [ -s "$out/graphed_$size.json" ] || echo '{"failed": true}' > "$out/graphed_$size.json"
-        echo "{\"size\": \"$size\", \"impl\": \"graphed\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/graphed_$size.json")}" >> "$out/results.jsonl"
+        # Ours in bf16 (f32 at batch 16 does not fit: see BENCHMARKS.md), then with the
+        # micro-step recorded as a CUDA graph (train.cuda_graphs).
+        row sampo $size bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 "${@:3}"
+        row graphed $size bench/bin/bench-gpu --device cuda:0 --sizes $size --precision bf16 --batch 16 --cuda-graphs "${@:3}"
     done
     # torch.compile of the same model: the strongest thing a PyTorch user would try, in its
     # default mode for both sizes, then in reduce-overhead (its CUDA graphs, the peer of the
-    # recorded micro-step). It needs Triton and a C compiler on the machine; a failure is
-    # recorded, not fatal.
-    for mode in default reduce-overhead; do
-        for size in S B; do
-            name=compiled; [ $mode = default ] || name=compiled-graphed
-            mib=$( { peak "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 --compile --compile-mode $mode > "$out/${name}_$size.json" 2> "$out/${name}_$size.err" || true; } 3>&1 )
-            [ -s "$out/${name}_$size.json" ] || echo '{"failed": true}' > "$out/${name}_$size.json"
-            echo "{\"size\": \"$size\", \"impl\": \"$name\", \"smi_peak_mib\": $mib, \"run\": $(cat "$out/${name}_$size.json")}" >> "$out/results.jsonl"
-        done
+    # recorded micro-step). It needs Triton and a C compiler on the machine.
+    for size in S B; do row compiled $size "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 --compile; done
+    for size in S B; do
+        row compiled-graphed $size "$py" bench/python/torch_step.py --depth "$(depth $size)" --batch 16 --compile --compile-mode reduce-overhead
     done
     "$py" - "$out/results.jsonl" <<'PY'
 import json, sys

@@ -438,8 +438,8 @@ impl SampoTransformer {
         // causal one: a forward that uploads nothing can be recorded as a CUDA graph.
         let mask = match &batch.prompt {
             Some(p) => self.constants.mask(prefix, tf, false, &device, causal).hide_keys(slot, &p.keep),
-            None if slot.is_empty() => self.constants.mask(prefix, tf, false, &device, causal),
-            None => self.constants.mask(prefix, tf, true, &device, || causal().hide_keys(slot, &[false])),
+            // Without a slot nothing is hidden: the causal mask itself, kept under its key.
+            None => self.constants.mask(prefix, tf, !slot.is_empty(), &device, || causal().hide_keys(slot, &[false])),
         };
         let hidden = self.blocks_forward(x, &mask).slice([0..b, prefix..l, 0..w]);
         (self.logits(hidden.clone()), hidden)

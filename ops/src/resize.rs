@@ -141,9 +141,9 @@ mod tests {
     fn a_resize_uploads_its_weights_once() {
         let x = || Tensor::<4>::ones([1, 1, 7, 7], &Device::flex());
         let first = area_resize(x(), 3);
-        let again = crate::graph::marked(true, || area_resize(x(), 3));
+        let again = crate::graph::refusing_uploads(|| area_resize(x(), 3));
         assert_eq!(again.to_data(), first.to_data());
-        let fresh = std::panic::catch_unwind(|| crate::graph::marked(true, || bicubic_resize(x(), 4)));
+        let fresh = std::panic::catch_unwind(|| crate::graph::refusing_uploads(|| bicubic_resize(x(), 4)));
         assert!(fresh.is_err(), "a resize at new sizes uploads its weights");
     }
 

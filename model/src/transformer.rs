@@ -18,7 +18,6 @@ use std::sync::Arc;
 use burn::module::Param;
 use burn::nn::{Dropout, DropoutConfig, Embedding, EmbeddingConfig, Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::gelu;
 use burn::tensor::{DType, FloatDType};
 use sampo_config::{Scales, TokenizerConfig, TransformerConfig};
 use sampo_ops::attention::{from_qkv, merge_heads, scaled_dot_product, unpack_heads};
@@ -26,7 +25,7 @@ use sampo_ops::checkpoint::{checkpointed, Recompute};
 use sampo_ops::loss::{scale_weighted_cross_entropy, scale_weights, ScaleLoss};
 use sampo_ops::mask::{token_levels, SequenceMask};
 use sampo_ops::norm::layer_norm;
-use sampo_ops::{dropout, linear};
+use sampo_ops::{dropout, linear, mlp};
 
 use crate::constants::{Constants, IdRow};
 
@@ -123,7 +122,7 @@ impl Block {
     }
 
     fn mlp(&self, x: Tensor<3>) -> Tensor<3> {
-        let h = linear::forward(&self.fc2, gelu(linear::forward(&self.fc1, layer_norm(&self.ln2, x.clone()))));
+        let h = mlp::forward(&self.fc1, &self.fc2, layer_norm(&self.ln2, x.clone()));
         x + dropout::forward(&self.drop, h)
     }
 }

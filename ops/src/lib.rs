@@ -14,6 +14,8 @@
 //! - [`conv`]: 2-D convolution.
 //! - [`checkpoint`]: activation checkpointing (a block recomputed in the backward).
 //! - [`linear`]: linear layers.
+//! - [`mlp`]: the transformer block's feed-forward layer (its GELU recomputed in the backward
+//!   on a GPU).
 //! - [`dropout`]: the dropout layer.
 //! - [`loss`]: scale weights `λ_l` and the scale-weighted cross-entropy.
 //! - [`sample`]: top-k / top-p sampling, the full-row sampler and its top-k candidates.
@@ -27,7 +29,8 @@
 //!
 //! With the `tch` feature, attention, layer norm, linear layers and dropout run as torch's fused
 //! kernels on the LibTorch backend, and group norm, SiLU and 2-D convolution on its GPU
-//! (`torch`: each one node of burn's graph, differentiated by torch's engine). The
+//! (`torch`: each one node of burn's graph, differentiated by torch's engine); there the
+//! feed-forward layer is one node too, with a backward of its own. The
 //! cross-entropy runs as torch's log-softmax with a backward of its own, the AdamW update as
 //! torch's fused optimiser kernel, and uploads to a GPU go through torch's pinned host memory.
 //!
@@ -48,6 +51,7 @@ pub mod kept;
 pub mod linear;
 pub mod loss;
 pub mod mask;
+pub mod mlp;
 pub mod norm;
 pub mod quant;
 pub mod resize;

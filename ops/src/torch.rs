@@ -36,8 +36,10 @@ use shim::GradEdge;
 mod checkpoint;
 #[cfg(feature = "cuda")]
 pub(crate) mod cuda_graph;
+mod mlp;
 mod shim;
 pub(crate) use checkpoint::checkpointed;
+pub(crate) use mlp::mlp;
 pub(crate) use shim::{on_autograd_thread, set_deterministic, take_memory_peak};
 
 /// The trainer's autodiff backend on LibTorch (burn's default: no gradient checkpointing).

@@ -50,13 +50,16 @@ cd "$(dirname "$0")/.."
 recipe_sets=()
 for kv in ${RECIPE_SET:-}; do recipe_sets+=(--set "$kv"); done
 
-# The GPU machine's PyTorch: its python for the reference, its libtorch for our binaries, and
-# the NCCL its wheel brought (as libnccl.so, the name cudarc opens).
+# The GPU machine's PyTorch: its python for the reference, its libtorch for our binaries, the
+# NVRTC its wheel brought (what compiles our fused kernels) and its NCCL (as libnccl.so, the
+# name cudarc opens).
 torch_libs() {
     py="${PYTHON:-python3}"
-    local site nccl
+    local site nccl nvrtc
     site=$("$py" -c 'import torch, os; print(os.path.dirname(os.path.dirname(torch.__file__)))')
     export LD_LIBRARY_PATH="$site/torch/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+    nvrtc=$(find "$site/nvidia" -name 'libnvrtc.so.*' 2>/dev/null | head -1)
+    [ -n "$nvrtc" ] && export LD_LIBRARY_PATH="$(dirname "$nvrtc"):$LD_LIBRARY_PATH"
     nccl=$(find "$site/nvidia" -name 'libnccl.so*' 2>/dev/null | head -1)
     if [ -n "$nccl" ]; then
         mkdir -p runs/nccl_lib && ln -sf "$nccl" runs/nccl_lib/libnccl.so
@@ -94,11 +97,12 @@ check)
     # CI, without a GPU: the GPU build's crates and binaries compile (as unit-test harnesses,
     # so nothing lands on the CPU build's target/release/ binaries), and their unit tests pass
     # on LibTorch's CPU device, the LibTorch islands (torch's fused ops in burn's graph)
-    # against burn's composed ops among them. In the workspace's own target dir: what this
+    # against burn's composed ops among them, and the fused kernels' source compiles (NVRTC). In the workspace's own target dir: what this
     # build shares with the CPU one (gemm, burn's flex and autodiff backends, tokio, the TLS
     # stack, …) is compiled once.
     cpu_libtorch
-    cargo test --release --no-default-features --features sampo-bench/nccl,sampo-eval/tch \
+    fetch_nvrtc
+    cargo test --release --no-default-features --features sampo-bench/nccl,sampo-eval/tch,sampo-ops/nvrtc \
         -p sampo-ops -p sampo-trainer -p sampo-bench -p sampo-eval --lib --bins
     ;;
 build)

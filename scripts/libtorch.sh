@@ -85,3 +85,29 @@ PY
     esac
 }
 
+
+# NVRTC (CUDA 13.0's, from PyPI's nvidia-cuda-nvrtc wheel) in .tools/nvrtc, on the library
+# path: what compiles the fused kernels' source, which `bash bench/gpu.sh check` tests without
+# a GPU. Idempotent.
+fetch_nvrtc() {
+    local dir=.tools/nvrtc
+    if [ ! -e "$dir/libnvrtc.so.13" ]; then
+        local tmp; tmp=$(mktemp -d)
+        echo "setup: pip download nvidia-cuda-nvrtc==13.0.* (NVRTC, about 90 MB, once)"
+        python3 -m pip download -q --no-deps "nvidia-cuda-nvrtc==13.0.*" -d "$tmp"
+        python3 - "$dir" "$tmp"/*.whl <<'PY'
+import sys, zipfile, pathlib
+dest = pathlib.Path(sys.argv[1])
+dest.mkdir(parents=True, exist_ok=True)
+z = zipfile.ZipFile(sys.argv[2])
+for n in z.namelist():
+    if pathlib.Path(n).name in ("libnvrtc.so.13", "libnvrtc-builtins.so.13.0"):
+        (dest / pathlib.Path(n).name).write_bytes(z.read(n))
+PY
+        rm -rf "$tmp"
+    fi
+    case ":${LD_LIBRARY_PATH:-}:" in
+    *":$PWD/$dir:"*) ;;
+    *) export LD_LIBRARY_PATH="$PWD/$dir${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}" ;;
+    esac
+}

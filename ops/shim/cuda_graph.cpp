@@ -126,3 +126,9 @@ extern "C" char *sampo_shim_graph_replay(void *graph) {
 }
 
 extern "C" void sampo_shim_graph_free(void *graph) { delete static_cast<Graph *>(graph); }
+
+// GPU `index`'s current stream (torch's, or a capture's side stream), as the CUDA handle our
+// own kernels are launched on.
+extern "C" char *sampo_shim_current_stream(int index, void **out) {
+    return guarded([&] { *out = c10::cuda::getCurrentCUDAStream(static_cast<c10::DeviceIndex>(index)).stream(); });
+}

@@ -202,6 +202,11 @@ fn run_loop<O: Objective>(
     let mut trainer = Trainer::new(model, &cfg.optim, settings, collective, base);
     trainer.profile = cfg.train.profile;
     trainer.use_cuda_graphs(cfg.train.cuda_graphs);
+    match sampo_ops::device::fused_kernels(base) {
+        Some(Ok(())) => tracing::info!("fused kernels: compiled by NVRTC for this GPU"),
+        Some(Err(why)) => tracing::warn!("fused kernels unavailable, torch's ops run in their place: {why}"),
+        None => {}
+    }
     let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
     let state = match (resume_point, resume) {
         (Some(dir), _) => Some(rewound_state(cfg, collective, dir, trainer.layout())?),

@@ -1,5 +1,5 @@
 //! Safe calls into `shim/cuda_graph.cpp` (feature `cuda`): torch's `CUDAGraph`, captured on a
-//! side stream of its own and replayed on the current one.
+//! side stream of its own and replayed on the current one; and the current stream itself.
 
 use std::ffi::{c_char, c_int, c_void};
 
@@ -11,6 +11,7 @@ extern "C" {
     fn sampo_shim_graph_capture_end(graph: *mut c_void, abandon: c_int) -> *mut c_char;
     fn sampo_shim_graph_replay(graph: *mut c_void) -> *mut c_char;
     fn sampo_shim_graph_free(graph: *mut c_void);
+    fn sampo_shim_current_stream(index: c_int, out: *mut *mut c_void) -> *mut c_char;
 }
 
 /// A torch `CUDAGraph` and the side stream it is captured on.
@@ -56,4 +57,13 @@ impl Drop for Graph {
         // SAFETY: freed once; nothing replays it after this.
         unsafe { sampo_shim_graph_free(self.0) }
     }
+}
+
+/// GPU `index`'s current CUDA stream (a `cudaStream_t`): where torch queues its next kernel,
+/// and where a capture records.
+pub(crate) fn current_stream(index: usize) -> Result<*mut c_void, String> {
+    let mut out = std::ptr::null_mut();
+    // SAFETY: a plain index in; on success the shim wrote the stream's handle into `out`.
+    shim_result(unsafe { sampo_shim_current_stream(index as c_int, &mut out) })?;
+    Ok(out)
 }

@@ -63,9 +63,10 @@ impl Backward<LibTorch, 5> for MlpBackward {
     type State = MlpState;
 
     /// With `a = gelu(h)` recomputed: `∂w2 = aᵀg`, `∂b2 = Σg`, `∂h = gelu′(h)·(g·w2ᵀ)`,
-    /// `∂w1 = xᵀ∂h`, `∂b1 = Σ∂h`, `∂x = ∂h·w1ᵀ` (sums over the tokens). `a` is freed before
-    /// `∂h` is made, so the backward's peak holds one hidden-sized temporary fewer than
-    /// the composed layer's graph.
+    /// `∂w1 = xᵀ∂h`, `∂b1 = Σ∂h`, `∂x = ∂h·w1ᵀ` (sums over the tokens). On a GPU build one
+    /// fused kernel makes `a`, `∂h` (over `g·w2ᵀ`'s buffer) and `Σ∂h` in one pass; otherwise
+    /// torch's GELU, GELU gradient and sum do. Either way `a` is freed before `∂w1`, so the
+    /// backward's peak holds no more than the composed layer's.
     fn backward(self, ops: Ops<MlpState, 5>, grads: &mut Gradients, _: &mut Checkpointer) {
         let g = grads.consume::<LibTorch>(&ops.node);
         let [dx, dw1, db1, dw2, db2] = ops.parents.map(|p| p.map(|p| p.id));
@@ -79,15 +80,33 @@ impl Backward<LibTorch, 5> for MlpBackward {
             }
         };
         tch::no_grad(|| {
-            register(dw2, &|| h.gelu(EXACT).tr().mm(&g));
             register(db2, &|| g.sum_dim_intlist(0, false, kind));
-            if [dx, dw1, db1].iter().all(Option::is_none) {
-                return;
-            }
-            let dh = h.gelu_backward(&g.mm(&w2.tensor.tr()), EXACT);
-            register(db1, &|| dh.sum_dim_intlist(0, false, kind));
+            let (dh, dh_sum) = match fused_gelu_backward(&h, g.mm(&w2.tensor.tr())) {
+                Ok([dh, a, dh_sum]) => {
+                    register(dw2, &|| a.tr().mm(&g));
+                    (dh, Some(dh_sum))
+                }
+                Err(da) => {
+                    register(dw2, &|| h.gelu(EXACT).tr().mm(&g));
+                    (h.gelu_backward(&da, EXACT), None)
+                }
+            };
+            register(db1, &|| dh_sum.as_ref().map_or_else(|| dh.sum_dim_intlist(0, false, kind), |s| s.shallow_clone()));
             register(dw1, &|| x2.tr().mm(&dh));
             register(dx, &|| dh.mm(&w1.tensor.tr()).reshape(x.tensor.size()));
         });
+    }
+}
+
+/// `[∂h, gelu(h), Σ∂h]` for the pre-activation `h` and `da = ∂L/∂gelu(h)` by the fused kernel
+/// (see [`super::kernels::gelu_backward`]), where the build has it and the GPU runs it;
+/// otherwise `da` back.
+fn fused_gelu_backward(h: &tch::Tensor, da: tch::Tensor) -> Result<[tch::Tensor; 3], tch::Tensor> {
+    #[cfg(feature = "cuda")]
+    return super::kernels::gelu_backward(h, da);
+    #[cfg(not(feature = "cuda"))]
+    {
+        let _ = h;
+        Err(da)
     }
 }

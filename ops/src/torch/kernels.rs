@@ -1,0 +1,157 @@
+//! Elementwise chains that torch runs as several kernels, fused into one: CUDA C++ compiled at
+//! run time by NVRTC for the GPU's own architecture (through `cudarc`, which opens libnvrtc
+//! and libcuda when first used, so the build needs no CUDA toolkit), and launched on torch's
+//! current stream, ordered with torch's own kernels and recorded by a CUDA-graph capture as
+//! theirs are. A GPU where NVRTC or the compile is missing gets torch's ops instead;
+//! [`availability`] says which, and why.
+
+use cudarc::nvrtc::{CompileOptions, Ptx};
+
+#[cfg(feature = "cuda")]
+mod gpu;
+#[cfg(feature = "cuda")]
+pub(crate) use gpu::{availability, gelu_backward};
+
+/// The kernels' CUDA C++ (see the file for what each computes).
+pub(crate) const SOURCE: &str = include_str!("../../kernels/fused.cu");
+
+/// The kernels' entry points, by the element type they take.
+#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
+pub(crate) const ENTRIES: [(&str, tch::Kind); 2] = [("gelu_backward_f32", tch::Kind::Float), ("gelu_backward_bf16", tch::Kind::BFloat16)];
+
+/// How `gelu_backward` covers `rows × cols`: one thread a column in blocks of `threads`,
+/// `rows_per_block` rows a block (64, more where the grid's second axis, at most 65 535, would
+/// not reach), so `row_blocks` partial sums a column.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Grid {
+    pub(crate) threads: u32,
+    pub(crate) col_blocks: u32,
+    pub(crate) row_blocks: u32,
+    pub(crate) rows_per_block: i64,
+}
+
+impl Grid {
+    pub(crate) fn of(rows: i64, cols: i64) -> Grid {
+        const THREADS: u32 = 256;
+        let rows_per_block = 64.max((rows + 65_534) / 65_535);
+        let row_blocks = ((rows + rows_per_block - 1) / rows_per_block).max(1);
+        Grid { threads: THREADS, col_blocks: (cols as u32).div_ceil(THREADS), row_blocks: row_blocks as u32, rows_per_block }
+    }
+}
+
+/// [`SOURCE`] compiled by NVRTC for `arch` (`compute_90`: PTX the driver finishes for the GPU).
+pub(crate) fn compile(arch: &'static str) -> Result<Ptx, String> {
+    // SAFETY: only probes whether the library can be opened.
+    if !unsafe { cudarc::nvrtc::sys::is_culib_present() } {
+        return Err("libnvrtc is not on the library path (the PyPI wheel nvidia-cuda-nvrtc has it)".into());
+    }
+    let options = CompileOptions { arch: Some(arch), name: Some("sampo_fused.cu".into()), ..Default::default() };
+    cudarc::nvrtc::compile_ptx_with_opts(SOURCE, options).map_err(|e| format!("NVRTC: {e:?}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::path::{Path, PathBuf};
+    use std::process::Command;
+
+    use super::Grid;
+
+    /// The kernels compile for Hopper (`compute_90`: the H100 and H200) with both entry points
+    /// in the PTX. `bash bench/gpu.sh check` fetches the libnvrtc this needs.
+    #[test]
+    fn kernels_compile_under_nvrtc() {
+        let ptx = super::compile("compute_90").unwrap_or_else(|why| panic!("{why}")).to_src();
+        for (name, _) in super::ENTRIES {
+            assert!(ptx.contains(&format!(".entry {name}(")), "{name} is missing from the PTX");
+        }
+    }
+
+    /// `fused.cu` built for the host by the C++ compiler (`host_harness.cpp`), in a folder of
+    /// its own.
+    fn host_harness() -> PathBuf {
+        let kernels = Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels");
+        let dir = std::env::temp_dir().join(format!("sampo-kernels-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let exe = dir.join("host_harness");
+        let compiler = std::env::var("CXX").unwrap_or_else(|_| "c++".into());
+        let status = Command::new(&compiler)
+            .args(["-O1", "-std=c++17", "-Wno-unknown-pragmas", "-I"])
+            .arg(&kernels)
+            .arg(kernels.join("host_harness.cpp"))
+            .arg("-o")
+            .arg(&exe)
+            .status()
+            .unwrap_or_else(|e| panic!("{compiler}: {e}"));
+        assert!(status.success(), "{compiler} failed on host_harness.cpp");
+        exe
+    }
+
+    /// `t`'s elements as bytes, bf16 as its bits.
+    fn bytes(t: &tch::Tensor) -> Vec<u8> {
+        match t.kind() {
+            tch::Kind::BFloat16 => Vec::<i16>::try_from(&t.view_dtype(tch::Kind::Int16).flatten(0, -1)).unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+            _ => Vec::<f32>::try_from(&t.flatten(0, -1)).unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+
+    /// A tensor of `kind` and `shape` from the first of `bytes`, and the rest.
+    fn tensor<'a>(bytes: &'a [u8], kind: tch::Kind, shape: &[i64]) -> (tch::Tensor, &'a [u8]) {
+        let n = shape.iter().product::<i64>() as usize;
+        let t = match kind {
+            tch::Kind::BFloat16 => {
+                let v: Vec<i16> = bytes[..2 * n].chunks(2).map(|c| i16::from_le_bytes([c[0], c[1]])).collect();
+                (tch::Tensor::from_slice(&v).view_dtype(kind), &bytes[2 * n..])
+            }
+            _ => {
+                let v: Vec<f32> = bytes[..4 * n].chunks(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect();
+                (tch::Tensor::from_slice(&v), &bytes[4 * n..])
+            }
+        };
+        (t.0.reshape(shape), t.1)
+    }
+
+    fn max_rel(got: &tch::Tensor, want: &tch::Tensor) -> f64 {
+        let (got, want) = (got.to_kind(tch::Kind::Float), want.to_kind(tch::Kind::Float));
+        let scale = want.abs().max().double_value(&[]).max(f64::MIN_POSITIVE);
+        (got - &want).abs().max().double_value(&[]) / scale
+    }
+
+    /// The GELU-backward kernel run on the host over the grid the GPU gets ([`Grid::of`]),
+    /// against torch's CPU GELU, GELU gradient and sum over rows, f32 and bf16: columns that
+    /// end part-way through a block of threads, rows that end part-way through a block of
+    /// rows, a single column. Checks the kernel's indexing, its bf16 rounding and its partial
+    /// sums without a GPU; `fused_gelu_backward_matches_torchs_ops` runs it on one.
+    #[test]
+    fn gelu_backward_on_the_host_matches_torchs_ops() {
+        let exe = host_harness();
+        let cases: [([i64; 3], tch::Kind, f64); 3] =
+            [([3, 70, 300], tch::Kind::Float, 1e-6), ([3, 70, 300], tch::Kind::BFloat16, 1e-2), ([130, 1, 1], tch::Kind::Float, 1e-6)];
+        for (shape, kind, tol) in cases {
+            tch::manual_seed(7);
+            let h = (tch::Tensor::randn(shape, (tch::Kind::Float, tch::Device::Cpu)) * 3.0).to_kind(kind);
+            let grad = tch::Tensor::randn(shape, (tch::Kind::Float, tch::Device::Cpu)).to_kind(kind);
+            let (rows, cols) = (shape[0] * shape[1], shape[2]);
+            let grid = Grid::of(rows, cols);
+            let (input, output) = (exe.with_extension(format!("{kind:?}.in")), exe.with_extension(format!("{kind:?}.out")));
+            std::fs::write(&input, [bytes(&h), bytes(&grad)].concat()).unwrap();
+            let entry = if kind == tch::Kind::BFloat16 { "gelu_backward_bf16" } else { "gelu_backward_f32" };
+            let numbers = [rows, cols, grid.rows_per_block, grid.col_blocks.into(), grid.row_blocks.into(), grid.threads.into()].map(|n| n.to_string());
+            let status = Command::new(&exe).arg(entry).args(numbers).arg(&input).arg(&output).status().unwrap();
+            assert!(status.success(), "{shape:?} {kind:?}: the host harness failed: {status}");
+            let out = std::fs::read(&output).unwrap();
+            let (dh, rest) = tensor(&out, kind, &shape);
+            let (act, rest) = tensor(rest, kind, &shape);
+            let (partial, rest) = tensor(rest, tch::Kind::Float, &[grid.row_blocks.into(), cols]);
+            assert!(rest.is_empty(), "{} bytes more than expected", rest.len());
+            let want_dh = h.gelu_backward(&grad, "none");
+            let want_sum = want_dh.reshape([rows, cols]).sum_dim_intlist(0, false, tch::Kind::Float);
+            let got = [dh, act, partial.sum_dim_intlist(0, false, tch::Kind::Float)];
+            let want = [want_dh, h.gelu("none"), want_sum];
+            for (name, (got, want)) in ["dh", "gelu", "sum"].iter().zip(got.iter().zip(&want)) {
+                let tol = if *name == "sum" { tol.max(1e-5) } else { tol };
+                let err = max_rel(got, want);
+                assert!(err <= tol, "{shape:?} {kind:?} {name}: {err:.2e}");
+            }
+        }
+    }
+}

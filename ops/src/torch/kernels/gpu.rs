@@ -1,0 +1,121 @@
+//! The kernels of `SOURCE` loaded on each GPU and launched on torch's current stream.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use cudarc::driver::{CudaContext, CudaFunction, LaunchConfig, PushKernelArg};
+
+use super::{compile, Grid, ENTRIES};
+use crate::torch::cuda_graph::current_stream;
+
+/// The compiled kernels on one GPU, in the context torch runs on (the device's primary one).
+struct Loaded {
+    context: Arc<CudaContext>,
+    functions: Vec<(tch::Kind, CudaFunction)>,
+}
+
+/// Each GPU's kernels, or why it has none: compiled on first use, once.
+fn loaded(index: usize) -> Result<Arc<Loaded>, String> {
+    static LOADED: OnceLock<Mutex<HashMap<usize, Result<Arc<Loaded>, String>>>> = OnceLock::new();
+    let mut loaded = LOADED.get_or_init(Default::default).lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    loaded.entry(index).or_insert_with(|| load(index).map(Arc::new)).clone()
+}
+
+fn load(index: usize) -> Result<Loaded, String> {
+    // SAFETY: only probes whether the library can be opened.
+    if !unsafe { cudarc::driver::sys::is_culib_present() } {
+        return Err("libcuda is not on the library path".into());
+    }
+    let context = CudaContext::new(index).map_err(|e| format!("GPU {index}'s primary context: {e:?}"))?;
+    let (major, minor) = context.compute_capability().map_err(|e| format!("GPU {index}'s compute capability: {e:?}"))?;
+    // Leaked once per GPU: NVRTC's options take the architecture's name as a static string.
+    let arch: &'static str = Box::leak(format!("compute_{major}{minor}").into_boxed_str());
+    let module = context.load_module(compile(arch)?).map_err(|e| format!("loading the {arch} PTX: {e:?}"))?;
+    let functions =
+        ENTRIES.iter().map(|&(name, kind)| module.load_function(name).map(|f| (kind, f)).map_err(|e| format!("{name}: {e:?}"))).collect::<Result<_, _>>()?;
+    Ok(Loaded { context, functions })
+}
+
+/// Whether GPU `index` runs the fused kernels: `Err` says why torch's ops run instead.
+pub(crate) fn availability(index: usize) -> Result<(), String> {
+    loaded(index).map(|_| ())
+}
+
+/// For `h` and `grad` of one shape, `[..., cols]`, of one GPU and kind (f32 or bf16):
+/// `grad · gelu′(h)` (written over `grad`'s buffer), `gelu(h)`, and the sums of the first over
+/// every axis but the last, in `grad`'s kind. `Err` hands `grad` back untouched where the
+/// kernels are not available or the tensors are not contiguous.
+pub(crate) fn gelu_backward(h: &tch::Tensor, grad: tch::Tensor) -> Result<[tch::Tensor; 3], tch::Tensor> {
+    let tch::Device::Cuda(index) = h.device() else { return Err(grad) };
+    let kind = h.kind();
+    let fits = grad.size() == h.size() && grad.kind() == kind && grad.device() == h.device() && h.is_contiguous() && grad.is_contiguous();
+    let Some((loaded, stream)) = fits.then(|| Some((loaded(index).ok()?, current_stream(index).ok()?))).flatten() else { return Err(grad) };
+    let Some((_, function)) = loaded.functions.iter().find(|(k, _)| *k == kind) else { return Err(grad) };
+    let cols = h.size().last().copied().unwrap_or(1).max(1);
+    let rows = h.numel() as i64 / cols;
+    let grid = Grid::of(rows, cols);
+    let act = h.empty_like();
+    let partial = tch::Tensor::empty([grid.row_blocks as i64, cols], (tch::Kind::Float, h.device()));
+    let pointers = [h, &grad, &act, &partial].map(|t| t.data_ptr() as u64);
+    let config = LaunchConfig { grid_dim: (grid.col_blocks, grid.row_blocks, 1), block_dim: (grid.threads, 1, 1), shared_mem_bytes: 0 };
+    // SAFETY: torch owns the stream and keeps it alive past this launch. The four pointers are
+    // contiguous buffers of the shapes the kernel indexes (`rows × cols` of `kind`, and
+    // `row_blocks × cols` f32), and torch's allocator reuses their memory only after the work
+    // queued on this stream.
+    let launched = unsafe {
+        let stream = loaded.context.wrap_borrowed_stream(stream as cudarc::driver::sys::CUstream);
+        let mut launch = stream.launch_builder(function);
+        for pointer in &pointers {
+            launch.arg(pointer);
+        }
+        launch.arg(&rows).arg(&cols).arg(&grid.rows_per_block);
+        launch.launch(config)
+    };
+    match launched {
+        Ok(_) => {
+            let sums = partial.sum_dim_intlist(0, false, tch::Kind::Float).to_kind(kind);
+            Ok([grad, act, sums])
+        }
+        Err(_) => Err(grad),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn max_rel(got: &tch::Tensor, want: &tch::Tensor) -> f64 {
+        let (got, want) = (got.to_kind(tch::Kind::Float), want.to_kind(tch::Kind::Float));
+        let scale = want.abs().max().double_value(&[]).max(f64::MIN_POSITIVE);
+        (got - &want).abs().max().double_value(&[]) / scale
+    }
+
+    /// The fused kernel against torch's GELU, GELU gradient and sum over rows, f32 and bf16: a
+    /// shape whose columns end part-way through a block of threads and whose rows end part-way
+    /// through a block of rows, and one with more rows than 64 a block leaves the grid room for.
+    #[test]
+    fn fused_gelu_backward_matches_torchs_ops() {
+        if !tch::Cuda::is_available() {
+            return;
+        }
+        availability(0).unwrap_or_else(|why| panic!("the fused kernels on GPU 0: {why}"));
+        let gpu = tch::Device::Cuda(0);
+        let cases: [([i64; 3], tch::Kind, f64); 3] =
+            [([3, 70, 300], tch::Kind::Float, 1e-6), ([3, 70, 300], tch::Kind::BFloat16, 1e-2), ([4_200_000, 1, 1], tch::Kind::Float, 1e-6)];
+        for (shape, kind, tol) in cases {
+            tch::manual_seed(7);
+            let h = (tch::Tensor::randn(shape, (tch::Kind::Float, gpu)) * 3.0).to_kind(kind);
+            let grad = tch::Tensor::randn(shape, (tch::Kind::Float, gpu)).to_kind(kind);
+            let want_dh = h.gelu_backward(&grad, "none");
+            let want = [want_dh.shallow_clone(), h.gelu("none"), want_dh.reshape([-1, shape[shape.len() - 1]]).sum_dim_intlist(0, false, kind)];
+            let got = gelu_backward(&h, grad.copy()).unwrap_or_else(|_| panic!("{shape:?} {kind:?}: the kernel did not run"));
+            for (name, (got, want)) in ["dh", "gelu", "sum"].iter().zip(got.iter().zip(&want)) {
+                assert_eq!(got.size(), want.size(), "{name}");
+                // A sum over up to 4.2 M rows in another order than torch's.
+                let tol = if *name == "sum" { tol.max(1e-4) } else { tol };
+                let err = max_rel(got, want);
+                assert!(err <= tol, "{shape:?} {kind:?} {name}: {err:.2e}");
+            }
+        }
+    }
+}

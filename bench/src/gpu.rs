@@ -198,12 +198,17 @@ fn main() -> anyhow::Result<()> {
                 "impl": "sampo", "size": size, "precision": precision, "depth": d, "batch": batch, "seq_len": len, "params": layout.total,
                 "ranks": world, "step_s": timing.step_s, "forward_s": timing.phases.forward_s, "backward_s": timing.phases.backward_s,
                 "reduce_s": timing.phases.reduce_s, "update_s": timing.phases.update_s,
-                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "checkpointing": cli.checkpointing.to_string(), "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs, "cuda_graph": graph_status(&trainer), "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
+                "params_equal_across_ranks": params_equal, "attention_chunk_frames": cfg.attention_chunk_frames, "dropout": cfg.dropout(), "checkpointing": cli.checkpointing.to_string(), "backward_in_caller": cli.backward_in_caller, "cuda_graphs": cli.cuda_graphs, "cuda_graph": graph_status(&trainer), "fused_kernels": fused_kernels(&base), "tokens_per_s": (batch * len) as f64 / timing.step_s, "flops_per_step": flops, "peak_mem_gb": timing.peak_mem_gb, "loss": timing.last_loss,
                 "train_run": train_run,
             })
         );
     }
     Ok(())
+}
+
+/// Whether our fused kernels ran (`compiled`), why not, or null off a GPU.
+fn fused_kernels(device: &Device) -> Option<String> {
+    sampo_ops::device::fused_kernels(device).map(|status| status.map_or_else(|why| why, |()| "compiled".to_string()))
 }
 
 /// Where `--cuda-graphs` stands after the timed steps: `recorded`, why not, or null when off.

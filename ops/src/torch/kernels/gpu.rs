@@ -14,9 +14,12 @@ struct Loaded {
     functions: Vec<(tch::Kind, CudaFunction)>,
 }
 
-/// Each GPU's kernels, or why it has none: compiled on first use, once.
+/// Each GPU's kernels, or why it has none, by GPU index.
+type ByGpu = HashMap<usize, Result<Arc<Loaded>, String>>;
+
+/// GPU `index`'s kernels, or why it has none: compiled on first use, once.
 fn loaded(index: usize) -> Result<Arc<Loaded>, String> {
-    static LOADED: OnceLock<Mutex<HashMap<usize, Result<Arc<Loaded>, String>>>> = OnceLock::new();
+    static LOADED: OnceLock<Mutex<ByGpu>> = OnceLock::new();
     let mut loaded = LOADED.get_or_init(Default::default).lock().unwrap_or_else(|poisoned| poisoned.into_inner());
     loaded.entry(index).or_insert_with(|| load(index).map(Arc::new)).clone()
 }

@@ -59,7 +59,9 @@ torch_libs() {
     site=$("$py" -c 'import torch, os; print(os.path.dirname(os.path.dirname(torch.__file__)))')
     export LD_LIBRARY_PATH="$site/torch/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
     nvrtc=$(find "$site/nvidia" -name 'libnvrtc.so.*' 2>/dev/null | head -1)
-    [ -n "$nvrtc" ] && export LD_LIBRARY_PATH="$(dirname "$nvrtc"):$LD_LIBRARY_PATH"
+    if [ -n "$nvrtc" ]; then
+        export LD_LIBRARY_PATH="$(dirname "$nvrtc"):$LD_LIBRARY_PATH"
+    fi
     nccl=$(find "$site/nvidia" -name 'libnccl.so*' 2>/dev/null | head -1)
     if [ -n "$nccl" ]; then
         mkdir -p runs/nccl_lib && ln -sf "$nccl" runs/nccl_lib/libnccl.so
@@ -97,7 +99,8 @@ check)
     # CI, without a GPU: the GPU build's crates and binaries compile (as unit-test harnesses,
     # so nothing lands on the CPU build's target/release/ binaries), and their unit tests pass
     # on LibTorch's CPU device, the LibTorch islands (torch's fused ops in burn's graph)
-    # against burn's composed ops among them, and the fused kernels' source compiles (NVRTC). In the workspace's own target dir: what this
+    # against burn's composed ops among them, and our fused kernels' source compiles (NVRTC)
+    # and runs on the host as torch's ops do. In the workspace's own target dir: what this
     # build shares with the CPU one (gemm, burn's flex and autodiff backends, tokio, the TLS
     # stack, …) is compiled once.
     cpu_libtorch

@@ -135,6 +135,8 @@ fn main() -> anyhow::Result<()> {
     let local_rank = collective.local_rank();
     let base = sampo_trainer::device::select(gpu_spec, local_rank)?;
     let device = base.clone().autodiff();
+    // Compiled before the warm-up, as sampo-train does at start, not in a timed backward.
+    let _ = fused_kernels(&base);
     let (batch, frames, steps) = (cli.batch, cli.frames, cli.steps);
     let tok: TokenizerConfig = load_toml(Path::new(&cli.tokenizer))?;
     let optim: OptimConfig = toml::from_str("lr = 1e-4\nbeta2 = 0.95\nweight_decay = 0.05\n")?;
@@ -206,9 +208,9 @@ fn main() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Whether our fused kernels ran (`compiled`), why not, or null off a GPU.
+/// Where our fused kernels stand (compiled and launched how often, or why not), null off a GPU.
 fn fused_kernels(device: &Device) -> Option<String> {
-    sampo_ops::device::fused_kernels(device).map(|status| status.map_or_else(|why| why, |()| "compiled".to_string()))
+    sampo_ops::kernels::status(device).map(|status| status.to_string())
 }
 
 /// Where `--cuda-graphs` stands after the timed steps: `recorded`, why not, or null when off.

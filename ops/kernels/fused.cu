@@ -22,10 +22,13 @@ __device__ __forceinline__ float store(bf16 *p, float v) {
 // [rows, cols] row-major: grad becomes dL/dh = grad * gelu'(h) in place, act gets gelu(h) (for
 // fc2's weight gradient), and partial[blockIdx.y][col] the sum of dL/dh over the block's rows
 // as stored (fc1's bias gradient, once the partials are summed). Exact, erf GELU, in f32 as
-// torch computes it. One thread a column; consecutive threads read consecutive columns.
+// torch computes it. One thread a column; consecutive threads read consecutive columns. The
+// four buffers never overlap, which lets the unrolled loop issue a row's loads before the
+// previous row's stores.
 template <typename T>
-__device__ void gelu_backward(const T *h, T *grad, T *act, float *partial,
-                              long long rows, long long cols, long long rows_per_block) {
+__device__ void gelu_backward(const T *__restrict__ h, T *__restrict__ grad, T *__restrict__ act,
+                              float *__restrict__ partial, long long rows, long long cols,
+                              long long rows_per_block) {
     long long col = (long long)blockIdx.x * blockDim.x + threadIdx.x;
     if (col >= cols) return;
     long long first = (long long)blockIdx.y * rows_per_block;

@@ -175,19 +175,6 @@ pub fn take_memory_peak(spec: DeviceSpec, local_rank: usize) -> Option<u64> {
     gpu_memory_peak(spec.gpu_index(local_rank)?)
 }
 
-/// Whether `device` runs SAMPO's fused kernels, compiling them on first ask (a LibTorch GPU of
-/// the GPU build): `None` where there are none to run, `Some(Err(why))` where torch's ops run
-/// in their place.
-pub fn fused_kernels(device: &Device) -> Option<Result<(), String>> {
-    #[cfg(feature = "cuda")]
-    return crate::torch::gpu_of(device).map(crate::torch::fused_kernels);
-    #[cfg(not(feature = "cuda"))]
-    {
-        let _ = device;
-        None
-    }
-}
-
 /// The launcher's threads per rank, if it set them.
 fn launcher_threads() -> Option<usize> {
     sampo_config::WorkerEnv::from_process().threads

@@ -26,6 +26,7 @@
 //! - [`device`]: a [`device::DeviceSpec`] to a burn device (flex, or LibTorch with `tch`),
 //!   and host data uploaded to it without draining a GPU's queue.
 //! - [`kept`]: device tables made once from host values and kept by a key naming the device.
+//! - [`kernels`]: where our own fused kernels (compiled by NVRTC on a GPU) stand.
 //!
 //! With the `tch` feature, attention, layer norm, linear layers and dropout run as torch's fused
 //! kernels on the LibTorch backend, and group norm, SiLU and 2-D convolution on its GPU
@@ -48,6 +49,7 @@ pub mod device;
 pub mod dropout;
 pub mod graph;
 pub mod kept;
+pub mod kernels;
 pub mod linear;
 pub mod loss;
 pub mod mask;

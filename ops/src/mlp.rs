@@ -10,6 +10,9 @@ use burn::tensor::activation::gelu;
 use crate::linear;
 
 /// `fc2(gelu(fc1(x)))` over the last axis of `x`.
+///
+/// # Shapes
+/// `x: [..., d_in]` → `[..., d_out]` (`fc1: d_in → d_hidden`, `fc2: d_hidden → d_out`)
 pub fn forward<const D: usize>(fc1: &Linear, fc2: &Linear, x: Tensor<D>) -> Tensor<D> {
     #[cfg(feature = "tch")]
     if let (Some(b1), Some(b2), true) = (&fc1.bias, &fc2.bias, crate::torch::on_gpu(&x)) {

@@ -37,12 +37,10 @@ mod checkpoint;
 #[cfg(feature = "cuda")]
 pub(crate) mod cuda_graph;
 #[cfg(feature = "nvrtc")]
-mod kernels;
+pub(crate) mod kernels;
 mod mlp;
 mod shim;
 pub(crate) use checkpoint::checkpointed;
-#[cfg(feature = "cuda")]
-pub(crate) use kernels::availability as fused_kernels;
 pub(crate) use mlp::mlp;
 pub(crate) use shim::{on_autograd_thread, set_deterministic, take_memory_peak};
 

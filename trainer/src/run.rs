@@ -184,6 +184,16 @@ fn stream(cfg: &RunConfig, split: Split, slots: std::ops::Range<u64>, shape: Cli
     StreamSpec { split, seed: cfg.seed, slots, seq_len: shape.frames, image_size: shape.size, action_dim: shape.action_dim }
 }
 
+/// Compiles the fused kernels before the first step (a GPU's first backward would otherwise pay
+/// for it) and says in the log whether they run.
+fn log_fused_kernels(device: &Device) {
+    match sampo_ops::kernels::status(device) {
+        Some(status @ sampo_ops::kernels::FusedKernels::Compiled { .. }) => tracing::info!("fused kernels: {status}"),
+        Some(status) => tracing::warn!("fused kernels: {status}"),
+        None => {}
+    }
+}
+
 /// The run on this rank: the model trained by `objective` from where `resume` says (its
 /// `resume_point` checked and resolved), `micro` clips (see [`micro_batch`]) to a micro-step.
 fn run_loop<O: Objective>(
@@ -202,11 +212,7 @@ fn run_loop<O: Objective>(
     let mut trainer = Trainer::new(model, &cfg.optim, settings, collective, base);
     trainer.profile = cfg.train.profile;
     trainer.use_cuda_graphs(cfg.train.cuda_graphs);
-    match sampo_ops::device::fused_kernels(base) {
-        Some(Ok(())) => tracing::info!("fused kernels: compiled by NVRTC for this GPU"),
-        Some(Err(why)) => tracing::warn!("fused kernels unavailable, torch's ops run in their place: {why}"),
-        None => {}
-    }
+    log_fused_kernels(base);
     let mirror = cfg.train.checkpoint_url.as_deref().map(sampo_store::Store::open_or_create).transpose()?;
     let state = match (resume_point, resume) {
         (Some(dir), _) => Some(rewound_state(cfg, collective, dir, trainer.layout())?),

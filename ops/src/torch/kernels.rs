@@ -3,20 +3,22 @@
 //! and libcuda when first used, so the build needs no CUDA toolkit), and launched on torch's
 //! current stream, ordered with torch's own kernels and recorded by a CUDA-graph capture as
 //! theirs are. A GPU where NVRTC or the compile is missing gets torch's ops instead;
-//! [`availability`] says which, and why.
+//! [`crate::kernels::status`] says which, and why.
+
+// With `nvrtc` alone (CI's check) only the tests compile and run the source.
+#![cfg_attr(not(feature = "cuda"), allow(dead_code))]
 
 use cudarc::nvrtc::{CompileOptions, Ptx};
 
 #[cfg(feature = "cuda")]
 mod gpu;
 #[cfg(feature = "cuda")]
-pub(crate) use gpu::{availability, gelu_backward};
+pub(crate) use gpu::{gelu_backward, status};
 
 /// The kernels' CUDA C++ (see the file for what each computes).
 pub(crate) const SOURCE: &str = include_str!("../../kernels/fused.cu");
 
 /// The kernels' entry points, by the element type they take.
-#[cfg_attr(not(feature = "cuda"), allow(dead_code))]
 pub(crate) const ENTRIES: [(&str, tch::Kind); 2] = [("gelu_backward_f32", tch::Kind::Float), ("gelu_backward_bf16", tch::Kind::BFloat16)];
 
 /// How `gelu_backward` covers `rows × cols`: one thread a column in blocks of `threads`,
@@ -110,7 +112,8 @@ mod tests {
         (t.0.reshape(shape), t.1)
     }
 
-    fn max_rel(got: &tch::Tensor, want: &tch::Tensor) -> f64 {
+    /// The largest difference of `got` from `want`, relative to `want`'s largest magnitude.
+    pub(super) fn max_rel(got: &tch::Tensor, want: &tch::Tensor) -> f64 {
         let (got, want) = (got.to_kind(tch::Kind::Float), want.to_kind(tch::Kind::Float));
         let scale = want.abs().max().double_value(&[]).max(f64::MIN_POSITIVE);
         (got - &want).abs().max().double_value(&[]) / scale

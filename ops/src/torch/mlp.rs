@@ -23,6 +23,9 @@ const EXACT: &str = "none";
 /// `fc2(gelu(fc1(x)))` over the last axis of `x` (weights `[d_in, d_out]`, burn's layout),
 /// as one node that keeps `x` and `fc1(x)`; `None` unless all five are tracked LibTorch float
 /// tensors of one kind (the caller then composes the layer).
+///
+/// # Shapes
+/// `x: [..., d]`, `w1: [d, d_hidden]`, `b1: [d_hidden]`, `w2: [d_hidden, d]`, `b2: [d]` → `[..., d]`
 pub(crate) fn mlp<const D: usize>(x: &Tensor<D>, [w1, w2]: [&Tensor<2>; 2], [b1, b2]: [&Tensor<1>; 2]) -> Option<Tensor<D>> {
     let inputs = [x.clone().into_dispatch(), w1.clone().into_dispatch(), b1.clone().into_dispatch(), w2.clone().into_dispatch(), b2.clone().into_dispatch()];
     let inputs = all(&inputs, |t| match tracked(t)? {
@@ -73,7 +76,8 @@ impl Backward<LibTorch, 5> for MlpBackward {
         let MlpState { x, h, w1, w2 } = ops.state;
         let kind = h.tensor.kind();
         let rows = |t: &tch::Tensor| t.reshape([-1, *t.size().last().expect("at least one axis")]);
-        let (g, h, x2) = (rows(&g.tensor.to_kind(kind)), rows(&h.tensor), rows(&x.tensor));
+        // As rows: g [tokens, d_out], h [tokens, d_hidden], x [tokens, d_in].
+        let (g, h, x_rows) = (rows(&g.tensor.to_kind(kind)), rows(&h.tensor), rows(&x.tensor));
         let mut register = |id: Option<NodeId>, grad: &dyn Fn() -> tch::Tensor| {
             if let Some(id) = id {
                 grads.register::<LibTorch>(id, TchTensor::new(grad()));
@@ -92,7 +96,7 @@ impl Backward<LibTorch, 5> for MlpBackward {
                 }
             };
             register(db1, &|| dh_sum.as_ref().map_or_else(|| dh.sum_dim_intlist(0, false, kind), |s| s.shallow_clone()));
-            register(dw1, &|| x2.tr().mm(&dh));
+            register(dw1, &|| x_rows.tr().mm(&dh));
             register(dx, &|| dh.mm(&w1.tensor.tr()).reshape(x.tensor.size()));
         });
     }

@@ -600,36 +600,42 @@ fn backward_on_the_autograd_thread_is_the_callers() {
     }
 }
 
+/// Random feed-forward layers `width → hidden → width` of `dtype`, tracked, and the node's
+/// output for `x` through them.
+fn mlp_layers(width: usize, hidden: usize, device: &Device, dtype: DType) -> [burn::nn::Linear; 2] {
+    let tracked = device.clone().autodiff();
+    let layer = |d_in: usize, d_out: usize, seed: u64| {
+        let mut layer: burn::nn::Linear = burn::nn::LinearConfig::new(d_in, d_out).init(&tracked);
+        layer.weight = layer.weight.map(|_| random([1, 1, d_in, d_out], 0.5, seed, device, dtype).reshape([d_in, d_out]).autodiff().require_grad());
+        layer.bias = layer.bias.map(|b| b.map(|_| random([1, 1, 1, d_out], 0.5, seed + 1, device, dtype).reshape([d_out]).autodiff().require_grad()));
+        layer
+    };
+    [layer(width, hidden, 2), layer(hidden, width, 4)]
+}
+
+fn mlp_node(fc1: &burn::nn::Linear, fc2: &burn::nn::Linear, x: &Tensor<3>) -> Tensor<3> {
+    let [w1, w2] = [fc1, fc2].map(|l| l.weight.val());
+    let [b1, b2] = [fc1, fc2].map(|l| l.bias.as_ref().unwrap().val());
+    mlp(x, [&w1, &w2], [&b1, &b2]).expect("LibTorch tensors take the node")
+}
+
 /// The feed-forward node against the two linear layers and burn's GELU composed: the output
 /// and the gradients of the input and of all four weights, f32 and bf16, with the input
-/// tracked and untracked (only the weights' gradients wanted). On the GPU the node also
-/// keeps less after its forward than the composed layer does: at least GELU's output.
+/// tracked and untracked (only the weights' gradients wanted). On the GPU the node's backward
+/// is the fused kernel's.
 #[test]
 fn mlp_node_matches_the_composed_layer() {
     let _rng = crate::testing::lock_backend_rng();
     let [b, len, width, hidden] = [2, 5, 8, 32];
     for device in devices() {
         for (dtype, tol) in [(DType::F32, 1e-5), (DType::BF16, 3e-2)] {
-            let tracked = device.clone().autodiff();
-            let layer = |d_in: usize, d_out: usize, seed: u64| {
-                let mut layer: burn::nn::Linear = burn::nn::LinearConfig::new(d_in, d_out).init(&tracked);
-                layer.weight = layer.weight.map(|_| random([1, 1, d_in, d_out], 0.5, seed, &device, dtype).reshape([d_in, d_out]).autodiff().require_grad());
-                layer.bias = layer.bias.map(|b| b.map(|_| random([1, 1, 1, d_out], 0.5, seed + 1, &device, dtype).reshape([d_out]).autodiff().require_grad()));
-                layer
-            };
-            let (fc1, fc2) = (layer(width, hidden, 2), layer(hidden, width, 4));
+            let [fc1, fc2] = mlp_layers(width, hidden, &device, dtype);
             let x = random([1, b, len, width], 2.0, 0, &device, dtype).reshape([b, len, width]);
             let w = random([1, b, len, width], 1.0, 1, &device, dtype).reshape([b, len, width]);
             for input_tracked in [true, false] {
                 let run = |node: bool| {
                     let x = if input_tracked { x.clone().autodiff().require_grad() } else { x.clone().autodiff() };
-                    let out = if node {
-                        let [w1, w2] = [&fc1, &fc2].map(|l| l.weight.val());
-                        let [b1, b2] = [&fc1, &fc2].map(|l| l.bias.as_ref().unwrap().val());
-                        mlp(&x, [&w1, &w2], [&b1, &b2]).expect("LibTorch tensors take the node")
-                    } else {
-                        crate::mlp::composed(&fc1, &fc2, x.clone())
-                    };
+                    let out = if node { mlp_node(&fc1, &fc2, &x) } else { crate::mlp::composed(&fc1, &fc2, x.clone()) };
                     let grads = loss_of(out.clone(), w.clone()).backward();
                     let mut got = vec![flat(out.detach())];
                     got.extend(input_tracked.then(|| flat(x.grad(&grads).unwrap())));
@@ -647,27 +653,35 @@ fn mlp_node_matches_the_composed_layer() {
                     assert!(err <= tol, "{device:?} {dtype:?} input tracked={input_tracked} {name}: {err:.2e}");
                 }
             }
-            if let Some(index) = gpu_of(&device) {
-                let kept = |node: bool| {
-                    let x = x.clone().autodiff().require_grad();
-                    let before = take_memory_peak(index).min(take_memory_peak(index));
-                    let out = match node {
-                        true => {
-                            let [w1, w2] = [&fc1, &fc2].map(|l| l.weight.val());
-                            let [b1, b2] = [&fc1, &fc2].map(|l| l.bias.as_ref().unwrap().val());
-                            mlp(&x, [&w1, &w2], [&b1, &b2]).unwrap()
-                        }
-                        false => crate::mlp::composed(&fc1, &fc2, x.clone()),
-                    };
-                    let _ = take_memory_peak(index);
-                    let kept = take_memory_peak(index) - before;
-                    drop(out);
-                    kept
-                };
-                let gelu_output = (b * len * hidden * dtype.size()) as u64;
-                let (node, composed) = (kept(true), kept(false));
-                assert!(node + gelu_output <= composed, "{dtype:?}: the node keeps {node} bytes, the composed layer {composed}");
-            }
+        }
+    }
+}
+
+/// On the GPU, the bytes still allocated after the node's forward are at least GELU's output
+/// fewer than after the composed layer's: what the node exists for.
+#[test]
+fn mlp_node_keeps_less_than_the_composed_layer() {
+    let [b, len, width, hidden] = [2, 5, 8, 32];
+    for device in devices() {
+        let Some(index) = gpu_of(&device) else { continue };
+        for dtype in [DType::F32, DType::BF16] {
+            let [fc1, fc2] = mlp_layers(width, hidden, &device, dtype);
+            let x = random([1, b, len, width], 2.0, 0, &device, dtype).reshape([b, len, width]).autodiff().require_grad();
+            // Taking the peak resets it to what is allocated now, so a second take reads that.
+            let allocated = || {
+                let _ = take_memory_peak(index);
+                take_memory_peak(index)
+            };
+            let kept = |node: bool| {
+                let before = allocated();
+                let out = if node { mlp_node(&fc1, &fc2, &x) } else { crate::mlp::composed(&fc1, &fc2, x.clone()) };
+                let kept = allocated() - before;
+                drop(out);
+                kept
+            };
+            let gelu_output = (b * len * hidden * dtype.size()) as u64;
+            let (node, composed) = (kept(true), kept(false));
+            assert!(node + gelu_output <= composed, "{dtype:?}: the node keeps {node} bytes, the composed layer {composed}");
         }
     }
 }

@@ -1,27 +1,33 @@
 //! The kernels of `SOURCE` loaded on each GPU and launched on torch's current stream.
 
 use std::collections::HashMap;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, OnceLock};
 
 use cudarc::driver::{CudaContext, CudaFunction, LaunchConfig, PushKernelArg};
 
 use super::{compile, Grid, ENTRIES};
+use crate::kernels::FusedKernels;
 use crate::torch::cuda_graph::current_stream;
 
-/// The compiled kernels on one GPU, in the context torch runs on (the device's primary one).
+/// The compiled kernels on one GPU, in the context torch runs on (the device's primary one),
+/// and what their launches have done.
 struct Loaded {
     context: Arc<CudaContext>,
     functions: Vec<(tch::Kind, CudaFunction)>,
+    launches: AtomicU64,
+    /// The first launch that failed (torch's ops ran in its place, as for every one since).
+    failed: Mutex<Option<String>>,
 }
 
 /// Each GPU's kernels, or why it has none, by GPU index.
 type ByGpu = HashMap<usize, Result<Arc<Loaded>, String>>;
 
 /// GPU `index`'s kernels, or why it has none: compiled on first use, once.
-fn loaded(index: usize) -> Result<Arc<Loaded>, String> {
+fn kernels_on(index: usize) -> Result<Arc<Loaded>, String> {
     static LOADED: OnceLock<Mutex<ByGpu>> = OnceLock::new();
-    let mut loaded = LOADED.get_or_init(Default::default).lock().unwrap_or_else(|poisoned| poisoned.into_inner());
-    loaded.entry(index).or_insert_with(|| load(index).map(Arc::new)).clone()
+    let mut by_gpu = LOADED.get_or_init(Default::default).lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+    by_gpu.entry(index).or_insert_with(|| load(index).map(Arc::new)).clone()
 }
 
 fn load(index: usize) -> Result<Loaded, String> {
@@ -36,35 +42,61 @@ fn load(index: usize) -> Result<Loaded, String> {
     let module = context.load_module(compile(arch)?).map_err(|e| format!("loading the {arch} PTX: {e:?}"))?;
     let functions =
         ENTRIES.iter().map(|&(name, kind)| module.load_function(name).map(|f| (kind, f)).map_err(|e| format!("{name}: {e:?}"))).collect::<Result<_, _>>()?;
-    Ok(Loaded { context, functions })
+    Ok(Loaded { context, functions, launches: AtomicU64::new(0), failed: Mutex::new(None) })
 }
 
-/// Whether GPU `index` runs the fused kernels: `Err` says why torch's ops run instead.
-pub(crate) fn availability(index: usize) -> Result<(), String> {
-    loaded(index).map(|_| ())
+/// Where the fused kernels stand on GPU `index`, compiling them if this is the first ask.
+pub(crate) fn status(index: usize) -> FusedKernels {
+    let loaded = match kernels_on(index) {
+        Ok(loaded) => loaded,
+        Err(why) => return FusedKernels::Unavailable(why),
+    };
+    let failed = loaded.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).clone();
+    match failed {
+        Some(why) => FusedKernels::Unavailable(format!("a launch failed: {why}")),
+        None => FusedKernels::Compiled { launches: loaded.launches.load(Ordering::Relaxed) },
+    }
 }
 
 /// For `h` and `grad` of one shape, `[..., cols]`, of one GPU and kind (f32 or bf16):
 /// `grad · gelu′(h)` (written over `grad`'s buffer), `gelu(h)`, and the sums of the first over
 /// every axis but the last, in `grad`'s kind. `Err` hands `grad` back untouched where the
-/// kernels are not available or the tensors are not contiguous.
+/// kernels are not available, a launch failed, or the tensors are not contiguous.
 pub(crate) fn gelu_backward(h: &tch::Tensor, grad: tch::Tensor) -> Result<[tch::Tensor; 3], tch::Tensor> {
     let tch::Device::Cuda(index) = h.device() else { return Err(grad) };
-    let kind = h.kind();
-    let fits = grad.size() == h.size() && grad.kind() == kind && grad.device() == h.device() && h.is_contiguous() && grad.is_contiguous();
-    let Some((loaded, stream)) = fits.then(|| Some((loaded(index).ok()?, current_stream(index).ok()?))).flatten() else { return Err(grad) };
-    let Some((_, function)) = loaded.functions.iter().find(|(k, _)| *k == kind) else { return Err(grad) };
+    let fits = grad.size() == h.size() && grad.kind() == h.kind() && grad.device() == h.device() && h.is_contiguous() && grad.is_contiguous();
+    let Some(loaded) = fits.then(|| kernels_on(index).ok()).flatten() else { return Err(grad) };
+    let Some((_, function)) = loaded.functions.iter().find(|(kind, _)| *kind == h.kind()) else { return Err(grad) };
+    if loaded.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).is_some() {
+        return Err(grad);
+    }
     let cols = h.size().last().copied().unwrap_or(1).max(1);
-    let rows = h.numel() as i64 / cols;
-    let grid = Grid::of(rows, cols);
+    let grid = Grid::of(h.numel() as i64 / cols, cols);
     let act = h.empty_like();
     let partial = tch::Tensor::empty([grid.row_blocks as i64, cols], (tch::Kind::Float, h.device()));
-    let pointers = [h, &grad, &act, &partial].map(|t| t.data_ptr() as u64);
+    match launch(&loaded, function, index, [h, &grad, &act, &partial], cols, grid) {
+        Ok(()) => {
+            loaded.launches.fetch_add(1, Ordering::Relaxed);
+            Ok([grad, act, partial.sum_dim_intlist(0, false, tch::Kind::Float).to_kind(h.kind())])
+        }
+        Err(why) => {
+            loaded.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).get_or_insert(why);
+            Err(grad)
+        }
+    }
+}
+
+/// Queues `function` over `grid` on GPU `index`'s current stream, for the kernel's buffers
+/// `h, grad, act` (`rows × cols`, contiguous, of the function's kind) and `partial`
+/// (`row_blocks × cols` f32).
+fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: [&tch::Tensor; 4], cols: i64, grid: Grid) -> Result<(), String> {
+    let stream = current_stream(index)?;
+    let rows = buffers[0].numel() as i64 / cols;
+    let pointers = buffers.map(|t| t.data_ptr() as u64);
     let config = LaunchConfig { grid_dim: (grid.col_blocks, grid.row_blocks, 1), block_dim: (grid.threads, 1, 1), shared_mem_bytes: 0 };
-    // SAFETY: torch owns the stream and keeps it alive past this launch. The four pointers are
-    // contiguous buffers of the shapes the kernel indexes (`rows × cols` of `kind`, and
-    // `row_blocks × cols` f32), and torch's allocator reuses their memory only after the work
-    // queued on this stream.
+    // SAFETY: torch owns the stream and keeps it alive past this launch. The pointers are the
+    // buffers the kernel indexes, of the shapes it indexes them by, and torch's allocator
+    // reuses their memory only after the work queued on this stream.
     let launched = unsafe {
         let stream = loaded.context.wrap_borrowed_stream(stream as cudarc::driver::sys::CUstream);
         let mut launch = stream.launch_builder(function);
@@ -74,24 +106,13 @@ pub(crate) fn gelu_backward(h: &tch::Tensor, grad: tch::Tensor) -> Result<[tch::
         launch.arg(&rows).arg(&cols).arg(&grid.rows_per_block);
         launch.launch(config)
     };
-    match launched {
-        Ok(_) => {
-            let sums = partial.sum_dim_intlist(0, false, tch::Kind::Float).to_kind(kind);
-            Ok([grad, act, sums])
-        }
-        Err(_) => Err(grad),
-    }
+    launched.map(|_| ()).map_err(|e| format!("{e:?}"))
 }
 
 #[cfg(test)]
 mod tests {
+    use super::super::tests::max_rel;
     use super::*;
-
-    fn max_rel(got: &tch::Tensor, want: &tch::Tensor) -> f64 {
-        let (got, want) = (got.to_kind(tch::Kind::Float), want.to_kind(tch::Kind::Float));
-        let scale = want.abs().max().double_value(&[]).max(f64::MIN_POSITIVE);
-        (got - &want).abs().max().double_value(&[]) / scale
-    }
 
     /// The fused kernel against torch's GELU, GELU gradient and sum over rows, f32 and bf16: a
     /// shape whose columns end part-way through a block of threads and whose rows end part-way
@@ -101,7 +122,9 @@ mod tests {
         if !tch::Cuda::is_available() {
             return;
         }
-        availability(0).unwrap_or_else(|why| panic!("the fused kernels on GPU 0: {why}"));
+        if let FusedKernels::Unavailable(why) = status(0) {
+            panic!("the fused kernels on GPU 0: {why}");
+        }
         let gpu = tch::Device::Cuda(0);
         let cases: [([i64; 3], tch::Kind, f64); 3] =
             [([3, 70, 300], tch::Kind::Float, 1e-6), ([3, 70, 300], tch::Kind::BFloat16, 1e-2), ([4_200_000, 1, 1], tch::Kind::Float, 1e-6)];
@@ -112,6 +135,8 @@ mod tests {
             let want_dh = h.gelu_backward(&grad, "none");
             let want = [want_dh.shallow_clone(), h.gelu("none"), want_dh.reshape([-1, shape[shape.len() - 1]]).sum_dim_intlist(0, false, kind)];
             let got = gelu_backward(&h, grad.copy()).unwrap_or_else(|_| panic!("{shape:?} {kind:?}: the kernel did not run"));
+            let FusedKernels::Compiled { launches } = status(0) else { panic!("{shape:?} {kind:?}: {:?}", status(0)) };
+            assert!(launches > 0);
             for (name, (got, want)) in ["dh", "gelu", "sum"].iter().zip(got.iter().zip(&want)) {
                 assert_eq!(got.size(), want.size(), "{name}");
                 // A sum over up to 4.2 M rows in another order than torch's.

@@ -13,6 +13,8 @@
 #   bash bench/gpu.sh test             # on the GPU machine: the LibTorch tests (fused attention)
 #   bash bench/gpu.sh all [OUT_DIR]    # on the GPU machine: test, train and run in one go, OUT_DIR.tar.gz
 #   bash bench/gpu.sh nccl             # on the GPU machine: bench-nccl, the device all-reduce
+#   bash bench/gpu.sh pack DIR [NAME…] # here, after build: bench/bin's binaries (or those NAMEs) xz-packed into DIR
+#   bash bench/gpu.sh unpack DIR       # on the GPU machine: DIR's binaries back into bench/bin
 #   bash bench/gpu.sh recipe STAGE     # on the GPU machine: the Meta-World recipe (tokenizer, transformer, eval, all, finetune)
 #   bash bench/gpu.sh sweep-budget OUT S  # on the GPU machine: each size's tokens/s, the budget S seconds allow
 #   bash bench/gpu.sh sweep OUT S [TOKENS]  # on the GPU machine: SAMPO-S/B/L over the recipe's tokenizer, S seconds a call
@@ -208,6 +210,27 @@ all)
     bash "$0" run "$out/run" > "$out/run.txt" 2>&1 || echo "run failed" >> "$out/run.txt"
     tail -19 "$out/run.txt"
     pack
+    ;;
+pack)
+    # For a GPU machine without Rust: the built binaries, each xz-compressed (about a quarter
+    # of their size), into a folder to copy there; `unpack` puts them back into bench/bin.
+    dir="${2:?usage: bash bench/gpu.sh pack DIR [NAME…]}"
+    names=("${@:3}")
+    [ ${#names[@]} -gt 0 ] || names=($(ls bench/bin))
+    mkdir -p "$dir"
+    for name in "${names[@]}"; do
+        xz -T2 -6 -c "bench/bin/$name" > "$dir/$name.xz"
+    done
+    du -sh "$dir"
+    ;;
+unpack)
+    dir="${2:?usage: bash bench/gpu.sh unpack DIR}"
+    mkdir -p bench/bin
+    for packed in "$dir"/*.xz; do
+        name=$(basename "$packed" .xz)
+        xz -d -c "$packed" > "bench/bin/$name" && chmod +x "bench/bin/$name"
+    done
+    ls bench/bin
     ;;
 nccl)
     torch_libs

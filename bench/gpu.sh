@@ -141,7 +141,9 @@ cpu)
     # device (the CPU build's `device = "cpu"`, which scripts/demo.sh and scripts/test.sh build)
     # against bench/python/torch_step.py on PyTorch's CPU, all on the same threads (PYTHON: a
     # python with torch) and all in f32 (bf16 autocast on a CPU without bf16 arithmetic is
-    # emulated, many times slower: no peer would train so). Batches 4 and 8.
+    # emulated, many times slower: no peer would train so). Batches 4 and 8, ROUNDS rounds
+    # (default 3) of all three back to back: a shared VM's speed drifts by more than the
+    # difference measured, so each backend's median round is what the table compares.
     out="${2:-runs/cpu_bench}"
     mkdir -p "$out"
     cpu_libtorch
@@ -149,24 +151,16 @@ cpu)
     threads=$(nproc)
     : > "$out/results.jsonl"
     for batch in 4 8; do
-        for dev in flex libtorch-cpu; do
-            RAYON_NUM_THREADS=$threads target/release/bench-gpu --device $dev --sizes tiny --precision f32 --frames 4 --batch $batch --steps 20 \
-                | sed "s/^{/{\"backend\": \"$dev\", /" >> "$out/results.jsonl"
+        for round in $(seq "${ROUNDS:-3}"); do
+            for dev in flex libtorch-cpu; do
+                RAYON_NUM_THREADS=$threads target/release/bench-gpu --device $dev --sizes tiny --precision f32 --frames 4 --batch $batch --steps 20 \
+                    | sed "s/^{/{\"backend\": \"$dev\", \"round\": $round, /" >> "$out/results.jsonl"
+            done
+            OMP_NUM_THREADS=$threads "${PYTHON:-python3}" bench/python/torch_step.py --depth 2 --frames 4 --device cpu --precision f32 --batch $batch --steps 20 \
+                | sed "s/^{/{\"backend\": \"pytorch\", \"round\": $round, /" >> "$out/results.jsonl"
         done
-        OMP_NUM_THREADS=$threads "${PYTHON:-python3}" bench/python/torch_step.py --depth 2 --frames 4 --device cpu --precision f32 --batch $batch --steps 20 \
-            | sed 's/^{/{"backend": "pytorch", /' >> "$out/results.jsonl"
     done
-    python3 - "$out/results.jsonl" "$threads" <<'PY'
-import json, sys
-rows = [json.loads(l) for l in open(sys.argv[1])]
-print(f"| batch | backend | tokens/s | step s | forward s | backward s | ratio to PyTorch ({sys.argv[2]} threads) |")
-print("|---|---|---|---|---|---|---|")
-for b in sorted({r["batch"] for r in rows}):
-    torch_run = next(r for r in rows if r["batch"] == b and r["backend"] == "pytorch")
-    for r in (r for r in rows if r["batch"] == b):
-        print(f"| {b} | {r['backend']} | {r['tokens_per_s']:.0f} | {r['step_s']:.3f} | {r['forward_s']:.3f} | {r['backward_s']:.3f} | "
-              f"{r['tokens_per_s'] / torch_run['tokens_per_s']:.2f} |")
-PY
+    python3 bench/python/cpu_table.py "$out/results.jsonl" "$threads"
     ;;
 dry-run)
     # Here, without a GPU: the recipe's three stages, 2 steps of 2 clips each, through the

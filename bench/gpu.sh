@@ -181,7 +181,11 @@ dry-run)
     ;;
 test)
     torch_libs
-    bench/bin/ops-tests torch:: checkpoint:: graph:: attention::
+    # The fused kernels' host run needs a C++ compiler, which a GPU machine may lack: there the
+    # kernel itself runs, so that test is left to CI's `check`.
+    host=()
+    command -v c++ >/dev/null || host=(--skip gelu_backward_on_the_host_matches_torchs_ops)
+    bench/bin/ops-tests torch:: checkpoint:: graph:: attention:: ${host[@]+"${host[@]}"}
     # The trainer's tests read configs/ from the repository they run in; the bit-for-bit one
     # runs under torch's deterministic algorithms, which want cuBLAS's fixed workspaces.
     SAMPO_REPO="$PWD" CUBLAS_WORKSPACE_CONFIG=:4096:8 bench/bin/trainer-tests libtorch_step_tests

@@ -510,6 +510,14 @@ fn plain_torch(t: DispatchTensor) -> Option<tch::Tensor> {
     }
 }
 
+/// The tracked float tensor behind `t`, `None` for any other.
+fn tracked_float(t: DispatchTensor) -> Option<TrackedTensor> {
+    match tracked(t)? {
+        BackendTensor::Float(t) => Some(t),
+        _ => None,
+    }
+}
+
 fn plain_float(t: DispatchTensor) -> Option<TchTensor> {
     match plain(t)? {
         BackendTensor::Float(t) => Some(t),
@@ -539,10 +547,7 @@ enum Output {
 /// `f` over the torch tensors behind `inputs`, as one node of burn's graph when they are
 /// tracked; `None` unless all are LibTorch float tensors of one kind (tracked or plain).
 fn island<const N: usize>(inputs: [DispatchTensor; N], output: Output, f: impl Fn(&[&tch::Tensor; N]) -> tch::Tensor) -> Option<DispatchTensor> {
-    if let Some(inputs) = all(&inputs, |t| match tracked(t)? {
-        BackendTensor::Float(t) => Some(t),
-        _ => None,
-    }) {
+    if let Some(inputs) = all(&inputs, tracked_float) {
         let out = BackendTensor::Float(tracked_island(inputs, output, f));
         return Some(<DispatchTensor as DispatchKindConversion<Tracked>>::from_backend(out));
     }

@@ -12,10 +12,10 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::autodiff::NodeId;
 use burn::backend::libtorch::TchTensor;
-use burn::backend::{BackendTensor, LibTorch};
+use burn::backend::LibTorch;
 use burn::tensor::Tensor;
 
-use super::{all, from_tracked, tracked};
+use super::{all, from_tracked, tracked_float};
 
 /// GELU as the model defines it: the exact, erf form (`"none"` is torch's name for it).
 const EXACT: &str = "none";
@@ -28,10 +28,7 @@ const EXACT: &str = "none";
 /// `x: [..., d]`, `w1: [d, d_hidden]`, `b1: [d_hidden]`, `w2: [d_hidden, d]`, `b2: [d]` → `[..., d]`
 pub(crate) fn mlp<const D: usize>(x: &Tensor<D>, [w1, w2]: [&Tensor<2>; 2], [b1, b2]: [&Tensor<1>; 2]) -> Option<Tensor<D>> {
     let inputs = [x.clone().into_dispatch(), w1.clone().into_dispatch(), b1.clone().into_dispatch(), w2.clone().into_dispatch(), b2.clone().into_dispatch()];
-    let inputs = all(&inputs, |t| match tracked(t)? {
-        BackendTensor::Float(t) => Some(t),
-        _ => None,
-    })?;
+    let inputs = all(&inputs, tracked_float)?;
     let guards = inputs.each_ref().map(|t| t.node());
     let [x, w1, b1, w2, b2] = inputs.map(|t| t.into_primitive());
     if [&w1, &b1, &w2, &b2].iter().any(|t| t.tensor.kind() != x.tensor.kind()) {

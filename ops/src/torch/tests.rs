@@ -600,8 +600,7 @@ fn backward_on_the_autograd_thread_is_the_callers() {
     }
 }
 
-/// Random feed-forward layers `width → hidden → width` of `dtype`, tracked, and the node's
-/// output for `x` through them.
+/// Random feed-forward layers `width → hidden → width` of `dtype`, tracked.
 fn mlp_layers(width: usize, hidden: usize, device: &Device, dtype: DType) -> [burn::nn::Linear; 2] {
     let tracked = device.clone().autodiff();
     let layer = |d_in: usize, d_out: usize, seed: u64| {
@@ -613,6 +612,7 @@ fn mlp_layers(width: usize, hidden: usize, device: &Device, dtype: DType) -> [bu
     [layer(width, hidden, 2), layer(hidden, width, 4)]
 }
 
+/// The feed-forward node's output for `x` through `fc1` and `fc2`.
 fn mlp_node(fc1: &burn::nn::Linear, fc2: &burn::nn::Linear, x: &Tensor<3>) -> Tensor<3> {
     let [w1, w2] = [fc1, fc2].map(|l| l.weight.val());
     let [b1, b2] = [fc1, fc2].map(|l| l.bias.as_ref().unwrap().val());

@@ -2,7 +2,7 @@
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, OnceLock};
+use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 
 use cudarc::driver::{CudaContext, CudaFunction, LaunchConfig, PushKernelArg};
 
@@ -18,6 +18,12 @@ struct Loaded {
     launches: AtomicU64,
     /// The first launch that failed (torch's ops ran in its place, as for every one since).
     failed: Mutex<Option<String>>,
+}
+
+impl Loaded {
+    fn failure(&self) -> MutexGuard<'_, Option<String>> {
+        self.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    }
 }
 
 /// Each GPU's kernels, or why it has none, by GPU index.
@@ -51,7 +57,7 @@ pub(crate) fn status(index: usize) -> FusedKernels {
         Ok(loaded) => loaded,
         Err(why) => return FusedKernels::Unavailable(why),
     };
-    let failed = loaded.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).clone();
+    let failed = loaded.failure().clone();
     match failed {
         Some(why) => FusedKernels::Unavailable(format!("a launch failed: {why}")),
         None => FusedKernels::Compiled { launches: loaded.launches.load(Ordering::Relaxed) },
@@ -67,20 +73,21 @@ pub(crate) fn gelu_backward(h: &tch::Tensor, grad: tch::Tensor) -> Result<[tch::
     let fits = grad.size() == h.size() && grad.kind() == h.kind() && grad.device() == h.device() && h.is_contiguous() && grad.is_contiguous();
     let Some(loaded) = fits.then(|| kernels_on(index).ok()).flatten() else { return Err(grad) };
     let Some((_, function)) = loaded.functions.iter().find(|(kind, _)| *kind == h.kind()) else { return Err(grad) };
-    if loaded.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).is_some() {
+    if loaded.failure().is_some() {
         return Err(grad);
     }
     let cols = h.size().last().copied().unwrap_or(1).max(1);
-    let grid = Grid::of(h.numel() as i64 / cols, cols);
+    let rows = h.numel() as i64 / cols;
+    let grid = Grid::of(rows, cols);
     let act = h.empty_like();
     let partial = tch::Tensor::empty([grid.row_blocks as i64, cols], (tch::Kind::Float, h.device()));
-    match launch(&loaded, function, index, [h, &grad, &act, &partial], cols, grid) {
+    match launch(&loaded, function, index, [h, &grad, &act, &partial], [rows, cols], grid) {
         Ok(()) => {
             loaded.launches.fetch_add(1, Ordering::Relaxed);
             Ok([grad, act, partial.sum_dim_intlist(0, false, tch::Kind::Float).to_kind(h.kind())])
         }
         Err(why) => {
-            loaded.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).get_or_insert(why);
+            loaded.failure().get_or_insert(why);
             Err(grad)
         }
     }
@@ -89,9 +96,8 @@ pub(crate) fn gelu_backward(h: &tch::Tensor, grad: tch::Tensor) -> Result<[tch::
 /// Queues `function` over `grid` on GPU `index`'s current stream, for the kernel's buffers
 /// `h, grad, act` (`rows × cols`, contiguous, of the function's kind) and `partial`
 /// (`row_blocks × cols` f32).
-fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: [&tch::Tensor; 4], cols: i64, grid: Grid) -> Result<(), String> {
+fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: [&tch::Tensor; 4], [rows, cols]: [i64; 2], grid: Grid) -> Result<(), String> {
     let stream = current_stream(index)?;
-    let rows = buffers[0].numel() as i64 / cols;
     let pointers = buffers.map(|t| t.data_ptr() as u64);
     let config = LaunchConfig { grid_dim: (grid.col_blocks, grid.row_blocks, 1), block_dim: (grid.threads, 1, 1), shared_mem_bytes: 0 };
     // SAFETY: torch owns the stream and keeps it alive past this launch. The pointers are the

@@ -185,10 +185,13 @@ test)
     # kernel itself runs, so that test is left to CI's `check`.
     host=()
     command -v c++ >/dev/null || host=(--skip gelu_backward_on_the_host_matches_torchs_ops)
-    bench/bin/ops-tests torch:: checkpoint:: graph:: attention:: ${host[@]+"${host[@]}"}
+    # Both binaries run whatever the first gives: a GPU call is too dear to learn one half.
+    rc=0
+    bench/bin/ops-tests torch:: checkpoint:: graph:: attention:: ${host[@]+"${host[@]}"} || rc=$?
     # The trainer's tests read configs/ from the repository they run in; the bit-for-bit one
     # runs under torch's deterministic algorithms, which want cuBLAS's fixed workspaces.
-    SAMPO_REPO="$PWD" CUBLAS_WORKSPACE_CONFIG=:4096:8 bench/bin/trainer-tests libtorch_step_tests
+    SAMPO_REPO="$PWD" CUBLAS_WORKSPACE_CONFIG=:4096:8 bench/bin/trainer-tests libtorch_step_tests || rc=$?
+    exit $rc
     ;;
 all)
     # The step's whole record in one call, most telling first (each part goes on when one
@@ -342,6 +345,8 @@ max-batch)
     # 16, then a bracket, bisected to within 2 %). SIZES picks the sizes (default S B L);
     # LABELS, an extended regex over the searches' labels ("sampo S none", "pytorch L
     # blocks", ...), picks searches, so a table can be filled over several calls.
+    # MAX_BATCH_ARGS adds max_batch.py flags to each search (say "--time-limit 150
+    # --resolution 0.05" where a call's minutes are short: a search cut short says so).
     out="${2:-runs/gpu_max_batch}"
     on_gpu "$out"
     : > "$out/results.jsonl"
@@ -349,9 +354,9 @@ max-batch)
     for size in ${SIZES:-S B L}; do
         depth=$(sed -n 's/^depth *= *\([0-9]*\).*/\1/p' "configs/model/$size.toml")
         for ckpt in none blocks; do
-            wanted "sampo $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 --label "sampo $size $ckpt" -- bench/bin/bench-gpu \
+            wanted "sampo $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 ${MAX_BATCH_ARGS:-} --label "sampo $size $ckpt" -- bench/bin/bench-gpu \
                 --device cuda:0 --sizes "$size" --precision bf16 --frames 16 --steps 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
-            wanted "pytorch $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 --label "pytorch $size $ckpt" -- "$py" bench/python/torch_step.py \
+            wanted "pytorch $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 ${MAX_BATCH_ARGS:-} --label "pytorch $size $ckpt" -- "$py" bench/python/torch_step.py \
                 --depth "$depth" --frames 16 --steps 1 --warmup 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
         done
     done

@@ -10,9 +10,10 @@ last step each time) until one try runs and one does not, then bisection. Withou
 it doubles from `--start` until a try fails. Bisection stops once the first failing batch is
 within `--resolution` (a fraction of the largest that ran; 0: exact) of the largest that ran.
 
-usage: python3 max_batch.py [--start 8] [--limit 4096] [--resolution 0] [--capacity-gb GB] [--label TEXT] -- COMMAND ... {batch} ...
+usage: python3 max_batch.py [--start 8] [--limit 4096] [--resolution 0] [--capacity-gb GB] [--label TEXT] [--time-limit S] -- COMMAND ... {batch} ...
 prints one JSON line: the label, the largest batch that ran, the smallest that did not, the
-prediction, and every try.
+prediction, whether the search ended (`complete`: false once --time-limit stopped it), and
+every try.
 """
 
 import argparse
@@ -28,6 +29,7 @@ p.add_argument("--limit", type=int, default=4096)
 p.add_argument("--resolution", type=float, default=0.0)
 p.add_argument("--capacity-gb", type=float)
 p.add_argument("--label", default="")
+p.add_argument("--time-limit", type=float, help="seconds after which no try starts: the line then gives the bracket so far")
 p.add_argument("command", nargs=argparse.REMAINDER)
 args = p.parse_args()
 command = args.command[1:] if args.command[:1] == ["--"] else args.command
@@ -35,6 +37,11 @@ if not any("{batch}" in c for c in command):
     sys.exit("max_batch.py: the command needs a {batch} placeholder")
 
 tries = []
+began = time.perf_counter()
+
+
+class OutOfTime(Exception):
+    """--time-limit passed before the search ended."""
 
 
 def peak_of(stdout):
@@ -47,15 +54,30 @@ def peak_of(stdout):
     return None
 
 
+def why_failed(stderr):
+    """A failed try's reason: the message of a Rust panic (the line after `panicked at`, where
+    torch's out-of-memory error says how much was reserved), else the last line."""
+    lines = stderr.strip().splitlines() or [""]
+    at = next((i for i, l in enumerate(lines) if "panicked at" in l), None)
+    message = []
+    for line in lines[at + 1:] if at is not None else []:
+        if line.startswith(("stack backtrace", "note:")):
+            break
+        message.append(line.strip())
+    return " ".join(message) if message else lines[-1]
+
+
 def fits(batch):
     """Runs the command at `batch`; whether it ran."""
     if any(t["batch"] == batch for t in tries):
         return next(t["ok"] for t in tries if t["batch"] == batch)
+    if args.time_limit is not None and time.perf_counter() - began > args.time_limit:
+        raise OutOfTime
     start = time.perf_counter()
     run = subprocess.run([c.replace("{batch}", str(batch)) for c in command], capture_output=True, text=True)
-    tail = run.stderr.strip().splitlines()[-1:] if run.returncode else []
+    tail = [why_failed(run.stderr)] if run.returncode else []
     tries.append({"batch": batch, "ok": run.returncode == 0, "s": round(time.perf_counter() - start, 1),
-                  "peak_mem_gb": peak_of(run.stdout) if run.returncode == 0 else None, "error": tail[0][:200] if tail else None})
+                  "peak_mem_gb": peak_of(run.stdout) if run.returncode == 0 else None, "error": tail[0][:600] if tail else None})
     print(f"max_batch.py: {args.label} batch {batch}: {'ran' if run.returncode == 0 else 'failed'}", file=sys.stderr, flush=True)
     return run.returncode == 0
 
@@ -115,12 +137,18 @@ def bracket_by_doubling():
     return good, None
 
 
-guess = predicted()
-good, bad = bracket_from(guess) if guess else bracket_by_doubling()
-while bad is not None and bad - good > max(1, args.resolution * good):
-    mid = (good + bad) // 2
-    if fits(mid):
-        good = mid
-    else:
-        bad = mid
-print(json.dumps({"label": args.label, "largest_batch": good, "first_failing": bad, "predicted": guess, "tries": tries}))
+guess, complete = None, True
+try:
+    guess = predicted()
+    good, bad = bracket_from(guess) if guess else bracket_by_doubling()
+    while bad is not None and bad - good > max(1, args.resolution * good):
+        mid = (good + bad) // 2
+        if fits(mid):
+            good = mid
+        else:
+            bad = mid
+except OutOfTime:
+    complete = False
+    good = max((t["batch"] for t in tries if t["ok"]), default=0)
+    bad = min((t["batch"] for t in tries if not t["ok"] and t["batch"] > good), default=None)
+print(json.dumps({"label": args.label, "largest_batch": good, "first_failing": bad, "predicted": guess, "complete": complete, "tries": tries}))

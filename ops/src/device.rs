@@ -37,10 +37,40 @@ fn resolve(spec: DeviceSpec) -> DeviceSpec {
 
 /// The device `spec` names; a bare `cuda` is the GPU of `local_rank`.
 pub fn select(spec: DeviceSpec, local_rank: usize) -> Result<Device, DeviceError> {
+    keep_freed_host_memory();
     match resolve(spec) {
         DeviceSpec::Cpu | DeviceSpec::Flex => Ok(Device::flex()),
         DeviceSpec::LibTorchCpu => libtorch_cpu(spec),
         DeviceSpec::Cuda(_) => cuda(spec, spec.gpu_index(local_rank).expect("a GPU spec")),
+    }
+}
+
+/// Has glibc's malloc keep the memory a step frees for the next step's tensors, rather than
+/// hand it back to the kernel and fault it in again page by page.
+///
+/// By default glibc maps every block above its mmap threshold (which it raises by itself only
+/// up to 32 MiB) afresh and unmaps it when freed, and returns the top of its heap past the
+/// trim threshold. A CPU step's activations and logits are such blocks, so every step touched
+/// them anew: the tiny transformer at batch 4 took 11 000 page faults a step, 10 % of its time
+/// (16 % of its forward). Both thresholds at 1 GiB keep them in the heap, where the next step
+/// finds them; the process's resident size stays near its peak, as a training loop's would
+/// anyway. A `GLIBC_TUNABLES` that sets either threshold wins.
+fn keep_freed_host_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        static ONCE: std::sync::Once = std::sync::Once::new();
+        ONCE.call_once(|| {
+            let tuned = std::env::var("GLIBC_TUNABLES").is_ok_and(|t| t.contains("mmap_threshold") || t.contains("trim_threshold"));
+            if !tuned {
+                const ONE_GIB: libc::c_int = 1 << 30;
+                // SAFETY: mallopt only sets the allocator's parameters; it is safe to call at any
+                // time, from any thread.
+                unsafe {
+                    libc::mallopt(libc::M_MMAP_THRESHOLD, ONE_GIB);
+                    libc::mallopt(libc::M_TRIM_THRESHOLD, ONE_GIB);
+                }
+            }
+        });
     }
 }
 

@@ -248,3 +248,33 @@ fn cuda(spec: DeviceSpec, _: usize) -> Result<Device, DeviceError> {
 fn libtorch_cpu(spec: DeviceSpec) -> Result<Device, DeviceError> {
     Err(DeviceError::NoLibTorch(spec))
 }
+
+#[cfg(all(test, target_os = "linux", target_env = "gnu"))]
+mod tests {
+    use super::*;
+
+    /// The page faults this thread has taken so far (Linux counts them per thread, so the
+    /// tests running beside this one add none).
+    fn minor_faults() -> i64 {
+        let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
+        // SAFETY: getrusage fills the struct it is given.
+        unsafe {
+            assert_eq!(libc::getrusage(libc::RUSAGE_THREAD, usage.as_mut_ptr()), 0);
+            usage.assume_init().ru_minflt
+        }
+    }
+
+    /// After `select`, a 48 MiB block freed and allocated again (a batch-8 CPU step's logits)
+    /// comes back without its 12 288 pages faulted in anew: glibc's default maps a block that
+    /// size afresh every time.
+    #[test]
+    fn a_freed_block_is_reused_without_page_faults() {
+        select(DeviceSpec::Flex, 0).unwrap();
+        let touch = || std::hint::black_box(vec![1u8; 48 << 20]).len();
+        touch();
+        let before = minor_faults();
+        touch();
+        let faults = minor_faults() - before;
+        assert!(faults < 1_000, "{faults} page faults to write 48 MiB a second time");
+    }
+}

@@ -8,50 +8,70 @@ typedef unsigned short bf16;
 __device__ __forceinline__ float widen(float x) { return x; }
 __device__ __forceinline__ float widen(bf16 x) { return __uint_as_float(((unsigned int)x) << 16); }
 
-// Stores v at p in p's type; returns the value stored.
-__device__ __forceinline__ float store(float *p, float v) { *p = v; return v; }
-__device__ __forceinline__ float store(bf16 *p, float v) {
+// v in T: as it is for f32; for bf16 rounded to nearest, ties to even, a NaN kept quiet.
+template <typename T> __device__ __forceinline__ T narrow(float v);
+template <> __device__ __forceinline__ float narrow<float>(float v) { return v; }
+template <> __device__ __forceinline__ bf16 narrow<bf16>(float v) {
     unsigned int u = __float_as_uint(v);
-    bf16 b = (u & 0x7fffffffu) > 0x7f800000u ? (bf16)((u >> 16) | 0x0040u)
-                                             : (bf16)((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
-    *p = b;
-    return widen(b);
+    return (u & 0x7fffffffu) > 0x7f800000u ? (bf16)((u >> 16) | 0x0040u) : (bf16)((u + 0x7fffu + ((u >> 16) & 1u)) >> 16);
 }
+
+// V adjacent elements, moved as one load or store (16 bytes for 8 bf16 or 4 f32).
+template <typename T, int V> struct alignas(sizeof(T) * V) Pack {
+    T v[V];
+};
 
 // The feed-forward layer's backward past fc2, for h = fc1(x) and grad = dL/d gelu(h), both
 // [rows, cols] row-major: grad becomes dL/dh = grad * gelu'(h) in place, act gets gelu(h) (for
 // fc2's weight gradient), and partial[blockIdx.y][col] the sum of dL/dh over the block's rows
 // as stored (fc1's bias gradient, once the partials are summed). Exact, erf GELU, in f32 as
-// torch computes it. One thread a column; consecutive threads read consecutive columns. The
-// four buffers never overlap, which lets the unrolled loop issue a row's loads before the
-// previous row's stores.
-template <typename T>
+// torch computes it. Each thread takes V adjacent columns, consecutive threads consecutive
+// groups, so a warp's loads of a row are one contiguous span (512 bytes at 16 bytes a thread:
+// a memory-bound kernel needs wide requests to keep the bus busy). V > 1 needs cols to be a
+// multiple of V, so that every row's groups stay aligned. The four buffers never overlap,
+// which lets the unrolled loop issue a row's loads before the previous row's stores.
+template <typename T, int V>
 __device__ void gelu_backward(const T *__restrict__ h, T *__restrict__ grad, T *__restrict__ act,
                               float *__restrict__ partial, long long rows, long long cols,
                               long long rows_per_block) {
-    long long col = (long long)blockIdx.x * blockDim.x + threadIdx.x;
+    typedef Pack<T, V> P;
+    long long col = ((long long)blockIdx.x * blockDim.x + threadIdx.x) * V;
     if (col >= cols) return;
     long long first = (long long)blockIdx.y * rows_per_block;
     long long last = first + rows_per_block < rows ? first + rows_per_block : rows;
-    float sum = 0.0f;
+    float sum[V];
+#pragma unroll
+    for (int k = 0; k < V; ++k) sum[k] = 0.0f;
 #pragma unroll 4
     for (long long r = first; r < last; ++r) {
         long long i = r * cols + col;
-        float x = widen(h[i]);
-        float cdf = 0.5f * (1.0f + erff(x * 0.70710678118654752f));
-        float pdf = expf(-0.5f * x * x) * 0.39894228040143268f;
-        store(act + i, x * cdf);
-        sum += store(grad + i, widen(grad[i]) * (cdf + x * pdf));
+        P x = *reinterpret_cast<const P *>(h + i), g = *reinterpret_cast<const P *>(grad + i), a, d;
+#pragma unroll
+        for (int k = 0; k < V; ++k) {
+            float xk = widen(x.v[k]);
+            float cdf = 0.5f * (1.0f + erff(xk * 0.70710678118654752f));
+            float pdf = expf(-0.5f * xk * xk) * 0.39894228040143268f;
+            a.v[k] = narrow<T>(xk * cdf);
+            d.v[k] = narrow<T>(widen(g.v[k]) * (cdf + xk * pdf));
+            sum[k] += widen(d.v[k]);
+        }
+        *reinterpret_cast<P *>(act + i) = a;
+        *reinterpret_cast<P *>(grad + i) = d;
     }
-    partial[(long long)blockIdx.y * cols + col] = sum;
+#pragma unroll
+    for (int k = 0; k < V; ++k) partial[(long long)blockIdx.y * cols + col + k] = sum[k];
 }
 
+// `vector`: the columns a thread takes, 8 (bf16) or 4 (f32) where cols is a multiple of it,
+// else 1 (ops/src/torch/kernels.rs, Grid::of, decides, and sizes the grid by it).
 extern "C" __global__ void gelu_backward_f32(const float *h, float *grad, float *act, float *partial,
-                                             long long rows, long long cols, long long rows_per_block) {
-    gelu_backward(h, grad, act, partial, rows, cols, rows_per_block);
+                                             long long rows, long long cols, long long rows_per_block, long long vector) {
+    if (vector == 4) gelu_backward<float, 4>(h, grad, act, partial, rows, cols, rows_per_block);
+    else gelu_backward<float, 1>(h, grad, act, partial, rows, cols, rows_per_block);
 }
 
 extern "C" __global__ void gelu_backward_bf16(const bf16 *h, bf16 *grad, bf16 *act, float *partial,
-                                              long long rows, long long cols, long long rows_per_block) {
-    gelu_backward(h, grad, act, partial, rows, cols, rows_per_block);
+                                              long long rows, long long cols, long long rows_per_block, long long vector) {
+    if (vector == 8) gelu_backward<bf16, 8>(h, grad, act, partial, rows, cols, rows_per_block);
+    else gelu_backward<bf16, 1>(h, grad, act, partial, rows, cols, rows_per_block);
 }

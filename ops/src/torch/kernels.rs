@@ -21,23 +21,29 @@ pub(crate) const SOURCE: &str = include_str!("../../kernels/fused.cu");
 /// The kernels' entry points, by the element type they take.
 pub(crate) const ENTRIES: [(&str, tch::Kind); 2] = [("gelu_backward_f32", tch::Kind::Float), ("gelu_backward_bf16", tch::Kind::BFloat16)];
 
-/// How `gelu_backward` covers `rows × cols`: one thread a column in blocks of `threads`,
-/// `rows_per_block` rows a block (64, more where the grid's second axis, at most 65 535, would
-/// not reach), so `row_blocks` partial sums a column.
+/// How `gelu_backward` covers `rows × cols` of elements `element_bytes` wide: `vector`
+/// adjacent columns a thread (16 bytes of them where `cols` is a multiple of that and the
+/// buffers start `aligned` to 16 bytes, else one),
+/// in blocks of `threads`, `rows_per_block` rows a block (64, more where the grid's second
+/// axis, at most 65 535, would not reach), so `row_blocks` partial sums a column.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Grid {
     pub(crate) threads: u32,
     pub(crate) col_blocks: u32,
     pub(crate) row_blocks: u32,
     pub(crate) rows_per_block: i64,
+    pub(crate) vector: i64,
 }
 
 impl Grid {
-    pub(crate) fn of(rows: i64, cols: i64) -> Grid {
+    pub(crate) fn of(rows: i64, cols: i64, element_bytes: i64, aligned: bool) -> Grid {
         const THREADS: u32 = 256;
+        let wide = 16 / element_bytes;
+        let vector = if aligned && cols % wide == 0 { wide } else { 1 };
         let rows_per_block = 64.max((rows + 65_534) / 65_535);
         let row_blocks = ((rows + rows_per_block - 1) / rows_per_block).max(1);
-        Grid { threads: THREADS, col_blocks: (cols as u32).div_ceil(THREADS), row_blocks: row_blocks as u32, rows_per_block }
+        let col_blocks = ((cols / vector) as u32).div_ceil(THREADS);
+        Grid { threads: THREADS, col_blocks, row_blocks: row_blocks as u32, rows_per_block, vector }
     }
 }
 
@@ -119,26 +125,36 @@ mod tests {
         (got - &want).abs().max().double_value(&[]) / scale
     }
 
+    /// Shapes, kinds and tolerances the GELU-backward kernel is checked at, on the host and on
+    /// a GPU: four columns a thread (f32, 300 columns) and eight (bf16, 2 400: two blocks of
+    /// threads, the second part-full), one a thread (bf16 at 300, not a multiple of 8; a single
+    /// f32 column), rows that end part-way through a block of rows.
+    pub(super) const CASES: [([i64; 3], tch::Kind, f64); 4] = [
+        ([3, 70, 300], tch::Kind::Float, 1e-6),
+        ([3, 70, 300], tch::Kind::BFloat16, 1e-2),
+        ([2, 35, 2400], tch::Kind::BFloat16, 1e-2),
+        ([130, 1, 1], tch::Kind::Float, 1e-6),
+    ];
+
     /// The GELU-backward kernel run on the host over the grid the GPU gets ([`Grid::of`]),
-    /// against torch's CPU GELU, GELU gradient and sum over rows, f32 and bf16: columns that
-    /// end part-way through a block of threads, rows that end part-way through a block of
-    /// rows, a single column. Checks the kernel's indexing, its bf16 rounding and its partial
-    /// sums without a GPU; `fused_gelu_backward_matches_torchs_ops` runs it on one.
+    /// against torch's CPU GELU, GELU gradient and sum over rows, at [`CASES`]. Checks the
+    /// kernel's indexing, its bf16 rounding and its partial sums without a GPU;
+    /// `fused_gelu_backward_matches_torchs_ops` runs it on one.
     #[test]
     fn gelu_backward_on_the_host_matches_torchs_ops() {
         let exe = host_harness();
-        let cases: [([i64; 3], tch::Kind, f64); 3] =
-            [([3, 70, 300], tch::Kind::Float, 1e-6), ([3, 70, 300], tch::Kind::BFloat16, 1e-2), ([130, 1, 1], tch::Kind::Float, 1e-6)];
-        for (shape, kind, tol) in cases {
+        for (shape, kind, tol) in CASES {
             tch::manual_seed(7);
             let h = (tch::Tensor::randn(shape, (tch::Kind::Float, tch::Device::Cpu)) * 3.0).to_kind(kind);
             let grad = tch::Tensor::randn(shape, (tch::Kind::Float, tch::Device::Cpu)).to_kind(kind);
             let (rows, cols) = (shape[0] * shape[1], shape[2]);
-            let grid = Grid::of(rows, cols);
+            // The harness's buffers are the C++ allocator's, 16-byte aligned.
+            let grid = Grid::of(rows, cols, kind.elt_size_in_bytes() as i64, true);
             let (input, output) = (exe.with_extension(format!("{kind:?}.in")), exe.with_extension(format!("{kind:?}.out")));
             std::fs::write(&input, [bytes(&h), bytes(&grad)].concat()).unwrap();
             let entry = if kind == tch::Kind::BFloat16 { "gelu_backward_bf16" } else { "gelu_backward_f32" };
-            let numbers = [rows, cols, grid.rows_per_block, grid.col_blocks.into(), grid.row_blocks.into(), grid.threads.into()].map(|n| n.to_string());
+            let numbers =
+                [rows, cols, grid.rows_per_block, grid.vector, grid.col_blocks.into(), grid.row_blocks.into(), grid.threads.into()].map(|n| n.to_string());
             let status = Command::new(&exe).arg(entry).args(numbers).arg(&input).arg(&output).status().unwrap();
             assert!(status.success(), "{shape:?} {kind:?}: the host harness failed: {status}");
             let out = std::fs::read(&output).unwrap();

@@ -78,7 +78,9 @@ pub(crate) fn gelu_backward(h: &tch::Tensor, grad: tch::Tensor) -> Result<[tch::
     }
     let cols = h.size().last().copied().unwrap_or(1).max(1);
     let rows = h.numel() as i64 / cols;
-    let grid = Grid::of(rows, cols);
+    // `act` and `partial` are new allocations, which torch aligns to 512 bytes.
+    let aligned = [h, &grad].iter().all(|t| (t.data_ptr() as usize).is_multiple_of(16));
+    let grid = Grid::of(rows, cols, h.kind().elt_size_in_bytes() as i64, aligned);
     let act = h.empty_like();
     let partial = tch::Tensor::empty([grid.row_blocks as i64, cols], (tch::Kind::Float, h.device()));
     match launch(&loaded, function, index, [h, &grad, &act, &partial], [rows, cols], grid) {
@@ -109,7 +111,7 @@ fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: [&tch
         for pointer in &pointers {
             launch.arg(pointer);
         }
-        launch.arg(&rows).arg(&cols).arg(&grid.rows_per_block);
+        launch.arg(&rows).arg(&cols).arg(&grid.rows_per_block).arg(&grid.vector);
         launch.launch(config)
     };
     launched.map(|_| ()).map_err(|e| format!("{e:?}"))
@@ -120,9 +122,10 @@ mod tests {
     use super::super::tests::max_rel;
     use super::*;
 
-    /// The fused kernel against torch's GELU, GELU gradient and sum over rows, f32 and bf16: a
-    /// shape whose columns end part-way through a block of threads and whose rows end part-way
-    /// through a block of rows, and one with more rows than 64 a block leaves the grid room for.
+    /// The fused kernel against torch's GELU, GELU gradient and sum over rows, f32 and bf16, at
+    /// the host test's shapes, one with more rows than 64 a block leaves the grid room for, and
+    /// with every shape once more from buffers that start one element past a 16-byte boundary
+    /// (where a thread must take one column, not 16 bytes of them).
     #[test]
     fn fused_gelu_backward_matches_torchs_ops() {
         if !tch::Cuda::is_available() {
@@ -132,15 +135,19 @@ mod tests {
             panic!("the fused kernels on GPU 0: {why}");
         }
         let gpu = tch::Device::Cuda(0);
-        let cases: [([i64; 3], tch::Kind, f64); 3] =
-            [([3, 70, 300], tch::Kind::Float, 1e-6), ([3, 70, 300], tch::Kind::BFloat16, 1e-2), ([4_200_000, 1, 1], tch::Kind::Float, 1e-6)];
-        for (shape, kind, tol) in cases {
+        let more_rows_than_the_grid_takes_at_64 = ([4_200_000, 1, 1], tch::Kind::Float, 1e-6);
+        let cases = super::super::tests::CASES.into_iter().chain([more_rows_than_the_grid_takes_at_64]);
+        for ((shape, kind, tol), offset) in cases.flat_map(|case| [(case, 0), (case, 1)]) {
             tch::manual_seed(7);
-            let h = (tch::Tensor::randn(shape, (tch::Kind::Float, gpu)) * 3.0).to_kind(kind);
-            let grad = tch::Tensor::randn(shape, (tch::Kind::Float, gpu)).to_kind(kind);
+            // `offset` elements into a larger buffer: contiguous, no longer 16-byte aligned.
+            let at_offset = |t: tch::Tensor| t.flatten(0, -1).pad([offset, 0], "constant", None).narrow(0, offset, t.numel() as i64).reshape(shape);
+            let h = at_offset((tch::Tensor::randn(shape, (tch::Kind::Float, gpu)) * 3.0).to_kind(kind));
+            let grad = at_offset(tch::Tensor::randn(shape, (tch::Kind::Float, gpu)).to_kind(kind));
             let want_dh = h.gelu_backward(&grad, "none");
             let want = [want_dh.shallow_clone(), h.gelu("none"), want_dh.reshape([-1, shape[shape.len() - 1]]).sum_dim_intlist(0, false, kind)];
-            let got = gelu_backward(&h, grad.copy()).unwrap_or_else(|_| panic!("{shape:?} {kind:?}: the kernel did not run"));
+            let grad_in = at_offset(grad.copy());
+            assert_eq!(!(grad_in.data_ptr() as usize).is_multiple_of(16), offset > 0, "the buffer's alignment");
+            let got = gelu_backward(&h, grad_in).unwrap_or_else(|_| panic!("{shape:?} {kind:?}: the kernel did not run"));
             let FusedKernels::Compiled { launches } = status(0) else { panic!("{shape:?} {kind:?}: {:?}", status(0)) };
             assert!(launches > 0);
             for (name, (got, want)) in ["dh", "gelu", "sum"].iter().zip(got.iter().zip(&want)) {
@@ -148,7 +155,7 @@ mod tests {
                 // A sum over up to 4.2 M rows in another order than torch's.
                 let tol = if *name == "sum" { tol.max(1e-4) } else { tol };
                 let err = max_rel(got, want);
-                assert!(err <= tol, "{shape:?} {kind:?} {name}: {err:.2e}");
+                assert!(err <= tol, "{shape:?} {kind:?} offset {offset} {name}: {err:.2e}");
             }
         }
     }

@@ -185,7 +185,7 @@ test)
     # kernel itself runs, so that test is left to CI's `check`.
     host=()
     command -v c++ >/dev/null || host=(--skip gelu_backward_on_the_host_matches_torchs_ops)
-    # Both binaries run whatever the first gives: a GPU call is too dear to learn one half.
+    # Both binaries run whatever the first returns: a GPU call is too dear to learn one half.
     rc=0
     bench/bin/ops-tests torch:: checkpoint:: graph:: attention:: ${host[@]+"${host[@]}"} || rc=$?
     # The trainer's tests read configs/ from the repository they run in; the bit-for-bit one

@@ -55,10 +55,11 @@ def peak_of(stdout):
 
 
 def why_failed(stderr):
-    """A failed try's reason: the message of a Rust panic (the line after `panicked at`, where
-    torch's out-of-memory error says how much was reserved), else the last line."""
+    """A failed try's reason: the message of the last Rust panic (the lines after `panicked at`,
+    where torch's out-of-memory error says how much was reserved; the last, since a worker
+    thread's panic can come before the main thread's), else the last line."""
     lines = stderr.strip().splitlines() or [""]
-    at = next((i for i, l in enumerate(lines) if "panicked at" in l), None)
+    at = next((i for i in reversed(range(len(lines))) if "panicked at" in lines[i]), None)
     message = []
     for line in lines[at + 1:] if at is not None else []:
         if line.startswith(("stack backtrace", "note:")):

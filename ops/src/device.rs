@@ -35,7 +35,8 @@ fn resolve(spec: DeviceSpec) -> DeviceSpec {
     }
 }
 
-/// The device `spec` names; a bare `cuda` is the GPU of `local_rank`.
+/// The device `spec` names; a bare `cuda` is the GPU of `local_rank`. The first call also
+/// sets how the process's host allocator keeps freed memory (see [`keep_freed_host_memory`]).
 pub fn select(spec: DeviceSpec, local_rank: usize) -> Result<Device, DeviceError> {
     keep_freed_host_memory();
     match resolve(spec) {
@@ -51,20 +52,24 @@ pub fn select(spec: DeviceSpec, local_rank: usize) -> Result<Device, DeviceError
 /// By default glibc maps every block above its mmap threshold (which it raises by itself only
 /// up to 32 MiB) afresh and unmaps it when freed, and returns the top of its heap past the
 /// trim threshold. A CPU step's activations and logits are such blocks, so every step touched
-/// them anew: the tiny transformer at batch 4 took 11 000 page faults a step, 10 % of its time
-/// (16 % of its forward). Both thresholds at 1 GiB keep them in the heap, where the next step
-/// finds them; the process's resident size stays near its peak, as a training loop's would
-/// anyway. A `GLIBC_TUNABLES` that sets either threshold wins.
+/// them anew: the tiny transformer at batch 4 took 11 000 page faults a step, 10–15 % of its
+/// time. Both thresholds at 1 GiB keep them in the heap, where the next step finds them; the
+/// process's resident size stays near its peak, as a training loop's would anyway. A thread
+/// other than the main one allocates from an arena of heaps of 64 MiB at most, so there blocks
+/// above that are still mapped each time. Thresholds the user set (`GLIBC_TUNABLES`, or the
+/// older `MALLOC_MMAP_THRESHOLD_` and `MALLOC_TRIM_THRESHOLD_`) are left as they are.
 fn keep_freed_host_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         static ONCE: std::sync::Once = std::sync::Once::new();
         ONCE.call_once(|| {
-            let tuned = std::env::var("GLIBC_TUNABLES").is_ok_and(|t| t.contains("mmap_threshold") || t.contains("trim_threshold"));
-            if !tuned {
+            let tunables = std::env::var("GLIBC_TUNABLES").is_ok_and(|t| t.contains("mmap_threshold") || t.contains("trim_threshold"));
+            let legacy = ["MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_"].iter().any(|v| std::env::var_os(v).is_some());
+            if !tunables && !legacy {
                 const ONE_GIB: libc::c_int = 1 << 30;
                 // SAFETY: mallopt only sets the allocator's parameters; it is safe to call at any
-                // time, from any thread.
+                // time, from any thread. A glibc that refuses a value keeps its own: nothing
+                // but speed depends on it.
                 unsafe {
                     libc::mallopt(libc::M_MMAP_THRESHOLD, ONE_GIB);
                     libc::mallopt(libc::M_TRIM_THRESHOLD, ONE_GIB);
@@ -255,7 +260,7 @@ mod tests {
 
     /// The page faults this thread has taken so far (Linux counts them per thread, so the
     /// tests running beside this one add none).
-    fn minor_faults() -> i64 {
+    fn minor_faults() -> libc::c_long {
         let mut usage = std::mem::MaybeUninit::<libc::rusage>::zeroed();
         // SAFETY: getrusage fills the struct it is given.
         unsafe {

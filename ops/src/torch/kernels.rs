@@ -22,8 +22,8 @@ pub(crate) const SOURCE: &str = include_str!("../../kernels/fused.cu");
 pub(crate) const ENTRIES: [(&str, tch::Kind); 2] = [("gelu_backward_f32", tch::Kind::Float), ("gelu_backward_bf16", tch::Kind::BFloat16)];
 
 /// How `gelu_backward` covers `rows × cols` of elements `element_bytes` wide: `vector`
-/// adjacent columns a thread (16 bytes of them where `cols` is a multiple of that and the
-/// buffers start `aligned` to 16 bytes, else one),
+/// adjacent columns a thread (`16 / element_bytes` of them where `cols` is a multiple of that
+/// count and the buffers start `aligned` to 16 bytes, else one),
 /// in blocks of `threads`, `rows_per_block` rows a block (64, more where the grid's second
 /// axis, at most 65 535, would not reach), so `row_blocks` partial sums a column.
 #[derive(Debug, Clone, Copy)]
@@ -40,6 +40,9 @@ impl Grid {
         const THREADS: u32 = 256;
         let wide = 16 / element_bytes;
         let vector = if aligned && cols % wide == 0 { wide } else { 1 };
+        // The kernel takes 4 (f32) or 8 (bf16) a thread, else 1: a grid sized for another
+        // width would leave columns out.
+        debug_assert!(matches!((element_bytes, vector), (_, 1) | (4, 4) | (2, 8)), "{element_bytes}-byte elements, {vector} a thread");
         let rows_per_block = 64.max((rows + 65_534) / 65_535);
         let row_blocks = ((rows + rows_per_block - 1) / rows_per_block).max(1);
         let col_blocks = ((cols / vector) as u32).div_ceil(THREADS);
@@ -126,11 +129,13 @@ mod tests {
     }
 
     /// Shapes, kinds and tolerances the GELU-backward kernel is checked at, on the host and on
-    /// a GPU: four columns a thread (f32, 300 columns) and eight (bf16, 2 400: two blocks of
-    /// threads, the second part-full), one a thread (bf16 at 300, not a multiple of 8; a single
-    /// f32 column), rows that end part-way through a block of rows.
-    pub(super) const CASES: [([i64; 3], tch::Kind, f64); 4] = [
+    /// a GPU: four columns a thread (f32 at 300 columns, and at 2 400: three blocks of threads,
+    /// the last part-full) and eight (bf16 at 2 400: two blocks, the second part-full), one a
+    /// thread (bf16 at 300, not a multiple of 8; a single f32 column), rows that end part-way
+    /// through a block of rows.
+    pub(super) const CASES: [([i64; 3], tch::Kind, f64); 5] = [
         ([3, 70, 300], tch::Kind::Float, 1e-6),
+        ([2, 35, 2400], tch::Kind::Float, 1e-6),
         ([3, 70, 300], tch::Kind::BFloat16, 1e-2),
         ([2, 35, 2400], tch::Kind::BFloat16, 1e-2),
         ([130, 1, 1], tch::Kind::Float, 1e-6),

@@ -680,8 +680,9 @@ fn mlp_node_keeps_less_than_the_composed_layer() {
                 kept
             };
             let gelu_output = (b * len * hidden * dtype.size()) as u64;
-            // The first run of each allocates what stays for every later one (117 MB at the
-            // first bf16 run on an H200: a library's workspace, not activations).
+            // The first run of each allocates what stays for every later one: on an H200 the
+            // node's first bf16 run came to 122.6 MB and the composed layer's to 23.3 MB, for
+            // a layer of 320 values (workspaces, not activations).
             let _ = (kept(true), kept(false));
             let (node, composed) = (kept(true), kept(false));
             assert!(node + gelu_output <= composed, "{dtype:?}: the node keeps {node} bytes, the composed layer {composed}");

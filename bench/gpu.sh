@@ -354,8 +354,10 @@ max-batch)
     for size in ${SIZES:-S B L}; do
         depth=$(sed -n 's/^depth *= *\([0-9]*\).*/\1/p' "configs/model/$size.toml")
         for ckpt in none blocks; do
+            # shellcheck disable=SC2086 # MAX_BATCH_ARGS is split into its flags
             wanted "sampo $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 ${MAX_BATCH_ARGS:-} --label "sampo $size $ckpt" -- bench/bin/bench-gpu \
                 --device cuda:0 --sizes "$size" --precision bf16 --frames 16 --steps 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
+            # shellcheck disable=SC2086
             wanted "pytorch $size $ckpt" && "$py" bench/python/max_batch.py --resolution 0.02 ${MAX_BATCH_ARGS:-} --label "pytorch $size $ckpt" -- "$py" bench/python/torch_step.py \
                 --depth "$depth" --frames 16 --steps 1 --warmup 1 --checkpointing $ckpt --batch '{batch}' | tee -a "$out/results.jsonl"
         done

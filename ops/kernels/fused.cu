@@ -28,8 +28,9 @@ template <typename T, int V> struct alignas(sizeof(T) * V) Pack {
 // torch computes it. Each thread takes V adjacent columns, consecutive threads consecutive
 // groups, so a warp's loads of a row are one contiguous span (512 bytes at 16 bytes a thread:
 // a memory-bound kernel needs wide requests to keep the bus busy). V > 1 needs cols to be a
-// multiple of V and the buffers to start on 16 bytes, so that every row's groups stay aligned. The four buffers never overlap,
-// which lets the unrolled loop issue a row's loads before the previous row's stores.
+// multiple of V and the buffers to start on 16 bytes, so that every row's groups stay
+// aligned. The four buffers never overlap, which lets the unrolled loop issue a row's loads
+// before the previous row's stores.
 template <typename T, int V>
 __device__ void gelu_backward(const T *__restrict__ h, T *__restrict__ grad, T *__restrict__ act,
                               float *__restrict__ partial, long long rows, long long cols,
@@ -63,7 +64,8 @@ __device__ void gelu_backward(const T *__restrict__ h, T *__restrict__ grad, T *
 }
 
 // `vector`: the columns a thread takes, 8 (bf16) or 4 (f32) where cols is a multiple of it
-// and the buffers start on 16 bytes, else 1 (ops/src/torch/kernels.rs, Grid::of, decides, and sizes the grid by it).
+// and the buffers start on 16 bytes, else 1. Grid::of (ops/src/torch/kernels.rs) decides it
+// and sizes the grid by it.
 extern "C" __global__ void gelu_backward_f32(const float *h, float *grad, float *act, float *partial,
                                              long long rows, long long cols, long long rows_per_block, long long vector) {
     if (vector == 4) gelu_backward<float, 4>(h, grad, act, partial, rows, cols, rows_per_block);

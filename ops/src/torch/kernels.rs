@@ -23,9 +23,9 @@ pub(crate) const ENTRIES: [(&str, tch::Kind); 2] = [("gelu_backward_f32", tch::K
 
 /// How `gelu_backward` covers `rows × cols` of elements `element_bytes` wide: `vector`
 /// adjacent columns a thread (`16 / element_bytes` of them where `cols` is a multiple of that
-/// count and the buffers start `aligned` to 16 bytes, else one),
-/// in blocks of `threads`, `rows_per_block` rows a block (64, more where the grid's second
-/// axis, at most 65 535, would not reach), so `row_blocks` partial sums a column.
+/// count and the buffers start `aligned` to 16 bytes, else one), in blocks of `threads`;
+/// `rows_per_block` rows a block (64, more where the grid's second axis, at most 65 535, would
+/// not reach), so `row_blocks` partial sums a column.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Grid {
     pub(crate) threads: u32,
@@ -157,7 +157,7 @@ mod tests {
             let grid = Grid::of(rows, cols, kind.elt_size_in_bytes() as i64, true);
             let (input, output) = (exe.with_extension(format!("{kind:?}.in")), exe.with_extension(format!("{kind:?}.out")));
             std::fs::write(&input, [bytes(&h), bytes(&grad)].concat()).unwrap();
-            let entry = if kind == tch::Kind::BFloat16 { "gelu_backward_bf16" } else { "gelu_backward_f32" };
+            let (entry, _) = super::ENTRIES.into_iter().find(|&(_, k)| k == kind).expect("an entry for each kind tested");
             let numbers =
                 [rows, cols, grid.rows_per_block, grid.vector, grid.col_blocks.into(), grid.row_blocks.into(), grid.threads.into()].map(|n| n.to_string());
             let status = Command::new(&exe).arg(entry).args(numbers).arg(&input).arg(&output).status().unwrap();

@@ -50,7 +50,7 @@ fn close(a: &[f32], b: &[f32]) -> bool {
 }
 
 /// A withheld prompt (what dropout 1.0 gives every sample) leaves
-/// the loss of the same weights without the prompt slot; a kept one changes it.
+/// the loss of the same weights without the prompt slot; a kept one changes every prediction.
 #[test]
 fn withheld_prompt_equals_the_model_without_the_slot() {
     let device = Device::flex();
@@ -66,8 +66,10 @@ fn withheld_prompt_equals_the_model_without_the_slot() {
     assert!(close(&logits(&with_slot, &dropped), &logits(&without, &base)));
     // No prompt at all on the prompted model is the withheld prompt.
     assert!(close(&logits(&with_slot, &base), &logits(&with_slot, &dropped)));
-    let l_kept = loss(&with_slot, &kept);
-    assert!((l_kept - l_drop).abs() > 1e-6, "a kept prompt reaches the future tokens");
+    // The loss moves by ~1e-4 of either sign, which can land within its rounding of the
+    // withheld one's; every future token's logits move by more than 5e-5, so those are compared.
+    let moved = changed(&logits(&with_slot, &kept), &logits(&with_slot, &dropped), 11);
+    assert!(moved.iter().all(|m| *m), "a kept prompt reaches every future token: {moved:?}");
 }
 
 /// A prompted model given no prompts keeps the mask hiding its slot: a second forward

@@ -346,7 +346,8 @@ max-batch)
     # LABELS, an extended regex over the searches' labels ("sampo S none", "pytorch L
     # blocks", ...), picks searches, so a table can be filled over several calls.
     # MAX_BATCH_ARGS adds max_batch.py flags to each search (say "--time-limit 150
-    # --resolution 0.05" where a call's minutes are short: a search cut short says so).
+    # --resolution 0.05" where a call's minutes are short: a search cut short says so, and
+    # "--bracket RAN FAILED" with its line's two batches resumes it in a later call).
     out="${2:-runs/gpu_max_batch}"
     on_gpu "$out"
     : > "$out/results.jsonl"

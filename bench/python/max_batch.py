@@ -9,8 +9,11 @@ memory as nvidia-smi reports it) is tried first, then steps up or down (6 %, the
 last step each time) until one try runs and one does not, then bisection. Without peaks (or when the prediction does not hold)
 it doubles from `--start` until a try fails. Bisection stops once the first failing batch is
 within `--resolution` (a fraction of the largest that ran; 0: exact) of the largest that ran.
+`--bracket RAN FAILED` resumes a search that `--time-limit` cut short, from the bracket its
+line gave: bisection only, no try outside it.
 
-usage: python3 max_batch.py [--start 8] [--limit 4096] [--resolution 0] [--capacity-gb GB] [--label TEXT] [--time-limit S] -- COMMAND ... {batch} ...
+usage: python3 max_batch.py [--start 8] [--limit 4096] [--resolution 0] [--capacity-gb GB] [--label TEXT] [--time-limit S]
+                            [--bracket RAN FAILED] -- COMMAND ... {batch} ...
 prints one JSON line: the label, the largest batch that ran, the smallest that did not, the
 prediction, whether the search ended (`complete`: false once --time-limit stopped it), and
 every try.
@@ -30,8 +33,12 @@ p.add_argument("--resolution", type=float, default=0.0)
 p.add_argument("--capacity-gb", type=float)
 p.add_argument("--label", default="")
 p.add_argument("--time-limit", type=float, help="seconds after which no try starts: the line then gives the bracket so far")
+p.add_argument("--bracket", type=int, nargs=2, metavar=("RAN", "FAILED"),
+               help="a batch known to run and a larger one known to fail (an earlier search's line): bisect between them")
 p.add_argument("command", nargs=argparse.REMAINDER)
 args = p.parse_args()
+if args.bracket and not 0 <= args.bracket[0] < args.bracket[1]:
+    sys.exit(f"max_batch.py: --bracket {args.bracket[0]} {args.bracket[1]}: the batch that ran must be below the one that failed")
 command = args.command[1:] if args.command[:1] == ["--"] else args.command
 if not any("{batch}" in c for c in command):
     sys.exit("max_batch.py: the command needs a {batch} placeholder")
@@ -140,8 +147,11 @@ def bracket_by_doubling():
 
 guess, complete = None, True
 try:
-    guess = predicted()
-    good, bad = bracket_from(guess) if guess else bracket_by_doubling()
+    if args.bracket:
+        good, bad = args.bracket
+    else:
+        guess = predicted()
+        good, bad = bracket_from(guess) if guess else bracket_by_doubling()
     while bad is not None and bad - good > max(1, args.resolution * good):
         mid = (good + bad) // 2
         if fits(mid):
@@ -150,6 +160,8 @@ try:
             bad = mid
 except OutOfTime:
     complete = False
-    good = max((t["batch"] for t in tries if t["ok"]), default=0)
-    bad = min((t["batch"] for t in tries if not t["ok"] and t["batch"] > good), default=None)
+    known_good, known_bad = args.bracket or (0, None)
+    good = max([t["batch"] for t in tries if t["ok"]] + [known_good])
+    bad = min([t["batch"] for t in tries if not t["ok"] and t["batch"] > good] + [known_bad or math.inf])
+    bad = None if bad == math.inf else bad
 print(json.dumps({"label": args.label, "largest_batch": good, "first_failing": bad, "predicted": guess, "complete": complete, "tries": tries}))

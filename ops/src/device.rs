@@ -13,6 +13,26 @@ pub enum DeviceError {
     /// The build has no LibTorch backend.
     #[error("device `{0}`: this build has no LibTorch; `bash scripts/test.sh` builds it for the CPU, `bash bench/gpu.sh build` for the GPU (feature tch)")]
     NoLibTorch(DeviceSpec),
+    /// LibTorch sees no GPU of that index (none at all in a build against its CPU library).
+    #[error("device `{spec}`: GPU {index} is asked for and LibTorch sees {visible}; {}", no_gpu_hint(*visible))]
+    NoGpu {
+        /// The device as the config named it.
+        spec: DeviceSpec,
+        /// The GPU it resolved to (a bare `cuda`: the local rank).
+        index: usize,
+        /// How many GPUs LibTorch sees.
+        visible: usize,
+    },
+}
+
+/// What to do about [`DeviceError::NoGpu`], by how many GPUs LibTorch sees.
+fn no_gpu_hint(visible: usize) -> &'static str {
+    if visible == 0 {
+        "a build against LibTorch's CPU library (what `bash scripts/test.sh` makes) sees none: `bash bench/gpu.sh build` \
+         builds the GPU binaries, and CUDA_VISIBLE_DEVICES may hide a GPU; off a GPU, `device = \"cpu\"`"
+    } else {
+        "a bare `cuda` is the GPU of the worker's local rank: start no more workers a host than it has GPUs"
+    }
 }
 
 pub use sampo_config::worker_env::local_rank;
@@ -217,7 +237,12 @@ fn launcher_threads() -> Option<usize> {
 
 #[cfg(feature = "tch")]
 #[allow(deprecated)] // burn marks its LibTorch backend deprecated in favour of CubeCL (see Cargo.toml)
-fn cuda(_: DeviceSpec, index: usize) -> Result<Device, DeviceError> {
+fn cuda(spec: DeviceSpec, index: usize) -> Result<Device, DeviceError> {
+    // Checked here: past this point burn's LibTorch backend panics on a GPU it cannot open.
+    let visible = usize::try_from(tch::Cuda::device_count()).unwrap_or(0);
+    if index >= visible {
+        return Err(DeviceError::NoGpu { spec, index, visible });
+    }
     Ok(Device::libtorch_cuda(index))
 }
 
@@ -281,5 +306,17 @@ mod tests {
         touch();
         let faults = minor_faults() - before;
         assert!(faults < 1_000, "{faults} page faults to write 48 MiB a second time");
+    }
+
+    /// A GPU past those LibTorch sees is an error that says how many it sees, not a panic in
+    /// the backend at the first tensor (a build against LibTorch's CPU library sees none).
+    #[cfg(feature = "tch")]
+    #[test]
+    fn a_gpu_libtorch_does_not_see_is_refused_with_the_count_it_sees() {
+        let visible = usize::try_from(tch::Cuda::device_count()).unwrap();
+        let err = select(DeviceSpec::Cuda(None), visible).unwrap_err().to_string();
+        assert!(err.starts_with(&format!("device `cuda`: GPU {visible} is asked for and LibTorch sees {visible};")), "{err}");
+        let err = select(DeviceSpec::Cuda(Some(visible + 1)), 0).unwrap_err().to_string();
+        assert!(err.contains(&format!("device `cuda:{}`: GPU {}", visible + 1, visible + 1)), "{err}");
     }
 }

@@ -1,4 +1,5 @@
-//! A bad config gets one line naming the key, exit code 2, and nothing written.
+//! A bad config gets one line naming the key, exit code 2, and nothing written; a device the
+//! machine lacks, exit code 1 and nothing written.
 
 use sampo_tests::{repo, run};
 
@@ -60,4 +61,15 @@ fn missing_config_file() {
     let out = run("sampo-train", &["--config", "nope.toml"], dir.path());
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("nope.toml: cannot read"));
+}
+
+/// A GPU the machine lacks stops the run before anything is written, with an error that says
+/// how many GPUs LibTorch sees, not a panic inside the backend at the first tensor.
+#[test]
+fn missing_gpu() {
+    let (code, stderr, dir) = bad_run(&["device=\"cuda:64\""]);
+    assert_eq!(code, 1, "{stderr}");
+    assert!(stderr.contains("device `cuda:64`: GPU 64 is asked for and LibTorch sees"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(!dir.path().join("run").exists(), "nothing may be written without a device");
 }

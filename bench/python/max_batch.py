@@ -137,12 +137,15 @@ def bracket_from(guess):
 
 
 def bracket_by_doubling():
-    good, batch = 0, args.start
-    while batch <= args.limit:
+    """(largest that ran, first that failed or None), doubling from --start; the last try is
+    --limit itself, so that a limit between two powers is reached."""
+    good, batch = 0, min(args.start, args.limit)
+    while True:
         if not fits(batch):
             return good, batch
-        good, batch = batch, batch * 2
-    return good, None
+        if batch == args.limit:
+            return batch, None
+        good, batch = batch, min(batch * 2, args.limit)
 
 
 guess, complete = None, True

@@ -47,6 +47,11 @@ fn the_search_finds_the_exact_limit_and_says_why_the_next_batch_failed() {
     let doubling = search(&[], false);
     assert_eq!(bracket(&doubling), (100, Some(101), true));
     assert_eq!(tried(&doubling)[..5], [8, 16, 32, 64, 128]);
+
+    // A limit below the step's: the limit itself is the last try, and nothing failed.
+    let capped = search(&["--limit", "60"], false);
+    assert_eq!(bracket(&capped), (60, None, true));
+    assert_eq!(tried(&capped), [8, 16, 32, 60]);
 }
 
 #[test]

@@ -213,6 +213,37 @@ fn train_tiny(device: &Device, dtype: burn::tensor::FloatDType, steps: u64, reco
     (trainer.optimizer().download().0, losses, status)
 }
 
+/// `work` under torch's deterministic algorithms, switched off again whatever its outcome.
+fn deterministically<T>(work: impl FnOnce() -> T) -> T {
+    struct Deterministic;
+    impl Drop for Deterministic {
+        fn drop(&mut self) {
+            sampo_ops::device::deterministic(false);
+        }
+    }
+    sampo_ops::device::deterministic(true);
+    let _deterministic = Deterministic;
+    work()
+}
+
+/// Under torch's deterministic algorithms every buffer torch hands out unwritten (`empty`,
+/// the gradient buffers of the attention node, the flat buffers) is filled with NaN, so a
+/// step that read any such memory before writing it would change or turn NaN. On LibTorch's
+/// CPU, in f32 and bf16, it trains bit for bit as without them (what the GPU's recorded-step
+/// test runs under).
+#[test]
+fn no_step_reads_memory_before_writing_it() {
+    let _rng = crate::lock_backend_rng();
+    let device = Device::libtorch();
+    for dtype in [burn::tensor::FloatDType::F32, burn::tensor::FloatDType::BF16] {
+        let (weights, losses, _) = train_tiny(&device, dtype, 3, false);
+        let (filled_weights, filled_losses, _) = deterministically(|| train_tiny(&device, dtype, 3, false));
+        assert!(filled_losses.iter().all(|l| l.is_finite()), "{dtype:?}: {filled_losses:?}");
+        let differing = weights.iter().zip(&filled_weights).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!((differing, &filled_losses), (0, &losses), "{dtype:?}: of {} master weights", weights.len());
+    }
+}
+
 /// Off a GPU `train.cuda_graphs` is refused from the second step, with the reason, and the
 /// steps are those of a trainer that never asked.
 #[test]
@@ -239,19 +270,9 @@ fn recorded_micro_steps_train_bit_for_bit_as_run_ones() {
         return;
     };
     let _rng = crate::lock_backend_rng();
-    /// Torch's deterministic algorithms while it lives, whatever the test's outcome.
-    struct Deterministic;
-    impl Drop for Deterministic {
-        fn drop(&mut self) {
-            sampo_ops::device::deterministic(false);
-        }
-    }
-    sampo_ops::device::deterministic(true);
-    let _deterministic = Deterministic;
     let bf16 = burn::tensor::FloatDType::BF16;
-    let (eager_weights, eager_losses, _) = train_tiny(&device, bf16, 20, false);
-    let (weights, losses, status) = train_tiny(&device, bf16, 20, true);
-    let (again_weights, again_losses, _) = train_tiny(&device, bf16, 20, false);
+    let [(eager_weights, eager_losses, _), (weights, losses, status), (again_weights, again_losses, _)] =
+        deterministically(|| [false, true, false].map(|record| train_tiny(&device, bf16, 20, record)));
     let differing = |a: &[f32], b: &[f32]| a.iter().zip(b).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
     assert_eq!((differing(&again_weights, &eager_weights), &again_losses), (0, &eager_losses), "two runs without a recording");
     assert_eq!(status, Some(Ok(())), "the micro-step is recorded");

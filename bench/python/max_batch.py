@@ -64,12 +64,16 @@ def peak_of(stdout):
 def why_failed(stderr):
     """A failed try's reason: the message of the last Rust panic (the lines after `panicked at`,
     where torch's out-of-memory error says how much was reserved; the last, since a worker
-    thread's panic can come before the main thread's), else the last line."""
+    thread's panic can come before the main thread's) up to torch's C++ backtrace, else the
+    last line."""
     lines = stderr.strip().splitlines() or [""]
     at = next((i for i in reversed(range(len(lines))) if "panicked at" in lines[i]), None)
     message = []
     for line in lines[at + 1:] if at is not None else []:
         if line.startswith(("stack backtrace", "note:")):
+            break
+        if "Exception raised from" in line:
+            message.append(line.split("Exception raised from")[0].strip())
             break
         message.append(line.strip())
     return " ".join(message) if message else lines[-1]
@@ -85,7 +89,7 @@ def fits(batch):
     run = subprocess.run([c.replace("{batch}", str(batch)) for c in command], capture_output=True, text=True)
     tail = [why_failed(run.stderr)] if run.returncode else []
     tries.append({"batch": batch, "ok": run.returncode == 0, "s": round(time.perf_counter() - start, 1),
-                  "peak_mem_gb": peak_of(run.stdout) if run.returncode == 0 else None, "error": tail[0][:600] if tail else None})
+                  "peak_mem_gb": peak_of(run.stdout) if run.returncode == 0 else None, "error": tail[0][:1200] if tail else None})
     print(f"max_batch.py: {args.label} batch {batch}: {'ran' if run.returncode == 0 else 'failed'}", file=sys.stderr, flush=True)
     return run.returncode == 0
 

@@ -7,9 +7,10 @@ use sampo_tests::repo;
 use serde_json::Value;
 
 /// The stand-in step at batch `argv[1]`: the peak line if `argv[2]` is `peaks`, then for a batch
-/// over 100 a Rust-style panic saying why.
+/// over 100 a panic as our binaries print torch's errors (the message, then torch's C++
+/// backtrace, then Rust's note).
 const STEP: &str = "import sys; b = int(sys.argv[1]); sys.argv[2] == 'peaks' and print('{\"peak_mem_gb\": %.2f}' % (1 + 0.01 * b)); \
-                    b > 100 and sys.exit('thread main panicked at src/gpu.rs:1:1:\\nCUDA out of memory at batch %d\\nnote: run with RUST_BACKTRACE' % b)";
+                    b > 100 and sys.exit('thread main panicked at src/gpu.rs:1:1:\\ntorch backward: CUDA out of memory at batch %d Exception raised from malloc (most recent call first):\\nframe #0: c10::Error\\nnote: run with RUST_BACKTRACE' % b)";
 
 /// The search's JSON line, run with `flags`, the stand-in reporting its peaks or not.
 fn search(flags: &[&str], peaks: bool) -> Value {
@@ -41,7 +42,7 @@ fn the_search_finds_the_exact_limit_and_says_why_the_next_batch_failed() {
     assert_eq!(tried(&line)[..3], [8, 16, 100], "the prediction is tried first");
     let failed = line["tries"].as_array().unwrap().iter().find(|t| t["batch"] == 101).unwrap();
     assert_eq!(failed["ok"], false);
-    assert_eq!(failed["error"], "CUDA out of memory at batch 101", "the panic's message, not the backtrace note");
+    assert_eq!(failed["error"], "torch backward: CUDA out of memory at batch 101", "the panic's message, no backtrace");
 
     // Without peaks there is no prediction: doubling, then bisection, to the same limit.
     let doubling = search(&[], false);

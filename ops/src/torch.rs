@@ -268,19 +268,25 @@ struct TokenNllBackward;
 impl Backward<LibTorch, 1> for TokenNllBackward {
     type State = TokenNllState;
 
-    /// `∂/∂logits = g · (softmax − onehot(target))`, computed in the log-probabilities' own
-    /// buffer (the state is this backward's alone): one pass to exponentiate and scale, one
-    /// scatter.
+    /// `∂/∂logits = g · (softmax − onehot(target))`: the softmax less the one-hot in the
+    /// log-probabilities' own buffer (the state is this backward's alone), then scaled by `g`
+    /// into the logits' kind, torch casting as it stores. Scaling in place and casting after
+    /// took one more pass over the f32 buffer, the largest of the step.
     fn backward(self, ops: Ops<TokenNllState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
         let g = grads.consume::<LibTorch>(&ops.node);
         let [Some(parent)] = ops.parents else { return };
         let TokenNllState { log_probs, targets, shape, kind } = ops.state;
-        let mut grad = log_probs.tensor;
+        let mut probs = log_probs.tensor;
         let g = g.tensor.to_kind(tch::Kind::Float).reshape([-1, 1]);
-        tch::no_grad(|| {
-            let _ = grad.exp_().g_mul_(&g).scatter_add_(1, &targets.tensor, &g.neg());
+        let grad = tch::no_grad(|| {
+            let minus_one = tch::Tensor::full(targets.tensor.size(), -1.0, (tch::Kind::Float, probs.device()));
+            let _ = probs.exp_().scatter_add_(1, &targets.tensor, &minus_one);
+            match kind {
+                tch::Kind::Float => probs.g_mul_(&g),
+                _ => probs.mul_out(&tch::Tensor::empty(probs.size(), (kind, probs.device())), &g),
+            }
         });
-        grads.register::<LibTorch>(parent.id, TchTensor::new(grad.reshape(shape).to_kind(kind)));
+        grads.register::<LibTorch>(parent.id, TchTensor::new(grad.reshape(shape)));
     }
 }
 

@@ -459,8 +459,8 @@ impl SampoTransformer {
     /// Scale-weighted cross-entropy (plus reward MSE when the head and rewards exist).
     pub fn loss(&self, batch: &TransformerBatch) -> TransformerLoss {
         let (logits, hidden) = self.forward(batch);
-        // The softmax over the codebook in f32 whatever the weights' precision (as autocast does).
-        let logits = logits.cast(burn::tensor::FloatDType::F32);
+        // In the weights' precision: the cross-entropy takes its softmax in f32 whatever the
+        // logits' (as autocast does), and a cast here would copy the logits both ways.
         let ce = scale_weighted_cross_entropy(logits, batch.targets.clone(), &self.scales, &scale_weights(&self.scales));
         let reward_mse = batch.rewards.as_ref().filter(|_| self.predicts_rewards()).map(|rewards| {
             let [b, tf] = rewards.dims();

@@ -77,3 +77,46 @@ extern "C" __global__ void gelu_backward_bf16(const bf16 *h, bf16 *grad, bf16 *a
     if (vector == 8) gelu_backward<bf16, 8>(h, grad, act, partial, rows, cols, rows_per_block);
     else gelu_backward<bf16, 1>(h, grad, act, partial, rows, cols, rows_per_block);
 }
+
+// The cross-entropy's backward from the logits x [rows, cols] (row-major) and each row's
+// log-sum-exp lse, incoming gradient g and target column: grad = g * (exp(x - lse) - 1 at the
+// target), in x's kind, computed in f32. One pass over x where going through the f32
+// log-probabilities takes three (exponentiate, scale, cast). The grid and the columns a
+// thread takes (V) are gelu_backward's; rows_per_block rows a block.
+template <typename T, int V>
+__device__ void cross_entropy_backward(const T *__restrict__ x, const float *__restrict__ lse, const float *__restrict__ g,
+                                       const long long *__restrict__ target, T *__restrict__ grad, long long rows,
+                                       long long cols, long long rows_per_block) {
+    typedef Pack<T, V> P;
+    long long col = ((long long)blockIdx.x * blockDim.x + threadIdx.x) * V;
+    if (col >= cols) return;
+    long long first = (long long)blockIdx.y * rows_per_block;
+    long long last = first + rows_per_block < rows ? first + rows_per_block : rows;
+#pragma unroll 4
+    for (long long r = first; r < last; ++r) {
+        long long i = r * cols + col;
+        float l = lse[r], scale = g[r];
+        long long hit = target[r] - col;
+        P in = *reinterpret_cast<const P *>(x + i), out;
+#pragma unroll
+        for (int k = 0; k < V; ++k) {
+            float p = expf(widen(in.v[k]) - l);
+            out.v[k] = narrow<T>(scale * (k == hit ? p - 1.0f : p));
+        }
+        *reinterpret_cast<P *>(grad + i) = out;
+    }
+}
+
+extern "C" __global__ void cross_entropy_backward_f32(const float *x, const float *lse, const float *g, const long long *target,
+                                                      float *grad, long long rows, long long cols, long long rows_per_block,
+                                                      long long vector) {
+    if (vector == 4) cross_entropy_backward<float, 4>(x, lse, g, target, grad, rows, cols, rows_per_block);
+    else cross_entropy_backward<float, 1>(x, lse, g, target, grad, rows, cols, rows_per_block);
+}
+
+extern "C" __global__ void cross_entropy_backward_bf16(const bf16 *x, const float *lse, const float *g, const long long *target,
+                                                       bf16 *grad, long long rows, long long cols, long long rows_per_block,
+                                                       long long vector) {
+    if (vector == 8) cross_entropy_backward<bf16, 8>(x, lse, g, target, grad, rows, cols, rows_per_block);
+    else cross_entropy_backward<bf16, 1>(x, lse, g, target, grad, rows, cols, rows_per_block);
+}

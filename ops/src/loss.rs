@@ -10,14 +10,15 @@ pub fn scale_weights(scales: &Scales) -> Vec<f64> {
     scales.iter().map(|&p| k * (p * p) as f64 / total).collect()
 }
 
-/// `−log softmax(logits)[target]` per token, `[batch, len, vocab]` → `[batch, len]`: torch's
-/// log-softmax on the LibTorch backend (feature `tch`), burn's elsewhere.
+/// `−log softmax(logits)[target]` per token, `[batch, len, vocab]` → `[batch, len]`, the
+/// softmax in f32 whatever the logits' precision: a node of its own on the LibTorch backend
+/// (feature `tch`, see `torch::loss`), burn's log-softmax elsewhere.
 pub fn token_nll(logits: Tensor<3>, targets: Tensor<2, Int>) -> Tensor<2> {
     #[cfg(feature = "tch")]
     if let Some(nll) = crate::torch::token_nll(&logits, &targets) {
         return nll;
     }
-    token_nll_reference(logits, targets)
+    token_nll_reference(logits.cast(burn::tensor::FloatDType::F32), targets)
 }
 
 /// burn's composed `token_nll` (log-softmax, then gather), the reference the fused kernel is

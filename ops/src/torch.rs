@@ -7,7 +7,7 @@
 //! `conv2d`), lets torch's autograd record it, and
 //! burn's backward step for the island hands the incoming gradient to torch's engine (through
 //! `shim`, which tch lacks). The cross-entropy is a node with a backward of its own instead
-//! (an island would hold its input, the f32 logits, until backward). Tensors of any other
+//! (see `loss`). Tensors of any other
 //! backend (the flex CPU backend) give `None`, and the caller takes its burn path. Outside the
 //! graph, the flat AdamW update runs torch's fused kernel, the gradient gather one `cat`, and
 //! host data goes to the GPU through pinned memory without draining its queue. `checkpoint`
@@ -27,7 +27,7 @@ use burn::backend::libtorch::TchTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, BackendTensor, DispatchDevice, DispatchKindConversion, DispatchTensor, LibTorch, LibTorchDevice};
 use burn::tensor::kind::Basic;
-use burn::tensor::{Bool, Device, Int, Tensor};
+use burn::tensor::{Bool, Device, Tensor};
 
 use crate::adamw::{AdamWStep, DecayMask, DecayRun};
 use crate::mask::QueryChunk;
@@ -38,9 +38,11 @@ mod checkpoint;
 pub(crate) mod cuda_graph;
 #[cfg(feature = "nvrtc")]
 pub(crate) mod kernels;
+mod loss;
 mod mlp;
 mod shim;
 pub(crate) use checkpoint::checkpointed;
+pub(crate) use loss::token_nll;
 pub(crate) use mlp::mlp;
 pub(crate) use shim::{on_autograd_thread, set_deterministic, take_memory_peak};
 
@@ -217,76 +219,6 @@ impl Backward<LibTorch, 1> for DropoutBackward {
         let DropoutState { mask, scale, kind } = ops.state;
         let grad = tch::no_grad(|| tch::Tensor::native_dropout_backward(&g.tensor.to_kind(kind), &mask.tensor, scale));
         grads.register::<LibTorch>(parent.id, TchTensor::new(grad));
-    }
-}
-
-/// `−log softmax(logits)[target]` per token by torch's log-softmax and gather:
-/// `logits: [batch, len, vocab]`, `targets: [batch, len]` → `[batch, len]`, f32 whatever the
-/// logits' precision.
-///
-/// Tracked, it is a node of its own rather than an island: its backward needs only the
-/// log-probabilities, and an island would hold its input until then (torch's graph keeps a
-/// leaf's buffer, and this one is the f32 logits, the largest activation of the step).
-pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<Tensor<2>> {
-    let [b, len, vocab] = logits.dims().map(|d| d as i64);
-    let targets = torch_untracked(targets.clone().into_dispatch())?.reshape([b * len, 1]).to_kind(tch::Kind::Int64);
-    let nll = |log_probs: &tch::Tensor| log_probs.gather(1, &targets, false).neg().reshape([b, len]);
-    let log_probs = |logits: &tch::Tensor| logits.reshape([b * len, vocab]).log_softmax(-1, tch::Kind::Float);
-    let untracked = |logits: &tch::Tensor| tch::no_grad(|| nll(&log_probs(logits)));
-    let logits = logits.clone().into_dispatch();
-    let Some(BackendTensor::Float(node_input)) = tracked(logits.clone()) else {
-        return Some(Tensor::from_dispatch(from_plain(untracked(&plain_float(logits)?.tensor))));
-    };
-    let guards = [node_input.node()];
-    let logits = node_input.into_primitive();
-    let out = match TokenNllBackward.prepare::<NoCheckpointing>(guards).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => {
-            let log_probs = tch::no_grad(|| log_probs(&logits.tensor));
-            let out = tch::no_grad(|| nll(&log_probs));
-            let state =
-                TokenNllState { log_probs: TchTensor::new(log_probs), targets: TchTensor::new(targets), shape: [b, len, vocab], kind: logits.tensor.kind() };
-            prep.finish(state, TchTensor::new(out))
-        }
-        OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(untracked(&logits.tensor))),
-    };
-    Some(from_tracked(out))
-}
-
-/// What [`token_nll`]'s backward needs: the log-probabilities `[tokens, vocab]` (f32), the
-/// targets `[tokens, 1]`, and the logits' shape and kind.
-#[derive(Clone, Debug)]
-struct TokenNllState {
-    log_probs: TchTensor,
-    targets: TchTensor,
-    shape: [i64; 3],
-    kind: tch::Kind,
-}
-
-#[derive(Debug)]
-struct TokenNllBackward;
-
-impl Backward<LibTorch, 1> for TokenNllBackward {
-    type State = TokenNllState;
-
-    /// `∂/∂logits = g · (softmax − onehot(target))`: the softmax less the one-hot in the
-    /// log-probabilities' own buffer (the state is this backward's alone), then scaled by `g`
-    /// into the logits' kind, torch casting as it stores. Scaling in place and casting after
-    /// took one more pass over the f32 buffer, the largest of the step.
-    fn backward(self, ops: Ops<TokenNllState, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let g = grads.consume::<LibTorch>(&ops.node);
-        let [Some(parent)] = ops.parents else { return };
-        let TokenNllState { log_probs, targets, shape, kind } = ops.state;
-        let mut probs = log_probs.tensor;
-        let g = g.tensor.to_kind(tch::Kind::Float).reshape([-1, 1]);
-        let grad = tch::no_grad(|| {
-            let minus_one = tch::Tensor::full(targets.tensor.size(), -1.0, (tch::Kind::Float, probs.device()));
-            let _ = probs.exp_().scatter_add_(1, &targets.tensor, &minus_one);
-            match kind {
-                tch::Kind::Float => probs.g_mul_(&g),
-                _ => probs.mul_out(&tch::Tensor::empty(probs.size(), (kind, probs.device())), &g),
-            }
-        });
-        grads.register::<LibTorch>(parent.id, TchTensor::new(grad.reshape(shape)));
     }
 }
 

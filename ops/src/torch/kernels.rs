@@ -13,19 +13,33 @@ use cudarc::nvrtc::{CompileOptions, Ptx};
 #[cfg(feature = "cuda")]
 mod gpu;
 #[cfg(feature = "cuda")]
-pub(crate) use gpu::{gelu_backward, status};
+pub(crate) use gpu::{cross_entropy_backward, gelu_backward, status};
 
 /// The kernels' CUDA C++ (see the file for what each computes).
 pub(crate) const SOURCE: &str = include_str!("../../kernels/fused.cu");
 
-/// The kernels' entry points, by the element type they take.
-pub(crate) const ENTRIES: [(&str, tch::Kind); 2] = [("gelu_backward_f32", tch::Kind::Float), ("gelu_backward_bf16", tch::Kind::BFloat16)];
+/// The kernels of [`SOURCE`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Kernel {
+    /// The feed-forward layer's backward past fc2 (GELU's gradient, GELU, fc1's bias gradient).
+    GeluBackward,
+    /// The cross-entropy's gradient from the logits and each row's log-sum-exp.
+    CrossEntropyBackward,
+}
 
-/// How `gelu_backward` covers `rows × cols` of elements `element_bytes` wide: `vector`
+/// The kernels' entry points: which kernel, for which element type.
+pub(crate) const ENTRIES: [(&str, Kernel, tch::Kind); 4] = [
+    ("gelu_backward_f32", Kernel::GeluBackward, tch::Kind::Float),
+    ("gelu_backward_bf16", Kernel::GeluBackward, tch::Kind::BFloat16),
+    ("cross_entropy_backward_f32", Kernel::CrossEntropyBackward, tch::Kind::Float),
+    ("cross_entropy_backward_bf16", Kernel::CrossEntropyBackward, tch::Kind::BFloat16),
+];
+
+/// How a kernel of [`SOURCE`] covers `rows × cols` of elements `element_bytes` wide: `vector`
 /// adjacent columns a thread (`16 / element_bytes` of them where `cols` is a multiple of that
 /// count and the buffers start `aligned` to 16 bytes, else one), in blocks of `threads`;
 /// `rows_per_block` rows a block (64, more where the grid's second axis, at most 65 535, would
-/// not reach), so `row_blocks` partial sums a column.
+/// not reach), so `row_blocks` partial sums a column where the kernel sums over rows.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Grid {
     pub(crate) threads: u32,
@@ -67,19 +81,24 @@ mod tests {
 
     use super::Grid;
 
-    /// The kernels compile for Hopper (`compute_90`: the H100 and H200) with both entry points
+    /// The kernels compile for Hopper (`compute_90`: the H100 and H200) with every entry point
     /// in the PTX. `bash bench/gpu.sh check` fetches the libnvrtc this needs.
     #[test]
     fn kernels_compile_under_nvrtc() {
         let ptx = super::compile("compute_90").unwrap_or_else(|why| panic!("{why}")).to_src();
-        for (name, _) in super::ENTRIES {
+        for (name, _, _) in super::ENTRIES {
             assert!(ptx.contains(&format!(".entry {name}(")), "{name} is missing from the PTX");
         }
     }
 
     /// `fused.cu` built for the host by the C++ compiler (`host_harness.cpp`), in a folder of
-    /// its own.
-    fn host_harness() -> PathBuf {
+    /// its own, once for the tests that run it.
+    fn host_harness() -> &'static Path {
+        static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+        BUILT.get_or_init(build_host_harness)
+    }
+
+    fn build_host_harness() -> PathBuf {
         let kernels = Path::new(env!("CARGO_MANIFEST_DIR")).join("kernels");
         let dir = std::env::temp_dir().join(format!("sampo-kernels-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -101,6 +120,7 @@ mod tests {
     fn bytes(t: &tch::Tensor) -> Vec<u8> {
         match t.kind() {
             tch::Kind::BFloat16 => Vec::<i16>::try_from(&t.view_dtype(tch::Kind::Int16).flatten(0, -1)).unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
+            tch::Kind::Int64 => Vec::<i64>::try_from(&t.flatten(0, -1)).unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
             _ => Vec::<f32>::try_from(&t.flatten(0, -1)).unwrap().iter().flat_map(|v| v.to_le_bytes()).collect(),
         }
     }
@@ -141,28 +161,33 @@ mod tests {
         ([130, 1, 1], tch::Kind::Float, 1e-6),
     ];
 
-    /// The GELU-backward kernel run on the host over the grid the GPU gets ([`Grid::of`]),
-    /// against torch's CPU GELU, GELU gradient and sum over rows, at [`CASES`]. Checks the
-    /// kernel's indexing, its bf16 rounding and its partial sums without a GPU;
-    /// `fused_gelu_backward_matches_torchs_ops` runs it on one.
+    /// `kernel` for `kind` run by the host harness over the grid a GPU gets ([`Grid::of`]) for
+    /// `rows × cols`, on `inputs` (the harness's buffers are the C++ allocator's, 16-byte
+    /// aligned): what it wrote, and the grid.
+    fn on_the_host(kernel: super::Kernel, kind: tch::Kind, [rows, cols]: [i64; 2], inputs: &[&tch::Tensor]) -> (Vec<u8>, Grid) {
+        let exe = host_harness();
+        let grid = Grid::of(rows, cols, kind.elt_size_in_bytes() as i64, true);
+        let (entry, _, _) = super::ENTRIES.into_iter().find(|&(_, k, t)| k == kernel && t == kind).expect("an entry for each kernel and kind tested");
+        let (input, output) = (exe.with_extension(format!("{entry}.in")), exe.with_extension(format!("{entry}.out")));
+        std::fs::write(&input, inputs.iter().flat_map(|t| bytes(t)).collect::<Vec<u8>>()).unwrap();
+        let numbers =
+            [rows, cols, grid.rows_per_block, grid.vector, grid.col_blocks.into(), grid.row_blocks.into(), grid.threads.into()].map(|n| n.to_string());
+        let status = Command::new(exe).arg(entry).args(numbers).arg(&input).arg(&output).status().unwrap();
+        assert!(status.success(), "{entry} {rows}×{cols}: the host harness failed: {status}");
+        (std::fs::read(&output).unwrap(), grid)
+    }
+
+    /// The GELU-backward kernel on the host against torch's CPU GELU, GELU gradient and sum
+    /// over rows, at [`CASES`]. Checks the kernel's indexing, its bf16 rounding and its partial
+    /// sums without a GPU; `fused_gelu_backward_matches_torchs_ops` runs it on one.
     #[test]
     fn gelu_backward_on_the_host_matches_torchs_ops() {
-        let exe = host_harness();
         for (shape, kind, tol) in CASES {
             tch::manual_seed(7);
             let h = (tch::Tensor::randn(shape, (tch::Kind::Float, tch::Device::Cpu)) * 3.0).to_kind(kind);
             let grad = tch::Tensor::randn(shape, (tch::Kind::Float, tch::Device::Cpu)).to_kind(kind);
             let (rows, cols) = (shape[0] * shape[1], shape[2]);
-            // The harness's buffers are the C++ allocator's, 16-byte aligned.
-            let grid = Grid::of(rows, cols, kind.elt_size_in_bytes() as i64, true);
-            let (input, output) = (exe.with_extension(format!("{kind:?}.in")), exe.with_extension(format!("{kind:?}.out")));
-            std::fs::write(&input, [bytes(&h), bytes(&grad)].concat()).unwrap();
-            let (entry, _) = super::ENTRIES.into_iter().find(|&(_, k)| k == kind).expect("an entry for each kind tested");
-            let numbers =
-                [rows, cols, grid.rows_per_block, grid.vector, grid.col_blocks.into(), grid.row_blocks.into(), grid.threads.into()].map(|n| n.to_string());
-            let status = Command::new(&exe).arg(entry).args(numbers).arg(&input).arg(&output).status().unwrap();
-            assert!(status.success(), "{shape:?} {kind:?}: the host harness failed: {status}");
-            let out = std::fs::read(&output).unwrap();
+            let (out, grid) = on_the_host(super::Kernel::GeluBackward, kind, [rows, cols], &[&h, &grad]);
             let (dh, rest) = tensor(&out, kind, &shape);
             let (act, rest) = tensor(rest, kind, &shape);
             let (partial, rest) = tensor(rest, tch::Kind::Float, &[grid.row_blocks.into(), cols]);
@@ -176,6 +201,48 @@ mod tests {
                 let err = max_rel(got, want);
                 assert!(err <= tol, "{shape:?} {kind:?} {name}: {err:.2e}");
             }
+        }
+    }
+
+    /// `[rows, vocab]`, kinds and tolerances the cross-entropy backward is checked at, on the
+    /// host and on a GPU: four f32 or eight bf16 columns a thread (64 and 2 400 columns, the
+    /// last block of threads part-full at 2 400), one a thread (33).
+    pub(super) const LOSS_CASES: [([i64; 2], tch::Kind, f64); 5] = [
+        ([70, 64], tch::Kind::Float, 1e-6),
+        ([35, 2400], tch::Kind::Float, 1e-6),
+        ([70, 64], tch::Kind::BFloat16, 1e-2),
+        ([35, 2400], tch::Kind::BFloat16, 1e-2),
+        ([130, 33], tch::Kind::Float, 1e-6),
+    ];
+
+    /// A loss case's inputs on `device`: logits of `kind`, their rows' log-sum-exp in f32, an
+    /// incoming gradient a row (of either sign) and targets (the first and the last column
+    /// among them, the rest spread over the lanes of a thread's columns); and the gradient
+    /// torch's ops give from them in f32, `g · (softmax − onehot)`.
+    pub(super) fn loss_case([rows, cols]: [i64; 2], kind: tch::Kind, device: tch::Device) -> ([tch::Tensor; 4], tch::Tensor) {
+        tch::manual_seed(7);
+        let x = (tch::Tensor::randn([rows, cols], (tch::Kind::Float, device)) * 4.0).to_kind(kind);
+        let exact = x.to_kind(tch::Kind::Float);
+        let lse = exact.logsumexp([1], true);
+        let g = tch::Tensor::randn([rows, 1], (tch::Kind::Float, device));
+        let targets: Vec<i64> = (0..rows).map(|r| if r == 1 { cols - 1 } else { r * 7919 % cols }).collect();
+        let target = tch::Tensor::from_slice(&targets).reshape([rows, 1]).to_device(device);
+        let onehot = exact.zeros_like().scatter_value(1, &target, 1.0);
+        let want = (exact.softmax(1, tch::Kind::Float) - onehot) * &g;
+        ([x, lse, g, target], want)
+    }
+
+    /// The cross-entropy backward on the host against torch's softmax at [`LOSS_CASES`];
+    /// `fused_cross_entropy_backward_matches_torchs_ops` runs it on a GPU.
+    #[test]
+    fn cross_entropy_backward_on_the_host_matches_torchs_ops() {
+        for (shape, kind, tol) in LOSS_CASES {
+            let ([x, lse, g, target], want) = loss_case(shape, kind, tch::Device::Cpu);
+            let (out, _) = on_the_host(super::Kernel::CrossEntropyBackward, kind, shape, &[&x, &lse, &g, &target]);
+            let (grad, rest) = tensor(&out, kind, &shape);
+            assert!(rest.is_empty(), "{} bytes more than expected", rest.len());
+            let err = max_rel(&grad, &want);
+            assert!(err <= tol, "{shape:?} {kind:?}: {err:.2e}");
         }
     }
 }

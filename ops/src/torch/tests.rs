@@ -9,7 +9,7 @@
 //! bench/gpu.sh test` on the GPU machine.
 use super::*;
 use crate::attention::reference;
-use burn::tensor::{DType, Device, TensorData};
+use burn::tensor::{DType, Device, Int, TensorData};
 use rand::{Rng, SeedableRng};
 
 fn devices() -> Vec<Device> {

@@ -6,7 +6,7 @@ use std::sync::{Arc, Mutex, MutexGuard, OnceLock};
 
 use cudarc::driver::{CudaContext, CudaFunction, LaunchConfig, PushKernelArg};
 
-use super::{compile, Grid, ENTRIES};
+use super::{compile, Grid, Kernel, ENTRIES};
 use crate::kernels::FusedKernels;
 use crate::torch::cuda_graph::current_stream;
 
@@ -14,7 +14,7 @@ use crate::torch::cuda_graph::current_stream;
 /// and what their launches have done.
 struct Loaded {
     context: Arc<CudaContext>,
-    functions: Vec<(tch::Kind, CudaFunction)>,
+    functions: Vec<(Kernel, tch::Kind, CudaFunction)>,
     launches: AtomicU64,
     /// The first launch that failed (torch's ops ran in its place, as for every one since).
     failed: Mutex<Option<String>>,
@@ -24,6 +24,22 @@ impl Loaded {
     fn failure(&self) -> MutexGuard<'_, Option<String>> {
         self.failed.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
+
+    /// `kernel`'s entry point for `kind`, if it has one.
+    fn function(&self, kernel: Kernel, kind: tch::Kind) -> Option<&CudaFunction> {
+        self.functions.iter().find(|(k, t, _)| *k == kernel && *t == kind).map(|(_, _, f)| f)
+    }
+}
+
+/// GPU `index`'s entry point of `kernel` for `kind`, unless the kernels are not there or one
+/// of their launches has failed.
+fn usable(index: usize, kernel: Kernel, kind: tch::Kind) -> Option<(Arc<Loaded>, CudaFunction)> {
+    let loaded = kernels_on(index).ok()?;
+    if loaded.failure().is_some() {
+        return None;
+    }
+    let function = loaded.function(kernel, kind)?.clone();
+    Some((loaded, function))
 }
 
 /// Each GPU's kernels, or why it has none, by GPU index.
@@ -46,8 +62,10 @@ fn load(index: usize) -> Result<Loaded, String> {
     // Leaked once per GPU: NVRTC's options take the architecture's name as a static string.
     let arch: &'static str = Box::leak(format!("compute_{major}{minor}").into_boxed_str());
     let module = context.load_module(compile(arch)?).map_err(|e| format!("loading the {arch} PTX: {e:?}"))?;
-    let functions =
-        ENTRIES.iter().map(|&(name, kind)| module.load_function(name).map(|f| (kind, f)).map_err(|e| format!("{name}: {e:?}"))).collect::<Result<_, _>>()?;
+    let functions = ENTRIES
+        .iter()
+        .map(|&(name, kernel, kind)| module.load_function(name).map(|f| (kernel, kind, f)).map_err(|e| format!("{name}: {e:?}")))
+        .collect::<Result<_, _>>()?;
     Ok(Loaded { context, functions, launches: AtomicU64::new(0), failed: Mutex::new(None) })
 }
 
@@ -71,36 +89,59 @@ pub(crate) fn status(index: usize) -> FusedKernels {
 pub(crate) fn gelu_backward(h: &tch::Tensor, grad: tch::Tensor) -> Result<[tch::Tensor; 3], tch::Tensor> {
     let tch::Device::Cuda(index) = h.device() else { return Err(grad) };
     let fits = grad.size() == h.size() && grad.kind() == h.kind() && grad.device() == h.device() && h.is_contiguous() && grad.is_contiguous();
-    let Some(loaded) = fits.then(|| kernels_on(index).ok()).flatten() else { return Err(grad) };
-    let Some((_, function)) = loaded.functions.iter().find(|(kind, _)| *kind == h.kind()) else { return Err(grad) };
-    if loaded.failure().is_some() {
-        return Err(grad);
-    }
+    let Some((loaded, function)) = fits.then(|| usable(index, Kernel::GeluBackward, h.kind())).flatten() else { return Err(grad) };
     let cols = h.size().last().copied().unwrap_or(1).max(1);
     let rows = h.numel() as i64 / cols;
     // `act` and `partial` are new allocations, which torch aligns to 512 bytes.
-    let aligned = [h, &grad].iter().all(|t| (t.data_ptr() as usize).is_multiple_of(16));
-    let grid = Grid::of(rows, cols, h.kind().elt_size_in_bytes() as i64, aligned);
+    let grid = Grid::of(rows, cols, h.kind().elt_size_in_bytes() as i64, aligned(&[h, &grad]));
     let act = h.empty_like();
     let partial = tch::Tensor::empty([grid.row_blocks as i64, cols], (tch::Kind::Float, h.device()));
-    match launch(&loaded, function, index, [h, &grad, &act, &partial], [rows, cols], grid) {
+    match launch(&loaded, &function, index, &[h, &grad, &act, &partial], [rows, cols], grid) {
+        Ok(()) => Ok([grad, act, partial.sum_dim_intlist(0, false, tch::Kind::Float).to_kind(h.kind())]),
+        Err(()) => Err(grad),
+    }
+}
+
+/// The cross-entropy's gradient from the logits `x: [rows, vocab]` (contiguous, f32 or bf16,
+/// on one GPU), each row's log-sum-exp `lse` and incoming gradient `g` (`[rows, 1]` f32) and
+/// `target` (`[rows, 1]` int64): `g · (softmax(x) − onehot(target))` in `x`'s kind. `None`
+/// where the kernels are not available, a launch failed, or an input is not laid out so.
+pub(crate) fn cross_entropy_backward(x: &tch::Tensor, lse: &tch::Tensor, g: &tch::Tensor, target: &tch::Tensor) -> Option<tch::Tensor> {
+    let tch::Device::Cuda(index) = x.device() else { return None };
+    let &[rows, cols] = x.size().as_slice() else { return None };
+    let per_row = |t: &tch::Tensor, kind| t.size() == [rows, 1] && t.kind() == kind && t.device() == x.device() && t.is_contiguous();
+    let fits = x.is_contiguous() && per_row(lse, tch::Kind::Float) && per_row(g, tch::Kind::Float) && per_row(target, tch::Kind::Int64);
+    let (loaded, function) = fits.then(|| usable(index, Kernel::CrossEntropyBackward, x.kind())).flatten()?;
+    // `grad` is a new allocation, which torch aligns to 512 bytes.
+    let grid = Grid::of(rows, cols, x.kind().elt_size_in_bytes() as i64, aligned(&[x]));
+    let grad = x.empty_like();
+    launch(&loaded, &function, index, &[x, lse, g, target, &grad], [rows, cols], grid).ok().map(|()| grad)
+}
+
+/// Whether every one of `tensors` starts on 16 bytes (what a thread's wide loads need).
+fn aligned(tensors: &[&tch::Tensor]) -> bool {
+    tensors.iter().all(|t| (t.data_ptr() as usize).is_multiple_of(16))
+}
+
+/// Queues `function` over `grid` on GPU `index`'s current stream, for the kernel's `buffers`
+/// (in its parameters' order, of the shapes it indexes them by for `rows × cols`), and counts
+/// the launch. A failed launch is kept as the kernels' failure: torch's ops run from then on.
+fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: &[&tch::Tensor], [rows, cols]: [i64; 2], grid: Grid) -> Result<(), ()> {
+    match queue(loaded, function, index, buffers, [rows, cols], grid) {
         Ok(()) => {
             loaded.launches.fetch_add(1, Ordering::Relaxed);
-            Ok([grad, act, partial.sum_dim_intlist(0, false, tch::Kind::Float).to_kind(h.kind())])
+            Ok(())
         }
         Err(why) => {
             loaded.failure().get_or_insert(why);
-            Err(grad)
+            Err(())
         }
     }
 }
 
-/// Queues `function` over `grid` on GPU `index`'s current stream, for the kernel's buffers
-/// `h, grad, act` (`rows × cols`, contiguous, of the function's kind) and `partial`
-/// (`row_blocks × cols` f32).
-fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: [&tch::Tensor; 4], [rows, cols]: [i64; 2], grid: Grid) -> Result<(), String> {
+fn queue(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: &[&tch::Tensor], [rows, cols]: [i64; 2], grid: Grid) -> Result<(), String> {
     let stream = current_stream(index)?;
-    let pointers = buffers.map(|t| t.data_ptr() as u64);
+    let pointers: Vec<u64> = buffers.iter().map(|t| t.data_ptr() as u64).collect();
     let config = LaunchConfig { grid_dim: (grid.col_blocks, grid.row_blocks, 1), block_dim: (grid.threads, 1, 1), shared_mem_bytes: 0 };
     // SAFETY: torch owns the stream and keeps it alive past this launch. The pointers are the
     // buffers the kernel indexes, of the shapes it indexes them by, and torch's allocator
@@ -119,8 +160,14 @@ fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: [&tch
 
 #[cfg(test)]
 mod tests {
-    use super::super::tests::max_rel;
+    use super::super::tests::{loss_case, max_rel, LOSS_CASES};
     use super::*;
+
+    /// `t`'s values `offset` elements into a larger buffer: contiguous, and for an offset of
+    /// one no longer on a 16-byte boundary.
+    fn at_offset(t: tch::Tensor, offset: i64) -> tch::Tensor {
+        t.flatten(0, -1).pad([offset, 0], "constant", None).narrow(0, offset, t.numel() as i64).reshape(t.size())
+    }
 
     /// The fused kernel against torch's GELU, GELU gradient and sum over rows, f32 and bf16, at
     /// the host test's shapes, one with more rows than 64 a block leaves the grid room for, and
@@ -139,13 +186,11 @@ mod tests {
         let cases = super::super::tests::CASES.into_iter().chain([more_rows_than_the_grid_takes_at_64]);
         for ((shape, kind, tol), offset) in cases.flat_map(|case| [(case, 0), (case, 1)]) {
             tch::manual_seed(7);
-            // `offset` elements into a larger buffer: contiguous, no longer 16-byte aligned.
-            let at_offset = |t: tch::Tensor| t.flatten(0, -1).pad([offset, 0], "constant", None).narrow(0, offset, t.numel() as i64).reshape(shape);
-            let h = at_offset((tch::Tensor::randn(shape, (tch::Kind::Float, gpu)) * 3.0).to_kind(kind));
-            let grad = at_offset(tch::Tensor::randn(shape, (tch::Kind::Float, gpu)).to_kind(kind));
+            let h = at_offset((tch::Tensor::randn(shape, (tch::Kind::Float, gpu)) * 3.0).to_kind(kind), offset);
+            let grad = at_offset(tch::Tensor::randn(shape, (tch::Kind::Float, gpu)).to_kind(kind), offset);
             let want_dh = h.gelu_backward(&grad, "none");
             let want = [want_dh.shallow_clone(), h.gelu("none"), want_dh.reshape([-1, shape[shape.len() - 1]]).sum_dim_intlist(0, false, kind)];
-            let grad_in = at_offset(grad.copy());
+            let grad_in = at_offset(grad.copy(), offset);
             assert_eq!(!(grad_in.data_ptr() as usize).is_multiple_of(16), offset > 0, "the buffer's alignment");
             let got = gelu_backward(&h, grad_in).unwrap_or_else(|_| panic!("{shape:?} {kind:?}: the kernel did not run"));
             let FusedKernels::Compiled { launches } = status(0) else { panic!("{shape:?} {kind:?}: {:?}", status(0)) };
@@ -157,6 +202,24 @@ mod tests {
                 let err = max_rel(got, want);
                 assert!(err <= tol, "{shape:?} {kind:?} offset {offset} {name}: {err:.2e}");
             }
+        }
+    }
+
+    /// The cross-entropy backward against torch's softmax at the host test's cases, from
+    /// logits on a 16-byte boundary and one element past one (a thread then takes one column).
+    #[test]
+    fn fused_cross_entropy_backward_matches_torchs_ops() {
+        if !tch::Cuda::is_available() {
+            return;
+        }
+        for ((shape, kind, tol), offset) in LOSS_CASES.into_iter().flat_map(|case| [(case, 0), (case, 1)]) {
+            let ([x, lse, g, target], want) = loss_case(shape, kind, tch::Device::Cuda(0));
+            let x = at_offset(x, offset);
+            assert_eq!(!(x.data_ptr() as usize).is_multiple_of(16), offset > 0, "the buffer's alignment");
+            let got = cross_entropy_backward(&x, &lse, &g, &target).unwrap_or_else(|| panic!("{shape:?} {kind:?}: the kernel did not run: {:?}", status(0)));
+            assert_eq!(got.kind(), kind);
+            let err = max_rel(&got, &want);
+            assert!(err <= tol, "{shape:?} {kind:?} offset {offset}: {err:.2e}");
         }
     }
 }

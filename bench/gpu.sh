@@ -184,7 +184,7 @@ test)
     # The fused kernels' host run needs a C++ compiler, which a GPU machine may lack: there the
     # kernel itself runs, so that test is left to CI's `check`.
     host=()
-    command -v c++ >/dev/null || host=(--skip gelu_backward_on_the_host_matches_torchs_ops)
+    command -v c++ >/dev/null || host=(--skip _on_the_host_matches_torchs_ops)
     # Both binaries run whatever the first returns: a GPU call is too dear to learn one half.
     rc=0
     bench/bin/ops-tests torch:: checkpoint:: graph:: attention:: ${host[@]+"${host[@]}"} || rc=$?

@@ -90,14 +90,16 @@ impl Backward<LibTorch, 1> for TokenNllBackward {
 }
 
 /// `g · (exp(x − lse) − onehot(target))` in `x`'s kind: the fused kernel where the GPU has it;
-/// otherwise the softmax less the one-hot in one f32 buffer, scaled by `g` into `x`'s kind as
-/// torch stores it.
+/// otherwise torch's softmax taken again (one pass, where `exp(x − lse)` takes two), less the
+/// one-hot in its f32 buffer, scaled by `g` into `x`'s kind as torch stores it.
 fn softmax_less_onehot(x: &tch::Tensor, lse: &tch::Tensor, g: &tch::Tensor, target: &tch::Tensor) -> tch::Tensor {
     #[cfg(feature = "cuda")]
     if let Some(grad) = super::kernels::cross_entropy_backward(x, lse, g, target) {
         return grad;
     }
-    let mut probs = (x - lse).exp_();
+    #[cfg(not(feature = "cuda"))]
+    let _ = lse;
+    let mut probs = x.softmax(-1, tch::Kind::Float);
     let minus_one = tch::Tensor::full(target.size(), -1.0, (tch::Kind::Float, x.device()));
     let _ = probs.scatter_add_(1, target, &minus_one);
     match x.kind() {

@@ -408,7 +408,8 @@ impl SampoTransformer {
     }
 
     /// The model with every weight in `dtype` (bf16 weights for a GPU rollout). Inputs must
-    /// then come in the same precision; the logits of [`Self::loss`] stay f32.
+    /// then come in the same precision, and so do the logits (the loss takes its softmax in
+    /// f32 from them).
     pub fn cast_weights(self, dtype: FloatDType) -> Self {
         crate::cast_weights(self, dtype)
     }

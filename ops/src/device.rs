@@ -9,12 +9,13 @@ pub use sampo_config::{DeviceSpec, Precision};
 
 /// A device this build cannot compute on.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum DeviceError {
     /// The build has no LibTorch backend.
     #[error("device `{0}`: this build has no LibTorch; `bash scripts/test.sh` builds it for the CPU, `bash bench/gpu.sh build` for the GPU (feature tch)")]
     NoLibTorch(DeviceSpec),
     /// LibTorch sees no GPU of that index (none at all in a build against its CPU library).
-    #[error("device `{spec}`: GPU {index} is asked for and LibTorch sees {visible}; {}", no_gpu_hint(*visible))]
+    #[error("device `{spec}`: GPU {index} is asked for and LibTorch sees {visible}; {}", no_gpu_hint(*spec, *visible))]
     NoGpu {
         /// The device as the config named it.
         spec: DeviceSpec,
@@ -25,13 +26,16 @@ pub enum DeviceError {
     },
 }
 
-/// What to do about [`DeviceError::NoGpu`], by how many GPUs LibTorch sees.
-fn no_gpu_hint(visible: usize) -> &'static str {
-    if visible == 0 {
-        "a build against LibTorch's CPU library (what `bash scripts/test.sh` makes) sees none: `bash bench/gpu.sh build` \
-         builds the GPU binaries, and CUDA_VISIBLE_DEVICES may hide a GPU; off a GPU, `device = \"cpu\"`"
-    } else {
-        "a bare `cuda` is the GPU of the worker's local rank: start no more workers a host than it has GPUs"
+/// What to do about [`DeviceError::NoGpu`], by how many GPUs LibTorch sees and how `spec`
+/// named the GPU.
+fn no_gpu_hint(spec: DeviceSpec, visible: usize) -> &'static str {
+    match (visible, spec) {
+        (0, _) => {
+            "a build against LibTorch's CPU library (what `bash scripts/test.sh` makes) sees none: `bash bench/gpu.sh build` \
+             builds the GPU binaries, and CUDA_VISIBLE_DEVICES may hide a GPU; off a GPU, `device = \"cpu\"`"
+        }
+        (_, DeviceSpec::Cuda(None)) => "a bare `cuda` is the GPU of the worker's local rank: start no more workers a host than it has GPUs",
+        _ => "GPUs count from 0, among those CUDA_VISIBLE_DEVICES leaves",
     }
 }
 

@@ -21,7 +21,7 @@ pub fn token_nll(logits: Tensor<3>, targets: Tensor<2, Int>) -> Tensor<2> {
     token_nll_reference(logits.cast(burn::tensor::FloatDType::F32), targets)
 }
 
-/// burn's composed `token_nll` (log-softmax, then gather), the reference the fused kernel is
+/// burn's composed `token_nll` (log-softmax, then gather), the reference the LibTorch node is
 /// tested against.
 pub fn token_nll_reference(logits: Tensor<3>, targets: Tensor<2, Int>) -> Tensor<2> {
     let [b, len, _] = logits.dims();

@@ -43,9 +43,10 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
     let logits = node_input.into_primitive();
     let out = match TokenNllBackward.prepare::<NoCheckpointing>(guards).compute_bound().stateful() {
         OpsKind::Tracked(prep) => {
-            let x = as_rows(&logits.tensor);
-            let (out, lse) = nll(&x);
-            let state = TokenNllState { logits: TchTensor::new(x), lse: TchTensor::new(lse), targets: TchTensor::new(targets), shape: [b, len, vocab] };
+            let (out, lse) = nll(&as_rows(&logits.tensor));
+            // The primitive itself, not a view of its buffer in a tensor of its own: burn
+            // writes in place into a buffer it thinks one tensor holds.
+            let state = TokenNllState { logits, lse: TchTensor::new(lse), targets: TchTensor::new(targets), shape: [b, len, vocab] };
             prep.finish(state, TchTensor::new(out.reshape([b, len])))
         }
         OpsKind::UnTracked(prep) => prep.finish(TchTensor::new(nll(&as_rows(&logits.tensor)).0.reshape([b, len]))),
@@ -54,7 +55,9 @@ pub(crate) fn token_nll(logits: &Tensor<3>, targets: &Tensor<2, Int>) -> Option<
 }
 
 /// Each row's log-sum-exp of `x: [rows, vocab]`, `[rows, 1]` in f32: any logit of a row less
-/// its log-probability, from torch's log-softmax of [`PIECES`] runs of rows in turn.
+/// its log-probability, from torch's log-softmax of [`PIECES`] runs of rows in turn. (torch's
+/// `logsumexp` answers in the input's kind, bf16 for bf16 logits: too coarse for the softmax
+/// taken from it. The logits are finite, so the first column serves.)
 fn log_sum_exp(x: &tch::Tensor) -> tch::Tensor {
     let rows = x.size()[0];
     let piece = ((rows + PIECES - 1) / PIECES).max(1);
@@ -62,8 +65,8 @@ fn log_sum_exp(x: &tch::Tensor) -> tch::Tensor {
     tch::Tensor::cat(&parts, 0)
 }
 
-/// What [`token_nll`]'s backward needs: the logits as rows `[tokens, vocab]` (their own kind),
-/// each row's log-sum-exp `[tokens, 1]` (f32), the targets `[tokens, 1]`, and the logits' shape.
+/// What [`token_nll`]'s backward needs: the logits (their own kind), each row's log-sum-exp
+/// `[tokens, 1]` (f32), the targets `[tokens, 1]`, and the logits' shape.
 #[derive(Clone, Debug)]
 struct TokenNllState {
     logits: TchTensor,
@@ -84,22 +87,26 @@ impl Backward<LibTorch, 1> for TokenNllBackward {
         let [Some(parent)] = ops.parents else { return };
         let TokenNllState { logits, lse, targets, shape } = ops.state;
         let g = g.tensor.to_kind(tch::Kind::Float).reshape([-1, 1]).contiguous();
-        let grad = tch::no_grad(|| softmax_less_onehot(&logits.tensor, &lse.tensor, &g, &targets.tensor));
+        let x = logits.tensor.reshape([-1, shape[2]]);
+        let grad = tch::no_grad(|| softmax_less_onehot(&x, &lse.tensor, &g, &targets.tensor));
         grads.register::<LibTorch>(parent.id, TchTensor::new(grad.reshape(shape)));
     }
 }
 
 /// `g · (exp(x − lse) − onehot(target))` in `x`'s kind: the fused kernel where the GPU has it;
-/// otherwise torch's softmax taken again (one pass, where `exp(x − lse)` takes two), less the
-/// one-hot in its f32 buffer, scaled by `g` into `x`'s kind as torch stores it.
+/// otherwise the softmax in one f32 buffer, less the one-hot, scaled by `g` into `x`'s kind as
+/// torch stores it. f32 logits (a CPU's) take torch's softmax again, one pass where
+/// `exp(x − lse)` takes two; others `exp(x − lse)`, whose subtraction widens as it goes, where
+/// torch's softmax would first widen a copy.
 fn softmax_less_onehot(x: &tch::Tensor, lse: &tch::Tensor, g: &tch::Tensor, target: &tch::Tensor) -> tch::Tensor {
     #[cfg(feature = "cuda")]
     if let Some(grad) = super::kernels::cross_entropy_backward(x, lse, g, target) {
         return grad;
     }
-    #[cfg(not(feature = "cuda"))]
-    let _ = lse;
-    let mut probs = x.softmax(-1, tch::Kind::Float);
+    let mut probs = match x.kind() {
+        tch::Kind::Float => x.softmax(-1, tch::Kind::Float),
+        _ => (x - lse).exp_(),
+    };
     let minus_one = tch::Tensor::full(target.size(), -1.0, (tch::Kind::Float, x.device()));
     let _ = probs.scatter_add_(1, target, &minus_one);
     match x.kind() {

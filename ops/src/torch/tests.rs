@@ -198,15 +198,24 @@ fn fused_conv2d_matches_burns() {
     }
 }
 
+/// The fused kernels' launches on `device` so far; `None` where it has none to run.
+fn kernel_launches(device: &Device) -> Option<u64> {
+    match crate::kernels::status(device)? {
+        crate::kernels::FusedKernels::Compiled { launches } => Some(launches),
+        crate::kernels::FusedKernels::Unavailable(why) => panic!("the fused kernels on {device:?}: {why}"),
+    }
+}
+
 /// The loss and its gradient against burn's log-softmax on the same values (bf16 logits
 /// against the f32 reference of their values: torch takes the log-softmax in f32 either
-/// way), tracked and, for the loss, untracked.
+/// way), tracked and, for the loss, untracked; a vocabulary a thread takes one column of (33)
+/// and one it takes several of (64). On a GPU build's GPU the backward is the fused kernel's.
 #[test]
 fn fused_cross_entropy_matches_burns() {
     for device in devices() {
-        for (dtype, grad_tol) in [(DType::F32, 1e-5), (DType::BF16, 1e-2)] {
-            let logits = random([2, 7, 1, 33], 4.0, 0, &device, dtype).reshape([2, 7, 33]);
-            let targets: Vec<i64> = (0..14).map(|i| (i * 5 % 33) as i64).collect();
+        for ((dtype, grad_tol), vocab) in [(DType::F32, 1e-5), (DType::BF16, 1e-2)].into_iter().flat_map(|d| [(d, 33), (d, 64)]) {
+            let logits = random([2, 7, 1, vocab], 4.0, 0, &device, dtype).reshape([2, 7, vocab]);
+            let targets: Vec<i64> = (0..14).map(|i| (i * 5 % vocab) as i64).collect();
             let targets = Tensor::<2, Int>::from_data(TensorData::new(targets, [2, 7]), &device);
             let w = random([1, 1, 2, 7], 1.0, 1, &device, DType::F32).reshape([2, 7]);
             let run = |fused: bool| {
@@ -216,10 +225,12 @@ fn fused_cross_entropy_matches_burns() {
                 } else {
                     crate::loss::token_nll_reference(logits.clone(), targets.clone())
                 };
+                let launched = kernel_launches(&device);
                 let grads = loss_of(nll.clone(), w.clone()).backward();
                 let dlogits = logits.grad(&grads).unwrap();
                 if fused {
                     assert_eq!(dlogits.dtype(), dtype, "the gradient comes back in the logits' precision");
+                    assert!(launched.is_none_or(|before| kernel_launches(&device) > Some(before)), "the backward ran the fused kernel");
                 }
                 [flat(nll.detach()), flat(dlogits)]
             };
@@ -230,7 +241,7 @@ fn fused_cross_entropy_matches_burns() {
                 [("nll", nll, want_nll.clone(), 1e-5), ("dlogits", dlogits, want_dlogits, grad_tol), ("untracked nll", flat(untracked), want_nll, 1e-5)]
             {
                 let err = max_rel(got, want);
-                assert!(err <= tol, "{device:?} {dtype:?} {name}: {err:.2e}");
+                assert!(err <= tol, "{device:?} {dtype:?} vocab {vocab} {name}: {err:.2e}");
             }
         }
     }

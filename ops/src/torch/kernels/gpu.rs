@@ -139,6 +139,8 @@ fn launch(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: &[&tc
     }
 }
 
+/// The launch itself: the buffers' addresses, then `rows`, `cols`, and the grid's rows a
+/// block and columns a thread, the scalars every kernel of `fused.cu` takes last.
 fn queue(loaded: &Loaded, function: &CudaFunction, index: usize, buffers: &[&tch::Tensor], [rows, cols]: [i64; 2], grid: Grid) -> Result<(), String> {
     let stream = current_stream(index)?;
     let pointers: Vec<u64> = buffers.iter().map(|t| t.data_ptr() as u64).collect();

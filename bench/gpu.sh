@@ -83,16 +83,24 @@ on_gpu() {
 source scripts/libtorch.sh
 
 # cpu_libtorch for binaries built against the full libtorch (bench/bin): they link
-# libtorch_cuda for two entry points tch's wrapper references and the CPU never calls; on a
-# machine without CUDA a stub stands in for it.
+# libtorch_cuda and libc10_cuda for entry points the CPU device never calls (CUDA graphs,
+# streams, the caching allocator, cuBLAS's handle). On a machine without CUDA one stub stands
+# in for both, made from the CUDA symbols the binaries ask for and LibTorch's CPU libraries
+# lack: each function aborts, the allocator (a variable) is null, and `warp_size` says 32, as a
+# static initialiser asks it.
 cpu_libtorch_for_gpu_binaries() {
     cpu_libtorch
-    local stub=.tools/libtorch-cpu/stub
-    if [ ! -e "$stub/libtorch_cuda.so" ]; then
-        mkdir -p "$stub"
-        printf '%s\n' '#include <stdlib.h>' 'void *_ZN2at4cuda24getCurrentCUDABlasHandleEv(void) { abort(); }' \
-            'int _ZN2at4cuda9warp_sizeEv(void) { return 32; }' | cc -shared -fPIC -x c - -o "$stub/libtorch_cuda.so" -Wl,-soname,libtorch_cuda.so
-    fi
+    local stub=.tools/libtorch-cpu/stub lib=.tools/libtorch-cpu/lib
+    mkdir -p "$stub"
+    comm -23 <(nm -D --undefined-only bench/bin/* 2>/dev/null | awk '$1 == "U" && /cuda|CUDA/ {print $2}' | sort -u) \
+        <(nm -D --defined-only "$lib/libtorch_cpu.so" "$lib/libc10.so" 2>/dev/null | awk 'NF == 3 {print $3}' | sort -u) |
+        awk 'BEGIN {print "#include <stdlib.h>"}
+             /^_ZN2at4cuda9warp_sizeEv$/ {print "int " $1 "(void) { return 32; }"; next}
+             /CUDACachingAllocator9allocatorE$/ {print "void *" $1 " = 0;"; next}
+             {print "void " $1 "(void) { abort(); }"}' > "$stub/cuda_stub.c"
+    for name in libtorch_cuda.so libc10_cuda.so; do
+        cc -shared -fPIC "$stub/cuda_stub.c" -o "$stub/$name" -Wl,-soname,$name
+    done
     export LD_LIBRARY_PATH="$PWD/$stub:$LD_LIBRARY_PATH"
 }
 

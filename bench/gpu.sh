@@ -101,7 +101,7 @@ cpu_libtorch_for_gpu_binaries() {
     for name in libtorch_cuda.so libc10_cuda.so; do
         cc -shared -fPIC "$stub/cuda_stub.c" -o "$stub/$name" -Wl,-soname,$name
     done
-    export LD_LIBRARY_PATH="$PWD/$stub:$LD_LIBRARY_PATH"
+    on_library_path "$PWD/$stub"
 }
 
 case "${1:-run}" in

@@ -169,6 +169,5 @@ except OutOfTime:
     complete = False
     known_good, known_bad = args.bracket or (0, None)
     good = max([t["batch"] for t in tries if t["ok"]] + [known_good])
-    bad = min([t["batch"] for t in tries if not t["ok"] and t["batch"] > good] + [known_bad or math.inf])
-    bad = None if bad == math.inf else bad
+    bad = min([t["batch"] for t in tries if not t["ok"] and t["batch"] > good] + ([known_bad] if known_bad else []), default=None)
 print(json.dumps({"label": args.label, "largest_batch": good, "first_failing": bad, "predicted": guess, "complete": complete, "tries": tries}))

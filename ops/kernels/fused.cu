@@ -21,6 +21,17 @@ template <typename T, int V> struct alignas(sizeof(T) * V) Pack {
     T v[V];
 };
 
+// Where a thread of Grid::of's grid works: the first of its V adjacent columns, and its
+// block's rows, first to last (exclusive).
+struct Span {
+    long long col, first, last;
+};
+template <int V> __device__ __forceinline__ Span span_of(long long rows, long long rows_per_block) {
+    long long first = (long long)blockIdx.y * rows_per_block;
+    long long last = first + rows_per_block < rows ? first + rows_per_block : rows;
+    return {((long long)blockIdx.x * blockDim.x + threadIdx.x) * V, first, last};
+}
+
 // The feed-forward layer's backward past fc2, for h = fc1(x) and grad = dL/d gelu(h), both
 // [rows, cols] row-major: grad becomes dL/dh = grad * gelu'(h) in place, act gets gelu(h) (for
 // fc2's weight gradient), and partial[blockIdx.y][col] the sum of dL/dh over the block's rows
@@ -36,16 +47,14 @@ __device__ void gelu_backward(const T *__restrict__ h, T *__restrict__ grad, T *
                               float *__restrict__ partial, long long rows, long long cols,
                               long long rows_per_block) {
     typedef Pack<T, V> P;
-    long long col = ((long long)blockIdx.x * blockDim.x + threadIdx.x) * V;
-    if (col >= cols) return;
-    long long first = (long long)blockIdx.y * rows_per_block;
-    long long last = first + rows_per_block < rows ? first + rows_per_block : rows;
+    const Span s = span_of<V>(rows, rows_per_block);
+    if (s.col >= cols) return;
     float sum[V];
 #pragma unroll
     for (int k = 0; k < V; ++k) sum[k] = 0.0f;
 #pragma unroll 4
-    for (long long r = first; r < last; ++r) {
-        long long i = r * cols + col;
+    for (long long r = s.first; r < s.last; ++r) {
+        long long i = r * cols + s.col;
         P x = *reinterpret_cast<const P *>(h + i), g = *reinterpret_cast<const P *>(grad + i), a, d;
 #pragma unroll
         for (int k = 0; k < V; ++k) {
@@ -60,7 +69,7 @@ __device__ void gelu_backward(const T *__restrict__ h, T *__restrict__ grad, T *
         *reinterpret_cast<P *>(grad + i) = d;
     }
 #pragma unroll
-    for (int k = 0; k < V; ++k) partial[(long long)blockIdx.y * cols + col + k] = sum[k];
+    for (int k = 0; k < V; ++k) partial[(long long)blockIdx.y * cols + s.col + k] = sum[k];
 }
 
 // `vector`: the columns a thread takes, 8 (bf16) or 4 (f32) where cols is a multiple of it
@@ -88,15 +97,13 @@ __device__ void cross_entropy_backward(const T *__restrict__ x, const float *__r
                                        const long long *__restrict__ target, T *__restrict__ grad, long long rows,
                                        long long cols, long long rows_per_block) {
     typedef Pack<T, V> P;
-    long long col = ((long long)blockIdx.x * blockDim.x + threadIdx.x) * V;
-    if (col >= cols) return;
-    long long first = (long long)blockIdx.y * rows_per_block;
-    long long last = first + rows_per_block < rows ? first + rows_per_block : rows;
+    const Span s = span_of<V>(rows, rows_per_block);
+    if (s.col >= cols) return;
 #pragma unroll 4
-    for (long long r = first; r < last; ++r) {
-        long long i = r * cols + col;
+    for (long long r = s.first; r < s.last; ++r) {
+        long long i = r * cols + s.col;
         float l = lse[r], scale = g[r];
-        long long hit = target[r] - col;
+        long long hit = target[r] - s.col;
         P in = *reinterpret_cast<const P *>(x + i), out;
 #pragma unroll
         for (int k = 0; k < V; ++k) {
